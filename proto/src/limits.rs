@@ -1,0 +1,24 @@
+//! Bounds on what one configuration or message may ask for.
+//!
+//! Each bound keeps the memory and the per-step work of a single session small enough
+//! that a hostile or mistaken configuration cannot exhaust the server. They are part of
+//! the protocol and are documented in `docs/protocol.md`.
+
+/// Largest accepted prediction horizon `np`.
+pub const MAX_NP: usize = 1000;
+/// Largest accepted control horizon `nc` (the QP has `nc` unknowns).
+pub const MAX_NC: usize = 100;
+/// Largest accepted number of plant states for a state-space plant.
+pub const MAX_STATES: usize = 32;
+/// Largest accepted number of QP constraint rows: 2·nc for `u`, 2·nc for `du`, and
+/// 2·np for every state bound. Hildreth's dual matrix is rows × rows.
+pub const MAX_CONSTRAINT_ROWS: usize = 1000;
+/// Largest accepted `solver.max_iterations` (Hildreth sweeps per step).
+pub const MAX_ITERATIONS: usize = 10_000;
+/// Largest accepted number of steps in one offline scenario.
+pub const MAX_SCENARIO_STEPS: usize = 10_000_000;
+/// Largest accepted number of RK4 substeps per sample in one offline scenario.
+pub const MAX_SUBSTEPS: usize = 10_000;
+/// Largest message accepted from the network, in bytes. Larger payloads are rejected
+/// before they are parsed.
+pub const MAX_PAYLOAD_BYTES: usize = 64 * 1024;

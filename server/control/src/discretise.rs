@@ -1,0 +1,50 @@
+//! Zero-order-hold discretisation.
+//!
+//! With the input held constant over each period `ts`,
+//! x(k+1) = Am·x(k) + Bm·u(k) with Am = e^{A·ts} and Bm = ∫₀^ts e^{A·τ} dτ · B.
+//! Both come from one matrix exponential of the block matrix [[A, B], [0, 0]]·ts,
+//! whose top row of blocks is [Am, Bm] (Van Loan).
+
+use nalgebra::{DMatrix, DVector};
+
+/// Discretises (A, B) by zero-order hold with period `ts` (s). Returns (Am, Bm).
+pub fn zero_order_hold(a: &DMatrix<f64>, b: &DVector<f64>, ts: f64) -> (DMatrix<f64>, DVector<f64>) {
+    let n = a.nrows();
+    let mut block = DMatrix::zeros(n + 1, n + 1);
+    block.view_mut((0, 0), (n, n)).copy_from(&(a * ts));
+    block.view_mut((0, n), (n, 1)).copy_from(&(b * ts));
+    let exponential = block.exp();
+    let am = exponential.view((0, 0), (n, n)).into_owned();
+    let bm = exponential.view((0, n), (n, 1)).column(0).into_owned();
+    (am, bm)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn double_integrator_has_the_closed_form() {
+        // x'' = u: Am = [[1, ts], [0, 1]], Bm = [ts²/2, ts].
+        let a = DMatrix::from_row_slice(2, 2, &[0.0, 1.0, 0.0, 0.0]);
+        let b = DVector::from_column_slice(&[0.0, 1.0]);
+        let ts = 0.1;
+        let (am, bm) = zero_order_hold(&a, &b, ts);
+        let expected_a = DMatrix::from_row_slice(2, 2, &[1.0, ts, 0.0, 1.0]);
+        assert!((am - expected_a).abs().max() < 1e-15);
+        assert!((bm[0] - ts * ts / 2.0).abs() < 1e-15);
+        assert!((bm[1] - ts).abs() < 1e-15);
+    }
+
+    #[test]
+    fn first_order_lag_has_the_closed_form() {
+        // x' = −2x + 3u: Am = e^{−2ts}, Bm = 3(1 − e^{−2ts})/2.
+        let a = DMatrix::from_element(1, 1, -2.0);
+        let b = DVector::from_element(1, 3.0);
+        let ts = 0.25;
+        let (am, bm) = zero_order_hold(&a, &b, ts);
+        let decay = (-2.0f64 * ts).exp();
+        assert!((am[(0, 0)] - decay).abs() < 1e-14);
+        assert!((bm[0] - 1.5 * (1.0 - decay)).abs() < 1e-14);
+    }
+}

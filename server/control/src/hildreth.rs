@@ -1,0 +1,345 @@
+//! Hildreth's dual quadratic-programming method (paper eq. 26–37; Wang 2009, §2.4).
+//!
+//! The problem (eq. 26–27) is
+//!
+//! ```text
+//! minimise ½·xᵀ·E·x + xᵀ·g   subject to   M·x ≤ b,     E symmetric positive definite.
+//! ```
+//!
+//! Its dual (eq. 32–33) is min_{λ ≥ 0} ½·λᵀ·H·λ + λᵀ·K with H = M·E⁻¹·Mᵀ and
+//! K = b + M·E⁻¹·g, solved by Gauss–Seidel sweeps over the components of λ (eq. 34):
+//!
+//! ```text
+//! w_i = K_i + Σ_{j<i} H_ij·λ_j^{m+1} + Σ_{j>i} H_ij·λ_j^m,      λ_i^{m+1} = max(0, −w_i / H_ii)
+//! ```
+//!
+//! and the primal solution is recovered by eq. (31): x = −E⁻¹·(g + Mᵀ·λ).
+//!
+//! As in Wang's `QPhild`, the unconstrained optimum −E⁻¹·g is tested first and
+//! returned when it is feasible; otherwise the sweeps start from λ = 0 and stop when
+//! ‖λ^{m+1} − λ^m‖² < `tolerance` or after `max_iterations` sweeps. Unlike Wang's code,
+//! hitting the cap is reported as [`SolveStatus::IterationLimit`] instead of passing
+//! silently.
+//!
+//! Deviation from Wang's code: a constraint row that x cannot move (H_ii = 0, e.g. a
+//! state that the first input move does not reach within one sample of a discrete
+//! model) would divide by zero there. Here its multiplier stays 0; if such a row is
+//! violated, the violation is reported.
+//!
+//! All matrices that do not depend on (g, b) are computed once in [`Hildreth::new`];
+//! [`Hildreth::solve`] allocates nothing.
+#![allow(non_snake_case)]
+
+use nalgebra::{Cholesky, DMatrix};
+
+/// How a QP solve ended. Never an error: every status comes with a usable solution.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum SolveStatus {
+    /// The unconstrained optimum satisfied every constraint and was returned.
+    Unconstrained,
+    /// Hildreth's sweeps converged below the tolerance.
+    Optimal,
+    /// Hildreth's sweeps hit `max_iterations`; the last iterate was returned.
+    IterationLimit,
+}
+
+impl SolveStatus {
+    /// The status as written on the wire and in CSV files.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            SolveStatus::Unconstrained => "unconstrained",
+            SolveStatus::Optimal => "optimal",
+            SolveStatus::IterationLimit => "iteration_limit",
+        }
+    }
+}
+
+impl std::fmt::Display for SolveStatus {
+    fn fmt(&self, formatter: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        formatter.write_str(self.as_str())
+    }
+}
+
+/// The outcome of one [`Hildreth::solve`]; the solution itself is written to `x`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct QpSolution {
+    /// How the solve ended.
+    pub status: SolveStatus,
+    /// Gauss–Seidel sweeps performed (0 when the unconstrained optimum was feasible).
+    pub iterations: usize,
+    /// Largest constraint violation max(0, max_i (M·x − b)_i) of the returned x.
+    pub violation: f64,
+}
+
+/// Why a QP could not be set up.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum QpSetupError {
+    /// E is not symmetric positive definite (its Cholesky factorisation failed).
+    #[error("the Hessian is not positive definite")]
+    HessianNotPositiveDefinite,
+    /// E is not square, or M does not have as many columns as E.
+    #[error("the Hessian and the constraint matrix do not have matching dimensions")]
+    DimensionMismatch,
+}
+
+/// A QP with fixed E and M, ready to be solved for many (g, b).
+#[derive(Debug, Clone)]
+pub struct Hildreth {
+    /// E⁻¹ (n × n), for the unconstrained optimum −E⁻¹·g.
+    E_inv: DMatrix<f64>,
+    /// The constraint matrix M (rows × n), kept to test feasibility and report violation.
+    M: DMatrix<f64>,
+    /// The dual Hessian H = M·E⁻¹·Mᵀ (rows × rows). Symmetric, so column i is row i.
+    H: DMatrix<f64>,
+    /// E⁻¹·Mᵀ (n × rows), to recover x from λ by eq. (31).
+    E_inv_Mt: DMatrix<f64>,
+    /// 1 / H_ii, or 0 for rows that x cannot move (their λ stays 0).
+    H_diag_inv: Vec<f64>,
+    /// Largest number of sweeps per solve.
+    max_iterations: usize,
+    /// The sweeps stop when ‖λ^{m+1} − λ^m‖² falls below this.
+    tolerance: f64,
+    /// Work buffer: the multipliers λ.
+    lambda: Vec<f64>,
+    /// Work buffer: K = b + M·E⁻¹·g = b − M·x_unconstrained.
+    K: Vec<f64>,
+    /// Work buffer: M·x.
+    Mx: Vec<f64>,
+    /// Indices of the constraints with λ_i > 0 after the last solve.
+    active: Vec<usize>,
+}
+
+impl Hildreth {
+    /// Prepares the QP with Hessian `E` (n × n) and constraint matrix `M` (rows × n).
+    pub fn new(
+        E: &DMatrix<f64>,
+        M: &DMatrix<f64>,
+        max_iterations: usize,
+        tolerance: f64,
+    ) -> Result<Self, QpSetupError> {
+        let n = E.nrows();
+        if E.ncols() != n || M.ncols() != n {
+            return Err(QpSetupError::DimensionMismatch);
+        }
+        let E_inv = Cholesky::new(E.clone())
+            .ok_or(QpSetupError::HessianNotPositiveDefinite)?
+            .inverse();
+        let E_inv_Mt = &E_inv * M.transpose();
+        let H = M * &E_inv_Mt;
+        let rows = M.nrows();
+        let largest_diagonal = (0..rows).map(|i| H[(i, i)]).fold(0.0, f64::max);
+        let H_diag_inv = (0..rows)
+            .map(|i| {
+                let h = H[(i, i)];
+                if h > f64::EPSILON * largest_diagonal {
+                    1.0 / h
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        Ok(Self {
+            E_inv,
+            M: M.clone(),
+            H,
+            E_inv_Mt,
+            H_diag_inv,
+            max_iterations,
+            tolerance,
+            lambda: vec![0.0; rows],
+            K: vec![0.0; rows],
+            Mx: vec![0.0; rows],
+            active: Vec::with_capacity(rows),
+        })
+    }
+
+    /// Number of unknowns n.
+    pub fn n_variables(&self) -> usize {
+        self.E_inv.nrows()
+    }
+
+    /// Number of constraint rows.
+    pub fn n_constraints(&self) -> usize {
+        self.M.nrows()
+    }
+
+    /// The constraint matrix M.
+    pub fn constraint_matrix(&self) -> &DMatrix<f64> {
+        &self.M
+    }
+
+    /// E⁻¹.
+    pub fn hessian_inverse(&self) -> &DMatrix<f64> {
+        &self.E_inv
+    }
+
+    /// The constraints with λ_i > 0 after the last solve, in increasing order.
+    pub fn active_set(&self) -> &[usize] {
+        &self.active
+    }
+
+    /// The multipliers λ of the last solve (all 0 when it was unconstrained).
+    pub fn multipliers(&self) -> &[f64] {
+        &self.lambda
+    }
+
+    /// Solves for the linear term `g` (n) and right-hand side `b` (rows), writing the
+    /// solution to `x` (n). Allocates nothing.
+    ///
+    /// # Panics
+    /// If a slice has the wrong length: that is a bug in the caller, not an input error.
+    pub fn solve(&mut self, g: &[f64], b: &[f64], x: &mut [f64]) -> QpSolution {
+        let n = self.n_variables();
+        let rows = self.n_constraints();
+        assert!(g.len() == n && x.len() == n && b.len() == rows, "QP dimensions");
+        self.active.clear();
+        self.lambda.fill(0.0);
+
+        // The unconstrained optimum x = −E⁻¹·g (eq. 17 in this scaling).
+        multiply(&self.E_inv, g, x);
+        x.iter_mut().for_each(|value| *value = -*value);
+        multiply(&self.M, x, &mut self.Mx);
+        if self.Mx.iter().zip(b).all(|(mx, bound)| mx <= bound) {
+            return QpSolution {
+                status: SolveStatus::Unconstrained,
+                iterations: 0,
+                violation: 0.0,
+            };
+        }
+
+        // K = b + M·E⁻¹·g = b − M·x_unconstrained.
+        for ((k, bound), mx) in self.K.iter_mut().zip(b).zip(&self.Mx) {
+            *k = bound - mx;
+        }
+        let mut iterations = 0;
+        let mut converged = false;
+        while iterations < self.max_iterations {
+            iterations += 1;
+            let mut change = 0.0;
+            for i in 0..rows {
+                if self.H_diag_inv[i] == 0.0 {
+                    continue;
+                }
+                let column = self.H.column(i);
+                let mut w = self.K[i];
+                for (h, lambda) in column.iter().zip(&self.lambda) {
+                    w += h * lambda;
+                }
+                let previous = self.lambda[i];
+                w -= column[i] * previous;
+                let updated = f64::max(0.0, -w * self.H_diag_inv[i]);
+                self.lambda[i] = updated;
+                change += (updated - previous) * (updated - previous);
+            }
+            if change < self.tolerance {
+                converged = true;
+                break;
+            }
+        }
+
+        // Eq. (31): x = −E⁻¹·g − E⁻¹·Mᵀ·λ.
+        for (i, &lambda) in self.lambda.iter().enumerate() {
+            if lambda > 0.0 {
+                self.active.push(i);
+                for (value, coefficient) in x.iter_mut().zip(self.E_inv_Mt.column(i).iter()) {
+                    *value -= coefficient * lambda;
+                }
+            }
+        }
+        multiply(&self.M, x, &mut self.Mx);
+        let violation = self
+            .Mx
+            .iter()
+            .zip(b)
+            .fold(0.0, |worst: f64, (mx, bound)| worst.max(mx - bound));
+        QpSolution {
+            status: if converged {
+                SolveStatus::Optimal
+            } else {
+                SolveStatus::IterationLimit
+            },
+            iterations,
+            violation,
+        }
+    }
+}
+
+/// out = A·v for a column-major A, without allocating.
+pub(crate) fn multiply(a: &DMatrix<f64>, v: &[f64], out: &mut [f64]) {
+    debug_assert!(a.ncols() == v.len() && a.nrows() == out.len());
+    out.fill(0.0);
+    for (column, &scale) in a.column_iter().zip(v) {
+        if scale != 0.0 {
+            for (value, coefficient) in out.iter_mut().zip(column.iter()) {
+                *value += coefficient * scale;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn solve(E: &DMatrix<f64>, M: &DMatrix<f64>, g: &[f64], b: &[f64]) -> (Vec<f64>, QpSolution, Vec<usize>) {
+        let mut qp = Hildreth::new(E, M, 1000, 1e-14).expect("valid QP");
+        let mut x = vec![0.0; E.nrows()];
+        let solution = qp.solve(g, b, &mut x);
+        (x, solution, qp.active_set().to_vec())
+    }
+
+    #[test]
+    fn feasible_unconstrained_optimum_is_returned_as_is() {
+        let E = DMatrix::from_row_slice(2, 2, &[2.0, 0.0, 0.0, 2.0]);
+        let M = DMatrix::from_row_slice(1, 2, &[1.0, 0.0]);
+        let (x, solution, active) = solve(&E, &M, &[-2.0, -4.0], &[5.0]);
+        assert_eq!(solution.status, SolveStatus::Unconstrained);
+        assert_eq!(solution.iterations, 0);
+        assert!((x[0] - 1.0).abs() < 1e-15 && (x[1] - 2.0).abs() < 1e-15);
+        assert!(active.is_empty());
+    }
+
+    #[test]
+    fn one_active_bound_is_found_exactly() {
+        // min (x0−1)² + (x1−2)²  s.t. x0 + x1 ≤ 1  →  x = (0, 1), λ = 2 (for E = 2I).
+        let E = DMatrix::from_row_slice(2, 2, &[2.0, 0.0, 0.0, 2.0]);
+        let M = DMatrix::from_row_slice(1, 2, &[1.0, 1.0]);
+        let (x, solution, active) = solve(&E, &M, &[-2.0, -4.0], &[1.0]);
+        assert_eq!(solution.status, SolveStatus::Optimal);
+        assert!(x[0].abs() < 1e-12 && (x[1] - 1.0).abs() < 1e-12, "{x:?}");
+        assert_eq!(active, vec![0]);
+        assert!(solution.violation < 1e-12);
+    }
+
+    #[test]
+    fn iteration_cap_is_reported() {
+        // Two nearly parallel constraints make Gauss–Seidel converge slowly.
+        let E = DMatrix::identity(2, 2);
+        let M = DMatrix::from_row_slice(2, 2, &[1.0, 1.0, 1.0, 1.0001]);
+        let mut qp = Hildreth::new(&E, &M, 3, 1e-14).expect("valid QP");
+        let mut x = vec![0.0; 2];
+        let solution = qp.solve(&[-3.0, -3.0], &[1.0, 1.0], &mut x);
+        assert_eq!(solution.status, SolveStatus::IterationLimit);
+        assert_eq!(solution.iterations, 3);
+    }
+
+    #[test]
+    fn an_unmovable_row_keeps_a_zero_multiplier_and_reports_its_violation() {
+        let E = DMatrix::identity(1, 1);
+        let M = DMatrix::from_row_slice(2, 1, &[0.0, 1.0]);
+        let (x, solution, active) = solve(&E, &M, &[-2.0], &[-1.0, 1.0]);
+        assert!((x[0] - 1.0).abs() < 1e-12);
+        assert_eq!(active, vec![1]);
+        assert!((solution.violation - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn non_positive_definite_hessian_is_refused() {
+        let E = DMatrix::from_row_slice(2, 2, &[1.0, 2.0, 2.0, 1.0]);
+        let M = DMatrix::zeros(0, 2);
+        assert_eq!(
+            Hildreth::new(&E, &M, 10, 1e-7).err(),
+            Some(QpSetupError::HessianNotPositiveDefinite)
+        );
+    }
+}

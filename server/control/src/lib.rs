@@ -1,0 +1,33 @@
+//! zmpc-control: the pure model-predictive-control core of zmpc.
+//!
+//! # Layout
+//! - [`plant`]: the cart-pendulum of the paper (nonlinear eq. 5–6, linearisation eq. 7)
+//!   and generic linear state-space plants.
+//! - [`discretise`]: zero-order-hold discretisation by the matrix exponential.
+//! - [`prediction`]: Wang's augmented incremental model (eq. 10–11) and the prediction
+//!   matrices F and Φ (eq. 15).
+//! - [`hildreth`]: Hildreth's dual quadratic-programming method (eq. 30–37).
+//! - [`controller`]: the receding-horizon controller built from a validated
+//!   `SessionConfig`: constraints (eq. 18–25), cost (eq. 16), `Controller::step`.
+//! - [`analysis`]: unconstrained gains K_y, K_mpc and the closed-loop spectral radius.
+//! - [`simulation`]: the plant integrated by RK4 for offline closed-loop runs.
+//! - [`error`]: configuration and step-input errors.
+//!
+//! Invariants: this crate does no IO, no async, and knows nothing of zenoh or axum.
+//! Everything constant is computed once in `Controller::new`; `Controller::step`
+//! performs no heap allocation. A solver outcome is a [`SolveStatus`] value, never an
+//! error; only malformed inputs are errors.
+
+pub mod analysis;
+pub mod controller;
+pub mod discretise;
+pub mod error;
+pub mod hildreth;
+pub mod plant;
+pub mod prediction;
+pub mod simulation;
+
+pub use analysis::Gains;
+pub use controller::{Controller, Reference, StepOutput};
+pub use error::{ConfigError, StepError};
+pub use hildreth::{Hildreth, QpSolution, SolveStatus};

@@ -1,0 +1,261 @@
+//! Plant models.
+//!
+//! The cart-pendulum of the paper, with state [x, ẋ, θ, θ̇] (θ from upright) and the
+//! force F on the cart as input. With M0 = M + m and I the inertia about the pivot,
+//! the nonlinear equations (5)–(6) are
+//!
+//! ```text
+//! M0·ẍ + f·ẋ + m·l·(θ̈·cos θ − θ̇²·sin θ) = F                      (5)
+//! I·θ̈ + C·θ̇ − m·l·g·sin θ + m·l·ẍ·cos θ = 0                        (6)
+//! ```
+//!
+//! and their linearisation about the upright equilibrium is eq. (7):
+//!
+//! ```text
+//!     ┌ 0   1    0    0  ┐       ┌ 0  ┐     R   = M0·I − m²l²
+//! A = │ 0  a22  a23  a24 │,  B = │ b2 │     a22 = −I·f/R,   a23 = −m²l²g/R, a24 = m·l·C/R
+//!     │ 0   0    0    1  │       │ 0  │     a42 = m·l·f/R,  a43 = M0·m·l·g/R, a44 = −M0·C/R
+//!     └ 0  a42  a43  a44 ┘       └ b4 ┘     b2  = I/R,      b4  = −m·l/R
+//! ```
+//!
+//! The tracked output is the cart position: C = [1 0 0 0].
+#![allow(non_snake_case)]
+
+use nalgebra::{DMatrix, DVector};
+use zmpc_proto::{CartPendulumParams, Plant, StateSpace, limits::MAX_STATES};
+
+use crate::error::ConfigError;
+
+/// A validated cart-pendulum (eq. 5–7).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CartPendulum {
+    /// The physical parameters, all finite and positive, with I ≥ m·l².
+    pub params: CartPendulumParams,
+}
+
+impl CartPendulum {
+    /// Validates the physical parameters.
+    pub fn new(params: CartPendulumParams) -> Result<Self, ConfigError> {
+        let named = [
+            ("cart_mass", params.cart_mass),
+            ("pendulum_mass", params.pendulum_mass),
+            ("length", params.length),
+            ("inertia", params.inertia),
+            ("cart_friction", params.cart_friction),
+            ("pendulum_friction", params.pendulum_friction),
+            ("gravity", params.gravity),
+        ];
+        for (name, value) in named {
+            let field = format!("plant.cart_pendulum.{name}");
+            if !value.is_finite() {
+                return Err(ConfigError::field(field, "must be finite"));
+            }
+            // Friction may be zero (an ideal plant); masses, length, inertia and gravity may not.
+            let may_be_zero = matches!(name, "cart_friction" | "pendulum_friction");
+            if value < 0.0 || (value == 0.0 && !may_be_zero) {
+                return Err(ConfigError::field(
+                    field,
+                    format!(
+                        "must be {}, got {value}",
+                        if may_be_zero { "non-negative" } else { "positive" }
+                    ),
+                ));
+            }
+        }
+        let ml2 = params.pendulum_mass * params.length * params.length;
+        if params.inertia < ml2 {
+            return Err(ConfigError::field(
+                "plant.cart_pendulum.inertia",
+                format!(
+                    "is about the pivot (I = Is + m·l²) and must be at least m·l² = {ml2}, got {}",
+                    params.inertia
+                ),
+            ));
+        }
+        Ok(Self { params })
+    }
+
+    /// The linearisation (7) about the upright equilibrium, continuous time.
+    pub fn linearised(&self) -> LinearModel {
+        let CartPendulumParams {
+            cart_mass: M,
+            pendulum_mass: m,
+            length: l,
+            inertia: I,
+            cart_friction: f,
+            pendulum_friction: C,
+            gravity: g,
+        } = self.params;
+        let M0 = M + m;
+        let ml = m * l;
+        let R = M0 * I - ml * ml;
+        #[rustfmt::skip]
+        let a = DMatrix::from_row_slice(4, 4, &[
+            0.0, 1.0,             0.0,              0.0,
+            0.0, -I * f / R,      -ml * ml * g / R, ml * C / R,
+            0.0, 0.0,             0.0,              1.0,
+            0.0, ml * f / R,      M0 * ml * g / R,  -M0 * C / R,
+        ]);
+        let b = DVector::from_column_slice(&[0.0, I / R, 0.0, -ml / R]);
+        let c = DMatrix::from_row_slice(1, 4, &[1.0, 0.0, 0.0, 0.0]);
+        LinearModel {
+            a,
+            b,
+            c,
+            discrete: false,
+        }
+    }
+
+    /// The right-hand side of the nonlinear equations (5)–(6), solved for ẍ and θ̈:
+    /// d/dt [x, ẋ, θ, θ̇] for the force `force` (N).
+    pub fn derivative(&self, state: &[f64; 4], force: f64) -> [f64; 4] {
+        let CartPendulumParams {
+            cart_mass: M,
+            pendulum_mass: m,
+            length: l,
+            inertia: I,
+            cart_friction: f,
+            pendulum_friction: C,
+            gravity: g,
+        } = self.params;
+        let [_, x_dot, theta, theta_dot] = *state;
+        let M0 = M + m;
+        let ml = m * l;
+        let (sin, cos) = theta.sin_cos();
+        // [M0, ml·cos θ; ml·cos θ, I] · [ẍ; θ̈] = [rhs_cart; rhs_pendulum]
+        let rhs_cart = force - f * x_dot + ml * theta_dot * theta_dot * sin;
+        let rhs_pendulum = ml * g * sin - C * theta_dot;
+        let coupling = ml * cos;
+        let determinant = M0 * I - coupling * coupling;
+        let x_ddot = (I * rhs_cart - coupling * rhs_pendulum) / determinant;
+        let theta_ddot = (M0 * rhs_pendulum - coupling * rhs_cart) / determinant;
+        [x_dot, x_ddot, theta_dot, theta_ddot]
+    }
+}
+
+/// A single-input linear model x' = A x + B u (or its discrete counterpart), y = C x.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LinearModel {
+    /// State matrix, n × n.
+    pub a: DMatrix<f64>,
+    /// Input vector, n.
+    pub b: DVector<f64>,
+    /// Output matrix, p × n; row 0 is the tracked output.
+    pub c: DMatrix<f64>,
+    /// Whether `a` and `b` are already discrete.
+    pub discrete: bool,
+}
+
+impl LinearModel {
+    /// Number of states n.
+    pub fn n_states(&self) -> usize {
+        self.a.nrows()
+    }
+}
+
+/// The linear model of a configured plant: eq. (7) for the cart-pendulum, or the given
+/// state-space matrices after validation of their shapes and values.
+pub fn linear_model(plant: &Plant) -> Result<LinearModel, ConfigError> {
+    match plant {
+        Plant::CartPendulum(params) => Ok(CartPendulum::new(*params)?.linearised()),
+        Plant::StateSpace(model) => state_space_model(model),
+    }
+}
+
+fn state_space_model(model: &StateSpace) -> Result<LinearModel, ConfigError> {
+    let n = model.a.len();
+    if n == 0 || n > MAX_STATES {
+        return Err(ConfigError::field(
+            "plant.state_space.a",
+            format!("must have between 1 and {MAX_STATES} rows, got {n}"),
+        ));
+    }
+    let a = matrix("plant.state_space.a", &model.a, n)?;
+    if model.b.len() != n {
+        return Err(ConfigError::field(
+            "plant.state_space.b",
+            format!("must have {n} rows (one per state), got {}", model.b.len()),
+        ));
+    }
+    let b = matrix("plant.state_space.b", &model.b, 1)?;
+    if model.c.is_empty() || model.c.len() > MAX_STATES {
+        return Err(ConfigError::field(
+            "plant.state_space.c",
+            format!("must have between 1 and {MAX_STATES} rows, got {}", model.c.len()),
+        ));
+    }
+    let c = matrix("plant.state_space.c", &model.c, n)?;
+    Ok(LinearModel {
+        a,
+        b: b.column(0).into_owned(),
+        c,
+        discrete: model.discrete,
+    })
+}
+
+/// Builds a matrix from rows, each of which must have `columns` finite entries.
+fn matrix(field: &str, rows: &[Vec<f64>], columns: usize) -> Result<DMatrix<f64>, ConfigError> {
+    for (row_idx, row) in rows.iter().enumerate() {
+        if row.len() != columns {
+            return Err(ConfigError::field(
+                format!("{field}[{row_idx}]"),
+                format!("must have {columns} entries, got {}", row.len()),
+            ));
+        }
+        if let Some(col_idx) = row.iter().position(|value| !value.is_finite()) {
+            return Err(ConfigError::field(
+                format!("{field}[{row_idx}][{col_idx}]"),
+                "must be finite",
+            ));
+        }
+    }
+    Ok(DMatrix::from_fn(rows.len(), columns, |i, j| rows[i][j]))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn linearisation_matches_the_jacobian_of_the_nonlinear_model() {
+        // Central differences of eq. (5)–(6) at the upright equilibrium reproduce eq. (7).
+        let plant = CartPendulum::new(CartPendulumParams::default()).expect("valid");
+        let model = plant.linearised();
+        let h = 1e-6;
+        for j in 0..4 {
+            let mut plus = [0.0; 4];
+            let mut minus = [0.0; 4];
+            plus[j] = h;
+            minus[j] = -h;
+            let dp = plant.derivative(&plus, 0.0);
+            let dm = plant.derivative(&minus, 0.0);
+            for i in 0..4 {
+                let jacobian = (dp[i] - dm[i]) / (2.0 * h);
+                assert!((jacobian - model.a[(i, j)]).abs() < 1e-6, "A[{i},{j}]");
+            }
+        }
+        let dp = plant.derivative(&[0.0; 4], h);
+        let dm = plant.derivative(&[0.0; 4], -h);
+        for i in 0..4 {
+            assert!(((dp[i] - dm[i]) / (2.0 * h) - model.b[i]).abs() < 1e-6, "B[{i}]");
+        }
+    }
+
+    #[test]
+    fn upright_is_an_equilibrium_and_unstable() {
+        let plant = CartPendulum::new(CartPendulumParams::default()).expect("valid");
+        assert_eq!(plant.derivative(&[0.3, 0.0, 0.0, 0.0], 0.0), [0.0; 4]);
+        // A small tilt accelerates the tilt further.
+        assert!(plant.derivative(&[0.0, 0.0, 0.01, 0.0], 0.0)[3] > 0.0);
+    }
+
+    #[test]
+    fn unphysical_inertia_is_rejected() {
+        let params = CartPendulumParams {
+            inertia: 0.01,
+            ..CartPendulumParams::default()
+        };
+        let error = CartPendulum::new(params).expect_err("inertia below m·l²");
+        assert!(error.to_string().starts_with("plant.cart_pendulum.inertia"));
+    }
+}

@@ -1,0 +1,140 @@
+//! The plant integrated in time, for offline closed-loop runs and the edge agent's
+//! simulator.
+//!
+//! The cart-pendulum is the nonlinear model (5)–(6), integrated by the classic
+//! fourth-order Runge–Kutta method with `substeps` equal steps per sample. The force is
+//! held constant over each sample (zero-order hold). A continuous state-space plant is
+//! integrated the same way; a discrete one is iterated once per sample.
+
+use nalgebra::{DMatrix, DVector};
+use zmpc_proto::Plant;
+
+use crate::error::ConfigError;
+use crate::plant::{CartPendulum, linear_model};
+
+/// A plant that can be advanced by one sample.
+#[derive(Debug, Clone)]
+pub enum SimulatedPlant {
+    /// The nonlinear cart-pendulum of eq. (5)–(6).
+    CartPendulum(CartPendulum),
+    /// x' = A x + B u.
+    Continuous {
+        /// A (n × n).
+        a: DMatrix<f64>,
+        /// B (n).
+        b: DVector<f64>,
+    },
+    /// x(k+1) = A x(k) + B u(k).
+    Discrete {
+        /// A (n × n).
+        a: DMatrix<f64>,
+        /// B (n).
+        b: DVector<f64>,
+    },
+}
+
+impl SimulatedPlant {
+    /// The true plant of a configuration: the nonlinear cart-pendulum, or the linear plant.
+    pub fn new(plant: &Plant) -> Result<Self, ConfigError> {
+        Ok(match plant {
+            Plant::CartPendulum(params) => SimulatedPlant::CartPendulum(CartPendulum::new(*params)?),
+            Plant::StateSpace(_) => {
+                let model = linear_model(plant)?;
+                if model.discrete {
+                    SimulatedPlant::Discrete { a: model.a, b: model.b }
+                } else {
+                    SimulatedPlant::Continuous { a: model.a, b: model.b }
+                }
+            }
+        })
+    }
+
+    /// Number of states.
+    pub fn n_states(&self) -> usize {
+        match self {
+            SimulatedPlant::CartPendulum(_) => 4,
+            SimulatedPlant::Continuous { a, .. } | SimulatedPlant::Discrete { a, .. } => a.nrows(),
+        }
+    }
+
+    /// Advances `state` by one sample of `ts` seconds with the force `force` held, using
+    /// `substeps` RK4 steps for continuous plants.
+    ///
+    /// # Panics
+    /// If `state` does not have [`Self::n_states`] entries.
+    pub fn advance(&self, state: &mut [f64], force: f64, ts: f64, substeps: usize) {
+        assert_eq!(state.len(), self.n_states(), "state dimension");
+        let dt = ts / substeps as f64;
+        match self {
+            SimulatedPlant::CartPendulum(plant) => {
+                let mut x = [state[0], state[1], state[2], state[3]];
+                for _ in 0..substeps {
+                    x = rk4(&x, dt, |s| plant.derivative(s, force));
+                }
+                state.copy_from_slice(&x);
+            }
+            SimulatedPlant::Continuous { a, b } => {
+                let mut x = DVector::from_column_slice(state);
+                let derivative = |s: &DVector<f64>| a * s + b * force;
+                for _ in 0..substeps {
+                    let k1 = derivative(&x);
+                    let k2 = derivative(&(&x + &k1 * (dt / 2.0)));
+                    let k3 = derivative(&(&x + &k2 * (dt / 2.0)));
+                    let k4 = derivative(&(&x + &k3 * dt));
+                    x += (k1 + k2 * 2.0 + k3 * 2.0 + k4) * (dt / 6.0);
+                }
+                state.copy_from_slice(x.as_slice());
+            }
+            SimulatedPlant::Discrete { a, b } => {
+                let x = a * DVector::from_column_slice(state) + b * force;
+                state.copy_from_slice(x.as_slice());
+            }
+        }
+    }
+}
+
+/// One classic RK4 step of length `dt` for a 4-state system.
+fn rk4(x: &[f64; 4], dt: f64, derivative: impl Fn(&[f64; 4]) -> [f64; 4]) -> [f64; 4] {
+    let shifted = |base: &[f64; 4], slope: &[f64; 4], scale: f64| std::array::from_fn(|i| base[i] + slope[i] * scale);
+    let k1 = derivative(x);
+    let k2 = derivative(&shifted(x, &k1, dt / 2.0));
+    let k3 = derivative(&shifted(x, &k2, dt / 2.0));
+    let k4 = derivative(&shifted(x, &k3, dt));
+    std::array::from_fn(|i| x[i] + dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use zmpc_proto::{CartPendulumParams, StateSpace};
+
+    #[test]
+    fn rk4_is_fourth_order_on_the_nonlinear_pendulum() {
+        // Halving the step divides the error by about 2⁴ = 16.
+        let plant = SimulatedPlant::new(&Plant::CartPendulum(CartPendulumParams::default())).expect("valid");
+        let run = |substeps| {
+            let mut state = [0.0, 0.0, 0.3, 0.0];
+            plant.advance(&mut state, 2.0, 0.4, substeps);
+            state
+        };
+        let reference = run(2048);
+        let coarse = (run(8)[2] - reference[2]).abs();
+        let fine = (run(16)[2] - reference[2]).abs();
+        let ratio = coarse / fine;
+        assert!((12.0..20.0).contains(&ratio), "ratio {ratio}");
+    }
+
+    #[test]
+    fn continuous_linear_plant_matches_the_exponential() {
+        let plant = SimulatedPlant::new(&Plant::StateSpace(StateSpace {
+            a: vec![vec![-1.0]],
+            b: vec![vec![0.0]],
+            c: vec![vec![1.0]],
+            discrete: false,
+        }))
+        .expect("valid");
+        let mut state = [1.0];
+        plant.advance(&mut state, 0.0, 0.5, 50);
+        assert!((state[0] - (-0.5f64).exp()).abs() < 1e-10);
+    }
+}

@@ -1,0 +1,155 @@
+//! The control core against numbers derived independently by
+//! `tests/reference/derive_reference.py` (numpy and scipy; see that script for how each
+//! quantity is derived differently from the Rust code).
+
+use nalgebra::DMatrix;
+use serde_json::Value;
+use zmpc_control::{Controller, Reference, SolveStatus};
+use zmpc_proto::{Constraints, SessionConfig, decode_json};
+
+fn reference() -> Value {
+    serde_json::from_str(include_str!("../../../tests/reference/paper_reference.json")).expect("reference JSON")
+}
+
+fn numbers(value: &Value) -> Vec<f64> {
+    match value {
+        Value::Array(items) => items.iter().flat_map(numbers).collect(),
+        Value::Number(number) => vec![number.as_f64().expect("f64")],
+        other => panic!("not a number: {other}"),
+    }
+}
+
+/// Asserts |a − b| ≤ tolerance·max(1, |b|) element-wise.
+fn assert_close(name: &str, actual: &[f64], expected: &[f64], tolerance: f64) {
+    assert_eq!(actual.len(), expected.len(), "{name}: length");
+    for (i, (a, b)) in actual.iter().zip(expected).enumerate() {
+        assert!(
+            (a - b).abs() <= tolerance * b.abs().max(1.0),
+            "{name}[{i}]: {a} vs {b} (tolerance {tolerance})"
+        );
+    }
+}
+
+fn row_major(matrix: &DMatrix<f64>) -> Vec<f64> {
+    matrix.transpose().iter().copied().collect()
+}
+
+fn unconstrained_paper() -> SessionConfig {
+    SessionConfig {
+        constraints: Constraints::default(),
+        ..SessionConfig::default()
+    }
+}
+
+#[test]
+fn linearisation_and_zero_order_hold_match() {
+    let expected = reference();
+    let model = zmpc_control::plant::linear_model(&SessionConfig::default().plant).expect("valid");
+    assert_close("A", &row_major(&model.a), &numbers(&expected["a_continuous"]), 1e-12);
+    assert_close("B", model.b.as_slice(), &numbers(&expected["b_continuous"]), 1e-12);
+    let controller = Controller::new(&SessionConfig::default()).expect("valid");
+    let (am, bm) = controller.discrete_model();
+    assert_close("Am", &row_major(am), &numbers(&expected["am"]), 1e-12);
+    assert_close("Bm", bm.as_slice(), &numbers(&expected["bm"]), 1e-12);
+}
+
+#[test]
+fn prediction_matrices_match() {
+    let expected = reference();
+    let controller = Controller::new(&SessionConfig::default()).expect("valid");
+    let (f, phi) = controller.prediction_matrices();
+    assert_eq!((f.nrows(), f.ncols()), (20, 5));
+    assert_eq!((phi.nrows(), phi.ncols()), (20, 3));
+    assert_close("F", &row_major(f), &numbers(&expected["f"]), 1e-10);
+    assert_close("Phi", &row_major(phi), &numbers(&expected["phi"]), 1e-10);
+}
+
+#[test]
+fn gains_and_spectral_radius_match() {
+    let expected = reference();
+    let controller = Controller::new(&SessionConfig::default()).expect("valid");
+    let gains = controller.gains();
+    assert_close("ky", &[gains.ky], &[expected["ky"].as_f64().expect("ky")], 1e-9);
+    assert_close("kmpc", &gains.kmpc, &numbers(&expected["kmpc"]), 1e-9);
+    // K_y is the last entry of K_mpc, since F's last column and R̄s are all ones.
+    assert!((gains.ky - gains.kmpc[4]).abs() < 1e-9 * gains.ky.abs());
+    let radius = controller.spectral_radius().expect("computed");
+    assert_close(
+        "rho(0.001)",
+        &[radius],
+        &[expected["spectral_radius"]["0.001"].as_f64().expect("rho")],
+        1e-9,
+    );
+    assert!(controller.warnings().is_empty());
+
+    let unstable = Controller::new(&SessionConfig {
+        rw: 0.1,
+        ..SessionConfig::default()
+    })
+    .expect("valid");
+    let radius = unstable.spectral_radius().expect("computed");
+    assert_close(
+        "rho(0.1)",
+        &[radius],
+        &[expected["spectral_radius"]["0.1"].as_f64().expect("rho")],
+        1e-9,
+    );
+    assert!(radius > 1.0);
+    assert_eq!(unstable.warnings().len(), 1, "an unstable loop is reported");
+}
+
+/// Brings a controller to x(k−1) = previous_state, then steps it at `state` with
+/// u(k−1) = previous_u.
+fn step_from(controller: &mut Controller, case: &Value) -> (Vec<f64>, SolveStatus, usize, f64) {
+    let previous = numbers(&case["previous_state"]);
+    let state = numbers(&case["state"]);
+    let reference = case["reference"].as_f64().expect("reference");
+    controller
+        .step(&previous, Reference::SetPoint(0.0), None)
+        .expect("first step");
+    let previous_u = case["previous_u"].as_f64().expect("previous_u");
+    let output = controller
+        .step(&state, Reference::SetPoint(reference), Some(previous_u))
+        .expect("step");
+    let delta_u: Vec<f64> = output
+        .u_plan
+        .iter()
+        .scan(previous_u, |last, u| {
+            let delta = u - *last;
+            *last = *u;
+            Some(delta)
+        })
+        .collect();
+    assert!((output.u - previous_u - output.delta_u).abs() < 1e-12);
+    (delta_u, output.status, output.iterations, output.cost)
+}
+
+#[test]
+fn unconstrained_step_and_cost_match() {
+    let expected = reference();
+    let case = &expected["one_step"];
+    let mut controller = Controller::new(&unconstrained_paper()).expect("valid");
+    let (delta_u, status, iterations, cost) = step_from(&mut controller, case);
+    assert_eq!(status, SolveStatus::Unconstrained);
+    assert_eq!(iterations, 0);
+    assert_close("delta_u", &delta_u, &numbers(&case["delta_u"]), 1e-9);
+    assert_close("cost", &[cost], &[case["cost"].as_f64().expect("cost")], 1e-9);
+}
+
+#[test]
+fn bounded_step_builds_the_same_qp_and_truncates_hildreth_identically() {
+    let expected = reference();
+    let case = &expected["bounded_step"];
+    let config: SessionConfig = decode_json(case["config"].to_string().as_bytes(), usize::MAX).expect("config");
+    let mut controller = Controller::new(&config).expect("valid");
+    let (delta_u, status, iterations, _) = step_from(&mut controller, case);
+    let m = controller.qp().constraint_matrix();
+    assert_eq!(m.nrows(), 6 + 6 + 40 + 40);
+    assert_close("M", &row_major(m), &numbers(&case["m"]), 1e-10);
+    let (g, b) = controller.last_qp_data();
+    assert_close("g", g, &numbers(&case["g"]), 1e-9);
+    assert_close("b", b, &numbers(&case["b"]), 1e-9);
+    assert_eq!(status.as_str(), case["status"].as_str().expect("status"));
+    assert_eq!(iterations as u64, case["iterations"].as_u64().expect("iterations"));
+    assert_close("delta_u", &delta_u, &numbers(&case["delta_u"]), 1e-7);
+}
