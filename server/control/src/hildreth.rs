@@ -197,7 +197,8 @@ impl Hildreth {
 
         // The unconstrained optimum x = −E⁻¹·g (eq. 17 in this scaling).
         multiply(&self.E_inv, g, x);
-        x.iter_mut().for_each(|value| *value = -*value);
+        // `0.0 - v` rather than `-v`, so that a zero move is +0 and never prints as "-0".
+        x.iter_mut().for_each(|value| *value = 0.0 - *value);
         multiply(&self.M, x, &mut self.Mx);
         if self.Mx.iter().zip(b).all(|(mx, bound)| mx <= bound) {
             return QpSolution {

@@ -1,0 +1,249 @@
+//! Scenarios: the built-in paper experiments, scenario files, and the reference schedule.
+
+use std::path::Path;
+
+use zmpc_proto::{
+    Constraints, Scenario, SessionConfig, SetPointChange, StateBound, decode_json,
+    limits::{MAX_SCENARIO_STEPS, MAX_SUBSTEPS},
+};
+
+/// Names of the built-in scenarios, for `--scenario NAME`.
+pub const BUILTIN_NAMES: [&str; 3] = ["paper-unconstrained", "paper-constrained", "paper-bounded"];
+
+/// Why a scenario could not be loaded.
+#[derive(Debug, thiserror::Error)]
+pub enum ScenarioError {
+    /// The file could not be read.
+    #[error("cannot read scenario {path}: {source}")]
+    Read {
+        /// The path given.
+        path: String,
+        /// The IO error.
+        source: std::io::Error,
+    },
+    /// The file is not a valid scenario.
+    #[error("scenario {path}: {source}")]
+    Decode {
+        /// The path given.
+        path: String,
+        /// What was wrong, naming the field.
+        source: zmpc_proto::DecodeError,
+    },
+    /// A field has a value the simulation cannot use.
+    #[error("scenario field {field}: {reason}")]
+    Field {
+        /// The dotted name of the field.
+        field: String,
+        /// What is wrong with it.
+        reason: String,
+    },
+}
+
+/// A built-in scenario by name:
+/// - `paper-unconstrained`: Figs. 4–5, a 1 m step of the cart at t = 1 s, Np=20, Nc=3,
+///   Ts=0.1 s, no constraints;
+/// - `paper-constrained`: Figs. 6–7, the same with −10 ≤ Δu ≤ 10;
+/// - `paper-bounded`: the same with the paper's two modes of operation made explicit:
+///   track limits −0.3 ≤ x ≤ 1.2 m, angle limits |θ| ≤ 0.1 rad, and |u| ≤ 40 N.
+pub fn builtin(name: &str) -> Option<Scenario> {
+    let constraints = match name {
+        "paper-unconstrained" => Constraints::default(),
+        "paper-constrained" => Constraints::paper(),
+        "paper-bounded" => Constraints {
+            u: Some([-40.0, 40.0].into()),
+            states: vec![
+                StateBound {
+                    index: 0,
+                    min: -0.3,
+                    max: 1.2,
+                },
+                StateBound {
+                    index: 2,
+                    min: -0.1,
+                    max: 0.1,
+                },
+            ],
+            ..Constraints::paper()
+        },
+        _ => return None,
+    };
+    Some(Scenario {
+        session: SessionConfig {
+            constraints,
+            ..SessionConfig::default()
+        },
+        ..Scenario::default()
+    })
+}
+
+/// Loads `--scenario NAME|FILE`: a built-in name, or the path of a JSON scenario file.
+pub fn load(name_or_path: &str) -> Result<Scenario, ScenarioError> {
+    if let Some(scenario) = builtin(name_or_path) {
+        return Ok(scenario);
+    }
+    let path = Path::new(name_or_path);
+    let bytes = std::fs::read(path).map_err(|source| ScenarioError::Read {
+        path: name_or_path.to_string(),
+        source,
+    })?;
+    decode_json(&bytes, usize::MAX).map_err(|source| ScenarioError::Decode {
+        path: name_or_path.to_string(),
+        source,
+    })
+}
+
+/// Checks the fields of a scenario that the controller does not check itself.
+pub fn validate(scenario: &Scenario) -> Result<(), ScenarioError> {
+    let field = |field: &str, reason: String| {
+        Err(ScenarioError::Field {
+            field: field.to_string(),
+            reason,
+        })
+    };
+    if scenario.steps == 0 || scenario.steps > MAX_SCENARIO_STEPS {
+        return field(
+            "steps",
+            format!("must be between 1 and {MAX_SCENARIO_STEPS}, got {}", scenario.steps),
+        );
+    }
+    if scenario.substeps == 0 || scenario.substeps > MAX_SUBSTEPS {
+        return field(
+            "substeps",
+            format!("must be between 1 and {MAX_SUBSTEPS}, got {}", scenario.substeps),
+        );
+    }
+    let n_states = scenario.session.plant.n_states();
+    if let Some(x0) = &scenario.x0 {
+        if x0.len() != n_states || x0.iter().any(|value| !value.is_finite()) {
+            return field("x0", format!("must hold {n_states} finite numbers, got {x0:?}"));
+        }
+    }
+    let mut last_t = f64::NEG_INFINITY;
+    for (i, change) in scenario.reference.iter().enumerate() {
+        if !(change.t_from.is_finite() && change.value.is_finite()) {
+            return field(&format!("reference[{i}]"), "must be two finite numbers".to_string());
+        }
+        if change.t_from < last_t {
+            return field(&format!("reference[{i}]"), "t_from must not decrease".to_string());
+        }
+        last_t = change.t_from;
+    }
+    Ok(())
+}
+
+/// The piecewise-constant reference of a scenario.
+#[derive(Debug, Clone)]
+pub struct ReferenceSchedule {
+    /// The changes, in increasing `t_from`.
+    changes: Vec<SetPointChange>,
+    /// Tolerance on comparing a sample time k·ts with a `t_from`, so that a change at
+    /// t = 1.0 takes effect at k = 10 with ts = 0.1 despite rounding of k·ts.
+    time_tolerance: f64,
+}
+
+impl ReferenceSchedule {
+    /// The schedule of `changes` sampled with period `ts`.
+    pub fn new(changes: &[SetPointChange], ts: f64) -> Self {
+        Self {
+            changes: changes.to_vec(),
+            time_tolerance: 1e-9 * ts,
+        }
+    }
+
+    /// r(t): the value of the last change with t_from ≤ t, or 0 before the first.
+    pub fn value_at(&self, t: f64) -> f64 {
+        self.changes
+            .iter()
+            .take_while(|change| change.t_from <= t + self.time_tolerance)
+            .last()
+            .map_or(0.0, |change| change.value)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn builtins_load_by_name_and_validate() {
+        for name in BUILTIN_NAMES {
+            let scenario = load(name).expect("built-in");
+            validate(&scenario).expect("valid");
+            assert_eq!(scenario.session.np, 20);
+        }
+        assert_eq!(
+            builtin("paper-constrained").expect("exists").session.constraints,
+            Constraints::paper()
+        );
+    }
+
+    #[test]
+    fn schedule_switches_exactly_at_the_sample() {
+        let schedule = ReferenceSchedule::new(
+            &[
+                SetPointChange {
+                    t_from: 1.0,
+                    value: 1.0,
+                },
+                SetPointChange {
+                    t_from: 8.0,
+                    value: 0.0,
+                },
+            ],
+            0.1,
+        );
+        assert_eq!(schedule.value_at(0.0), 0.0);
+        assert_eq!(schedule.value_at(9.0 * 0.1), 0.0);
+        assert_eq!(schedule.value_at(10.0 * 0.1), 1.0);
+        assert_eq!(schedule.value_at(80.0 * 0.1), 0.0);
+    }
+
+    #[test]
+    fn bad_scenarios_name_the_field() {
+        let bad = [
+            (
+                Scenario {
+                    steps: 0,
+                    ..Scenario::default()
+                },
+                "steps",
+            ),
+            (
+                Scenario {
+                    substeps: 0,
+                    ..Scenario::default()
+                },
+                "substeps",
+            ),
+            (
+                Scenario {
+                    x0: Some(vec![0.0; 3]),
+                    ..Scenario::default()
+                },
+                "x0",
+            ),
+            (
+                Scenario {
+                    reference: vec![
+                        SetPointChange {
+                            t_from: 2.0,
+                            value: 1.0,
+                        },
+                        SetPointChange {
+                            t_from: 1.0,
+                            value: 0.0,
+                        },
+                    ],
+                    ..Scenario::default()
+                },
+                "reference[1]",
+            ),
+        ];
+        for (scenario, expected) in bad {
+            match validate(&scenario) {
+                Err(ScenarioError::Field { field, .. }) => assert_eq!(field, expected),
+                other => panic!("{expected}: {other:?}"),
+            }
+        }
+    }
+}

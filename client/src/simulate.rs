@@ -1,0 +1,188 @@
+//! The offline closed loop: a simulated plant driven by an in-process controller.
+//!
+//! Row k holds the state measured at t = k·ts, the force u(k) computed from it and held
+//! over [t, t + ts), and that step's cost, status and iterations. The plant is then
+//! advanced by one sample with `substeps` RK4 steps.
+
+use zmpc_control::{ConfigError, Controller, Reference, SolveStatus, StepError, simulation::SimulatedPlant};
+use zmpc_proto::{Plant, Scenario};
+
+use crate::scenario::{self, ReferenceSchedule, ScenarioError};
+
+/// One sample of a closed-loop run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Sample {
+    /// Sample index k.
+    pub k: usize,
+    /// Time t = k·ts in seconds.
+    pub t: f64,
+    /// The reference r(k).
+    pub r: f64,
+    /// The measured plant state x(k).
+    pub state: Vec<f64>,
+    /// The force u(k) applied over [t, t + ts).
+    pub u: f64,
+    /// The move Δu(k).
+    pub du: f64,
+    /// The cost J of eq. (16) at the optimum.
+    pub cost: f64,
+    /// How the QP solve ended.
+    pub status: SolveStatus,
+    /// Hildreth sweeps.
+    pub iterations: usize,
+    /// Largest constraint violation of the solution.
+    pub violation: f64,
+}
+
+/// A whole closed-loop run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Trajectory {
+    /// Sampling period in seconds.
+    pub ts: f64,
+    /// Names of the state columns: `x, xdot, theta, thetadot` for the cart-pendulum,
+    /// `x0 … x{n−1}` otherwise.
+    pub state_names: Vec<String>,
+    /// One entry per sample.
+    pub samples: Vec<Sample>,
+}
+
+/// Why a simulation could not run to the end.
+#[derive(Debug, thiserror::Error)]
+pub enum SimulateError {
+    /// The scenario itself is invalid.
+    #[error(transparent)]
+    Scenario(#[from] ScenarioError),
+    /// The controller configuration is invalid.
+    #[error("session config: {0}")]
+    Config(#[from] ConfigError),
+    /// The controller refused a step, e.g. because the plant diverged to non-finite values.
+    #[error("step {k}: {source}")]
+    Step {
+        /// The sample at which the step failed.
+        k: usize,
+        /// The controller's reason.
+        source: StepError,
+    },
+}
+
+/// Runs `scenario` closed loop with the controller in process.
+pub fn simulate(scenario: &Scenario) -> Result<Trajectory, SimulateError> {
+    scenario::validate(scenario)?;
+    let config = &scenario.session;
+    let mut controller = Controller::new(config)?;
+    let plant = SimulatedPlant::new(&config.plant)?;
+    let schedule = ReferenceSchedule::new(&scenario.reference, config.ts);
+    let mut state = scenario.x0.clone().unwrap_or_else(|| vec![0.0; plant.n_states()]);
+    let mut preview = vec![0.0; config.np];
+    let mut samples = Vec::with_capacity(scenario.steps);
+    for k in 0..scenario.steps {
+        let t = k as f64 * config.ts;
+        let r = schedule.value_at(t);
+        let reference = if scenario.preview {
+            for (i, value) in preview.iter_mut().enumerate() {
+                *value = schedule.value_at((k + i + 1) as f64 * config.ts);
+            }
+            Reference::Preview(&preview)
+        } else {
+            Reference::SetPoint(r)
+        };
+        let output = controller
+            .step(&state, reference, None)
+            .map_err(|source| SimulateError::Step { k, source })?;
+        samples.push(Sample {
+            k,
+            t,
+            r,
+            state: state.clone(),
+            u: output.u,
+            du: output.delta_u,
+            cost: output.cost,
+            status: output.status,
+            iterations: output.iterations,
+            violation: output.violation,
+        });
+        plant.advance(&mut state, output.u, config.ts, scenario.substeps);
+    }
+    Ok(Trajectory {
+        ts: config.ts,
+        state_names: state_names(&config.plant),
+        samples,
+    })
+}
+
+/// The CSV names of the state columns of a plant.
+pub fn state_names(plant: &Plant) -> Vec<String> {
+    match plant {
+        Plant::CartPendulum(_) => ["x", "xdot", "theta", "thetadot"].map(String::from).to_vec(),
+        Plant::StateSpace(_) => (0..plant.n_states()).map(|i| format!("x{i}")).collect(),
+    }
+}
+
+/// Figures of merit of a run, as printed by the CLI.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Summary {
+    /// Number of samples.
+    pub steps: usize,
+    /// Root-mean-square of r(k) − y(k) over the run, y being the first state.
+    pub tracking_rms: f64,
+    /// Largest |θ| (state 2) over the run, for a cart-pendulum.
+    pub max_abs_theta: Option<f64>,
+    /// Largest |Δu|.
+    pub max_abs_du: f64,
+    /// Largest |u|.
+    pub max_abs_u: f64,
+    /// Largest reported constraint violation.
+    pub max_violation: f64,
+    /// Steps ended `unconstrained`, `optimal`, `iteration_limit`.
+    pub status_counts: [usize; 3],
+    /// The tracked output at the last sample.
+    pub final_output: f64,
+}
+
+impl Summary {
+    /// Summarises a trajectory.
+    pub fn of(trajectory: &Trajectory) -> Self {
+        let samples = &trajectory.samples;
+        let max_abs = |value: fn(&Sample) -> f64| samples.iter().map(value).fold(0.0, |a: f64, b| a.max(b.abs()));
+        let squared_error: f64 = samples.iter().map(|s| (s.r - s.state[0]).powi(2)).sum();
+        let mut status_counts = [0; 3];
+        for sample in samples {
+            let slot = match sample.status {
+                SolveStatus::Unconstrained => 0,
+                SolveStatus::Optimal => 1,
+                SolveStatus::IterationLimit => 2,
+            };
+            status_counts[slot] += 1;
+        }
+        Self {
+            steps: samples.len(),
+            tracking_rms: (squared_error / samples.len().max(1) as f64).sqrt(),
+            max_abs_theta: (trajectory.state_names.get(2).map(String::as_str) == Some("theta"))
+                .then(|| max_abs(|s| s.state[2])),
+            max_abs_du: max_abs(|s| s.du),
+            max_abs_u: max_abs(|s| s.u),
+            max_violation: max_abs(|s| s.violation),
+            status_counts,
+            final_output: samples.last().map_or(0.0, |s| s.state[0]),
+        }
+    }
+}
+
+impl std::fmt::Display for Summary {
+    fn fmt(&self, formatter: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        writeln!(formatter, "steps              {}", self.steps)?;
+        writeln!(formatter, "tracking RMS       {:.4} m", self.tracking_rms)?;
+        writeln!(formatter, "final position     {:.4} m", self.final_output)?;
+        if let Some(theta) = self.max_abs_theta {
+            writeln!(formatter, "max |theta|        {theta:.4} rad")?;
+        }
+        writeln!(formatter, "max |u|            {:.3} N", self.max_abs_u)?;
+        writeln!(formatter, "max |du|           {:.3} N", self.max_abs_du)?;
+        writeln!(formatter, "max violation      {:.2e}", self.max_violation)?;
+        let [unconstrained, optimal, limit] = self.status_counts;
+        write!(
+            formatter,
+            "solver status      unconstrained {unconstrained}, optimal {optimal}, iteration_limit {limit}"
+        )
+    }
+}

@@ -1,0 +1,158 @@
+//! The offline closed loop against the independent numpy derivation, and the CLI.
+
+use std::process::Command;
+
+use serde_json::Value;
+use zmpc_client::{scenario, simulate::simulate};
+use zmpc_control::SolveStatus;
+
+fn reference() -> Value {
+    serde_json::from_str(include_str!("../../tests/reference/paper_reference.json")).expect("reference JSON")
+}
+
+/// Every force, state, cost and solver status of both paper scenarios equals the numpy
+/// transcription of Wang's algorithm with its own RK4, to 1e-9.
+#[test]
+fn paper_scenarios_match_the_numpy_closed_loop() {
+    let expected = reference();
+    for name in ["paper-unconstrained", "paper-constrained"] {
+        let trajectory = simulate(&scenario::builtin(name).expect("built-in")).expect("runs");
+        let rows = expected["trajectories"][name].as_array().expect("rows");
+        assert_eq!(trajectory.samples.len(), rows.len(), "{name}");
+        for (sample, row) in trajectory.samples.iter().zip(rows) {
+            let close = |a: f64, b: &Value| {
+                let b = b.as_f64().expect("number");
+                (a - b).abs() <= 1e-9 * b.abs().max(1.0)
+            };
+            assert!(
+                close(sample.u, &row["u"]),
+                "{name} k={} u {} vs {}",
+                sample.k,
+                sample.u,
+                row["u"]
+            );
+            assert!(close(sample.du, &row["du"]), "{name} k={} du", sample.k);
+            assert!(close(sample.cost, &row["cost"]), "{name} k={} cost", sample.k);
+            for (i, value) in sample.state.iter().enumerate() {
+                assert!(close(*value, &row["state"][i]), "{name} k={} state[{i}]", sample.k);
+            }
+            assert_eq!(
+                sample.status.as_str(),
+                row["status"].as_str().expect("status"),
+                "{name} k={}",
+                sample.k
+            );
+            assert_eq!(
+                sample.iterations as u64,
+                row["iterations"].as_u64().expect("iterations")
+            );
+        }
+    }
+}
+
+/// The paper's constrained experiment (Figs. 6–7): Δu stays within ±10 up to Hildreth's
+/// reported violation, the pendulum stays near upright and the cart settles at 1 m.
+#[test]
+fn paper_constrained_keeps_its_bounds_and_settles() {
+    let trajectory = simulate(&scenario::builtin("paper-constrained").expect("built-in")).expect("runs");
+    let mut constrained_steps = 0;
+    for sample in &trajectory.samples {
+        assert!(sample.violation < 5e-3, "k={} violation {}", sample.k, sample.violation);
+        assert!(
+            sample.du.abs() <= 10.0 + sample.violation + 1e-12,
+            "k={} du {}",
+            sample.k,
+            sample.du
+        );
+        assert!(sample.state[2].abs() < 0.2, "k={} theta {}", sample.k, sample.state[2]);
+        assert_ne!(sample.status, SolveStatus::IterationLimit);
+        constrained_steps += usize::from(sample.status == SolveStatus::Optimal);
+    }
+    assert!(constrained_steps > 0, "the Δu bound is active at the step");
+    for sample in &trajectory.samples[100..] {
+        assert!(
+            (sample.state[0] - 1.0).abs() < 1e-3,
+            "k={} x {}",
+            sample.k,
+            sample.state[0]
+        );
+    }
+    // Without the bound, the first move exceeds it: the constraint matters.
+    let free = simulate(&scenario::builtin("paper-unconstrained").expect("built-in")).expect("runs");
+    assert!(free.samples.iter().any(|sample| sample.du.abs() > 10.0));
+}
+
+/// The bounded scenario keeps θ within ±0.1 rad and the cart on its track, up to the
+/// reported violation.
+#[test]
+fn paper_bounded_keeps_track_and_angle_limits() {
+    let trajectory = simulate(&scenario::builtin("paper-bounded").expect("built-in")).expect("runs");
+    for sample in &trajectory.samples {
+        assert!(
+            sample.state[2].abs() <= 0.1 + 0.01,
+            "k={} theta {}",
+            sample.k,
+            sample.state[2]
+        );
+        assert!(
+            (-0.31..=1.21).contains(&sample.state[0]),
+            "k={} x {}",
+            sample.k,
+            sample.state[0]
+        );
+        assert!(sample.u.abs() <= 40.0 + sample.violation + 1e-12);
+    }
+    assert!((trajectory.samples.last().expect("samples").state[0] - 1.0).abs() < 1e-2);
+}
+
+#[test]
+fn cli_writes_the_csv_and_the_figures() {
+    let dir = std::env::temp_dir().join(format!("zmpc-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    let scenario_file = dir.join("step.json");
+    std::fs::write(
+        &scenario_file,
+        r#"{"session": {"constraints": {"du": [-10, 10]}}, "x0": [0, 0, 0, 0], "steps": 150, "substeps": 10,
+            "reference": [[0.0, 0.0], [1.0, 1.0], [8.0, 0.0]]}"#,
+    )
+    .expect("scenario file");
+    let csv = dir.join("traj.csv");
+    let figures = dir.join("figures");
+    let status = Command::new(env!("CARGO_BIN_EXE_zmpc-agent"))
+        .args(["simulate", "--scenario"])
+        .arg(&scenario_file)
+        .arg("--out")
+        .arg(&csv)
+        .arg("--plot")
+        .arg(&figures)
+        .output()
+        .expect("runs");
+    assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
+    let text = std::fs::read_to_string(&csv).expect("csv");
+    let mut lines = text.lines();
+    assert_eq!(
+        lines.next(),
+        Some("k,t,r,x,xdot,theta,thetadot,u,du,cost,status,iterations")
+    );
+    let rows: Vec<Vec<&str>> = lines.map(|line| line.split(',').collect()).collect();
+    assert_eq!(rows.len(), 150);
+    assert!(rows.iter().all(|row| row.len() == 12));
+    // The reference steps up at t = 1 s and back at t = 8 s.
+    assert_eq!(
+        (rows[9][2], rows[10][2], rows[79][2], rows[80][2]),
+        ("0", "1", "1", "0")
+    );
+    for figure in ["position.svg", "angle.svg", "force.svg", "cost.svg"] {
+        let svg = std::fs::read_to_string(figures.join(figure)).expect("figure");
+        assert!(svg.starts_with("<svg") && svg.contains("<polyline"), "{figure}");
+    }
+
+    let bad = Command::new(env!("CARGO_BIN_EXE_zmpc-agent"))
+        .args(["simulate", "--scenario", "no-such-scenario", "--out"])
+        .arg(dir.join("never.csv"))
+        .output()
+        .expect("runs");
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("no-such-scenario"));
+    std::fs::remove_dir_all(&dir).expect("clean up");
+}
