@@ -1,0 +1,88 @@
+//! `Controller::step` performs no heap allocation, for each kind of constraint set.
+//!
+//! A counting global allocator counts the allocations made by this thread only, so
+//! tests running on other threads do not disturb the count.
+#![allow(unsafe_code)]
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+
+use zmpc_control::{Controller, Reference, simulation::SimulatedPlant};
+use zmpc_proto::{Constraints, SessionConfig, StateBound};
+
+struct CountingAllocator;
+
+thread_local! {
+    static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
+}
+
+// SAFETY: every call is forwarded unchanged to the system allocator; the counter is a
+// const-initialised thread-local without a destructor, so touching it never allocates.
+unsafe impl GlobalAlloc for CountingAllocator {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.with(|count| count.set(count.get() + 1));
+        // SAFETY: forwarded with the caller's layout.
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: `ptr` came from `System.alloc` with this layout.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCATIONS.with(|count| count.set(count.get() + 1));
+        // SAFETY: forwarded with the caller's arguments.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: CountingAllocator = CountingAllocator;
+
+fn allocations() -> usize {
+    ALLOCATIONS.with(Cell::get)
+}
+
+#[test]
+fn step_does_not_allocate() {
+    let bounded = Constraints {
+        u: Some([-40.0, 40.0].into()),
+        states: vec![
+            StateBound {
+                index: 0,
+                min: -0.3,
+                max: 1.2,
+            },
+            StateBound {
+                index: 2,
+                min: -0.1,
+                max: 0.1,
+            },
+        ],
+        ..Constraints::paper()
+    };
+    for constraints in [Constraints::default(), Constraints::paper(), bounded] {
+        let config = SessionConfig {
+            constraints,
+            ..SessionConfig::default()
+        };
+        let mut controller = Controller::new(&config).expect("valid");
+        let plant = SimulatedPlant::new(&config.plant).expect("valid");
+        let mut state = vec![0.0; 4];
+        let preview = vec![1.0; config.np];
+        let mut statuses = std::collections::HashSet::new();
+        for k in 0..120 {
+            let before = allocations();
+            let output = if k % 2 == 0 {
+                controller.step(&state, Reference::SetPoint(if k >= 10 { 1.0 } else { 0.0 }), None)
+            } else {
+                controller.step(&state, Reference::Preview(&preview), Some(0.0).filter(|_| k % 3 == 0))
+            }
+            .expect("step");
+            let (u, status) = (output.u, output.status);
+            assert_eq!(allocations() - before, 0, "step {k} allocated ({status})");
+            statuses.insert(status);
+            plant.advance(&mut state, u, config.ts, 10);
+        }
+        assert!(!statuses.is_empty());
+    }
+}

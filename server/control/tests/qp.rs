@@ -1,0 +1,148 @@
+//! Hildreth's results against the KKT conditions and against a second solver
+//! (Clarabel, an interior-point method) on random strictly convex QPs and on the
+//! controller's own QPs.
+#![allow(non_snake_case)]
+
+mod common;
+
+use common::{ClarabelQp, Random};
+use nalgebra::{DMatrix, DVector};
+use zmpc_control::{Controller, Hildreth, Reference, SolveStatus};
+use zmpc_proto::{Constraints, SessionConfig, StateBound};
+
+/// Checks the KKT conditions (eq. 28) of (x, λ) within `tolerance`.
+fn assert_kkt(E: &DMatrix<f64>, M: &DMatrix<f64>, g: &[f64], b: &[f64], x: &[f64], lambda: &[f64], tolerance: f64) {
+    let x = DVector::from_column_slice(x);
+    let lambda_v = DVector::from_column_slice(lambda);
+    let stationarity = E * &x + DVector::from_column_slice(g) + M.transpose() * &lambda_v;
+    assert!(stationarity.amax() < tolerance, "stationarity {}", stationarity.amax());
+    let slack = M * &x - DVector::from_column_slice(b);
+    for i in 0..b.len() {
+        assert!(lambda[i] >= 0.0, "dual feasibility λ[{i}] = {}", lambda[i]);
+        assert!(slack[i] < tolerance, "primal feasibility row {i}: {}", slack[i]);
+        assert!(
+            (lambda[i] * slack[i]).abs() < tolerance,
+            "complementarity row {i}: {}",
+            lambda[i] * slack[i]
+        );
+    }
+}
+
+#[test]
+fn random_qps_agree_with_clarabel_and_satisfy_kkt() {
+    let mut random = Random::new(0x5eed);
+    let mut constrained = 0;
+    for case in 0..200 {
+        let n = 1 + case % 6;
+        let rows = 1 + (case * 7) % 12;
+        let L = random.matrix(n, n);
+        let E = &L * L.transpose() + DMatrix::identity(n, n);
+        let M = random.matrix(rows, n);
+        let g = random.vector(n).iter().map(|v| 4.0 * v).collect::<Vec<_>>();
+        // b > 0 makes x = 0 strictly feasible, so every problem has a solution.
+        let b = random.vector(rows).iter().map(|v| 0.2 + v.abs()).collect::<Vec<_>>();
+
+        let mut qp = Hildreth::new(&E, &M, 100_000, 1e-24).expect("valid");
+        let mut x = vec![0.0; n];
+        let solution = qp.solve(&g, &b, &mut x);
+        assert_ne!(solution.status, SolveStatus::IterationLimit, "case {case}");
+        constrained += usize::from(solution.status == SolveStatus::Optimal);
+        assert_kkt(&E, &M, &g, &b, &x, qp.multipliers(), 1e-7);
+
+        let (x_reference, status) = ClarabelQp::new(&E, &M, &g, &b, true).solve(&g, &b);
+        assert_eq!(status, clarabel::solver::SolverStatus::Solved, "case {case}");
+        for i in 0..n {
+            assert!(
+                (x[i] - x_reference[i]).abs() < 1e-6,
+                "case {case}: x[{i}] {} vs {}",
+                x[i],
+                x_reference[i]
+            );
+        }
+    }
+    assert!(constrained > 50, "enough cases have active constraints: {constrained}");
+}
+
+/// Along the bounded paper scenario, every QP the controller builds is solved to the
+/// same ΔU by Clarabel, when Hildreth is run to convergence.
+#[test]
+fn controller_qps_agree_with_clarabel() {
+    let mut config = SessionConfig {
+        constraints: Constraints {
+            u: Some([-40.0, 40.0].into()),
+            states: vec![
+                StateBound {
+                    index: 0,
+                    min: -0.3,
+                    max: 1.2,
+                },
+                StateBound {
+                    index: 2,
+                    min: -0.1,
+                    max: 0.1,
+                },
+            ],
+            ..Constraints::paper()
+        },
+        ..SessionConfig::default()
+    };
+    config.solver.max_iterations = 10_000;
+    config.solver.tolerance = 1e-22;
+    let mut controller = Controller::new(&config).expect("valid");
+    let plant = zmpc_control::simulation::SimulatedPlant::new(&config.plant).expect("valid");
+    let E = {
+        let (_, phi) = controller.prediction_matrices();
+        (phi.transpose() * phi + DMatrix::identity(3, 3) * config.rw) * 2.0
+    };
+    let M = controller.qp().constraint_matrix().clone();
+    let mut state = vec![0.0; 4];
+    let mut clarabel: Option<ClarabelQp> = None;
+    let mut compared = 0;
+    for k in 0..80 {
+        let r = if k >= 10 { 1.0 } else { 0.0 };
+        let output = controller.step(&state, Reference::SetPoint(r), None).expect("step");
+        let (u, status) = (output.u, output.status);
+        // ΔU from the plan: u(k+j) − u(k+j−1), with u(k−1) = u(k) − Δu(k).
+        let mut last = u - output.delta_u;
+        let delta_u: Vec<f64> = output
+            .u_plan
+            .iter()
+            .map(|planned| {
+                let delta = planned - last;
+                last = *planned;
+                delta
+            })
+            .collect();
+        if status == SolveStatus::Optimal {
+            let (g, b) = controller.last_qp_data();
+            let solver = clarabel.get_or_insert_with(|| ClarabelQp::new(&E, &M, g, b, true));
+            let (x_reference, clarabel_status) = solver.solve(g, b);
+            assert_eq!(clarabel_status, clarabel::solver::SolverStatus::Solved, "k={k}");
+            let lambda = controller.qp().multipliers().to_vec();
+            let kkt_tolerance = 1e-7 * (1.0 + b.iter().fold(0.0f64, |a, v| a.max(v.abs())));
+            assert_kkt(&E, &M, g, b, &delta_u, &lambda, kkt_tolerance);
+            let x_ref = DVector::from_column_slice(&x_reference);
+            let objective = |x: &DVector<f64>| 0.5 * x.dot(&(&E * x)) + x.dot(&DVector::from_column_slice(g));
+            // The controller's Hessian is ill-conditioned (rw = 0.001), so Clarabel's
+            // interior-point tolerance shows in x long before it shows in the objective:
+            // compare the objective tightly (and Hildreth against KKT), x only to 1e-3 N.
+            let (hildreth_objective, clarabel_objective) =
+                (objective(&DVector::from_column_slice(&delta_u)), objective(&x_ref));
+            assert!(
+                (hildreth_objective - clarabel_objective).abs() <= 1e-10 * clarabel_objective.abs().max(1.0),
+                "k={k} objective {hildreth_objective} vs {clarabel_objective}"
+            );
+            for j in 0..3 {
+                assert!(
+                    (delta_u[j] - x_reference[j]).abs() < 1e-3,
+                    "k={k} ΔU[{j}] {} vs {}",
+                    delta_u[j],
+                    x_reference[j]
+                );
+            }
+            compared += 1;
+        }
+        plant.advance(&mut state, u, config.ts, 10);
+    }
+    assert!(compared >= 5, "constrained steps compared: {compared}");
+}
