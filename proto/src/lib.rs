@@ -5,6 +5,8 @@
 //!   horizons, weight, constraints, solver settings), with the paper's defaults.
 //! - [`scenario`]: the offline simulation scenario read by `zmpc-agent simulate`.
 //! - [`limits`]: documented bounds that stop one message from exhausting memory or CPU.
+//! - [`message`]: Measurement, Command, SessionInfo, ErrorReply and the admin views.
+//! - [`keys`]: the Zenoh key space and session-id rules.
 //! - [`decode`]: the one place where bytes become typed values, with errors that name
 //!   the offending field.
 //!
@@ -13,13 +15,20 @@
 
 pub mod config;
 pub mod decode;
+pub mod keys;
 pub mod limits;
+pub mod message;
 pub mod scenario;
 
 pub use config::{
     Bounds, CartPendulumParams, Constraints, Plant, SessionConfig, SolverSettings, StateBound, StateSpace,
 };
 pub use decode::{DecodeError, decode_json};
+pub use keys::{Channel, KeyError, KeySpace, validate_session_id};
+pub use message::{
+    Command, ErrorBody, ErrorCode, ErrorReply, Gains, Measurement, ReferenceValue, SessionInfo, SessionList,
+    SessionListEntry, SessionStats, SessionStatus, SolveStatus,
+};
 pub use scenario::{Scenario, SetPointChange};
 
 /// Version of the message schema. Bumped on any incompatible change.

@@ -1,1 +1,241 @@
-fn main() {}
+//! Per-step cost of `Controller::step` on the paper's scenarios, and of Clarabel on the
+//! identical QPs.
+//!
+//! Run: `cargo bench -p zmpc-control --bench step`
+//!
+//! Each scenario is first run closed loop (nonlinear plant by RK4) to record its
+//! measurements; the benchmark then replays them into a fresh controller, so every pass
+//! solves exactly the QPs of the real run. Criterion measures whole replays; a second
+//! pass times every step on its own and reports the median and the 99th percentile,
+//! and times Clarabel (set up once, then `update_q`/`update_b` + `solve`) on the same
+//! (g, b) of every step that has constraints.
+#![allow(non_snake_case)]
+
+#[path = "../tests/common/mod.rs"]
+mod common;
+
+use std::hint::black_box;
+use std::time::{Duration, Instant};
+
+use common::ClarabelQp;
+use criterion::{Criterion, Throughput};
+use nalgebra::DMatrix;
+use zmpc_control::{Controller, Reference, simulation::SimulatedPlant};
+use zmpc_proto::{Constraints, SessionConfig, StateBound};
+
+struct Case {
+    name: &'static str,
+    config: SessionConfig,
+    /// (state, reference) of every sample of the closed-loop run.
+    inputs: Vec<(Vec<f64>, f64)>,
+}
+
+fn cases() -> Vec<Case> {
+    let track_and_angle = Constraints {
+        states: vec![
+            StateBound {
+                index: 0,
+                min: -0.3,
+                max: 1.2,
+            },
+            StateBound {
+                index: 2,
+                min: -0.1,
+                max: 0.1,
+            },
+        ],
+        ..Constraints::paper()
+    };
+    let angle_only = Constraints {
+        states: vec![StateBound {
+            index: 2,
+            min: -0.1,
+            max: 0.1,
+        }],
+        ..Constraints::paper()
+    };
+    [
+        ("paper-unconstrained", Constraints::default()),
+        ("paper-constrained", Constraints::paper()),
+        ("du+angle (46 rows)", angle_only),
+        ("du+track+angle (86 rows)", track_and_angle),
+    ]
+    .into_iter()
+    .map(|(name, constraints)| {
+        let config = SessionConfig {
+            constraints,
+            ..SessionConfig::default()
+        };
+        Case {
+            name,
+            inputs: record(&config),
+            config,
+        }
+    })
+    .collect()
+}
+
+/// The measurements of a 150-sample closed loop with a 1 m step at t = 1 s.
+fn record(config: &SessionConfig) -> Vec<(Vec<f64>, f64)> {
+    let mut controller = Controller::new(config).expect("valid");
+    let plant = SimulatedPlant::new(&config.plant).expect("valid");
+    let mut state = vec![0.0; 4];
+    (0..150)
+        .map(|k| {
+            let r = if k >= 10 { 1.0 } else { 0.0 };
+            let u = controller.step(&state, Reference::SetPoint(r), None).expect("step").u;
+            let sample = (state.clone(), r);
+            plant.advance(&mut state, u, config.ts, 10);
+            sample
+        })
+        .collect()
+}
+
+fn replay(controller: &mut Controller, inputs: &[(Vec<f64>, f64)]) {
+    controller.reset();
+    for (state, r) in inputs {
+        black_box(
+            controller
+                .step(black_box(state), Reference::SetPoint(*r), None)
+                .expect("step")
+                .u,
+        );
+    }
+}
+
+fn criterion_benches(criterion: &mut Criterion, cases: &[Case]) {
+    let mut group = criterion.benchmark_group("step");
+    for case in cases {
+        let mut controller = Controller::new(&case.config).expect("valid");
+        group.throughput(Throughput::Elements(case.inputs.len() as u64));
+        group.bench_function(case.name, |bencher| {
+            bencher.iter(|| replay(&mut controller, &case.inputs))
+        });
+    }
+    group.finish();
+}
+
+fn percentile(sorted: &[Duration], p: f64) -> Duration {
+    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+}
+
+fn micros(duration: Duration) -> f64 {
+    duration.as_secs_f64() * 1e6
+}
+
+fn percentile_report(cases: &[Case]) {
+    let timer = {
+        let mut samples: Vec<Duration> = (0..100_000)
+            .map(|_| {
+                let start = Instant::now();
+                black_box(());
+                start.elapsed()
+            })
+            .collect();
+        samples.sort();
+        percentile(&samples, 0.5)
+    };
+    println!(
+        "\nPer-step times (timer overhead {:.3} µs per sample, included):",
+        micros(timer)
+    );
+    println!(
+        "| scenario | QP rows | steps with active constraints | zmpc step p50 µs | p99 µs | Clarabel p50 µs | p99 µs | Clarabel p50 / zmpc p50, all steps | same, constrained steps only |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|");
+    for case in cases {
+        let mut controller = Controller::new(&case.config).expect("valid");
+        let rows = controller.qp().n_constraints();
+        let mut all = Vec::new();
+        let mut constrained = Vec::new();
+        let mut qps = Vec::new();
+        for pass in 0..400 {
+            controller.reset();
+            for (state, r) in &case.inputs {
+                let start = Instant::now();
+                let output = controller
+                    .step(black_box(state), Reference::SetPoint(*r), None)
+                    .expect("step");
+                let elapsed = start.elapsed();
+                let active = output.status != zmpc_control::SolveStatus::Unconstrained;
+                all.push(elapsed);
+                if active {
+                    constrained.push(elapsed);
+                }
+                if pass == 0 && rows > 0 {
+                    let (g, b) = controller.last_qp_data();
+                    qps.push((g.to_vec(), b.to_vec()));
+                }
+            }
+        }
+        all.sort();
+        constrained.sort();
+        let clarabel = (rows > 0).then(|| {
+            let (_, phi) = controller.prediction_matrices();
+            let nc = phi.ncols();
+            let E = (phi.transpose() * phi + DMatrix::identity(nc, nc) * case.config.rw) * 2.0;
+            let M = controller.qp().constraint_matrix().clone();
+            let mut solver = ClarabelQp::new(&E, &M, &qps[0].0, &qps[0].1, false);
+            let mut times: Vec<Duration> = (0..20)
+                .flat_map(|_| qps.iter())
+                .map(|(g, b)| {
+                    let start = Instant::now();
+                    black_box(solver.solve(g, b));
+                    start.elapsed()
+                })
+                .collect();
+            times.sort();
+            times
+        });
+        let ratio = |clarabel: Duration, zmpc: &[Duration]| {
+            if zmpc.is_empty() {
+                "–".to_string()
+            } else {
+                format!("{:.0}×", clarabel.as_secs_f64() / percentile(zmpc, 0.5).as_secs_f64())
+            }
+        };
+        let (clarabel_p50, clarabel_p99, ratio_all, ratio_constrained) = match &clarabel {
+            Some(times) => {
+                let p50 = percentile(times, 0.5);
+                (
+                    format!("{:.2}", micros(p50)),
+                    format!("{:.2}", micros(percentile(times, 0.99))),
+                    ratio(p50, &all),
+                    ratio(p50, &constrained),
+                )
+            }
+            None => ("–".into(), "–".into(), "–".into(), "–".into()),
+        };
+        println!(
+            "| {} | {} | {} of {} | {:.3} | {:.3} | {} | {} | {} | {} |",
+            case.name,
+            rows,
+            constrained.len() / 400,
+            case.inputs.len(),
+            micros(percentile(&all, 0.5)),
+            micros(percentile(&all, 0.99)),
+            clarabel_p50,
+            clarabel_p99,
+            ratio_all,
+            ratio_constrained
+        );
+        if !constrained.is_empty() {
+            println!(
+                "|   constrained steps only | | | {:.3} | {:.3} | | | | |",
+                micros(percentile(&constrained, 0.5)),
+                micros(percentile(&constrained, 0.99))
+            );
+        }
+    }
+}
+
+fn main() {
+    let cases = cases();
+    let mut criterion = Criterion::default().configure_from_args();
+    criterion_benches(&mut criterion, &cases);
+    criterion.final_summary();
+    // `cargo test --benches` passes --test or --list: run the benches once, skip the report.
+    if !std::env::args().any(|arg| arg == "--test" || arg == "--list") {
+        percentile_report(&cases);
+    }
+}

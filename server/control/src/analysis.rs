@@ -13,15 +13,7 @@
 #![allow(non_snake_case)]
 
 use nalgebra::{DMatrix, DVector, RowDVector};
-
-/// The unconstrained receding-horizon gains: Δu(k) = ky·r(k) − kmpc·x_aug(k).
-#[derive(Debug, Clone, PartialEq)]
-pub struct Gains {
-    /// K_y, the set-point gain.
-    pub ky: f64,
-    /// K_mpc, the state-feedback gain on x_aug = [Δx(k); y(k)] (n + 1 entries).
-    pub kmpc: Vec<f64>,
-}
+pub use zmpc_proto::Gains;
 
 /// Computes K_y and K_mpc from (ΦᵀΦ + R)⁻¹, Φ and F.
 pub fn unconstrained_gains(hessian_inverse: &DMatrix<f64>, phi: &DMatrix<f64>, F: &DMatrix<f64>) -> Gains {

@@ -31,34 +31,7 @@
 #![allow(non_snake_case)]
 
 use nalgebra::{Cholesky, DMatrix};
-
-/// How a QP solve ended. Never an error: every status comes with a usable solution.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum SolveStatus {
-    /// The unconstrained optimum satisfied every constraint and was returned.
-    Unconstrained,
-    /// Hildreth's sweeps converged below the tolerance.
-    Optimal,
-    /// Hildreth's sweeps hit `max_iterations`; the last iterate was returned.
-    IterationLimit,
-}
-
-impl SolveStatus {
-    /// The status as written on the wire and in CSV files.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            SolveStatus::Unconstrained => "unconstrained",
-            SolveStatus::Optimal => "optimal",
-            SolveStatus::IterationLimit => "iteration_limit",
-        }
-    }
-}
-
-impl std::fmt::Display for SolveStatus {
-    fn fmt(&self, formatter: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        formatter.write_str(self.as_str())
-    }
-}
+pub use zmpc_proto::SolveStatus;
 
 /// The outcome of one [`Hildreth::solve`]; the solution itself is written to `x`.
 #[derive(Debug, Clone, Copy, PartialEq)]
