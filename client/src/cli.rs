@@ -7,6 +7,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 
+use crate::agent::{self, AgentOptions, Mode, PlantSpec};
 use crate::{output, scenario, simulate};
 
 /// The zmpc edge agent.
@@ -24,6 +25,88 @@ pub enum Command {
     /// Runs a scenario closed loop offline: the nonlinear plant (5)–(6) by RK4, the
     /// controller in process.
     Simulate(SimulateArgs),
+    /// Runs the edge agent: a plant closed loop against the controller on a zmpc server.
+    Run(RunArgs),
+}
+
+/// Arguments of `zmpc-agent run`.
+#[derive(Debug, clap::Args)]
+pub struct RunArgs {
+    /// Zenoh endpoint of the server or a router (repeatable).
+    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+    pub connect: Vec<String>,
+    /// The session id to configure and drive, [A-Za-z0-9_-]{1,64}.
+    #[arg(long)]
+    pub session: String,
+    /// A controller configuration JSON file; replaces the scenario's `session`.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// A built-in scenario or a scenario JSON file.
+    #[arg(long, default_value = "paper-constrained")]
+    pub scenario: String,
+    /// How measurements reach the server.
+    #[arg(long, value_enum, default_value = "stream")]
+    pub mode: Mode,
+    /// Pace samples by the wall clock (otherwise as fast as replies come).
+    #[arg(long)]
+    pub realtime: bool,
+    /// Deadline for each command, in ms (default 0.5·ts).
+    #[arg(long = "deadline-ms")]
+    pub deadline_ms: Option<f64>,
+    /// The plant: `sim` (the scenario's, simulated) or `exec:CMD` (a bridge process
+    /// speaking JSON lines; see docs/protocol.md).
+    #[arg(long, default_value = "sim")]
+    pub plant: String,
+    /// Key prefix of the service.
+    #[arg(long, default_value = "zmpc")]
+    pub prefix: String,
+    /// Where to write the trajectory CSV.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// A directory to write SVG figures into.
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+}
+
+impl RunArgs {
+    /// Validates the raw arguments into the agent's options.
+    pub fn options(&self) -> anyhow::Result<AgentOptions> {
+        let scenario = scenario::load(&self.scenario)?;
+        let config = match &self.config {
+            Some(path) => {
+                let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+                Some(
+                    zmpc_proto::decode_json(&bytes, usize::MAX)
+                        .with_context(|| format!("config {}", path.display()))?,
+                )
+            }
+            None => None,
+        };
+        let plant = match self.plant.as_str() {
+            "sim" => PlantSpec::Simulated,
+            other => match other.strip_prefix("exec:") {
+                Some(command) if !command.trim().is_empty() => PlantSpec::Exec(command.to_string()),
+                _ => anyhow::bail!("--plant must be `sim` or `exec:CMD`, got {other:?}"),
+            },
+        };
+        let deadline = match self.deadline_ms {
+            Some(ms) if ms.is_finite() && ms > 0.0 => Some(std::time::Duration::from_secs_f64(ms / 1e3)),
+            Some(ms) => anyhow::bail!("--deadline-ms must be positive, got {ms}"),
+            None => None,
+        };
+        zmpc_proto::validate_session_id(&self.session)?;
+        Ok(AgentOptions {
+            connect: self.connect.clone(),
+            prefix: self.prefix.clone(),
+            session_id: self.session.clone(),
+            scenario,
+            config,
+            mode: self.mode,
+            realtime: self.realtime,
+            deadline,
+            plant,
+        })
+    }
 }
 
 /// Arguments of `zmpc-agent simulate`.
@@ -45,7 +128,41 @@ pub struct SimulateArgs {
 pub fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Simulate(args) => run_simulate(&args),
+        Command::Run(args) => {
+            let options = args.options()?;
+            let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+            let report = runtime.block_on(agent::run(&options))?;
+            println!("session            {} ({:?} mode)", options.session_id, options.mode);
+            println!("{report}");
+            write_outputs(
+                &report.trajectory,
+                args.out.as_deref(),
+                args.plot.as_deref(),
+                &options.session_id,
+            )
+        }
     }
+}
+
+/// Writes the CSV and the figures, when asked for, and says where.
+pub fn write_outputs(
+    trajectory: &simulate::Trajectory,
+    out: Option<&std::path::Path>,
+    plot: Option<&std::path::Path>,
+    title: &str,
+) -> anyhow::Result<()> {
+    if let Some(out) = out {
+        let file = File::create(out).with_context(|| format!("cannot create {}", out.display()))?;
+        output::write_csv(trajectory, BufWriter::new(file))
+            .with_context(|| format!("cannot write {}", out.display()))?;
+        println!("trajectory         {}", out.display());
+    }
+    if let Some(dir) = plot {
+        for path in output::write_figures(trajectory, dir, title)? {
+            println!("figure             {}", path.display());
+        }
+    }
+    Ok(())
 }
 
 /// `zmpc-agent simulate`: writes the CSV and figures and prints a summary.

@@ -7,12 +7,20 @@
 //!   driven by an in-process `Controller`.
 //! - [`output`]: the trajectory CSV (`k,t,r,x,xdot,theta,thetadot,u,du,cost,status,iterations`)
 //!   and the SVG figures.
+//! - [`client`]: the Rust client of the service over Zenoh (configure, step, stream).
+//! - [`agent`]: the edge agent: a plant closed loop against the server, with fallbacks.
+//! - [`fallback`]: the plan buffer and the local gain law.
+//! - [`plant`]: plant adapters: simulated, or a bridge process (`exec:CMD`).
 //! - [`cli`]: the `zmpc-agent` command line; `src/bin/zmpc-agent.rs` only calls it.
 //!
 //! Invariant: every wire or file format comes from `zmpc-proto`; every number from
 //! `zmpc-control`. This crate orchestrates and does the IO.
 
+pub mod agent;
 pub mod cli;
+pub mod client;
+pub mod fallback;
 pub mod output;
+pub mod plant;
 pub mod scenario;
 pub mod simulate;

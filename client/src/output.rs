@@ -10,7 +10,9 @@ use crate::simulate::{Sample, Trajectory};
 /// Writes the trajectory as CSV with the header
 /// `k,t,r,<state names>,u,du,cost,status,iterations` (for the cart-pendulum:
 /// `k,t,r,x,xdot,theta,thetadot,u,du,cost,status,iterations`). Numbers are written in
-/// the shortest form that reads back to the identical f64.
+/// the shortest form that reads back to the identical f64. `cost` is empty, and
+/// `status` is `fallback_plan` or `fallback_law`, for a sample whose force came from a
+/// fallback.
 pub fn write_csv(trajectory: &Trajectory, mut out: impl Write) -> io::Result<()> {
     writeln!(
         out,
@@ -22,11 +24,11 @@ pub fn write_csv(trajectory: &Trajectory, mut out: impl Write) -> io::Result<()>
         for value in &sample.state {
             write!(out, ",{value}")?;
         }
-        writeln!(
-            out,
-            ",{},{},{},{},{}",
-            sample.u, sample.du, sample.cost, sample.status, sample.iterations
-        )?;
+        write!(out, ",{},{},", sample.u, sample.du)?;
+        if let Some(cost) = sample.cost {
+            write!(out, "{cost}")?;
+        }
+        writeln!(out, ",{},{}", sample.source, sample.iterations)?;
     }
     out.flush()
 }
@@ -77,7 +79,7 @@ pub fn write_figures(trajectory: &Trajectory, dir: &Path, title: &str) -> Result
         "cost.svg",
         format!("{title}: optimal cost"),
         "J",
-        vec![Series::new("J", &BLUE, trajectory, |s| s.cost)],
+        vec![Series::new("J", &BLUE, trajectory, |s| s.cost.unwrap_or(f64::NAN))],
     ));
     figures
         .into_iter()
@@ -105,7 +107,13 @@ struct Series {
 
 impl Series {
     fn new(label: &str, colour: &RGBColor, trajectory: &Trajectory, value: impl Fn(&Sample) -> f64) -> Self {
-        let points = trajectory.samples.iter().map(|s| (s.t, value(s))).collect();
+        // Samples without a value (the cost of a fallback step) leave a gap.
+        let points = trajectory
+            .samples
+            .iter()
+            .map(|s| (s.t, value(s)))
+            .filter(|(_, v)| v.is_finite())
+            .collect();
         Self {
             label: label.to_string(),
             colour: *colour,

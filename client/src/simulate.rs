@@ -24,14 +24,42 @@ pub struct Sample {
     pub u: f64,
     /// The move Δu(k).
     pub du: f64,
-    /// The cost J of eq. (16) at the optimum.
-    pub cost: f64,
-    /// How the QP solve ended.
-    pub status: SolveStatus,
-    /// Hildreth sweeps.
+    /// The cost J of eq. (16) at the optimum; `None` when the force came from a fallback.
+    pub cost: Option<f64>,
+    /// Where the force came from: the controller (with its solve status) or a fallback.
+    pub source: Source,
+    /// Hildreth sweeps (0 for a fallback).
     pub iterations: usize,
     /// Largest constraint violation of the solution.
     pub violation: f64,
+}
+
+/// Where the force of one sample came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Source {
+    /// The MPC controller, with the status of its QP solve.
+    Controller(SolveStatus),
+    /// Fallback stage 1: the next element of the last command's `u_plan`.
+    PlanBuffer,
+    /// Fallback stage 2: the local unconstrained gain law.
+    GainLaw,
+}
+
+impl Source {
+    /// The CSV `status` column: the solve status, `fallback_plan` or `fallback_law`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Source::Controller(status) => status.as_str(),
+            Source::PlanBuffer => "fallback_plan",
+            Source::GainLaw => "fallback_law",
+        }
+    }
+}
+
+impl std::fmt::Display for Source {
+    fn fmt(&self, formatter: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        formatter.write_str(self.as_str())
+    }
 }
 
 /// A whole closed-loop run.
@@ -96,8 +124,8 @@ pub fn simulate(scenario: &Scenario) -> Result<Trajectory, SimulateError> {
             state: state.clone(),
             u: output.u,
             du: output.delta_u,
-            cost: output.cost,
-            status: output.status,
+            cost: Some(output.cost),
+            source: Source::Controller(output.status),
             iterations: output.iterations,
             violation: output.violation,
         });
@@ -135,6 +163,8 @@ pub struct Summary {
     pub max_violation: f64,
     /// Steps ended `unconstrained`, `optimal`, `iteration_limit`.
     pub status_counts: [usize; 3],
+    /// Samples whose force came from fallback stage 1 (plan buffer) and stage 2 (gain law).
+    pub fallback_counts: [usize; 2],
     /// The tracked output at the last sample.
     pub final_output: f64,
 }
@@ -146,13 +176,15 @@ impl Summary {
         let max_abs = |value: fn(&Sample) -> f64| samples.iter().map(value).fold(0.0, |a: f64, b| a.max(b.abs()));
         let squared_error: f64 = samples.iter().map(|s| (s.r - s.state[0]).powi(2)).sum();
         let mut status_counts = [0; 3];
+        let mut fallback_counts = [0; 2];
         for sample in samples {
-            let slot = match sample.status {
-                SolveStatus::Unconstrained => 0,
-                SolveStatus::Optimal => 1,
-                SolveStatus::IterationLimit => 2,
-            };
-            status_counts[slot] += 1;
+            match sample.source {
+                Source::Controller(SolveStatus::Unconstrained) => status_counts[0] += 1,
+                Source::Controller(SolveStatus::Optimal) => status_counts[1] += 1,
+                Source::Controller(SolveStatus::IterationLimit) => status_counts[2] += 1,
+                Source::PlanBuffer => fallback_counts[0] += 1,
+                Source::GainLaw => fallback_counts[1] += 1,
+            }
         }
         Self {
             steps: samples.len(),
@@ -163,6 +195,7 @@ impl Summary {
             max_abs_u: max_abs(|s| s.u),
             max_violation: max_abs(|s| s.violation),
             status_counts,
+            fallback_counts,
             final_output: samples.last().map_or(0.0, |s| s.state[0]),
         }
     }

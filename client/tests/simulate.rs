@@ -3,7 +3,10 @@
 use std::process::Command;
 
 use serde_json::Value;
-use zmpc_client::{scenario, simulate::simulate};
+use zmpc_client::{
+    scenario,
+    simulate::{Source, simulate},
+};
 use zmpc_control::SolveStatus;
 
 fn reference() -> Value {
@@ -32,12 +35,16 @@ fn paper_scenarios_match_the_numpy_closed_loop() {
                 row["u"]
             );
             assert!(close(sample.du, &row["du"]), "{name} k={} du", sample.k);
-            assert!(close(sample.cost, &row["cost"]), "{name} k={} cost", sample.k);
+            assert!(
+                close(sample.cost.expect("cost"), &row["cost"]),
+                "{name} k={} cost",
+                sample.k
+            );
             for (i, value) in sample.state.iter().enumerate() {
                 assert!(close(*value, &row["state"][i]), "{name} k={} state[{i}]", sample.k);
             }
             assert_eq!(
-                sample.status.as_str(),
+                sample.source.as_str(),
                 row["status"].as_str().expect("status"),
                 "{name} k={}",
                 sample.k
@@ -65,8 +72,8 @@ fn paper_constrained_keeps_its_bounds_and_settles() {
             sample.du
         );
         assert!(sample.state[2].abs() < 0.2, "k={} theta {}", sample.k, sample.state[2]);
-        assert_ne!(sample.status, SolveStatus::IterationLimit);
-        constrained_steps += usize::from(sample.status == SolveStatus::Optimal);
+        assert_ne!(sample.source, Source::Controller(SolveStatus::IterationLimit));
+        constrained_steps += usize::from(sample.source == Source::Controller(SolveStatus::Optimal));
     }
     assert!(constrained_steps > 0, "the Δu bound is active at the step");
     for sample in &trajectory.samples[100..] {

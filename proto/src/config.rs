@@ -16,6 +16,7 @@
 use serde::{Deserialize, Serialize};
 
 /// The complete description of one controller. See the module docs for the JSON form.
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SessionConfig {
@@ -73,6 +74,7 @@ fn default_rw() -> f64 {
 }
 
 /// The plant model, externally tagged: `{"cart_pendulum": {...}}` or `{"state_space": {...}}`.
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Plant {
@@ -101,6 +103,7 @@ impl Plant {
 /// Physical parameters of the cart-pendulum, Table I of the paper. State order is
 /// [x, ẋ, θ, θ̇]: cart position (m), cart velocity (m/s), angle from upright (rad),
 /// angular velocity (rad/s). The input is the force on the cart (N).
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct CartPendulumParams {
@@ -136,6 +139,7 @@ impl Default for CartPendulumParams {
 
 /// A linear plant x' = A x + B u (continuous) or x(k+1) = A x(k) + B u(k) (discrete),
 /// y = C x. Matrices are lists of rows. The first row of C is the tracked output.
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StateSpace {
@@ -152,6 +156,7 @@ pub struct StateSpace {
 }
 
 /// Constraints over the horizon (eq. 18–25). All are optional.
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Constraints {
@@ -187,6 +192,22 @@ pub struct Bounds {
     pub max: f64,
 }
 
+#[cfg(feature = "openapi")]
+impl utoipa::PartialSchema for Bounds {
+    fn schema() -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
+        use utoipa::openapi::schema::{ArrayBuilder, ObjectBuilder, Type};
+        ArrayBuilder::new()
+            .items(ObjectBuilder::new().schema_type(Type::Number))
+            .min_items(Some(2))
+            .max_items(Some(2))
+            .description(Some("[min, max]"))
+            .into()
+    }
+}
+
+#[cfg(feature = "openapi")]
+impl utoipa::ToSchema for Bounds {}
+
 impl From<[f64; 2]> for Bounds {
     fn from([min, max]: [f64; 2]) -> Self {
         Self { min, max }
@@ -200,6 +221,7 @@ impl From<Bounds> for [f64; 2] {
 }
 
 /// A bound min ≤ x[index] ≤ max on one plant state over the prediction horizon.
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StateBound {
@@ -212,6 +234,7 @@ pub struct StateBound {
 }
 
 /// Settings of Hildreth's dual QP solver (eq. 30–37). Defaults follow Wang's code.
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SolverSettings {

@@ -8,6 +8,7 @@ use crate::config::SessionConfig;
 
 /// One sample from a cart: `{"seq": 42, "t": 4.2, "state": [x, xdot, theta, thetadot],
 /// "reference": 1.0 | [np values], "u_applied": 3.1}`.
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Measurement {
@@ -28,6 +29,7 @@ pub struct Measurement {
 }
 
 /// A set-point held over the window, or a preview of np future set-points.
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(untagged)]
 pub enum ReferenceValue {
@@ -38,6 +40,7 @@ pub enum ReferenceValue {
 }
 
 /// How the QP solve of one step ended.
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum SolveStatus {
@@ -74,6 +77,7 @@ impl std::fmt::Display for SolveStatus {
 }
 
 /// The controller's answer to one Measurement.
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Command {
@@ -102,6 +106,7 @@ pub struct Command {
 
 /// The unconstrained receding-horizon gains: Δu(k) = ky·r(k) − kmpc·x_aug(k), with
 /// x_aug = [Δx(k); y(k)]. An edge agent can run this law locally as a fallback.
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Gains {
@@ -112,6 +117,7 @@ pub struct Gains {
 }
 
 /// What the service knows of a configured session.
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SessionInfo {
@@ -129,6 +135,7 @@ pub struct SessionInfo {
 }
 
 /// The machine-readable reason of an error reply.
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ErrorCode {
@@ -148,11 +155,13 @@ pub enum ErrorCode {
     PayloadTooLarge,
     /// A fault of the service itself (e.g. the store could not be written).
     Internal,
+    /// HTTP only: the admin API needs `Authorization: Bearer <token>`.
+    Unauthorized,
 }
 
 impl ErrorCode {
     /// Every code, in a fixed order.
-    pub const ALL: [ErrorCode; 8] = [
+    pub const ALL: [ErrorCode; 9] = [
         ErrorCode::BadRequest,
         ErrorCode::BadMeasurement,
         ErrorCode::BadConfig,
@@ -161,6 +170,7 @@ impl ErrorCode {
         ErrorCode::StaleMeasurement,
         ErrorCode::PayloadTooLarge,
         ErrorCode::Internal,
+        ErrorCode::Unauthorized,
     ];
 
     /// The code as written on the wire.
@@ -174,6 +184,7 @@ impl ErrorCode {
             ErrorCode::StaleMeasurement => "stale_measurement",
             ErrorCode::PayloadTooLarge => "payload_too_large",
             ErrorCode::Internal => "internal",
+            ErrorCode::Unauthorized => "unauthorized",
         }
     }
 }
@@ -185,6 +196,7 @@ impl std::fmt::Display for ErrorCode {
 }
 
 /// An error reply: `{"seq": 42 | null, "error": {"code": "...", "message": "..."}}`.
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ErrorReply {
@@ -195,6 +207,7 @@ pub struct ErrorReply {
 }
 
 /// The body of an [`ErrorReply`].
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ErrorBody {
@@ -218,6 +231,7 @@ impl ErrorReply {
 }
 
 /// Live statistics of a session, as shown by the admin API.
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct SessionStats {
     /// Steps answered since the server started (or the session was created).
@@ -233,6 +247,7 @@ pub struct SessionStats {
 }
 
 /// `GET /api/v1/sessions/{id}`: the SessionInfo plus live statistics.
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SessionStatus {
     /// What `configure` returned.
@@ -243,6 +258,7 @@ pub struct SessionStatus {
 }
 
 /// One entry of `GET /api/v1/sessions`.
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SessionListEntry {
     /// The session id.
@@ -254,6 +270,7 @@ pub struct SessionListEntry {
 }
 
 /// `GET /api/v1/sessions`.
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SessionList {
     /// The sessions, ordered by id.

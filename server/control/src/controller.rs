@@ -424,6 +424,15 @@ impl Controller {
         }
     }
 
+    /// An upper bound on the multiply-adds of one step: the predictions plus
+    /// `max_iterations` full Hildreth sweeps. Lets a caller decide where to run a step.
+    pub fn worst_case_work(&self) -> usize {
+        let rows = self.qp.n_constraints();
+        let n_aug = self.n_states + 1;
+        let predictions = self.config.np * n_aug * (1 + self.state_predictions.len());
+        predictions + 2 * rows * self.config.nc + rows * rows * self.config.solver.max_iterations
+    }
+
     /// Forgets x(k−1) and u(k−1): the next step takes Δx = 0 and u(k−1) = 0.
     pub fn reset(&mut self) {
         self.memory.has_previous = false;

@@ -1,0 +1,228 @@
+//! Server configuration: clap flags (in the style of the zenoh examples) and the
+//! environment, validated into one [`ServerConfig`].
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use zmpc_proto::KeySpace;
+
+/// The zenoh mode of the server's session.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ZenohMode {
+    /// An embedded router: clients connect to it directly (the default).
+    Router,
+    /// A peer.
+    Peer,
+    /// A client of existing routers (use `--connect`).
+    Client,
+}
+
+impl ZenohMode {
+    fn as_str(self) -> &'static str {
+        match self {
+            ZenohMode::Router => "router",
+            ZenohMode::Peer => "peer",
+            ZenohMode::Client => "client",
+        }
+    }
+}
+
+/// Raw command-line arguments of `zmpc-server`.
+#[derive(Debug, Clone, clap::Parser)]
+#[command(
+    name = "zmpc-server",
+    version,
+    about = "MPC sessions as a service over Zenoh, with an HTTP admin API"
+)]
+pub struct ServerArgs {
+    /// Zenoh endpoint to listen on (repeatable). Default: tcp/127.0.0.1:7447, unless a
+    /// --zenoh-config file sets listen endpoints.
+    #[arg(long = "listen", value_name = "ENDPOINT")]
+    pub listen: Vec<String>,
+    /// Zenoh endpoint to connect to, e.g. an existing zenohd router (repeatable).
+    #[arg(long = "connect", value_name = "ENDPOINT")]
+    pub connect: Vec<String>,
+    /// Zenoh mode. Default: router (an embedded router).
+    #[arg(long, value_enum)]
+    pub mode: Option<ZenohMode>,
+    /// A full zenoh configuration file (JSON5): TLS, access control, authentication.
+    /// Flags given on the command line override it.
+    #[arg(long = "zenoh-config", value_name = "FILE")]
+    pub zenoh_config: Option<PathBuf>,
+    /// Key prefix of the service.
+    #[arg(long, default_value = "zmpc")]
+    pub prefix: String,
+    /// Address of the HTTP admin API.
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    pub http: String,
+    /// Directory of the session database.
+    #[arg(long = "data-dir", default_value = "./zmpc-data")]
+    pub data_dir: PathBuf,
+    /// File holding the admin token for the HTTP API (else $ZMPC_ADMIN_TOKEN).
+    #[arg(long = "admin-token-file", value_name = "FILE")]
+    pub admin_token_file: Option<PathBuf>,
+    /// Run the demo: this server plus an edge agent running the paper's constrained
+    /// scenario against it over Zenoh TCP, then stop.
+    #[arg(long)]
+    pub demo: bool,
+    /// With --demo: where the trajectory CSV and the figures go.
+    #[arg(long = "demo-out", default_value = "./zmpc-demo")]
+    pub demo_out: PathBuf,
+}
+
+/// Why the configuration is refused.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// A flag has an unusable value.
+    #[error("--{flag}: {reason}")]
+    Flag {
+        /// The flag, without dashes.
+        flag: &'static str,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+/// The validated server configuration.
+#[derive(Debug, Clone)]
+pub struct ServerConfig {
+    /// Zenoh endpoints to listen on; empty means the file's or none.
+    pub listen: Vec<String>,
+    /// Zenoh endpoints to connect to.
+    pub connect: Vec<String>,
+    /// Zenoh mode, if given.
+    pub mode: Option<ZenohMode>,
+    /// A zenoh configuration file, if given.
+    pub zenoh_config: Option<PathBuf>,
+    /// Key expressions under the prefix.
+    pub keys: KeySpace,
+    /// HTTP listen address.
+    pub http: SocketAddr,
+    /// Data directory.
+    pub data_dir: PathBuf,
+    /// The admin token, if any. Never logged.
+    pub admin_token: Option<String>,
+}
+
+/// The default zenoh listen endpoint of the embedded router.
+pub const DEFAULT_LISTEN: &str = "tcp/127.0.0.1:7447";
+
+impl ServerConfig {
+    /// Validates raw arguments; `env_token` is the value of `ZMPC_ADMIN_TOKEN`.
+    pub fn from_args(args: &ServerArgs, env_token: Option<String>) -> Result<Self, ConfigError> {
+        let keys = KeySpace::new(&args.prefix).map_err(|error| ConfigError::Flag {
+            flag: "prefix",
+            reason: error.to_string(),
+        })?;
+        let http: SocketAddr = args.http.parse().map_err(|error| ConfigError::Flag {
+            flag: "http",
+            reason: format!("{:?} is not an address like 127.0.0.1:8080: {error}", args.http),
+        })?;
+        let admin_token = match &args.admin_token_file {
+            Some(path) => {
+                let text = std::fs::read_to_string(path).map_err(|error| ConfigError::Flag {
+                    flag: "admin-token-file",
+                    reason: format!("cannot read {}: {error}", path.display()),
+                })?;
+                Some(text.trim().to_string())
+            }
+            None => env_token.map(|token| token.trim().to_string()),
+        };
+        if admin_token.as_deref() == Some("") {
+            return Err(ConfigError::Flag {
+                flag: "admin-token-file",
+                reason: "the admin token is empty".to_string(),
+            });
+        }
+        if !http.ip().is_loopback() && admin_token.is_none() {
+            return Err(ConfigError::Flag {
+                flag: "http",
+                reason: format!(
+                    "refusing to serve the admin API on the non-loopback address {http} without an admin token: \
+                     set ZMPC_ADMIN_TOKEN or --admin-token-file, or listen on 127.0.0.1"
+                ),
+            });
+        }
+        let listen = if args.listen.is_empty() && args.zenoh_config.is_none() {
+            vec![DEFAULT_LISTEN.to_string()]
+        } else {
+            args.listen.clone()
+        };
+        Ok(Self {
+            listen,
+            connect: args.connect.clone(),
+            mode: args.mode,
+            zenoh_config: args.zenoh_config.clone(),
+            keys,
+            http,
+            data_dir: args.data_dir.clone(),
+            admin_token,
+        })
+    }
+
+    /// The zenoh configuration: the file if given, else defaults, with multicast
+    /// scouting off, then the flags on top.
+    pub fn zenoh_config(&self) -> zenoh::Result<zenoh::Config> {
+        let mut config = match &self.zenoh_config {
+            Some(path) => zenoh::Config::from_file(path)?,
+            None => {
+                let mut config = zenoh::Config::default();
+                config.insert_json5("scouting/multicast/enabled", "false")?;
+                config.insert_json5("mode", "\"router\"")?;
+                config
+            }
+        };
+        if let Some(mode) = self.mode {
+            config.insert_json5("mode", &format!("\"{}\"", mode.as_str()))?;
+        }
+        if !self.listen.is_empty() {
+            config.insert_json5("listen/endpoints", &serde_json::to_string(&self.listen)?)?;
+        }
+        if !self.connect.is_empty() {
+            config.insert_json5("connect/endpoints", &serde_json::to_string(&self.connect)?)?;
+        }
+        Ok(config)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    fn args(extra: &[&str]) -> ServerArgs {
+        ServerArgs::parse_from(std::iter::once("zmpc-server").chain(extra.iter().copied()))
+    }
+
+    #[test]
+    fn defaults_are_an_embedded_router_on_loopback() {
+        let config = ServerConfig::from_args(&args(&[]), None).expect("valid");
+        assert_eq!(config.listen, vec![DEFAULT_LISTEN.to_string()]);
+        assert_eq!(config.http.to_string(), "127.0.0.1:8080");
+        assert_eq!(config.keys.prefix(), "zmpc");
+        assert!(config.admin_token.is_none());
+        let zenoh = config.zenoh_config().expect("zenoh config");
+        let text = format!("{zenoh}");
+        assert!(text.contains("router"));
+    }
+
+    #[test]
+    fn a_public_http_address_needs_a_token() {
+        let error = ServerConfig::from_args(&args(&["--http", "0.0.0.0:8080"]), None).expect_err("no token");
+        assert!(error.to_string().contains("ZMPC_ADMIN_TOKEN"));
+        let config =
+            ServerConfig::from_args(&args(&["--http", "0.0.0.0:8080"]), Some("s3cret\n".into())).expect("token");
+        assert_eq!(config.admin_token.as_deref(), Some("s3cret"));
+    }
+
+    #[test]
+    fn bad_flags_are_named() {
+        for (flags, flag) in [
+            (&["--prefix", "a/*"][..], "--prefix"),
+            (&["--http", "localhost"][..], "--http"),
+        ] {
+            let error = ServerConfig::from_args(&args(flags), None).expect_err("refused");
+            assert!(error.to_string().starts_with(flag), "{error}");
+        }
+    }
+}

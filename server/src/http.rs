@@ -1,0 +1,258 @@
+//! The HTTP admin API (axum). It serves the same [`Registry`] as the Zenoh bus, so a
+//! change through either is visible through both at once.
+//!
+//! | route | does |
+//! |---|---|
+//! | `GET /healthz` | liveness |
+//! | `GET /metrics` | Prometheus text |
+//! | `GET /api/v1/sessions` | lists sessions |
+//! | `PUT /api/v1/sessions/{id}` | config body; 201 created, 200 replaced |
+//! | `GET /api/v1/sessions/{id}` | SessionInfo plus live stats |
+//! | `DELETE /api/v1/sessions/{id}` | removes the session, from the store too |
+//! | `POST /api/v1/sessions/{id}/step` | Measurement → Command |
+//! | `POST /api/v1/sessions/{id}/reset` | resets the controller state |
+//! | `GET /api/v1/openapi.json` | the OpenAPI spec, generated from the types |
+//!
+//! With an admin token, every `/api/v1` route needs `Authorization: Bearer <token>`.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::body::Bytes;
+use axum::extract::rejection::BytesRejection;
+use axum::extract::{DefaultBodyLimit, Path, Request, State};
+use axum::http::{StatusCode, header};
+use axum::middleware::{self, Next};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use subtle::ConstantTimeEq;
+use tower_http::timeout::TimeoutLayer;
+use tower_http::trace::TraceLayer;
+use utoipa::OpenApi;
+use zmpc_proto::{Command, ErrorCode, ErrorReply, SessionInfo, SessionList, SessionStatus, limits::MAX_PAYLOAD_BYTES};
+
+use crate::error::ServiceError;
+use crate::metrics::Transport;
+use crate::registry::Registry;
+
+/// How long one request may take before it is answered 408.
+const REQUEST_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// What every handler shares.
+#[derive(Debug, Clone)]
+pub struct AppState {
+    /// The sessions.
+    pub registry: Arc<Registry>,
+    /// The admin token, if one is required.
+    pub admin_token: Option<Arc<str>>,
+}
+
+/// An error answered with its status and the ErrorReply JSON.
+#[derive(Debug)]
+pub struct AppError {
+    /// The seq of the refused Measurement, when known.
+    seq: Option<u64>,
+    /// What went wrong.
+    error: ServiceError,
+}
+
+impl From<ServiceError> for AppError {
+    fn from(error: ServiceError) -> Self {
+        Self { seq: None, error }
+    }
+}
+
+fn status_of(code: ErrorCode) -> StatusCode {
+    match code {
+        ErrorCode::BadRequest | ErrorCode::BadMeasurement | ErrorCode::BadConfig | ErrorCode::BadSessionId => {
+            StatusCode::BAD_REQUEST
+        }
+        ErrorCode::UnknownSession => StatusCode::NOT_FOUND,
+        ErrorCode::StaleMeasurement => StatusCode::CONFLICT,
+        ErrorCode::PayloadTooLarge => StatusCode::PAYLOAD_TOO_LARGE,
+        ErrorCode::Unauthorized => StatusCode::UNAUTHORIZED,
+        ErrorCode::Internal => StatusCode::INTERNAL_SERVER_ERROR,
+    }
+}
+
+impl IntoResponse for AppError {
+    fn into_response(self) -> Response {
+        let code = self.error.code();
+        (status_of(code), Json(self.error.reply(self.seq))).into_response()
+    }
+}
+
+/// The request body, with an oversized one reported as `payload_too_large`.
+fn body(body: Result<Bytes, BytesRejection>) -> Result<Bytes, ServiceError> {
+    body.map_err(|rejection| {
+        if rejection.status() == StatusCode::PAYLOAD_TOO_LARGE {
+            ServiceError::PayloadTooLarge {
+                size: MAX_PAYLOAD_BYTES + 1,
+                limit: MAX_PAYLOAD_BYTES,
+            }
+        } else {
+            ServiceError::Internal(format!("cannot read the request body: {rejection}"))
+        }
+    })
+}
+
+/// The router. Tests call it with `oneshot` without a socket.
+pub fn router(state: AppState) -> Router {
+    let api = Router::new()
+        .route("/sessions", get(list_sessions))
+        .route(
+            "/sessions/{id}",
+            get(get_session).put(put_session).delete(delete_session),
+        )
+        .route("/sessions/{id}/step", post(step_session))
+        .route("/sessions/{id}/reset", post(reset_session))
+        .route("/openapi.json", get(openapi))
+        .route_layer(middleware::from_fn_with_state(state.clone(), require_token));
+    Router::new()
+        .route("/healthz", get(healthz))
+        .route("/metrics", get(metrics))
+        .nest("/api/v1", api)
+        .layer(DefaultBodyLimit::max(MAX_PAYLOAD_BYTES))
+        .layer(TimeoutLayer::with_status_code(
+            StatusCode::REQUEST_TIMEOUT,
+            REQUEST_TIMEOUT,
+        ))
+        .layer(TraceLayer::new_for_http())
+        .with_state(state)
+}
+
+async fn require_token(State(state): State<AppState>, request: Request, next: Next) -> Response {
+    if let Some(token) = &state.admin_token {
+        let presented = request
+            .headers()
+            .get(header::AUTHORIZATION)
+            .and_then(|value| value.to_str().ok())
+            .and_then(|value| value.strip_prefix("Bearer "));
+        // Constant-time comparison; the token itself is never logged.
+        let authorised = presented.is_some_and(|given| bool::from(given.as_bytes().ct_eq(token.as_bytes())));
+        if !authorised {
+            let reply = ErrorReply::new(
+                None,
+                ErrorCode::Unauthorized,
+                "this route needs Authorization: Bearer <admin token>",
+            );
+            return (
+                StatusCode::UNAUTHORIZED,
+                [(header::WWW_AUTHENTICATE, "Bearer")],
+                Json(reply),
+            )
+                .into_response();
+        }
+    }
+    next.run(request).await
+}
+
+#[utoipa::path(get, path = "/healthz", responses((status = 200, description = "The server is alive")))]
+async fn healthz() -> Json<serde_json::Value> {
+    Json(serde_json::json!({"status": "ok"}))
+}
+
+#[utoipa::path(get, path = "/metrics", responses((status = 200, description = "Prometheus text format", content_type = "text/plain")))]
+async fn metrics(State(state): State<AppState>) -> impl IntoResponse {
+    (
+        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
+        state.registry.metrics().render(),
+    )
+}
+
+#[utoipa::path(get, path = "/api/v1/sessions", responses((status = 200, body = SessionList)), security(("bearer" = [])))]
+async fn list_sessions(State(state): State<AppState>) -> Json<SessionList> {
+    Json(state.registry.list())
+}
+
+#[utoipa::path(
+    put, path = "/api/v1/sessions/{id}", request_body = zmpc_proto::SessionConfig,
+    params(("id" = String, Path, description = "Session id, [A-Za-z0-9_-]{1,64}")),
+    responses((status = 201, body = SessionInfo, description = "Created"), (status = 200, body = SessionInfo, description = "Replaced"),
+               (status = 400, body = ErrorReply), (status = 413, body = ErrorReply)),
+    security(("bearer" = []))
+)]
+async fn put_session(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    payload: Result<Bytes, BytesRejection>,
+) -> Result<(StatusCode, Json<SessionInfo>), AppError> {
+    let payload = body(payload)?;
+    let (info, created) = state.registry.configure(&id, &payload).await?;
+    Ok((if created { StatusCode::CREATED } else { StatusCode::OK }, Json(info)))
+}
+
+#[utoipa::path(
+    get, path = "/api/v1/sessions/{id}", params(("id" = String, Path)),
+    responses((status = 200, body = SessionStatus), (status = 404, body = ErrorReply)), security(("bearer" = []))
+)]
+async fn get_session(State(state): State<AppState>, Path(id): Path<String>) -> Result<Json<SessionStatus>, AppError> {
+    Ok(Json(state.registry.status(&id)?))
+}
+
+#[utoipa::path(
+    delete, path = "/api/v1/sessions/{id}", params(("id" = String, Path)),
+    responses((status = 204, description = "Removed"), (status = 404, body = ErrorReply)), security(("bearer" = []))
+)]
+async fn delete_session(State(state): State<AppState>, Path(id): Path<String>) -> Result<StatusCode, AppError> {
+    state.registry.delete(&id).await?;
+    Ok(StatusCode::NO_CONTENT)
+}
+
+#[utoipa::path(
+    post, path = "/api/v1/sessions/{id}/step", request_body = zmpc_proto::Measurement, params(("id" = String, Path)),
+    responses((status = 200, body = Command), (status = 400, body = ErrorReply), (status = 404, body = ErrorReply),
+               (status = 409, body = ErrorReply, description = "stale_measurement"), (status = 413, body = ErrorReply)),
+    security(("bearer" = []))
+)]
+async fn step_session(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    payload: Result<Bytes, BytesRejection>,
+) -> Result<Json<Command>, AppError> {
+    let payload = body(payload)?;
+    Registry::step_on_pool(&state.registry, &id, payload.to_vec(), Transport::Http)
+        .await
+        .map(Json)
+        .map_err(|(seq, error)| AppError { seq, error })
+}
+
+#[utoipa::path(
+    post, path = "/api/v1/sessions/{id}/reset", params(("id" = String, Path)),
+    responses((status = 204, description = "Reset"), (status = 404, body = ErrorReply)), security(("bearer" = []))
+)]
+async fn reset_session(State(state): State<AppState>, Path(id): Path<String>) -> Result<StatusCode, AppError> {
+    state.registry.reset(&id)?;
+    Ok(StatusCode::NO_CONTENT)
+}
+
+#[utoipa::path(get, path = "/api/v1/openapi.json", responses((status = 200, description = "This document")), security(("bearer" = [])))]
+async fn openapi() -> Json<utoipa::openapi::OpenApi> {
+    Json(ApiDoc::openapi())
+}
+
+/// Adds the bearer-token security scheme.
+struct BearerToken;
+
+impl utoipa::Modify for BearerToken {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
+        if let Some(components) = openapi.components.as_mut() {
+            components.add_security_scheme(
+                "bearer",
+                SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
+            );
+        }
+    }
+}
+
+/// The OpenAPI document, generated from the handlers and the proto types.
+#[derive(OpenApi)]
+#[openapi(
+    info(title = "zmpc admin API", description = "MPC sessions: configuration, status, metrics and steps over HTTP."),
+    paths(healthz, metrics, list_sessions, put_session, get_session, delete_session, step_session, reset_session, openapi),
+    modifiers(&BearerToken)
+)]
+#[derive(Debug)]
+pub struct ApiDoc;

@@ -1,0 +1,207 @@
+//! zmpc-server: MPC sessions as a service over Zenoh, with an HTTP admin API and an
+//! embedded store.
+//!
+//! # Layout
+//! - [`config`]: flags and environment, validated into a `ServerConfig`.
+//! - [`registry`]: the sessions, one `zmpc_control::Controller` each, shared by every
+//!   interface; the seq rules.
+//! - [`store`]: the SQLite store of configurations, written before any reply.
+//! - [`bus`]: the Zenoh queryables, subscriber and liveliness token.
+//! - [`http`]: the axum admin API.
+//! - [`metrics`]: counters for `GET /metrics`.
+//! - [`error`]: `ServiceError`, each variant with its wire code.
+//! - [`demo`]: the server plus an edge agent, for the README's first command.
+//!
+//! Shutdown follows mini-redis: [`run`] takes a shutdown future; when it resolves the
+//! server stops taking work, finishes in-flight replies, flushes the store and closes
+//! the zenoh session before returning.
+
+pub mod bus;
+pub mod config;
+pub mod demo;
+pub mod error;
+pub mod http;
+pub mod metrics;
+pub mod registry;
+pub mod store;
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::sync::Arc;
+
+use tokio_util::sync::CancellationToken;
+
+pub use config::{ServerArgs, ServerConfig};
+use metrics::Metrics;
+use registry::Registry;
+use store::Store;
+
+/// Why the server could not start or stop cleanly.
+#[derive(Debug, thiserror::Error)]
+pub enum ServerError {
+    /// The store could not be opened or restored.
+    #[error("store: {0}")]
+    Store(#[from] store::StoreError),
+    /// Zenoh refused the configuration or could not open.
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+    /// The HTTP address could not be bound.
+    #[error("cannot listen on {address} for HTTP: {source}")]
+    Http {
+        /// The address.
+        address: SocketAddr,
+        /// The IO error.
+        source: std::io::Error,
+    },
+}
+
+/// A started server.
+#[derive(Debug)]
+pub struct RunningServer {
+    /// The bound HTTP address (useful with port 0).
+    http_addr: SocketAddr,
+    /// The zenoh id of the server's session.
+    zenoh_id: String,
+    /// The sessions.
+    registry: Arc<Registry>,
+    /// The zenoh session.
+    session: zenoh::Session,
+    /// The zenoh interface.
+    bus: bus::Bus,
+    /// Stops the HTTP server.
+    http_stop: CancellationToken,
+    /// The HTTP server task.
+    http_task: tokio::task::JoinHandle<()>,
+    /// The store, flushed at shutdown.
+    store: Arc<Store>,
+}
+
+impl RunningServer {
+    /// Opens the store and restores the sessions, opens zenoh, and starts the bus and
+    /// the HTTP API.
+    pub async fn start(config: &ServerConfig) -> Result<Self, ServerError> {
+        let store = Arc::new(Store::open(&config.data_dir)?);
+        tracing::info!(path = %store.path().display(), "store opened");
+        let registry = Arc::new(Registry::restore(Arc::clone(&store), Arc::new(Metrics::default()))?);
+
+        let zenoh_config = config
+            .zenoh_config()
+            .map_err(|error| ServerError::Zenoh(error.to_string()))?;
+        let session = zenoh::open(zenoh_config)
+            .await
+            .map_err(|error| ServerError::Zenoh(error.to_string()))?;
+        let zenoh_id = session.zid().to_string();
+        let bus = bus::start(session.clone(), config.keys.clone(), Arc::clone(&registry))
+            .await
+            .map_err(|error| ServerError::Zenoh(error.to_string()))?;
+        tracing::info!(zenoh_id = %zenoh_id, listen = ?config.listen, prefix = config.keys.prefix(), "zenoh ready");
+
+        let listener = tokio::net::TcpListener::bind(config.http)
+            .await
+            .map_err(|source| ServerError::Http {
+                address: config.http,
+                source,
+            })?;
+        let http_addr = listener.local_addr().map_err(|source| ServerError::Http {
+            address: config.http,
+            source,
+        })?;
+        let app = http::router(http::AppState {
+            registry: Arc::clone(&registry),
+            admin_token: config.admin_token.as_deref().map(Arc::from),
+        });
+        let http_stop = CancellationToken::new();
+        let stop = http_stop.clone();
+        let http_task = tokio::spawn(async move {
+            if let Err(error) = axum::serve(listener, app)
+                .with_graceful_shutdown(stop.cancelled_owned())
+                .await
+            {
+                tracing::error!(%error, "HTTP server failed");
+            }
+        });
+        tracing::info!(%http_addr, auth = config.admin_token.is_some(), "HTTP admin API ready");
+        Ok(Self {
+            http_addr,
+            zenoh_id,
+            registry,
+            session,
+            bus,
+            http_stop,
+            http_task,
+            store,
+        })
+    }
+
+    /// The bound HTTP address.
+    pub fn http_addr(&self) -> SocketAddr {
+        self.http_addr
+    }
+
+    /// The zenoh id of the server's session.
+    pub fn zenoh_id(&self) -> &str {
+        &self.zenoh_id
+    }
+
+    /// The sessions.
+    pub fn registry(&self) -> &Arc<Registry> {
+        &self.registry
+    }
+
+    /// Stops taking work, finishes in-flight replies, flushes the store and closes the
+    /// zenoh session.
+    pub async fn shutdown(self) {
+        self.bus.stop().await;
+        self.http_stop.cancel();
+        if let Err(error) = self.http_task.await {
+            tracing::error!(%error, "HTTP server task failed");
+        }
+        let store = Arc::clone(&self.store);
+        match tokio::task::spawn_blocking(move || store.checkpoint()).await {
+            Ok(Ok(())) => {}
+            Ok(Err(error)) => tracing::error!(%error, "store checkpoint failed"),
+            Err(error) => tracing::error!(%error, "store checkpoint task failed"),
+        }
+        if let Err(error) = self.session.close().await {
+            tracing::error!(%error, "closing the zenoh session failed");
+        }
+        tracing::info!("server stopped");
+    }
+}
+
+/// Runs the server until `shutdown` resolves, then shuts it down cleanly.
+pub async fn run(config: &ServerConfig, shutdown: impl Future<Output = ()>) -> Result<(), ServerError> {
+    let server = RunningServer::start(config).await?;
+    shutdown.await;
+    tracing::info!("shutting down");
+    server.shutdown().await;
+    Ok(())
+}
+
+/// Resolves on SIGINT (ctrl-c) or SIGTERM.
+pub async fn shutdown_signal() {
+    let interrupt = async {
+        if let Err(error) = tokio::signal::ctrl_c().await {
+            tracing::error!(%error, "cannot listen for ctrl-c");
+            std::future::pending::<()>().await;
+        }
+    };
+    #[cfg(unix)]
+    let terminate = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut signal) => {
+                signal.recv().await;
+            }
+            Err(error) => {
+                tracing::error!(%error, "cannot listen for SIGTERM");
+                std::future::pending::<()>().await;
+            }
+        }
+    };
+    #[cfg(not(unix))]
+    let terminate = std::future::pending::<()>();
+    tokio::select! {
+        () = interrupt => {}
+        () = terminate => {}
+    }
+}

@@ -1,0 +1,21 @@
+//! `zmpc-server`: parses flags, sets up tracing and runs the library.
+
+use clap::Parser;
+use tracing_subscriber::EnvFilter;
+use zmpc_server::{ServerArgs, ServerConfig};
+
+#[tokio::main(flavor = "multi_thread")]
+async fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info,zenoh=warn")))
+        .with_writer(std::io::stderr)
+        .init();
+    let args = ServerArgs::parse();
+    let config = ServerConfig::from_args(&args, std::env::var("ZMPC_ADMIN_TOKEN").ok())?;
+    if args.demo {
+        zmpc_server::demo::run(&config, &args.demo_out).await?;
+    } else {
+        zmpc_server::run(&config, zmpc_server::shutdown_signal()).await?;
+    }
+    Ok(())
+}

@@ -1,0 +1,400 @@
+//! The sessions: one controller each, keyed by session id, shared by the Zenoh bus and
+//! the HTTP API so that a change through either is visible through both at once.
+//!
+//! Locking: the map is behind a std `RwLock` held only to look up or swap an entry;
+//! each session's controller is behind its own std `Mutex`, held only for one step (a
+//! few microseconds). Neither is ever held across an `.await`, and no session's lock
+//! delays another's. Configuration writes are serialised by an async mutex so that the
+//! store and the map always agree on the last write.
+
+use std::collections::BTreeMap;
+use std::sync::{Arc, Mutex, MutexGuard, RwLock};
+use std::time::Instant;
+
+use zmpc_control::{Controller, Reference};
+use zmpc_proto::{
+    Command, Measurement, ReferenceValue, SessionConfig, SessionInfo, SessionList, SessionListEntry, SessionStats,
+    SessionStatus, decode_json, limits::MAX_PAYLOAD_BYTES, validate_session_id,
+};
+
+use crate::error::ServiceError;
+use crate::metrics::{Metrics, Transport};
+use crate::store::Store;
+
+/// How many recent solve times each session keeps for its p50/p99.
+const SOLVE_TIME_WINDOW: usize = 1024;
+
+/// Above this worst-case number of multiply-adds, a step runs on the blocking pool
+/// instead of an async worker (about 0.1 ms of work).
+const HEAVY_STEP_WORK: usize = 200_000;
+
+/// One configured session.
+#[derive(Debug)]
+pub struct Session {
+    /// Whether one step may take long enough to stall an async worker.
+    heavy: bool,
+    /// The controller and what goes with it.
+    state: Mutex<SessionState>,
+}
+
+impl Session {
+    /// Whether steps of this session should run on the blocking pool.
+    pub fn is_heavy(&self) -> bool {
+        self.heavy
+    }
+
+    fn lock(&self) -> Result<MutexGuard<'_, SessionState>, ServiceError> {
+        self.state
+            .lock()
+            .map_err(|_| ServiceError::Internal("session lock poisoned".to_string()))
+    }
+}
+
+#[derive(Debug)]
+struct SessionState {
+    /// The controller; its memory is x(k−1), u(k−1).
+    controller: Controller,
+    /// What `configure` returned.
+    info: SessionInfo,
+    /// The last Command sent, replayed for a repeated seq.
+    last_command: Option<Command>,
+    /// Steps answered.
+    steps: u64,
+    /// Measurements refused.
+    errors: u64,
+    /// Ring of recent solve times, in ns.
+    solve_ns: Vec<u64>,
+    /// Next write position in `solve_ns` once it is full.
+    solve_ns_next: usize,
+}
+
+impl SessionState {
+    fn new(controller: Controller, info: SessionInfo) -> Self {
+        Self {
+            controller,
+            info,
+            last_command: None,
+            steps: 0,
+            errors: 0,
+            solve_ns: Vec::with_capacity(SOLVE_TIME_WINDOW),
+            solve_ns_next: 0,
+        }
+    }
+
+    fn record_solve(&mut self, solve_ns: u64) {
+        if self.solve_ns.len() < SOLVE_TIME_WINDOW {
+            self.solve_ns.push(solve_ns);
+        } else {
+            self.solve_ns[self.solve_ns_next] = solve_ns;
+            self.solve_ns_next = (self.solve_ns_next + 1) % SOLVE_TIME_WINDOW;
+        }
+    }
+
+    fn stats(&self) -> SessionStats {
+        let mut sorted = self.solve_ns.clone();
+        sorted.sort_unstable();
+        let percentile =
+            |p: f64| (!sorted.is_empty()).then(|| sorted[((sorted.len() - 1) as f64 * p).round() as usize]);
+        SessionStats {
+            steps: self.steps,
+            errors: self.errors,
+            last_command: self.last_command.clone(),
+            solve_ns_p50: percentile(0.5),
+            solve_ns_p99: percentile(0.99),
+        }
+    }
+}
+
+/// Every session of this server.
+#[derive(Debug)]
+pub struct Registry {
+    /// Sessions by id.
+    sessions: RwLock<BTreeMap<String, Arc<Session>>>,
+    /// Where configurations are persisted before any reply.
+    store: Arc<Store>,
+    /// Service-wide counters.
+    metrics: Arc<Metrics>,
+    /// Serialises configuration writes (create, replace, delete).
+    config_writes: tokio::sync::Mutex<()>,
+}
+
+/// Builds the controller and its SessionInfo from a config.
+fn build(id: &str, config: &SessionConfig) -> Result<(Controller, SessionInfo), ServiceError> {
+    let controller = Controller::new(config).map_err(ServiceError::BadConfig)?;
+    let info = SessionInfo {
+        id: id.to_string(),
+        config: controller.config().clone(),
+        gains: controller.gains().clone(),
+        spectral_radius: controller.spectral_radius(),
+        warnings: controller.warnings().to_vec(),
+    };
+    Ok((controller, info))
+}
+
+fn new_session(controller: Controller, info: SessionInfo) -> Arc<Session> {
+    Arc::new(Session {
+        heavy: controller.worst_case_work() > HEAVY_STEP_WORK,
+        state: Mutex::new(SessionState::new(controller, info)),
+    })
+}
+
+fn reference_of(measurement: &Measurement) -> Reference<'_> {
+    match &measurement.reference {
+        ReferenceValue::SetPoint(value) => Reference::SetPoint(*value),
+        ReferenceValue::Preview(values) => Reference::Preview(values),
+    }
+}
+
+impl Registry {
+    /// Opens the registry over `store`, restoring every stored session. A stored config
+    /// that no longer validates is logged and skipped, never fatal.
+    pub fn restore(store: Arc<Store>, metrics: Arc<Metrics>) -> Result<Self, crate::store::StoreError> {
+        let mut sessions = BTreeMap::new();
+        for (id, json) in store.load_all()? {
+            let restored = decode_json::<SessionConfig>(json.as_bytes(), usize::MAX)
+                .map_err(|error| ServiceError::decode("stored config", error))
+                .and_then(|config| build(&id, &config));
+            match restored {
+                Ok((controller, info)) => {
+                    sessions.insert(id, new_session(controller, info));
+                }
+                Err(error) => tracing::error!(session = %id, %error, "stored session could not be restored; skipped"),
+            }
+        }
+        tracing::info!(sessions = sessions.len(), "sessions restored");
+        metrics.set_sessions(sessions.len());
+        Ok(Self {
+            sessions: RwLock::new(sessions),
+            store,
+            metrics,
+            config_writes: tokio::sync::Mutex::new(()),
+        })
+    }
+
+    /// The service-wide counters.
+    pub fn metrics(&self) -> &Metrics {
+        &self.metrics
+    }
+
+    fn read(&self) -> std::sync::RwLockReadGuard<'_, BTreeMap<String, Arc<Session>>> {
+        self.sessions.read().unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    fn write(&self) -> std::sync::RwLockWriteGuard<'_, BTreeMap<String, Arc<Session>>> {
+        self.sessions.write().unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    /// The session `id`, checking the id's form first.
+    pub fn session(&self, id: &str) -> Result<Arc<Session>, ServiceError> {
+        validate_session_id(id).map_err(ServiceError::BadSessionId)?;
+        self.read()
+            .get(id)
+            .cloned()
+            .ok_or_else(|| ServiceError::UnknownSession(id.to_string()))
+    }
+
+    /// Whether a session `id` exists.
+    pub fn contains(&self, id: &str) -> bool {
+        self.read().contains_key(id)
+    }
+
+    /// Number of sessions.
+    pub fn len(&self) -> usize {
+        self.read().len()
+    }
+
+    /// Whether there are no sessions.
+    pub fn is_empty(&self) -> bool {
+        self.read().is_empty()
+    }
+
+    /// Creates or replaces session `id` from a config payload. The config is validated,
+    /// then persisted, then swapped in (resetting the controller state). Returns the
+    /// SessionInfo and whether the session was created.
+    pub async fn configure(&self, id: &str, payload: &[u8]) -> Result<(SessionInfo, bool), ServiceError> {
+        validate_session_id(id).map_err(ServiceError::BadSessionId)?;
+        let config: SessionConfig =
+            decode_json(payload, MAX_PAYLOAD_BYTES).map_err(|error| ServiceError::decode("config", error))?;
+        let _writing = self.config_writes.lock().await;
+        let store = Arc::clone(&self.store);
+        let owned_id = id.to_string();
+        // Building a controller for a large horizon and persisting both take
+        // milliseconds: keep them off the async workers.
+        let (controller, info) = tokio::task::spawn_blocking(move || {
+            let (controller, info) = build(&owned_id, &config)?;
+            let json =
+                serde_json::to_string(&info.config).map_err(|error| ServiceError::Internal(error.to_string()))?;
+            store
+                .put(&owned_id, &json)
+                .map_err(|error| ServiceError::Internal(error.to_string()))?;
+            Ok::<_, ServiceError>((controller, info))
+        })
+        .await
+        .map_err(|error| ServiceError::Internal(error.to_string()))??;
+        let created = {
+            let mut sessions = self.write();
+            let created = sessions
+                .insert(id.to_string(), new_session(controller, info.clone()))
+                .is_none();
+            self.metrics.set_sessions(sessions.len());
+            created
+        };
+        tracing::info!(session = %id, created, "session configured");
+        Ok((info, created))
+    }
+
+    /// Removes session `id`, from the store first.
+    pub async fn delete(&self, id: &str) -> Result<(), ServiceError> {
+        self.session(id)?;
+        let _writing = self.config_writes.lock().await;
+        let store = Arc::clone(&self.store);
+        let owned_id = id.to_string();
+        tokio::task::spawn_blocking(move || store.delete(&owned_id))
+            .await
+            .map_err(|error| ServiceError::Internal(error.to_string()))?
+            .map_err(|error| ServiceError::Internal(error.to_string()))?;
+        let mut sessions = self.write();
+        let removed = sessions.remove(id).is_some();
+        self.metrics.set_sessions(sessions.len());
+        if removed {
+            Ok(())
+        } else {
+            Err(ServiceError::UnknownSession(id.to_string()))
+        }
+    }
+
+    /// The current config of session `id`, with all defaults filled in.
+    pub fn config(&self, id: &str) -> Result<SessionConfig, ServiceError> {
+        Ok(self.session(id)?.lock()?.info.config.clone())
+    }
+
+    /// The SessionInfo of `id` with live statistics.
+    pub fn status(&self, id: &str) -> Result<SessionStatus, ServiceError> {
+        let session = self.session(id)?;
+        let state = session.lock()?;
+        Ok(SessionStatus {
+            info: state.info.clone(),
+            stats: state.stats(),
+        })
+    }
+
+    /// Every session with its counters, ordered by id.
+    pub fn list(&self) -> SessionList {
+        let sessions: Vec<(String, Arc<Session>)> = self
+            .read()
+            .iter()
+            .map(|(id, session)| (id.clone(), Arc::clone(session)))
+            .collect();
+        let sessions = sessions
+            .into_iter()
+            .map(|(id, session)| {
+                let (steps, errors) = session.lock().map_or((0, 0), |state| (state.steps, state.errors));
+                SessionListEntry { id, steps, errors }
+            })
+            .collect();
+        SessionList { sessions }
+    }
+
+    /// Forgets the controller state of `id`: the next step takes Δx = 0, u(k−1) = 0, and
+    /// any seq is accepted.
+    pub fn reset(&self, id: &str) -> Result<(), ServiceError> {
+        let session = self.session(id)?;
+        let mut state = session.lock()?;
+        state.controller.reset();
+        state.last_command = None;
+        Ok(())
+    }
+
+    /// Decodes a Measurement payload and steps session `id`. On error, returns the seq
+    /// when it could be read, for the error reply.
+    pub fn step_payload(
+        &self,
+        id: &str,
+        payload: &[u8],
+        transport: Transport,
+    ) -> Result<Command, (Option<u64>, ServiceError)> {
+        let result = self.session(id).map_err(|error| (None, error)).and_then(|session| {
+            let measurement: Measurement = decode_json(payload, MAX_PAYLOAD_BYTES)
+                .map_err(|error| (None, ServiceError::decode("Measurement", error)))?;
+            self.step_session(&session, &measurement, transport)
+                .map_err(|error| (Some(measurement.seq), error))
+        });
+        if let Err((_, error)) = &result {
+            self.metrics.record_error(error.code());
+        }
+        result
+    }
+
+    /// [`Registry::step_payload`] on the right pool: inline for ordinary sessions, on the
+    /// blocking pool for sessions whose worst-case step is heavy (large QPs), so that
+    /// no async worker stalls.
+    pub async fn step_on_pool(
+        registry: &Arc<Registry>,
+        id: &str,
+        payload: Vec<u8>,
+        transport: Transport,
+    ) -> Result<Command, (Option<u64>, ServiceError)> {
+        let heavy = registry.session(id).map(|session| session.is_heavy()).unwrap_or(false);
+        if !heavy {
+            return registry.step_payload(id, &payload, transport);
+        }
+        let (registry, id) = (Arc::clone(registry), id.to_string());
+        tokio::task::spawn_blocking(move || registry.step_payload(&id, &payload, transport))
+            .await
+            .unwrap_or_else(|error| Err((None, ServiceError::Internal(error.to_string()))))
+    }
+
+    /// Steps `session` with a decoded Measurement, applying the seq rules: a repeat of
+    /// the last seq gets the same Command, an older seq is stale. A refused Measurement
+    /// leaves the controller untouched.
+    pub fn step_session(
+        &self,
+        session: &Session,
+        measurement: &Measurement,
+        transport: Transport,
+    ) -> Result<Command, ServiceError> {
+        let mut state = session.lock()?;
+        if let Some(last) = &state.last_command {
+            if measurement.seq == last.seq {
+                return Ok(last.clone());
+            }
+            let last_seq = last.seq;
+            if measurement.seq < last_seq {
+                state.errors += 1;
+                return Err(ServiceError::StaleMeasurement {
+                    seq: measurement.seq,
+                    last: last_seq,
+                });
+            }
+        }
+        let started = Instant::now();
+        let stepped = state
+            .controller
+            .step(&measurement.state, reference_of(measurement), measurement.u_applied);
+        let solve_ns = started.elapsed().as_nanos() as u64;
+        let command = match stepped {
+            Ok(output) => Command {
+                seq: measurement.seq,
+                u: output.u,
+                du: output.delta_u,
+                u_plan: output.u_plan.to_vec(),
+                cost: output.cost,
+                status: output.status,
+                iterations: output.iterations as u32,
+                active: output.active.iter().map(|&row| row as u32).collect(),
+                violation: output.violation,
+                solve_ns,
+            },
+            Err(error) => {
+                state.errors += 1;
+                return Err(ServiceError::BadMeasurement(error));
+            }
+        };
+        state.steps += 1;
+        state.record_solve(solve_ns);
+        state.last_command = Some(command.clone());
+        drop(state);
+        self.metrics.record_step(transport, solve_ns);
+        Ok(command)
+    }
+}

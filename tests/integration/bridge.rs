@@ -1,0 +1,43 @@
+//! `--plant exec:CMD`: the agent drives a bridge process over the JSON line protocol,
+//! here the example bridge that simulates the cart in Python.
+
+use zmpc_client::agent::{self, AgentOptions, Mode, PlantSpec};
+use zmpc_client::scenario;
+use zmpc_client::simulate::{Source, simulate};
+use zmpc_tests::{TempDir, start_server, within};
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn agent_drives_a_bridge_process() {
+    let data = TempDir::new("bridge");
+    let server = start_server(data.path(), None).await;
+    let bridge = concat!(env!("CARGO_MANIFEST_DIR"), "/../client/bridges/sim_cart.py");
+    let scenario = scenario::builtin("paper-constrained").expect("built-in");
+    let options = AgentOptions {
+        connect: vec![server.endpoint.clone()],
+        prefix: "zmpc".to_string(),
+        session_id: "bridged".to_string(),
+        scenario: scenario.clone(),
+        config: None,
+        mode: Mode::Query,
+        realtime: false,
+        deadline: Some(std::time::Duration::from_millis(500)),
+        plant: PlantSpec::Exec(format!("python3 {bridge}")),
+    };
+    let report = within(60.0, agent::run(&options)).await.expect("agent runs");
+    let offline = simulate(&scenario).expect("runs");
+    assert_eq!(report.trajectory.samples.len(), 150);
+    for (bridged, local) in report.trajectory.samples.iter().zip(&offline.samples) {
+        assert!(matches!(bridged.source, Source::Controller(_)));
+        // The bridge integrates the same equations in Python: the runs agree closely.
+        for (a, b) in bridged.state.iter().zip(&local.state) {
+            assert!(
+                (a - b).abs() < 1e-9,
+                "k={}: {:?} vs {:?}",
+                bridged.k,
+                bridged.state,
+                local.state
+            );
+        }
+    }
+    within(20.0, server.server.shutdown()).await;
+}

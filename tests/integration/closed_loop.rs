@@ -1,0 +1,55 @@
+//! The paper's constrained scenario closed loop through the query and the stream paths:
+//! the forces equal those of the in-process controller.
+
+use zmpc_client::agent::{self, AgentOptions, Mode, PlantSpec};
+use zmpc_client::scenario;
+use zmpc_client::simulate::{Source, simulate};
+use zmpc_tests::{TempDir, start_server, within};
+
+fn options(endpoint: &str, mode: Mode, session_id: &str) -> AgentOptions {
+    AgentOptions {
+        connect: vec![endpoint.to_string()],
+        prefix: "zmpc".to_string(),
+        session_id: session_id.to_string(),
+        scenario: scenario::builtin("paper-constrained").expect("built-in"),
+        config: None,
+        mode,
+        realtime: false,
+        // Generous: on a loaded 2-core CI machine a round trip can take milliseconds.
+        deadline: Some(std::time::Duration::from_millis(500)),
+        plant: PlantSpec::Simulated,
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn paper_scenario_over_query_and_stream_matches_the_in_process_controller() {
+    let data = TempDir::new("closed-loop");
+    let server = start_server(data.path(), None).await;
+    let offline = simulate(&scenario::builtin("paper-constrained").expect("built-in")).expect("runs");
+    for (mode, id) in [(Mode::Query, "paper-query"), (Mode::Stream, "paper-stream")] {
+        let report = within(60.0, agent::run(&options(&server.endpoint, mode, id)))
+            .await
+            .expect("agent runs");
+        assert_eq!(report.trajectory.samples.len(), offline.samples.len());
+        for (networked, local) in report.trajectory.samples.iter().zip(&offline.samples) {
+            assert!(
+                matches!(networked.source, Source::Controller(_)),
+                "{mode:?} k={} fell back",
+                networked.k
+            );
+            assert!(
+                (networked.u - local.u).abs() <= 1e-9,
+                "{mode:?} k={}: {} vs {}",
+                networked.k,
+                networked.u,
+                local.u
+            );
+            assert_eq!(networked.source, local.source, "{mode:?} k={}", networked.k);
+        }
+        assert_eq!(report.round_trip_ns.len(), 150);
+        let status = server.server.registry().status(id).expect("session exists");
+        assert_eq!(status.stats.steps, 150);
+        assert_eq!(status.stats.errors, 0);
+    }
+    within(20.0, server.server.shutdown()).await;
+}

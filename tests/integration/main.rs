@@ -1,0 +1,10 @@
+//! zmpc integration tests: a real server with real zenoh on loopback, real HTTP and a
+//! real database file. One module per area; every await has a timeout.
+
+mod auth;
+mod bad_input;
+mod bridge;
+mod closed_loop;
+mod config_round_trip;
+mod fallback;
+mod persistence;

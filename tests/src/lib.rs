@@ -1,0 +1,241 @@
+//! Shared helpers of the integration tests: a real server on fresh loopback ports with
+//! its own data dir, a minimal HTTP/1.1 client, and a timeout for every await.
+
+use std::future::IntoFuture;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Duration;
+
+use clap::Parser;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use zmpc_server::{RunningServer, ServerArgs, ServerConfig};
+
+/// Awaits `future`, failing the test if it takes longer than `seconds`.
+pub async fn within<T>(seconds: f64, future: impl IntoFuture<Output = T>) -> T {
+    match tokio::time::timeout(Duration::from_secs_f64(seconds), future.into_future()).await {
+        Ok(value) => value,
+        Err(_) => panic!("timed out after {seconds} s"),
+    }
+}
+
+/// A loopback TCP port that was free a moment ago.
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|listener| listener.local_addr())
+        .map(|a| a.port())
+        .expect("port")
+}
+
+/// A fresh, empty directory under the system temp dir, removed on drop.
+#[derive(Debug)]
+pub struct TempDir(PathBuf);
+
+impl TempDir {
+    /// Creates `zmpc-<label>-<pid>-<n>`.
+    pub fn new(label: &str) -> Self {
+        static COUNTER: AtomicUsize = AtomicUsize::new(0);
+        let path = std::env::temp_dir().join(format!(
+            "zmpc-{label}-{}-{}",
+            std::process::id(),
+            COUNTER.fetch_add(1, Ordering::Relaxed)
+        ));
+        let _ = std::fs::remove_dir_all(&path);
+        std::fs::create_dir_all(&path).expect("temp dir");
+        Self(path)
+    }
+
+    /// The directory.
+    pub fn path(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// A server running in this process on its own ports.
+#[derive(Debug)]
+pub struct TestServer {
+    /// The server.
+    pub server: RunningServer,
+    /// The zenoh endpoint clients connect to.
+    pub endpoint: String,
+    /// The HTTP address.
+    pub http: SocketAddr,
+}
+
+/// The validated configuration for a server listening on `zenoh_port`, HTTP on a free
+/// port, data in `data_dir`, plus `extra` flags.
+pub fn server_config(zenoh_port: u16, data_dir: &Path, extra: &[&str], token: Option<&str>) -> ServerConfig {
+    let listen = format!("tcp/127.0.0.1:{zenoh_port}");
+    let data = data_dir.display().to_string();
+    let mut argv = vec![
+        "zmpc-server",
+        "--listen",
+        &listen,
+        "--http",
+        "127.0.0.1:0",
+        "--data-dir",
+        &data,
+    ];
+    argv.extend_from_slice(extra);
+    ServerConfig::from_args(&ServerArgs::parse_from(argv), token.map(str::to_string)).expect("valid config")
+}
+
+/// Starts a server in process.
+pub async fn start_server(data_dir: &Path, token: Option<&str>) -> TestServer {
+    let port = free_port();
+    let config = server_config(port, data_dir, &[], token);
+    let server = within(20.0, RunningServer::start(&config))
+        .await
+        .expect("server starts");
+    TestServer {
+        endpoint: format!("tcp/127.0.0.1:{port}"),
+        http: server.http_addr(),
+        server,
+    }
+}
+
+/// The path of a binary built next to the test executable (`target/<profile>/NAME`).
+pub fn binary(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable");
+    let dir = exe.parent().and_then(Path::parent).expect("target dir");
+    let path = dir.join(name);
+    assert!(
+        path.exists(),
+        "{} not built: run `cargo build --release --workspace` first",
+        path.display()
+    );
+    path
+}
+
+/// One HTTP/1.1 request; returns the status and the body.
+pub async fn http(
+    address: SocketAddr,
+    method: &str,
+    path: &str,
+    body: Option<&[u8]>,
+    token: Option<&str>,
+) -> (u16, Vec<u8>) {
+    let mut stream = within(5.0, tokio::net::TcpStream::connect(address))
+        .await
+        .expect("connect");
+    let body = body.unwrap_or_default();
+    let mut request = format!(
+        "{method} {path} HTTP/1.1\r\nHost: {address}\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n",
+        body.len()
+    );
+    if let Some(token) = token {
+        request.push_str(&format!("Authorization: Bearer {token}\r\n"));
+    }
+    request.push_str("\r\n");
+    within(5.0, async {
+        stream.write_all(request.as_bytes()).await?;
+        stream.write_all(body).await
+    })
+    .await
+    .expect("send");
+    let mut response = Vec::new();
+    within(10.0, stream.read_to_end(&mut response)).await.expect("read");
+    let split = response.windows(4).position(|w| w == b"\r\n\r\n").expect("headers end");
+    let head = String::from_utf8_lossy(&response[..split]).to_string();
+    let status = head
+        .split_whitespace()
+        .nth(1)
+        .and_then(|code| code.parse().ok())
+        .expect("status");
+    let mut body = response[split + 4..].to_vec();
+    if head.to_ascii_lowercase().contains("transfer-encoding: chunked") {
+        body = dechunk(&body);
+    }
+    (status, body)
+}
+
+fn dechunk(mut data: &[u8]) -> Vec<u8> {
+    let mut out = Vec::new();
+    while let Some(line_end) = data.windows(2).position(|w| w == b"\r\n") {
+        let size = usize::from_str_radix(String::from_utf8_lossy(&data[..line_end]).trim(), 16).unwrap_or(0);
+        if size == 0 {
+            break;
+        }
+        out.extend_from_slice(&data[line_end + 2..line_end + 2 + size]);
+        data = &data[line_end + 2 + size + 2..];
+    }
+    out
+}
+
+/// A raw zenoh query: `Ok(bytes)` for a reply, `Err(bytes)` for an error reply.
+pub async fn raw_get(session: &zenoh::Session, key: &str, payload: Option<Vec<u8>>) -> Result<Vec<u8>, Vec<u8>> {
+    let mut get = session
+        .get(key)
+        .consolidation(zenoh::query::ConsolidationMode::None)
+        .timeout(Duration::from_secs(5));
+    if let Some(payload) = payload {
+        get = get.payload(payload);
+    }
+    let replies = within(5.0, get).await.expect("get");
+    let reply = within(6.0, replies.recv_async()).await.expect("a reply");
+    match reply.result() {
+        Ok(sample) => Ok(sample.payload().to_bytes().into_owned()),
+        Err(error) => Err(error.payload().to_bytes().into_owned()),
+    }
+}
+
+/// Opens a zenoh client session to `endpoint`.
+pub async fn zenoh_client(endpoint: &str) -> zenoh::Session {
+    let config = zmpc_client::client::client_config(&[endpoint.to_string()]).expect("config");
+    within(10.0, zenoh::open(config)).await.expect("zenoh opens")
+}
+
+/// The error code of an ErrorReply payload.
+pub fn error_code(bytes: &[u8]) -> String {
+    let value: serde_json::Value = serde_json::from_slice(bytes).expect("error JSON");
+    value["error"]["code"].as_str().expect("code").to_string()
+}
+
+/// A `zmpc-server` process, started with `args`, ready once it logs that HTTP is up.
+#[derive(Debug)]
+pub struct ServerProcess {
+    /// The process.
+    pub child: tokio::process::Child,
+}
+
+impl ServerProcess {
+    /// Starts the binary and waits (bounded) for its readiness line on stderr; the rest
+    /// of stderr is drained in the background.
+    pub async fn start(args: &[String]) -> Self {
+        use tokio::io::AsyncBufReadExt;
+        let mut child = tokio::process::Command::new(binary("zmpc-server"))
+            .args(args)
+            .env("RUST_LOG", "info,zenoh=warn")
+            .env("NO_COLOR", "1")
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .kill_on_drop(true)
+            .spawn()
+            .expect("server spawns");
+        let stderr = child.stderr.take().expect("stderr");
+        let mut lines = tokio::io::BufReader::new(stderr).lines();
+        within(30.0, async {
+            while let Some(line) = lines.next_line().await.expect("stderr line") {
+                if line.contains("HTTP admin API ready") {
+                    return;
+                }
+            }
+            panic!("the server exited before it was ready");
+        })
+        .await;
+        tokio::spawn(async move { while let Ok(Some(_)) = lines.next_line().await {} });
+        Self { child }
+    }
+
+    /// SIGKILL, and wait for the process to be gone.
+    pub async fn kill_9(mut self) {
+        self.child.start_kill().expect("kill");
+        within(10.0, self.child.wait()).await.expect("exit status");
+    }
+}
