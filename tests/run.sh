@@ -18,6 +18,9 @@ fi
 echo "== the committed reference numbers are what the numpy derivation gives"
 .venv/bin/python tests/reference/derive_reference.py --check
 
+echo "== binaries (release profile; the process tests start them)"
+cargo build --workspace --release --locked --bins
+
 echo "== cargo tests (release profile)"
 cargo test --workspace --release --locked
 

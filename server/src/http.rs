@@ -256,3 +256,115 @@ impl utoipa::Modify for BearerToken {
 )]
 #[derive(Debug)]
 pub struct ApiDoc;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use axum::body::Body;
+    use http_body_util::BodyExt;
+    use tower::ServiceExt;
+
+    use crate::metrics::Metrics;
+    use crate::store::Store;
+
+    fn app(dir: &std::path::Path, token: Option<&str>) -> Router {
+        let store = Arc::new(Store::open(dir).expect("store"));
+        let registry = Arc::new(Registry::restore(store, Arc::new(Metrics::default())).expect("registry"));
+        router(AppState {
+            registry,
+            admin_token: token.map(Arc::from),
+        })
+    }
+
+    async fn call(
+        app: &Router,
+        method: &str,
+        uri: &str,
+        body: Vec<u8>,
+        token: Option<&str>,
+    ) -> (StatusCode, serde_json::Value) {
+        let mut request = axum::http::Request::builder().method(method).uri(uri);
+        if let Some(token) = token {
+            request = request.header(header::AUTHORIZATION, format!("Bearer {token}"));
+        }
+        let response = app
+            .clone()
+            .oneshot(request.body(Body::from(body)).expect("request"))
+            .await
+            .expect("response");
+        let status = response.status();
+        let bytes = response.into_body().collect().await.expect("body").to_bytes();
+        (
+            status,
+            serde_json::from_slice(&bytes).unwrap_or(serde_json::Value::Null),
+        )
+    }
+
+    fn temp_dir(label: &str) -> std::path::PathBuf {
+        let dir = std::env::temp_dir().join(format!("zmpc-http-{label}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        dir
+    }
+
+    #[tokio::test]
+    async fn create_step_reset_and_delete() {
+        let dir = temp_dir("crud");
+        let app = app(&dir, None);
+        let (status, info) = call(&app, "PUT", "/api/v1/sessions/a", br#"{"np": 10}"#.to_vec(), None).await;
+        assert_eq!(status, StatusCode::CREATED);
+        assert_eq!(info["config"]["np"], 10);
+        let (status, _) = call(&app, "PUT", "/api/v1/sessions/a", b"{}".to_vec(), None).await;
+        assert_eq!(status, StatusCode::OK);
+        let step = br#"{"seq": 1, "state": [0, 0, 0.01, 0], "reference": 0}"#.to_vec();
+        let (status, command) = call(&app, "POST", "/api/v1/sessions/a/step", step.clone(), None).await;
+        assert_eq!(status, StatusCode::OK);
+        assert!(command["u"].as_f64().expect("u").is_finite());
+        let (status, session) = call(&app, "GET", "/api/v1/sessions/a", Vec::new(), None).await;
+        assert_eq!(status, StatusCode::OK);
+        assert_eq!(session["stats"]["steps"], 1);
+        assert_eq!(session["stats"]["last_command"], command);
+        let (status, _) = call(&app, "POST", "/api/v1/sessions/a/reset", Vec::new(), None).await;
+        assert_eq!(status, StatusCode::NO_CONTENT);
+        // After a reset any seq is accepted again.
+        let (status, _) = call(&app, "POST", "/api/v1/sessions/a/step", step, None).await;
+        assert_eq!(status, StatusCode::OK);
+        let (status, _) = call(&app, "DELETE", "/api/v1/sessions/a", Vec::new(), None).await;
+        assert_eq!(status, StatusCode::NO_CONTENT);
+        let (status, error) = call(&app, "GET", "/api/v1/sessions/a", Vec::new(), None).await;
+        assert_eq!(status, StatusCode::NOT_FOUND);
+        assert_eq!(error["error"]["code"], "unknown_session");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[tokio::test]
+    async fn oversized_bodies_get_413_with_the_error_json() {
+        let dir = temp_dir("limit");
+        let app = app(&dir, None);
+        let (status, error) = call(
+            &app,
+            "PUT",
+            "/api/v1/sessions/a",
+            vec![b' '; MAX_PAYLOAD_BYTES + 1],
+            None,
+        )
+        .await;
+        assert_eq!(status, StatusCode::PAYLOAD_TOO_LARGE);
+        assert_eq!(error["error"]["code"], "payload_too_large");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[tokio::test]
+    async fn token_is_required_on_the_api_only() {
+        let dir = temp_dir("token");
+        let app = app(&dir, Some("t0ken"));
+        let (status, error) = call(&app, "GET", "/api/v1/sessions", Vec::new(), None).await;
+        assert_eq!(status, StatusCode::UNAUTHORIZED);
+        assert_eq!(error["error"]["code"], "unauthorized");
+        assert_eq!(
+            call(&app, "GET", "/api/v1/sessions", Vec::new(), Some("t0ken")).await.0,
+            StatusCode::OK
+        );
+        assert_eq!(call(&app, "GET", "/healthz", Vec::new(), None).await.0, StatusCode::OK);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

@@ -345,8 +345,8 @@ impl Registry {
     }
 
     /// Steps `session` with a decoded Measurement, applying the seq rules: a repeat of
-    /// the last seq gets the same Command, an older seq is stale. A refused Measurement
-    /// leaves the controller untouched.
+    /// the last seq gets the same Command, an older seq is stale, and after a gap in seq
+    /// the step takes Δx = 0. A refused Measurement leaves the controller untouched.
     pub fn step_session(
         &self,
         session: &Session,
@@ -354,6 +354,7 @@ impl Registry {
         transport: Transport,
     ) -> Result<Command, ServiceError> {
         let mut state = session.lock()?;
+        let mut samples_missed = false;
         if let Some(last) = &state.last_command {
             if measurement.seq == last.seq {
                 return Ok(last.clone());
@@ -366,11 +367,16 @@ impl Registry {
                     last: last_seq,
                 });
             }
+            // A gap in seq: the edge ran on its fallback meanwhile (see `step_after_gap`).
+            samples_missed = measurement.seq > last_seq + 1;
         }
         let started = Instant::now();
-        let stepped = state
-            .controller
-            .step(&measurement.state, reference_of(measurement), measurement.u_applied);
+        let stepped = state.controller.step_after_gap(
+            &measurement.state,
+            reference_of(measurement),
+            measurement.u_applied,
+            samples_missed,
+        );
         let solve_ns = started.elapsed().as_nanos() as u64;
         let command = match stepped {
             Ok(output) => Command {

@@ -294,15 +294,30 @@ impl Controller {
         reference: Reference<'_>,
         u_applied: Option<f64>,
     ) -> Result<StepOutput<'_>, StepError> {
+        self.step_after_gap(state, reference, u_applied, false)
+    }
+
+    /// As [`Controller::step`], but with `samples_missed` the controller's x(k−1) is
+    /// more than one period old (the edge ran on a fallback), so x(k) − x(k−1) is not
+    /// the one-sample increment the augmented model needs: the step takes Δx = 0, as
+    /// after creation. `u_applied` re-syncs u(k−1).
+    pub fn step_after_gap(
+        &mut self,
+        state: &[f64],
+        reference: Reference<'_>,
+        u_applied: Option<f64>,
+        samples_missed: bool,
+    ) -> Result<StepOutput<'_>, StepError> {
         self.check_inputs(state, reference, u_applied)?;
         let n = self.n_states;
         let np = self.config.np;
         let previous_u = u_applied.unwrap_or(self.memory.previous_u);
+        let continuous = self.memory.has_previous && !samples_missed;
         let work = &mut self.work;
 
-        // x_aug(k) = [Δx(k); y(k)], with Δx = 0 on the first step.
+        // x_aug(k) = [Δx(k); y(k)], with Δx = 0 on the first step and after a gap.
         for i in 0..n {
-            work.x_aug[i] = if self.memory.has_previous {
+            work.x_aug[i] = if continuous {
                 state[i] - self.memory.previous_state[i]
             } else {
                 0.0
@@ -435,8 +450,15 @@ impl Controller {
 
     /// Forgets x(k−1) and u(k−1): the next step takes Δx = 0 and u(k−1) = 0.
     pub fn reset(&mut self) {
-        self.memory.has_previous = false;
+        self.forget_previous_state();
         self.memory.previous_u = 0.0;
+    }
+
+    /// Forgets x(k−1) only: the next step takes Δx = 0, as after creation. Used when
+    /// samples were missed, since x(k) − x(k−m) is not the one-sample increment the
+    /// augmented model needs.
+    pub fn forget_previous_state(&mut self) {
+        self.memory.has_previous = false;
     }
 
     /// The configuration, with all defaults filled in.

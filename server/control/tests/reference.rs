@@ -153,3 +153,21 @@ fn bounded_step_builds_the_same_qp_and_truncates_hildreth_identically() {
     assert_eq!(iterations as u64, case["iterations"].as_u64().expect("iterations"));
     assert_close("delta_u", &delta_u, &numbers(&case["delta_u"]), 1e-7);
 }
+
+/// After a gap the step takes Δx = 0, exactly as a first step with the same u(k−1).
+#[test]
+fn a_step_after_a_gap_takes_zero_increment() {
+    let config = SessionConfig::default();
+    let mut resumed = Controller::new(&config).expect("valid");
+    resumed
+        .step(&[0.3, 0.2, -0.01, 0.1], Reference::SetPoint(1.0), None)
+        .expect("step");
+    let state = [0.5, 0.4, 0.02, -0.1];
+    let after_gap = resumed
+        .step_after_gap(&state, Reference::SetPoint(1.0), Some(2.0), true)
+        .expect("step")
+        .u;
+    let mut fresh = Controller::new(&config).expect("valid");
+    let first = fresh.step(&state, Reference::SetPoint(1.0), Some(2.0)).expect("step").u;
+    assert_eq!(after_gap, first);
+}
