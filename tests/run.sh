@@ -9,11 +9,12 @@ cd "$(dirname "$0")/.."
 echo "== formatting"
 cargo fmt --all -- --check
 
-echo "== Python environment for the independent reference (numpy, scipy)"
+echo "== Python environment: the reference derivation (numpy, scipy) and the zmpc package"
 if [ ! -x .venv/bin/python ]; then
     python3 -m venv .venv
 fi
 .venv/bin/pip install --quiet --disable-pip-version-check -r tests/reference/requirements.txt
+.venv/bin/pip install --quiet --disable-pip-version-check "./client/python[test]"
 
 echo "== the committed reference numbers are what the numpy derivation gives"
 .venv/bin/python tests/reference/derive_reference.py --check
@@ -24,5 +25,15 @@ cargo build --workspace --release --locked --bins
 echo "== cargo tests (release profile)"
 cargo test --workspace --release --locked
 
-echo "== the benchmark compiles and runs once"
+echo "== Python client against the real server (pytest)"
+status=0
+.venv/bin/python -m pytest client/python/tests -q -p no:cacheprovider || status=$?
+if [ "$status" -eq 5 ]; then
+    echo "pytest collected no tests: that is a failure" >&2
+    exit 1
+elif [ "$status" -ne 0 ]; then
+    exit "$status"
+fi
+
+echo "== the benchmark compiles"
 cargo bench --workspace --locked --no-run

@@ -152,7 +152,7 @@ impl Client {
         let reply = tokio::time::timeout(timeout, replies.recv_async())
             .await
             .map_err(|_| ClientError::Timeout(timeout))?;
-        decode_reply(reply.map_err(|_| ClientError::NoReply)?)
+        decode_reply(reply.map_err(|_| ClientError::NoReply)?, timeout)
     }
 
     /// A handle for repeated step queries to one session (a declared querier).
@@ -193,13 +193,20 @@ impl Client {
     }
 }
 
-fn decode_reply<T: DeserializeOwned>(reply: Reply) -> Result<T, ClientError> {
+/// The error reply zenoh itself produces when a query times out. The server's own
+/// error replies are always JSON objects, so this cannot be mistaken for one.
+const ZENOH_TIMEOUT: &[u8] = b"Timeout";
+
+fn decode_reply<T: DeserializeOwned>(reply: Reply, timeout: Duration) -> Result<T, ClientError> {
     match reply.result() {
         Ok(sample) => Ok(decode_json(&sample.payload().to_bytes(), MAX_PAYLOAD_BYTES)?),
-        Err(error) => Err(ClientError::Server(decode_json(
-            &error.payload().to_bytes(),
-            MAX_PAYLOAD_BYTES,
-        )?)),
+        Err(error) => {
+            let payload = error.payload().to_bytes();
+            if payload.as_ref() == ZENOH_TIMEOUT {
+                return Err(ClientError::Timeout(timeout));
+            }
+            Err(ClientError::Server(decode_json(&payload, MAX_PAYLOAD_BYTES)?))
+        }
     }
 }
 
@@ -224,7 +231,7 @@ impl Stepper {
         let reply = tokio::time::timeout(self.timeout, replies.recv_async())
             .await
             .map_err(|_| ClientError::Timeout(self.timeout))?;
-        decode_reply(reply.map_err(|_| ClientError::NoReply)?)
+        decode_reply(reply.map_err(|_| ClientError::NoReply)?, self.timeout)
     }
 }
 

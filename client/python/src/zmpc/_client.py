@@ -1,0 +1,210 @@
+"""The zenoh client: configuration queries, step queries and the streaming path."""
+
+from __future__ import annotations
+
+import collections
+import json
+import threading
+import time
+from typing import Any, Callable, Deque, Dict, Iterable, List, Optional, Sequence, Union
+
+import zenoh
+
+from ._errors import ZmpcError, ZmpcTimeout
+from ._types import Command, SessionInfo
+
+# The error reply zenoh itself produces when a query times out. The server's own error
+# replies are always JSON objects, so this cannot be mistaken for one.
+_ZENOH_TIMEOUT = b"Timeout"
+
+Reference = Union[float, Sequence[float]]
+"""A set-point r(k) held over the window, or the np future set-points r(k+1..k+np)."""
+
+
+def _measurement(seq: int, state: Sequence[float], reference: Reference, u_applied: Optional[float], t: Optional[float]) -> bytes:
+    message: Dict[str, Any] = {"seq": int(seq), "state": [float(x) for x in state]}
+    if isinstance(reference, (int, float)):
+        message["reference"] = float(reference)
+    else:
+        message["reference"] = [float(r) for r in reference]
+    if u_applied is not None:
+        message["u_applied"] = float(u_applied)
+    if t is not None:
+        message["t"] = float(t)
+    return json.dumps(message, allow_nan=False).encode()
+
+
+class Client:
+    """A connection to a zmpc server over Zenoh, in client mode with multicast scouting off.
+
+    Args:
+        connect: the zenoh endpoint of the server (or a router), or several.
+        prefix: the service's key prefix.
+        timeout: the default timeout of every call, in seconds.
+
+    Use it as a context manager, or call :meth:`close`. Every call raises
+    :class:`ZmpcError` when the server refuses it and :class:`ZmpcTimeout` when no reply
+    arrives in time.
+    """
+
+    def __init__(self, connect: Union[str, Iterable[str]] = "tcp/127.0.0.1:7447", prefix: str = "zmpc", timeout: float = 1.0):
+        endpoints: List[str] = [connect] if isinstance(connect, str) else list(connect)
+        config = zenoh.Config()
+        config.insert_json5("mode", '"client"')
+        config.insert_json5("connect/endpoints", json.dumps(endpoints))
+        config.insert_json5("scouting/multicast/enabled", "false")
+        self.prefix = prefix
+        self.timeout = float(timeout)
+        self._session = zenoh.open(config)
+        self._last_seq: Dict[str, int] = {}
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *_exc: Any) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Closes the zenoh session."""
+        self._session.close()
+
+    def _key(self, session_id: str, channel: str) -> str:
+        return f"{self.prefix}/session/{session_id}/{channel}"
+
+    def _query(self, key: str, payload: Optional[bytes], timeout: Optional[float]) -> Any:
+        seconds = self.timeout if timeout is None else float(timeout)
+        replies = self._session.get(
+            key, payload=payload, timeout=seconds, consolidation=zenoh.ConsolidationMode.NONE
+        )
+        for reply in replies:
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_bytes())
+            payload = reply.err.payload.to_bytes()
+            if payload == _ZENOH_TIMEOUT:
+                break
+            raise ZmpcError.from_payload(payload)
+        raise ZmpcTimeout(f"no reply on {key} within {seconds} s")
+
+    def configure(self, session_id: str, config: Dict[str, Any], timeout: Optional[float] = None) -> SessionInfo:
+        """Creates or replaces a session. Every field of ``config`` is optional (the
+        paper's defaults). Returns the SessionInfo: the full config, the gains, the
+        closed-loop spectral radius and warnings."""
+        payload = json.dumps(config, allow_nan=False).encode()
+        info = SessionInfo.from_dict(self._query(self._key(session_id, "config"), payload, timeout))
+        self._last_seq.pop(session_id, None)
+        return info
+
+    def get_config(self, session_id: str, timeout: Optional[float] = None) -> Dict[str, Any]:
+        """The current configuration of a session, with all defaults filled in."""
+        return self._query(self._key(session_id, "config"), None, timeout)
+
+    def _next_seq(self, session_id: str, seq: Optional[int]) -> int:
+        if seq is None:
+            seq = self._last_seq.get(session_id, 0) + 1
+        self._last_seq[session_id] = int(seq)
+        return int(seq)
+
+    def step(
+        self,
+        session_id: str,
+        state: Sequence[float],
+        reference: Reference,
+        seq: Optional[int] = None,
+        u_applied: Optional[float] = None,
+        timeout: Optional[float] = None,
+        t: Optional[float] = None,
+    ) -> Command:
+        """One solve step by query: sends the Measurement, returns the Command.
+
+        ``seq`` is tracked per session when omitted (last seq + 1). ``u_applied`` is the
+        force actually applied over the last period, when it differs from the last
+        command (a fallback, a clipped force).
+        """
+        payload = _measurement(self._next_seq(session_id, seq), state, reference, u_applied, t)
+        return Command.from_dict(self._query(self._key(session_id, "step"), payload, timeout))
+
+    def stream(self, session_id: str, callback: Optional[Callable[[Union[Command, ZmpcError]], None]] = None) -> "Stream":
+        """The streaming path of a session: publish Measurements with :meth:`Stream.send`,
+        receive Commands with :meth:`Stream.recv` or, if given, ``callback``.
+
+        ``callback`` runs on a zenoh thread: it must not block or call zenoh.
+        """
+        return Stream(self, session_id, callback)
+
+
+class Stream:
+    """Measurements out on ``P/session/{id}/measurement``, Commands in on ``.../command``."""
+
+    _QUEUE_LIMIT = 256
+
+    def __init__(self, client: Client, session_id: str, callback: Optional[Callable[[Union[Command, ZmpcError]], None]]):
+        self._client = client
+        self._session_id = session_id
+        self._callback = callback
+        self._replies: Deque[Union[Command, ZmpcError]] = collections.deque(maxlen=self._QUEUE_LIMIT)
+        self._ready = threading.Condition()
+        session = client._session
+        self._publisher = session.declare_publisher(client._key(session_id, "measurement"), express=True)
+        self._subscriber = session.declare_subscriber(client._key(session_id, "command"), self._on_sample)
+
+    def __enter__(self) -> "Stream":
+        return self
+
+    def __exit__(self, *_exc: Any) -> None:
+        self.close()
+
+    def _on_sample(self, sample: "zenoh.Sample") -> None:
+        # Runs on a zenoh thread: decode, hand over, return.
+        try:
+            value = json.loads(sample.payload.to_bytes())
+            reply: Union[Command, ZmpcError] = (
+                ZmpcError.from_payload(sample.payload.to_bytes()) if "error" in value else Command.from_dict(value)
+            )
+        except (ValueError, KeyError, TypeError):
+            reply = ZmpcError("bad_reply", "undecodable command")
+        if self._callback is not None:
+            self._callback(reply)
+            return
+        with self._ready:
+            self._replies.append(reply)  # the deque drops the oldest when full
+            self._ready.notify()
+
+    def send(
+        self,
+        state: Sequence[float],
+        reference: Reference,
+        seq: Optional[int] = None,
+        u_applied: Optional[float] = None,
+        t: Optional[float] = None,
+    ) -> int:
+        """Publishes a Measurement; returns its seq (tracked per session when omitted)."""
+        seq = self._client._next_seq(self._session_id, seq)
+        self._publisher.put(_measurement(seq, state, reference, u_applied, t))
+        return seq
+
+    def recv(self, timeout: Optional[float] = None) -> Command:
+        """The Command answering the last Measurement sent, waiting at most ``timeout``
+        seconds (default: the client's). Replies to older seqs are discarded, so a late
+        command is never returned. Raises :class:`ZmpcError` for an error reply and
+        :class:`ZmpcTimeout` when nothing arrives in time."""
+        seconds = self._client.timeout if timeout is None else float(timeout)
+        deadline = time.monotonic() + seconds
+        expected = self._client._last_seq.get(self._session_id)
+        with self._ready:
+            while True:
+                while self._replies:
+                    reply = self._replies.popleft()
+                    seq = reply.seq if isinstance(reply, (Command, ZmpcError)) else None
+                    if expected is not None and seq is not None and seq < expected:
+                        continue
+                    if isinstance(reply, ZmpcError):
+                        raise reply
+                    return reply
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or not self._ready.wait(remaining):
+                    raise ZmpcTimeout(f"no command for session {self._session_id} within {seconds} s")
+
+    def close(self) -> None:
+        """Undeclares the publisher and the subscriber."""
+        self._subscriber.undeclare()
+        self._publisher.undeclare()

@@ -1,0 +1,133 @@
+"""The Python client against the real zmpc-server."""
+
+import csv
+import json
+import subprocess
+import time
+
+import pytest
+import zenoh
+
+from zmpc import Client, Command, FallbackLaw, SessionInfo, ZmpcError, ZmpcTimeout
+
+
+def test_config_round_trip(server):
+    config = {"np": 25, "rw": 0.002, "constraints": {"du": [-10, 10], "u": [-50, 50]}}
+    with Client(server.endpoint) as client:
+        info = client.configure("py-config", config)
+        assert isinstance(info, SessionInfo)
+        assert info.id == "py-config"
+        assert info.config["np"] == 25 and info.config["constraints"]["u"] == [-50.0, 50.0]
+        assert len(info.gains.kmpc) == 5 and info.spectral_radius < 1
+        assert info.raw["config"] == info.config
+        fetched = client.get_config("py-config")
+        assert fetched == info.config
+        # Every default is filled in.
+        assert fetched["plant"]["cart_pendulum"]["cart_mass"] == 4.0
+        assert fetched["solver"] == {"max_iterations": 38, "tolerance": 1e-7}
+
+
+def rust_trajectory(binaries, tmp_path):
+    """The Rust offline simulation of the same scenario, as CSV rows."""
+    out = tmp_path / "rust.csv"
+    subprocess.run(
+        [str(binaries["agent"]), "simulate", "--scenario", "paper-constrained", "--out", str(out)],
+        check=True, capture_output=True, timeout=60,
+    )
+    with out.open() as handle:
+        return list(csv.DictReader(handle))
+
+
+@pytest.mark.parametrize("mode", ["step", "stream"])
+def test_paper_scenario_matches_the_rust_simulation(server, binaries, agent_module, tmp_path, mode):
+    with Client(server.endpoint, timeout=2.0) as client:
+        rows = agent_module.run(client, f"py-{mode}", mode=mode)
+    expected = rust_trajectory(binaries, tmp_path)
+    assert len(rows) == len(expected) == 150
+    for row, reference in zip(rows, expected):
+        assert not row["source"].startswith("fallback"), f"k={row['k']} fell back"
+        assert row["source"] == reference["status"]
+        assert abs(row["u"] - float(reference["u"])) <= 1e-9, (row["k"], row["u"], reference["u"])
+        for value, column in zip(row["state"], ["x", "xdot", "theta", "thetadot"]):
+            assert abs(value - float(reference[column])) <= 1e-9, (row["k"], column)
+    print(agent_module.summary(rows))
+
+
+def test_stream_delivers_to_a_callback(server):
+    received = []
+    with Client(server.endpoint) as client:
+        client.configure("py-callback", {})
+        stream = client.stream("py-callback", callback=received.append)
+        time.sleep(0.2)  # let the subscriber's declaration reach the router
+        seq = stream.send([0.0, 0.0, 0.01, 0.0], 0.0)
+        deadline = time.monotonic() + 5
+        while not received and time.monotonic() < deadline:
+            time.sleep(0.01)
+        stream.close()
+    assert received and isinstance(received[0], Command) and received[0].seq == seq
+
+
+def error_code_of(call):
+    with pytest.raises(ZmpcError) as raised:
+        call()
+    return raised.value
+
+
+def test_each_error_code_arrives_as_zmpc_error(server):
+    with Client(server.endpoint) as client:
+        error = error_code_of(lambda: client.configure("py-errors", {"nc": 0}))
+        assert error.code == "bad_config" and "nc" in error.message
+        error = error_code_of(lambda: client.configure("py-errors", {"horizon": 3}))
+        assert error.code == "bad_request" and "horizon" in error.message
+        error = error_code_of(lambda: client.step("nobody", [0, 0, 0, 0], 0.0))
+        assert error.code == "unknown_session"
+        client.configure("py-errors", {})
+        error = error_code_of(lambda: client.step("py-errors", [0, 0, 0], 0.0, seq=1))
+        assert error.code == "bad_measurement" and error.message == "state must hold 4 finite numbers, got 3"
+        assert error.seq == 1
+        client.step("py-errors", [0, 0, 0, 0], 0.0, seq=5)
+        error = error_code_of(lambda: client.step("py-errors", [0, 0, 0, 0], 0.0, seq=4))
+        assert error.code == "stale_measurement"
+        # The same errors on the streaming path.
+        with client.stream("py-errors") as stream:
+            time.sleep(0.2)
+            stream.send([0, 0], 0.0, seq=6)
+            error = error_code_of(lambda: stream.recv(timeout=5))
+            assert error.code == "bad_measurement"
+        # After all that the session still serves, from seq 6 on.
+        assert client.step("py-errors", [0, 0, 0.01, 0], 0.0).seq == 7
+
+
+def test_timeout_is_zmpc_timeout_not_zmpc_error(server):
+    held = []
+    # A queryable that never answers: the client must time out.
+    config = zenoh.Config()
+    config.insert_json5("mode", '"client"')
+    config.insert_json5("connect/endpoints", json.dumps([server.endpoint]))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    with zenoh.open(config) as silent:
+        queryable = silent.declare_queryable("hang/session/slow/step", held.append)
+        time.sleep(0.2)
+        with Client(server.endpoint, prefix="hang") as client:
+            started = time.monotonic()
+            with pytest.raises(ZmpcTimeout):
+                client.step("slow", [0, 0, 0, 0], 0.0, timeout=0.3)
+            assert time.monotonic() - started >= 0.25
+            # No server at all on a prefix: also a timeout, where the caller falls back.
+            with pytest.raises(ZmpcTimeout):
+                Client.step(client, "nobody-here", [0, 0, 0, 0], 0.0, timeout=0.3)
+        for query in held:
+            query.drop()
+        queryable.undeclare()
+    assert not issubclass(ZmpcTimeout, ZmpcError)
+
+
+def test_fallback_law_matches_the_unconstrained_controller(server):
+    with Client(server.endpoint) as client:
+        info = client.configure("py-law", {"constraints": {}})
+        law = FallbackLaw.from_session_info(info)
+        previous, state = [0.1, -0.2, 0.03, 0.1], [0.12, -0.15, 0.02, 0.05]
+        client.step("py-law", previous, 0.0, u_applied=0.5)
+        command = client.step("py-law", state, 1.0, u_applied=1.5)
+    local = law.control(state, previous, 1.5, 1.0)
+    assert abs(command.u - local) <= 1e-9 * max(1.0, abs(command.u))
