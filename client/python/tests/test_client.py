@@ -3,6 +3,7 @@
 import csv
 import json
 import subprocess
+import threading
 import time
 
 import pytest
@@ -57,14 +58,19 @@ def test_stream_delivers_to_a_callback(server):
     received = []
     with Client(server.endpoint) as client:
         client.configure("py-callback", {})
-        stream = client.stream("py-callback", callback=received.append)
-        time.sleep(0.2)  # let the subscriber's declaration reach the router
+        arrived = threading.Event()
+
+        def on_command(reply):
+            received.append(reply)
+            arrived.set()
+
+        # The subscriber is declared on the same link before the put, so the router
+        # knows it before the server publishes the answer.
+        stream = client.stream("py-callback", callback=on_command)
         seq = stream.send([0.0, 0.0, 0.01, 0.0], 0.0)
-        deadline = time.monotonic() + 5
-        while not received and time.monotonic() < deadline:
-            time.sleep(0.01)
+        assert arrived.wait(5), "no command delivered to the callback"
         stream.close()
-    assert received and isinstance(received[0], Command) and received[0].seq == seq
+    assert isinstance(received[0], Command) and received[0].seq == seq
 
 
 def error_code_of(call):
@@ -90,7 +96,6 @@ def test_each_error_code_arrives_as_zmpc_error(server):
         assert error.code == "stale_measurement"
         # The same errors on the streaming path.
         with client.stream("py-errors") as stream:
-            time.sleep(0.2)
             stream.send([0, 0], 0.0, seq=6)
             error = error_code_of(lambda: stream.recv(timeout=5))
             assert error.code == "bad_measurement"
@@ -107,8 +112,13 @@ def test_timeout_is_zmpc_timeout_not_zmpc_error(server):
     config.insert_json5("scouting/multicast/enabled", "false")
     with zenoh.open(config) as silent:
         queryable = silent.declare_queryable("hang/session/slow/step", held.append)
-        time.sleep(0.2)
         with Client(server.endpoint, prefix="hang") as client:
+            # Wait (bounded) until the router routes queries to the silent queryable.
+            deadline = time.monotonic() + 10
+            while not held and time.monotonic() < deadline:
+                with pytest.raises(ZmpcTimeout):
+                    client.step("slow", [0, 0, 0, 0], 0.0, timeout=0.1)
+            assert held, "the silent queryable never received a query"
             started = time.monotonic()
             with pytest.raises(ZmpcTimeout):
                 client.step("slow", [0, 0, 0, 0], 0.0, timeout=0.3)
