@@ -2,7 +2,7 @@
 # The project's whole test suite, as run by CI (.ci/run) and named in the README.
 #
 # One cargo profile (release) serves the tests, the binaries and the benchmarks, so
-# every dependency is compiled once.
+# every dependency is compiled once; `--all-targets` builds the benchmarks too.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -19,8 +19,10 @@ fi
 echo "== the committed reference numbers are what the numpy derivation gives"
 .venv/bin/python tests/reference/derive_reference.py --check
 
-echo "== binaries (release profile; the process tests start them)"
-cargo build --workspace --release --locked --bins
+echo "== build every target once (release profile; the process tests start the binaries)"
+# --all-targets unifies the features of dev-dependencies into the binaries' build, so the
+# tests, the binaries and the benchmarks share one set of compiled dependencies.
+cargo build --workspace --release --locked --all-targets
 
 echo "== cargo tests (release profile)"
 cargo test --workspace --release --locked
@@ -35,5 +37,3 @@ elif [ "$status" -ne 0 ]; then
     exit "$status"
 fi
 
-echo "== the benchmark compiles"
-cargo bench --workspace --locked --no-run

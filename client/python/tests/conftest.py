@@ -23,9 +23,11 @@ def free_port():
 
 @pytest.fixture(scope="session")
 def binaries():
-    """Builds (or finds up to date) the release binaries the tests run."""
+    """Builds (or finds up to date) the release binaries the tests run. The command is
+    the one tests/run.sh uses, so that nothing is compiled a second time with other
+    features."""
     subprocess.run(
-        ["cargo", "build", "--release", "--locked", "-p", "zmpc-server", "-p", "zmpc-client", "--bins"],
+        ["cargo", "build", "--workspace", "--release", "--locked", "--all-targets"],
         cwd=ROOT,
         check=True,
         timeout=1800,
