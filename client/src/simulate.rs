@@ -161,8 +161,8 @@ pub struct Summary {
     pub max_abs_u: f64,
     /// Largest reported constraint violation.
     pub max_violation: f64,
-    /// Steps ended `unconstrained`, `optimal`, `iteration_limit`.
-    pub status_counts: [usize; 3],
+    /// Steps by solve status, in the order of `SolveStatus::ALL`.
+    pub status_counts: [usize; SolveStatus::ALL.len()],
     /// Samples whose force came from fallback stage 1 (plan buffer) and stage 2 (gain law).
     pub fallback_counts: [usize; 2],
     /// The tracked output at the last sample.
@@ -175,13 +175,15 @@ impl Summary {
         let samples = &trajectory.samples;
         let max_abs = |value: fn(&Sample) -> f64| samples.iter().map(value).fold(0.0, |a: f64, b| a.max(b.abs()));
         let squared_error: f64 = samples.iter().map(|s| (s.r - s.state[0]).powi(2)).sum();
-        let mut status_counts = [0; 3];
+        let mut status_counts = [0; SolveStatus::ALL.len()];
         let mut fallback_counts = [0; 2];
         for sample in samples {
             match sample.source {
-                Source::Controller(SolveStatus::Unconstrained) => status_counts[0] += 1,
-                Source::Controller(SolveStatus::Optimal) => status_counts[1] += 1,
-                Source::Controller(SolveStatus::IterationLimit) => status_counts[2] += 1,
+                Source::Controller(status) => {
+                    if let Some(slot) = SolveStatus::ALL.iter().position(|candidate| *candidate == status) {
+                        status_counts[slot] += 1;
+                    }
+                }
                 Source::PlanBuffer => fallback_counts[0] += 1,
                 Source::GainLaw => fallback_counts[1] += 1,
             }
@@ -212,10 +214,14 @@ impl std::fmt::Display for Summary {
         writeln!(formatter, "max |u|            {:.3} N", self.max_abs_u)?;
         writeln!(formatter, "max |du|           {:.3} N", self.max_abs_du)?;
         writeln!(formatter, "max violation      {:.2e}", self.max_violation)?;
-        let [unconstrained, optimal, limit] = self.status_counts;
-        write!(
-            formatter,
-            "solver status      unconstrained {unconstrained}, optimal {optimal}, iteration_limit {limit}"
-        )
+        write!(formatter, "solver status      ")?;
+        for (i, (status, count)) in SolveStatus::ALL.iter().zip(self.status_counts).enumerate() {
+            write!(formatter, "{}{status} {count}", if i == 0 { "" } else { ", " })?;
+        }
+        let [plan, law] = self.fallback_counts;
+        if plan + law > 0 {
+            write!(formatter, "\nfallbacks          plan buffer {plan}, gain law {law}")?;
+        }
+        Ok(())
     }
 }

@@ -233,20 +233,38 @@ pub struct StateBound {
     pub max: f64,
 }
 
-/// Settings of Hildreth's dual QP solver (eq. 30–37). Defaults follow Wang's code.
+/// Which QP solver runs each step.
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SolverKind {
+    /// Hildreth's dual coordinate descent (eq. 30–37), as in the paper. The default.
+    #[default]
+    Hildreth,
+    /// An exact dual active-set method (Goldfarb–Idnani), warm-started from the
+    /// previous step's active set; reports `infeasible` constraint sets.
+    ActiveSet,
+}
+
+/// Settings of the QP solver. Defaults follow Wang's Hildreth code.
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SolverSettings {
-    /// Largest number of Gauss–Seidel sweeps per step. Default 38.
+    /// The solver. Default `hildreth`.
+    pub kind: SolverKind,
+    /// Largest number of iterations per step: Hildreth's Gauss–Seidel sweeps, or the
+    /// active-set method's working-set changes. Default 38.
     pub max_iterations: usize,
-    /// The sweeps stop when ‖λ − λ_prev‖² falls below this. Default 1e-7.
+    /// Hildreth's sweeps stop when ‖λ − λ_prev‖² falls below this. Default 1e-7.
+    /// (The active-set method is exact and does not use it.)
     pub tolerance: f64,
 }
 
 impl Default for SolverSettings {
     fn default() -> Self {
         Self {
+            kind: SolverKind::Hildreth,
             max_iterations: 38,
             tolerance: 1e-7,
         }

@@ -22,7 +22,7 @@ pub mod message;
 pub mod scenario;
 
 pub use config::{
-    Bounds, CartPendulumParams, Constraints, Plant, SessionConfig, SolverSettings, StateBound, StateSpace,
+    Bounds, CartPendulumParams, Constraints, Plant, SessionConfig, SolverKind, SolverSettings, StateBound, StateSpace,
 };
 pub use decode::{DecodeError, decode_json};
 pub use keys::{Channel, KeyError, KeySpace, validate_session_id};

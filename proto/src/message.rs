@@ -46,18 +46,23 @@ pub enum ReferenceValue {
 pub enum SolveStatus {
     /// The unconstrained optimum satisfied every constraint and was returned.
     Unconstrained,
-    /// Hildreth's sweeps converged below the tolerance.
+    /// The solver converged: Hildreth's sweeps below the tolerance, or an exact KKT
+    /// point of the active-set method.
     Optimal,
-    /// Hildreth's sweeps hit `max_iterations`; the last iterate was returned.
+    /// The solver hit `max_iterations`; the last iterate was returned.
     IterationLimit,
+    /// The active-set solver proved the constraints cannot all hold; its best-effort
+    /// solution was returned, with the violation reported.
+    Infeasible,
 }
 
 impl SolveStatus {
     /// Every status, in a fixed order.
-    pub const ALL: [SolveStatus; 3] = [
+    pub const ALL: [SolveStatus; 4] = [
         SolveStatus::Unconstrained,
         SolveStatus::Optimal,
         SolveStatus::IterationLimit,
+        SolveStatus::Infeasible,
     ];
 
     /// The status as written on the wire and in CSV files.
@@ -66,6 +71,7 @@ impl SolveStatus {
             SolveStatus::Unconstrained => "unconstrained",
             SolveStatus::Optimal => "optimal",
             SolveStatus::IterationLimit => "iteration_limit",
+            SolveStatus::Infeasible => "infeasible",
         }
     }
 }

@@ -94,6 +94,14 @@ async fn config_round_trips_through_zenoh_and_http() {
     assert!(spec["paths"]["/api/v1/sessions/{id}/step"]["post"].is_object());
     assert!(spec["components"]["schemas"]["Measurement"].is_object());
 
+    // The server holds its liveliness token while it runs.
+    let tokens = within(5.0, client.session().liveliness().get("zmpc/server/*"))
+        .await
+        .expect("liveliness query");
+    let token = within(5.0, tokens.recv_async()).await.expect("a token");
+    let key = token.result().expect("token sample").key_expr().as_str().to_string();
+    assert_eq!(key, format!("zmpc/server/{}", server.server.zenoh_id()));
+
     within(10.0, client.close()).await;
     within(20.0, server.server.shutdown()).await;
 }

@@ -1,5 +1,5 @@
-//! Per-step cost of `Controller::step` on the paper's scenarios, and of Clarabel on the
-//! identical QPs.
+//! Per-step cost of `Controller::step` on the paper's scenarios, with Hildreth (the
+//! default) and the exact active-set solver, and of Clarabel on the identical QPs.
 //!
 //! Run: `cargo bench -p zmpc-control --bench step`
 //!
@@ -21,7 +21,7 @@ use common::ClarabelQp;
 use criterion::{Criterion, Throughput};
 use nalgebra::DMatrix;
 use zmpc_control::{Controller, Reference, simulation::SimulatedPlant};
-use zmpc_proto::{Constraints, SessionConfig, StateBound};
+use zmpc_proto::{Constraints, SessionConfig, SolverKind, StateBound};
 
 struct Case {
     name: &'static str,
@@ -54,18 +54,24 @@ fn cases() -> Vec<Case> {
         }],
         ..Constraints::paper()
     };
+    let hildreth = SolverKind::Hildreth;
+    let active_set = SolverKind::ActiveSet;
     [
-        ("paper-unconstrained", Constraints::default()),
-        ("paper-constrained", Constraints::paper()),
-        ("du+angle (46 rows)", angle_only),
-        ("du+track+angle (86 rows)", track_and_angle),
+        ("paper-unconstrained", Constraints::default(), hildreth),
+        ("paper-constrained", Constraints::paper(), hildreth),
+        ("paper-constrained, active set", Constraints::paper(), active_set),
+        ("du+angle (46 rows)", angle_only.clone(), hildreth),
+        ("du+angle (46 rows), active set", angle_only, active_set),
+        ("du+track+angle (86 rows)", track_and_angle.clone(), hildreth),
+        ("du+track+angle (86 rows), active set", track_and_angle, active_set),
     ]
     .into_iter()
-    .map(|(name, constraints)| {
-        let config = SessionConfig {
+    .map(|(name, constraints, kind)| {
+        let mut config = SessionConfig {
             constraints,
             ..SessionConfig::default()
         };
+        config.solver.kind = kind;
         Case {
             name,
             inputs: record(&config),

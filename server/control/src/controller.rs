@@ -24,16 +24,18 @@
 
 use nalgebra::{DMatrix, DVector, RowDVector};
 use zmpc_proto::{
-    Bounds, SessionConfig,
+    Bounds, SessionConfig, SolverKind,
     limits::{MAX_CONSTRAINT_ROWS, MAX_ITERATIONS, MAX_NC, MAX_NP},
 };
 
+use crate::active_set::ActiveSet;
 use crate::analysis::{self, Gains};
 use crate::discretise::zero_order_hold;
 use crate::error::{ConfigError, StepError};
-use crate::hildreth::{Hildreth, QpSetupError, SolveStatus, multiply};
+use crate::hildreth::Hildreth;
 use crate::plant::linear_model;
 use crate::prediction::{AugmentedModel, augment, prediction_matrices};
+use crate::qp::{DualQp, QpSetupError, QpSolver, SolveStatus, multiply};
 
 /// The reference the controller tracks at one step.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -133,7 +135,7 @@ pub struct Controller {
     /// −2·Φᵀ (nc × np): g = −2Φᵀ(Rs − F·x_aug).
     minus_two_phi_t: DMatrix<f64>,
     /// The QP (E = 2(ΦᵀΦ + R) and the constraint matrix M).
-    qp: Hildreth,
+    qp: QpSolver,
     /// Predictions of the constrained states, in configuration order.
     state_predictions: Vec<StatePrediction>,
     /// The unconstrained gains K_y and K_mpc.
@@ -223,17 +225,19 @@ impl Controller {
 
         let hessian = phi.transpose() * &phi + DMatrix::identity(nc, nc) * rw;
         let E = &hessian * 2.0;
-        let qp =
-            Hildreth::new(&E, &M, config.solver.max_iterations, config.solver.tolerance).map_err(
-                |error| match error {
-                    QpSetupError::HessianNotPositiveDefinite => {
-                        ConfigError::field("rw", "the Hessian ΦᵀΦ + rw·I is not positive definite; increase rw")
-                    }
-                    QpSetupError::DimensionMismatch => {
-                        ConfigError::field("constraints", "inconsistent constraint dimensions")
-                    }
-                },
-            )?;
+        let dual = DualQp::new(&E, &M).map_err(|error| match error {
+            QpSetupError::HessianNotPositiveDefinite => {
+                ConfigError::field("rw", "the Hessian ΦᵀΦ + rw·I is not positive definite; increase rw")
+            }
+            QpSetupError::DimensionMismatch => ConfigError::field("constraints", "inconsistent constraint dimensions"),
+        })?;
+        let solver = config.solver;
+        let qp = match solver.kind {
+            SolverKind::Hildreth => {
+                QpSolver::Hildreth(Hildreth::from_dual(dual, solver.max_iterations, solver.tolerance))
+            }
+            SolverKind::ActiveSet => QpSolver::ActiveSet(ActiveSet::from_dual(dual, solver.max_iterations)),
+        };
         // (ΦᵀΦ + R)⁻¹ = 2·E⁻¹.
         let hessian_inverse = qp.hessian_inverse() * 2.0;
         let gains = analysis::unconstrained_gains(&hessian_inverse, &phi, &F);
@@ -492,7 +496,7 @@ impl Controller {
     }
 
     /// The QP solved at every step (E, M), e.g. to solve the same problems elsewhere.
-    pub fn qp(&self) -> &Hildreth {
+    pub fn qp(&self) -> &QpSolver {
         &self.qp
     }
 

@@ -26,46 +26,19 @@
 //! model) would divide by zero there. Here its multiplier stays 0; if such a row is
 //! violated, the violation is reported.
 //!
-//! All matrices that do not depend on (g, b) are computed once in [`Hildreth::new`];
+//! All matrices that do not depend on (g, b) are computed once ([`DualQp`]);
 //! [`Hildreth::solve`] allocates nothing.
 #![allow(non_snake_case)]
 
-use nalgebra::{Cholesky, DMatrix};
-pub use zmpc_proto::SolveStatus;
+use nalgebra::DMatrix;
 
-/// The outcome of one [`Hildreth::solve`]; the solution itself is written to `x`.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct QpSolution {
-    /// How the solve ended.
-    pub status: SolveStatus,
-    /// Gauss–Seidel sweeps performed (0 when the unconstrained optimum was feasible).
-    pub iterations: usize,
-    /// Largest constraint violation max(0, max_i (M·x − b)_i) of the returned x.
-    pub violation: f64,
-}
+use crate::qp::{DualQp, QpSetupError, QpSolution, SolveStatus, multiply};
 
-/// Why a QP could not be set up.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
-pub enum QpSetupError {
-    /// E is not symmetric positive definite (its Cholesky factorisation failed).
-    #[error("the Hessian is not positive definite")]
-    HessianNotPositiveDefinite,
-    /// E is not square, or M does not have as many columns as E.
-    #[error("the Hessian and the constraint matrix do not have matching dimensions")]
-    DimensionMismatch,
-}
-
-/// A QP with fixed E and M, ready to be solved for many (g, b).
+/// A QP with fixed E and M, ready to be solved for many (g, b) by Hildreth's method.
 #[derive(Debug, Clone)]
 pub struct Hildreth {
-    /// E⁻¹ (n × n), for the unconstrained optimum −E⁻¹·g.
-    E_inv: DMatrix<f64>,
-    /// The constraint matrix M (rows × n), kept to test feasibility and report violation.
-    M: DMatrix<f64>,
-    /// The dual Hessian H = M·E⁻¹·Mᵀ (rows × rows). Symmetric, so column i is row i.
-    H: DMatrix<f64>,
-    /// E⁻¹·Mᵀ (n × rows), to recover x from λ by eq. (31).
-    E_inv_Mt: DMatrix<f64>,
+    /// The precomputed matrices shared with the other solvers.
+    dual: DualQp,
     /// 1 / H_ii, or 0 for rows that x cannot move (their λ stays 0).
     H_diag_inv: Vec<f64>,
     /// Largest number of sweeps per solve.
@@ -90,16 +63,13 @@ impl Hildreth {
         max_iterations: usize,
         tolerance: f64,
     ) -> Result<Self, QpSetupError> {
-        let n = E.nrows();
-        if E.ncols() != n || M.ncols() != n {
-            return Err(QpSetupError::DimensionMismatch);
-        }
-        let E_inv = Cholesky::new(E.clone())
-            .ok_or(QpSetupError::HessianNotPositiveDefinite)?
-            .inverse();
-        let E_inv_Mt = &E_inv * M.transpose();
-        let H = M * &E_inv_Mt;
-        let rows = M.nrows();
+        Ok(Self::from_dual(DualQp::new(E, M)?, max_iterations, tolerance))
+    }
+
+    /// Hildreth's method over already prepared matrices.
+    pub fn from_dual(dual: DualQp, max_iterations: usize, tolerance: f64) -> Self {
+        let rows = dual.n_constraints();
+        let H = &dual.H;
         let largest_diagonal = (0..rows).map(|i| H[(i, i)]).fold(0.0, f64::max);
         let H_diag_inv = (0..rows)
             .map(|i| {
@@ -111,11 +81,8 @@ impl Hildreth {
                 }
             })
             .collect();
-        Ok(Self {
-            E_inv,
-            M: M.clone(),
-            H,
-            E_inv_Mt,
+        Self {
+            dual,
             H_diag_inv,
             max_iterations,
             tolerance,
@@ -123,27 +90,12 @@ impl Hildreth {
             K: vec![0.0; rows],
             Mx: vec![0.0; rows],
             active: Vec::with_capacity(rows),
-        })
+        }
     }
 
-    /// Number of unknowns n.
-    pub fn n_variables(&self) -> usize {
-        self.E_inv.nrows()
-    }
-
-    /// Number of constraint rows.
-    pub fn n_constraints(&self) -> usize {
-        self.M.nrows()
-    }
-
-    /// The constraint matrix M.
-    pub fn constraint_matrix(&self) -> &DMatrix<f64> {
-        &self.M
-    }
-
-    /// E⁻¹.
-    pub fn hessian_inverse(&self) -> &DMatrix<f64> {
-        &self.E_inv
+    /// The precomputed matrices.
+    pub fn dual(&self) -> &DualQp {
+        &self.dual
     }
 
     /// The constraints with λ_i > 0 after the last solve, in increasing order.
@@ -162,17 +114,17 @@ impl Hildreth {
     /// # Panics
     /// If a slice has the wrong length: that is a bug in the caller, not an input error.
     pub fn solve(&mut self, g: &[f64], b: &[f64], x: &mut [f64]) -> QpSolution {
-        let n = self.n_variables();
-        let rows = self.n_constraints();
+        let n = self.dual.n_variables();
+        let rows = self.dual.n_constraints();
         assert!(g.len() == n && x.len() == n && b.len() == rows, "QP dimensions");
         self.active.clear();
         self.lambda.fill(0.0);
 
         // The unconstrained optimum x = −E⁻¹·g (eq. 17 in this scaling).
-        multiply(&self.E_inv, g, x);
+        multiply(&self.dual.E_inv, g, x);
         // `0.0 - v` rather than `-v`, so that a zero move is +0 and never prints as "-0".
         x.iter_mut().for_each(|value| *value = 0.0 - *value);
-        multiply(&self.M, x, &mut self.Mx);
+        multiply(&self.dual.M, x, &mut self.Mx);
         if self.Mx.iter().zip(b).all(|(mx, bound)| mx <= bound) {
             return QpSolution {
                 status: SolveStatus::Unconstrained,
@@ -194,7 +146,7 @@ impl Hildreth {
                 if self.H_diag_inv[i] == 0.0 {
                     continue;
                 }
-                let column = self.H.column(i);
+                let column = self.dual.H.column(i);
                 let mut w = self.K[i];
                 for (h, lambda) in column.iter().zip(&self.lambda) {
                     w += h * lambda;
@@ -215,12 +167,12 @@ impl Hildreth {
         for (i, &lambda) in self.lambda.iter().enumerate() {
             if lambda > 0.0 {
                 self.active.push(i);
-                for (value, coefficient) in x.iter_mut().zip(self.E_inv_Mt.column(i).iter()) {
+                for (value, coefficient) in x.iter_mut().zip(self.dual.E_inv_Mt.column(i).iter()) {
                     *value -= coefficient * lambda;
                 }
             }
         }
-        multiply(&self.M, x, &mut self.Mx);
+        multiply(&self.dual.M, x, &mut self.Mx);
         let violation = self
             .Mx
             .iter()
@@ -234,19 +186,6 @@ impl Hildreth {
             },
             iterations,
             violation,
-        }
-    }
-}
-
-/// out = A·v for a column-major A, without allocating.
-pub(crate) fn multiply(a: &DMatrix<f64>, v: &[f64], out: &mut [f64]) {
-    debug_assert!(a.ncols() == v.len() && a.nrows() == out.len());
-    out.fill(0.0);
-    for (column, &scale) in a.column_iter().zip(v) {
-        if scale != 0.0 {
-            for (value, coefficient) in out.iter_mut().zip(column.iter()) {
-                *value += coefficient * scale;
-            }
         }
     }
 }

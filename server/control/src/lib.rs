@@ -6,7 +6,10 @@
 //! - [`discretise`]: zero-order-hold discretisation by the matrix exponential.
 //! - [`prediction`]: Wang's augmented incremental model (eq. 10–11) and the prediction
 //!   matrices F and Φ (eq. 15).
-//! - [`hildreth`]: Hildreth's dual quadratic-programming method (eq. 30–37).
+//! - [`qp`]: the QP of every step, the matrices its solvers share, and the solver
+//!   chosen by configuration.
+//! - [`hildreth`]: Hildreth's dual quadratic-programming method (eq. 30–37), the default.
+//! - [`active_set`]: an exact dual active-set method (Goldfarb–Idnani), warm-started.
 //! - [`controller`]: the receding-horizon controller built from a validated
 //!   `SessionConfig`: constraints (eq. 18–25), cost (eq. 16), `Controller::step`.
 //! - [`analysis`]: unconstrained gains K_y, K_mpc and the closed-loop spectral radius.
@@ -18,6 +21,7 @@
 //! performs no heap allocation. A solver outcome is a [`SolveStatus`] value, never an
 //! error; only malformed inputs are errors.
 
+pub mod active_set;
 pub mod analysis;
 pub mod controller;
 pub mod discretise;
@@ -25,9 +29,12 @@ pub mod error;
 pub mod hildreth;
 pub mod plant;
 pub mod prediction;
+pub mod qp;
 pub mod simulation;
 
+pub use active_set::ActiveSet;
 pub use analysis::Gains;
 pub use controller::{Controller, Reference, StepOutput};
 pub use error::{ConfigError, StepError};
-pub use hildreth::{Hildreth, QpSolution, SolveStatus};
+pub use hildreth::Hildreth;
+pub use qp::{DualQp, QpSolution, QpSolver, SolveStatus};

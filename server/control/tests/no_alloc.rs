@@ -8,7 +8,7 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
 use zmpc_control::{Controller, Reference, simulation::SimulatedPlant};
-use zmpc_proto::{Constraints, SessionConfig, StateBound};
+use zmpc_proto::{Constraints, SessionConfig, SolverKind, StateBound};
 
 struct CountingAllocator;
 
@@ -60,11 +60,15 @@ fn step_does_not_allocate() {
         ],
         ..Constraints::paper()
     };
-    for constraints in [Constraints::default(), Constraints::paper(), bounded] {
-        let config = SessionConfig {
+    let cases = [Constraints::default(), Constraints::paper(), bounded]
+        .into_iter()
+        .flat_map(|constraints| [SolverKind::Hildreth, SolverKind::ActiveSet].map(|kind| (constraints.clone(), kind)));
+    for (constraints, kind) in cases {
+        let mut config = SessionConfig {
             constraints,
             ..SessionConfig::default()
         };
+        config.solver.kind = kind;
         let mut controller = Controller::new(&config).expect("valid");
         let plant = SimulatedPlant::new(&config.plant).expect("valid");
         let mut state = vec![0.0; 4];

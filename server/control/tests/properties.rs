@@ -3,7 +3,7 @@
 
 use proptest::prelude::*;
 use zmpc_control::{Controller, Reference};
-use zmpc_proto::{Constraints, SessionConfig, StateBound};
+use zmpc_proto::{Constraints, SessionConfig, SolverKind, StateBound};
 
 fn any_number() -> impl Strategy<Value = f64> {
     prop_oneof![
@@ -34,12 +34,14 @@ fn controllers() -> Vec<Controller> {
     };
     [Constraints::default(), Constraints::paper(), bounded]
         .into_iter()
-        .map(|constraints| {
-            Controller::new(&SessionConfig {
+        .flat_map(|constraints| [SolverKind::Hildreth, SolverKind::ActiveSet].map(|kind| (constraints.clone(), kind)))
+        .map(|(constraints, kind)| {
+            let mut config = SessionConfig {
                 constraints,
                 ..SessionConfig::default()
-            })
-            .expect("valid")
+            };
+            config.solver.kind = kind;
+            Controller::new(&config).expect("valid")
         })
         .collect()
 }

@@ -7,8 +7,8 @@ mod common;
 
 use common::{ClarabelQp, Random};
 use nalgebra::{DMatrix, DVector};
-use zmpc_control::{Controller, Hildreth, Reference, SolveStatus};
-use zmpc_proto::{Constraints, SessionConfig, StateBound};
+use zmpc_control::{ActiveSet, Controller, DualQp, Hildreth, Reference, SolveStatus};
+use zmpc_proto::{Constraints, SessionConfig, SolverKind, StateBound};
 
 /// Checks the KKT conditions (eq. 28) of (x, λ) within `tolerance`.
 fn assert_kkt(E: &DMatrix<f64>, M: &DMatrix<f64>, g: &[f64], b: &[f64], x: &[f64], lambda: &[f64], tolerance: f64) {
@@ -145,4 +145,144 @@ fn controller_qps_agree_with_clarabel() {
         plant.advance(&mut state, u, config.ts, 10);
     }
     assert!(compared >= 5, "constrained steps compared: {compared}");
+}
+
+/// The active-set solver is exact: on random strictly convex QPs its result satisfies
+/// the KKT conditions tightly and equals Clarabel's, and a contradictory constraint set
+/// is reported `infeasible`.
+#[test]
+fn active_set_is_exact_on_random_qps_and_detects_infeasibility() {
+    let mut random = Random::new(0xac71fe);
+    let mut constrained = 0;
+    for case in 0..300 {
+        let n = 1 + case % 6;
+        let rows = 1 + (case * 7) % 14;
+        let L = random.matrix(n, n);
+        let E = &L * L.transpose() + DMatrix::identity(n, n);
+        let M = random.matrix(rows, n);
+        let g: Vec<f64> = random.vector(n).iter().map(|v| 4.0 * v).collect();
+        let b: Vec<f64> = random.vector(rows).iter().map(|v| 0.2 + v.abs()).collect();
+        let mut qp = ActiveSet::from_dual(DualQp::new(&E, &M).expect("valid"), 100);
+        let mut x = vec![0.0; n];
+        let solution = qp.solve(&g, &b, &mut x);
+        assert!(
+            matches!(solution.status, SolveStatus::Optimal | SolveStatus::Unconstrained),
+            "case {case}: {:?}",
+            solution.status
+        );
+        constrained += usize::from(solution.status == SolveStatus::Optimal);
+        assert_kkt(&E, &M, &g, &b, &x, qp.multipliers(), 1e-9);
+        let (x_reference, status) = ClarabelQp::new(&E, &M, &g, &b, true).solve(&g, &b);
+        assert_eq!(status, clarabel::solver::SolverStatus::Solved, "case {case}");
+        for i in 0..n {
+            assert!(
+                (x[i] - x_reference[i]).abs() < 1e-6,
+                "case {case}: x[{i}] {} vs {}",
+                x[i],
+                x_reference[i]
+            );
+        }
+        // Warm-started from this active set, the same problem needs no change at all.
+        let again = qp.solve(&g, &b, &mut x);
+        if solution.status == SolveStatus::Optimal {
+            assert_eq!(again.iterations, 0, "case {case}");
+        }
+    }
+    assert!(constrained > 80, "cases with active constraints: {constrained}");
+
+    // a·x ≤ −1 and −a·x ≤ −1 together are infeasible.
+    for case in 0..20 {
+        let n = 1 + case % 4;
+        let E = DMatrix::identity(n, n);
+        let a = random.matrix(1, n);
+        let M = DMatrix::from_fn(2, n, |i, j| if i == 0 { a[(0, j)] } else { -a[(0, j)] });
+        let mut qp = ActiveSet::from_dual(DualQp::new(&E, &M).expect("valid"), 100);
+        let mut x = vec![0.0; n];
+        let solution = qp.solve(&random.vector(n), &[-1.0, -1.0], &mut x);
+        assert_eq!(solution.status, SolveStatus::Infeasible, "case {case}");
+        assert!(solution.violation >= 1.0 - 1e-9 && x.iter().all(|v| v.is_finite()));
+    }
+}
+
+/// With state bounds over the horizon, Hildreth stops at its sweep cap where the
+/// active-set solver reaches the exact optimum: closed loop, the active-set controller
+/// keeps the bounds within 1e-9 and matches Clarabel at every constrained step.
+#[test]
+fn active_set_controller_solves_the_hard_bounded_qps_exactly() {
+    let mut config = SessionConfig {
+        constraints: Constraints {
+            u: Some([-40.0, 40.0].into()),
+            states: vec![
+                StateBound {
+                    index: 0,
+                    min: -0.3,
+                    max: 1.2,
+                },
+                StateBound {
+                    index: 2,
+                    min: -0.1,
+                    max: 0.1,
+                },
+            ],
+            ..Constraints::paper()
+        },
+        ..SessionConfig::default()
+    };
+    config.solver.kind = SolverKind::ActiveSet;
+    let mut controller = Controller::new(&config).expect("valid");
+    let plant = zmpc_control::simulation::SimulatedPlant::new(&config.plant).expect("valid");
+    let E = {
+        let (_, phi) = controller.prediction_matrices();
+        (phi.transpose() * phi + DMatrix::identity(3, 3) * config.rw) * 2.0
+    };
+    let M = controller.qp().constraint_matrix().clone();
+    let mut clarabel: Option<ClarabelQp> = None;
+    let mut state = vec![0.0; 4];
+    let mut compared = 0;
+    for k in 0..150 {
+        let r = if k >= 10 { 1.0 } else { 0.0 };
+        let output = controller.step(&state, Reference::SetPoint(r), None).expect("step");
+        let (u, status, violation) = (output.u, output.status, output.violation);
+        assert!(
+            matches!(status, SolveStatus::Optimal | SolveStatus::Unconstrained),
+            "k={k}: {status}"
+        );
+        assert!(violation < 1e-9, "k={k}: violation {violation}");
+        if status == SolveStatus::Optimal {
+            let mut last = u - output.delta_u;
+            let delta_u: Vec<f64> = output
+                .u_plan
+                .iter()
+                .map(|p| {
+                    let d = p - last;
+                    last = *p;
+                    d
+                })
+                .collect();
+            let (g, b) = controller.last_qp_data();
+            let lambda = controller.qp().multipliers().to_vec();
+            assert_kkt(
+                &E,
+                &M,
+                g,
+                b,
+                &delta_u,
+                &lambda,
+                1e-7 * (1.0 + b.iter().fold(0.0f64, |a, v| a.max(v.abs()))),
+            );
+            let solver = clarabel.get_or_insert_with(|| ClarabelQp::new(&E, &M, g, b, true));
+            let (x_reference, _) = solver.solve(g, b);
+            for j in 0..3 {
+                assert!(
+                    (delta_u[j] - x_reference[j]).abs() < 1e-3,
+                    "k={k} ΔU[{j}] {} vs {}",
+                    delta_u[j],
+                    x_reference[j]
+                );
+            }
+            compared += 1;
+        }
+        plant.advance(&mut state, u, config.ts, 10);
+    }
+    assert!(compared >= 10, "constrained steps: {compared}");
 }

@@ -1,0 +1,368 @@
+//! An exact dual active-set QP solver (Goldfarb–Idnani), warm-started from the previous
+//! step's active set. Opt in with `"solver": {"kind": "active_set"}`.
+//!
+//! For the QP of [`crate::qp`] it keeps a working set W of constraints held as
+//! equalities, with multipliers λ_W ≥ 0, and x = −E⁻¹·(g + M_Wᵀ·λ_W), so that x is the
+//! optimum of the problem restricted to W. Each iteration takes the most violated
+//! constraint p ∉ W and raises its multiplier t ≥ 0 while W stays tight:
+//!
+//! ```text
+//! r = −H_WW⁻¹·H_Wp,   z = −E⁻¹·(m_p + M_Wᵀ·r),   s = H_pp + H_pWᵀ·r   (Schur complement ≥ 0)
+//! full step  t₁ = (m_pᵀ·x − b_p) / s          makes p tight: add p to W
+//! partial    t₂ = min_{r_j < 0} λ_j / (−r_j)  a multiplier reaches 0: drop j from W
+//! ```
+//!
+//! It stops when no constraint is violated (`optimal`: an exact KKT point), or when p
+//! cannot be satisfied (s = 0 and no r_j < 0: the constraints are `infeasible`; the
+//! last iterate is returned with its violation), or after `max_iterations` changes of W
+//! (`iteration_limit`). A warm start re-solves λ_W for the previous W with the new
+//! (g, b), dropping rows until λ_W ≥ 0, so that it starts dual feasible.
+//!
+//! With nc unknowns at most nc constraints are linearly independent, so W has at most
+//! nc rows and H_WW is factorised from scratch (Cholesky) at each change: cheap for the
+//! small nc of MPC. Nothing is allocated per solve.
+#![allow(non_snake_case)]
+
+use crate::qp::{DualQp, QpSolution, SolveStatus, largest_violation, multiply};
+
+/// The dual active-set solver with its buffers.
+#[derive(Debug, Clone)]
+pub struct ActiveSet {
+    /// The precomputed matrices.
+    dual: DualQp,
+    /// Largest number of working-set changes per solve.
+    max_iterations: usize,
+    /// The working set W, in the order added.
+    working: Vec<usize>,
+    /// λ of each row of `working`.
+    lambda_working: Vec<f64>,
+    /// The working set of the last solve, to warm-start the next one.
+    warm: Vec<usize>,
+    /// The full multiplier vector of the last solve.
+    lambda: Vec<f64>,
+    /// The active set of the last solve, sorted.
+    active: Vec<usize>,
+    /// Cholesky factor of H_WW, lower triangle, row stride n.
+    factor: Vec<f64>,
+    /// Work buffer (n): right-hand sides and solutions with H_WW.
+    r: Vec<f64>,
+    /// Work buffer (n): the primal step direction z.
+    z: Vec<f64>,
+    /// Work buffer (rows): K = b + M·E⁻¹·g.
+    K: Vec<f64>,
+    /// Work buffer (rows): M·x.
+    Mx: Vec<f64>,
+}
+
+impl ActiveSet {
+    /// The solver over prepared matrices.
+    pub fn from_dual(dual: DualQp, max_iterations: usize) -> Self {
+        let n = dual.n_variables();
+        let rows = dual.n_constraints();
+        Self {
+            dual,
+            max_iterations,
+            working: Vec::with_capacity(n + 1),
+            lambda_working: Vec::with_capacity(n + 1),
+            warm: Vec::with_capacity(n + 1),
+            lambda: vec![0.0; rows],
+            active: Vec::with_capacity(n + 1),
+            factor: vec![0.0; (n + 1) * (n + 1)],
+            r: vec![0.0; n + 1],
+            z: vec![0.0; n],
+            K: vec![0.0; rows],
+            Mx: vec![0.0; rows],
+        }
+    }
+
+    /// The precomputed matrices.
+    pub fn dual(&self) -> &DualQp {
+        &self.dual
+    }
+
+    /// The constraints in the final working set, sorted.
+    pub fn active_set(&self) -> &[usize] {
+        &self.active
+    }
+
+    /// The multipliers λ of the last solve, one per row.
+    pub fn multipliers(&self) -> &[f64] {
+        &self.lambda
+    }
+
+    /// Factorises H_WW; false if it is not positive definite (dependent rows).
+    fn factorise(&mut self) -> bool {
+        let q = self.working.len();
+        let stride = self.dual.n_variables() + 1;
+        let H = &self.dual.H;
+        for i in 0..q {
+            for j in 0..=i {
+                let mut sum = H[(self.working[i], self.working[j])];
+                for k in 0..j {
+                    sum -= self.factor[i * stride + k] * self.factor[j * stride + k];
+                }
+                if i == j {
+                    if sum <= 1e-12 * H[(self.working[i], self.working[i])].max(f64::MIN_POSITIVE) {
+                        return false;
+                    }
+                    self.factor[i * stride + i] = sum.sqrt();
+                } else {
+                    self.factor[i * stride + j] = sum / self.factor[j * stride + j];
+                }
+            }
+        }
+        true
+    }
+
+    /// Solves H_WW·y = r in place (r holds the right-hand side on entry).
+    fn solve_factorised(&mut self) {
+        let q = self.working.len();
+        let stride = self.dual.n_variables() + 1;
+        for i in 0..q {
+            let mut sum = self.r[i];
+            for k in 0..i {
+                sum -= self.factor[i * stride + k] * self.r[k];
+            }
+            self.r[i] = sum / self.factor[i * stride + i];
+        }
+        for i in (0..q).rev() {
+            let mut sum = self.r[i];
+            for k in i + 1..q {
+                sum -= self.factor[k * stride + i] * self.r[k];
+            }
+            self.r[i] = sum / self.factor[i * stride + i];
+        }
+    }
+
+    /// λ_W = −H_WW⁻¹·K_W for the current working set (which must be factorised).
+    fn multipliers_of_working_set(&mut self) {
+        for (j, &row) in self.working.iter().enumerate() {
+            self.r[j] = -self.K[row];
+        }
+        self.solve_factorised();
+        self.lambda_working.clear();
+        self.lambda_working.extend_from_slice(&self.r[..self.working.len()]);
+    }
+
+    /// Warm start: the previous working set, less dependent rows and rows whose
+    /// multiplier is negative for the new (g, b).
+    fn warm_start(&mut self) {
+        let rows = self.dual.n_constraints();
+        self.working.clear();
+        self.working.extend(self.warm.iter().copied().filter(|&row| row < rows));
+        loop {
+            if self.working.is_empty() {
+                self.lambda_working.clear();
+                return;
+            }
+            if !self.factorise() {
+                self.working.pop();
+                continue;
+            }
+            self.multipliers_of_working_set();
+            let most_negative = self
+                .lambda_working
+                .iter()
+                .enumerate()
+                .filter(|(_, lambda)| **lambda < 0.0)
+                .min_by(|a, b| a.1.total_cmp(b.1))
+                .map(|(j, _)| j);
+            match most_negative {
+                Some(j) => {
+                    self.working.remove(j);
+                }
+                None => return,
+            }
+        }
+    }
+
+    /// Solves for (g, b), writing the solution to `x`. Allocates nothing.
+    ///
+    /// # Panics
+    /// If a slice has the wrong length: that is a bug in the caller.
+    pub fn solve(&mut self, g: &[f64], b: &[f64], x: &mut [f64]) -> QpSolution {
+        let n = self.dual.n_variables();
+        let rows = self.dual.n_constraints();
+        assert!(g.len() == n && x.len() == n && b.len() == rows, "QP dimensions");
+        self.lambda.fill(0.0);
+        self.active.clear();
+
+        // The unconstrained optimum, returned when feasible (as Hildreth does).
+        multiply(&self.dual.E_inv, g, x);
+        x.iter_mut().for_each(|value| *value = 0.0 - *value);
+        multiply(&self.dual.M, x, &mut self.Mx);
+        if self.Mx.iter().zip(b).all(|(mx, bound)| mx <= bound) {
+            self.warm.clear();
+            return QpSolution {
+                status: SolveStatus::Unconstrained,
+                iterations: 0,
+                violation: 0.0,
+            };
+        }
+        for ((k, bound), mx) in self.K.iter_mut().zip(b).zip(&self.Mx) {
+            *k = bound - mx;
+        }
+
+        self.warm_start();
+        for (j, &row) in self.working.iter().enumerate() {
+            let lambda = self.lambda_working[j];
+            for (value, coefficient) in x.iter_mut().zip(self.dual.E_inv_Mt.column(row).iter()) {
+                *value -= coefficient * lambda;
+            }
+        }
+
+        let mut iterations = 0;
+        let status = 'outer: loop {
+            multiply(&self.dual.M, x, &mut self.Mx);
+            let violated = (0..rows)
+                .filter(|row| !self.working.contains(row))
+                .map(|row| (row, self.Mx[row] - b[row]))
+                .filter(|&(row, excess)| excess > 1e-9 * (1.0 + b[row].abs()))
+                .max_by(|a, b| a.1.total_cmp(&b.1));
+            let Some((p, mut excess)) = violated else {
+                break SolveStatus::Optimal;
+            };
+            if iterations >= self.max_iterations {
+                break SolveStatus::IterationLimit;
+            }
+            let mut lambda_p = 0.0;
+            loop {
+                iterations += 1;
+                let q = self.working.len();
+                for (j, &row) in self.working.iter().enumerate() {
+                    self.r[j] = -self.dual.H[(row, p)];
+                }
+                self.solve_factorised();
+                let mut schur = self.dual.H[(p, p)];
+                for (j, &row) in self.working.iter().enumerate() {
+                    schur += self.dual.H[(row, p)] * self.r[j];
+                }
+                // z = −E⁻¹·(m_p + M_Wᵀ·r)
+                for (value, coefficient) in self.z.iter_mut().zip(self.dual.E_inv_Mt.column(p).iter()) {
+                    *value = -coefficient;
+                }
+                for (j, &row) in self.working.iter().enumerate() {
+                    let scale = self.r[j];
+                    for (value, coefficient) in self.z.iter_mut().zip(self.dual.E_inv_Mt.column(row).iter()) {
+                        *value -= coefficient * scale;
+                    }
+                }
+                let full_step = if schur > 1e-12 * self.dual.H[(p, p)].max(f64::MIN_POSITIVE) {
+                    excess / schur
+                } else {
+                    f64::INFINITY
+                };
+                let (partial_step, blocking) = (0..q)
+                    .filter(|&j| self.r[j] < 0.0)
+                    .map(|j| (self.lambda_working[j] / -self.r[j], j))
+                    .min_by(|a, b| a.0.total_cmp(&b.0))
+                    .unwrap_or((f64::INFINITY, usize::MAX));
+                if full_step.is_infinite() && partial_step.is_infinite() {
+                    break 'outer SolveStatus::Infeasible;
+                }
+                let step = full_step.min(partial_step);
+                for (value, direction) in x.iter_mut().zip(&self.z) {
+                    *value += step * direction;
+                }
+                for j in 0..q {
+                    self.lambda_working[j] += step * self.r[j];
+                }
+                lambda_p += step;
+                excess -= step * schur;
+                if full_step <= partial_step {
+                    self.working.push(p);
+                    self.lambda_working.push(lambda_p);
+                    if !self.factorise() {
+                        // p is independent of W when its Schur complement is positive;
+                        // a failure here is numerical: stop with what we have.
+                        self.working.pop();
+                        self.lambda_working.pop();
+                        break 'outer SolveStatus::Infeasible;
+                    }
+                    break;
+                }
+                self.working.remove(blocking);
+                self.lambda_working.remove(blocking);
+                if !self.working.is_empty() {
+                    self.factorise();
+                }
+                if iterations >= self.max_iterations {
+                    break 'outer SolveStatus::IterationLimit;
+                }
+            }
+        };
+
+        for (j, &row) in self.working.iter().enumerate() {
+            self.lambda[row] = self.lambda_working[j];
+        }
+        self.active.extend_from_slice(&self.working);
+        self.active.sort_unstable();
+        self.warm.clear();
+        self.warm.extend_from_slice(&self.working);
+        multiply(&self.dual.M, x, &mut self.Mx);
+        QpSolution {
+            status,
+            iterations,
+            violation: largest_violation(&self.Mx, b),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::DMatrix;
+
+    fn solver(E: &DMatrix<f64>, M: &DMatrix<f64>) -> ActiveSet {
+        ActiveSet::from_dual(DualQp::new(E, M).expect("valid"), 50)
+    }
+
+    #[test]
+    fn one_active_bound_is_found_exactly() {
+        // min (x0−1)² + (x1−2)²  s.t. x0 + x1 ≤ 1  →  x = (0, 1), λ = 2 (for E = 2I).
+        let E = DMatrix::from_row_slice(2, 2, &[2.0, 0.0, 0.0, 2.0]);
+        let M = DMatrix::from_row_slice(1, 2, &[1.0, 1.0]);
+        let mut qp = solver(&E, &M);
+        let mut x = vec![0.0; 2];
+        let solution = qp.solve(&[-2.0, -4.0], &[1.0], &mut x);
+        assert_eq!(solution.status, SolveStatus::Optimal);
+        assert!(x[0].abs() < 1e-14 && (x[1] - 1.0).abs() < 1e-14, "{x:?}");
+        assert!((qp.multipliers()[0] - 2.0).abs() < 1e-14);
+        assert_eq!(qp.active_set(), &[0]);
+    }
+
+    #[test]
+    fn contradictory_bounds_are_infeasible_with_the_violation_reported() {
+        // x ≤ −1 and −x ≤ −1 (x ≥ 1) cannot both hold.
+        let E = DMatrix::identity(1, 1);
+        let M = DMatrix::from_row_slice(2, 1, &[1.0, -1.0]);
+        let mut qp = solver(&E, &M);
+        let mut x = vec![0.0];
+        let solution = qp.solve(&[0.0], &[-1.0, -1.0], &mut x);
+        assert_eq!(solution.status, SolveStatus::Infeasible);
+        assert!(solution.violation > 1.0 - 1e-12);
+        assert!(x[0].is_finite());
+    }
+
+    #[test]
+    fn a_warm_start_reaches_the_same_optimum_in_fewer_changes() {
+        let E = DMatrix::from_row_slice(2, 2, &[2.0, 0.5, 0.5, 1.0]);
+        let M = DMatrix::from_row_slice(3, 2, &[1.0, 0.0, 0.0, 1.0, 1.0, 1.0]);
+        let mut qp = solver(&E, &M);
+        let mut cold = vec![0.0; 2];
+        let first = qp.solve(&[-4.0, -4.0], &[1.0, 1.0, 1.5], &mut cold);
+        let mut warm = vec![0.0; 2];
+        let second = qp.solve(&[-4.0, -4.0], &[1.0, 1.0, 1.5], &mut warm);
+        assert_eq!(
+            (first.status, second.status),
+            (SolveStatus::Optimal, SolveStatus::Optimal)
+        );
+        assert!(
+            second.iterations < first.iterations,
+            "{} vs {}",
+            second.iterations,
+            first.iterations
+        );
+        assert!((cold[0] - warm[0]).abs() < 1e-14 && (cold[1] - warm[1]).abs() < 1e-14);
+    }
+}
