@@ -11,9 +11,9 @@ use std::time::Duration;
 
 use tokio::time::Instant;
 use zmpc_control::simulation::SimulatedPlant;
-use zmpc_proto::{Command, Measurement, ReferenceValue, Scenario, SessionConfig, SessionInfo};
+use zmpc_proto::{Measurement, ReferenceValue, Scenario, SessionConfig, SessionInfo};
 
-use crate::client::{Client, ClientError, CommandStream, Stepper, StreamReply};
+use crate::client::{Client, ClientError, SessionLink};
 use crate::fallback::{FallbackLaw, PlanBuffer};
 use crate::plant::{ExecBridge, Plant, PlantError};
 use crate::scenario::{self, ReferenceSchedule, ScenarioError};
@@ -112,27 +112,6 @@ impl std::fmt::Display for AgentReport {
     }
 }
 
-/// The path to the server for one session.
-enum Link {
-    Query(Stepper),
-    Stream(CommandStream),
-}
-
-impl Link {
-    async fn exchange(&self, measurement: &Measurement, deadline: Instant) -> Result<Command, ClientError> {
-        match self {
-            Link::Query(stepper) => stepper.step(measurement).await,
-            Link::Stream(stream) => {
-                stream.send(measurement).await?;
-                match stream.recv_for(measurement.seq, deadline).await? {
-                    StreamReply::Command(command) => Ok(command),
-                    StreamReply::Error(error) => Err(ClientError::Server(error)),
-                }
-            }
-        }
-    }
-}
-
 /// Runs the scenario against the server and returns the trajectory.
 pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
     let mut scenario = options.scenario.clone();
@@ -152,8 +131,8 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
     }
     let law = FallbackLaw::from_session_info(&info);
     let link = match options.mode {
-        Mode::Query => Link::Query(client.stepper(&options.session_id, deadline).await?),
-        Mode::Stream => Link::Stream(client.stream(&options.session_id).await?),
+        Mode::Query => SessionLink::Query(client.stepper(&options.session_id, deadline).await?),
+        Mode::Stream => SessionLink::Stream(client.stream(&options.session_id).await?),
     };
     let simulated = SimulatedPlant::new(&scenario.session.plant)?;
     let n_states = simulated.n_states();

@@ -8,7 +8,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 
 use crate::agent::{self, AgentOptions, Mode, PlantSpec};
-use crate::{output, scenario, simulate};
+use crate::{load, output, scenario, simulate};
 
 /// The zmpc edge agent.
 #[derive(Debug, Parser)]
@@ -27,6 +27,149 @@ pub enum Command {
     Simulate(SimulateArgs),
     /// Runs the edge agent: a plant closed loop against the controller on a zmpc server.
     Run(RunArgs),
+    /// Runs many simulated carts from one process against a server, and reports the
+    /// round-trip statistics (with --baseline, also against a trivial zenoh echo peer).
+    Load(LoadArgs),
+    /// A trivial zenoh peer that answers step queries and measurements with a Command of
+    /// the usual size, without a controller: the baseline of `load`.
+    Echo(EchoArgs),
+}
+
+/// Arguments of `zmpc-agent load`.
+#[derive(Debug, clap::Args)]
+pub struct LoadArgs {
+    /// Zenoh endpoint of the server.
+    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+    pub connect: Vec<String>,
+    /// Number of carts, each on its own session `load-{i}`.
+    #[arg(long, default_value_t = 1)]
+    pub sessions: usize,
+    /// Control rate in Hz.
+    #[arg(long, default_value_t = 100.0)]
+    pub rate: f64,
+    /// Duration of the run in seconds.
+    #[arg(long, default_value_t = 10.0)]
+    pub duration: f64,
+    /// How measurements reach the server.
+    #[arg(long, value_enum, default_value = "stream")]
+    pub mode: Mode,
+    /// Also run the identical traffic against a `zmpc-agent echo` peer started for it.
+    #[arg(long)]
+    pub baseline: bool,
+    /// The server's pid, to report its CPU and memory from /proc.
+    #[arg(long = "server-pid")]
+    pub server_pid: Option<u32>,
+    /// Key prefix of the service.
+    #[arg(long, default_value = "zmpc")]
+    pub prefix: String,
+    /// Also print the reports as one JSON line (prefixed `json `), for scripts.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Arguments of `zmpc-agent echo`.
+#[derive(Debug, clap::Args)]
+pub struct EchoArgs {
+    /// Zenoh endpoint to listen on (an embedded router, like the server's).
+    #[arg(long, default_value = "tcp/127.0.0.1:7448")]
+    pub listen: Vec<String>,
+    /// Key prefix to answer under.
+    #[arg(long, default_value = "zmpc")]
+    pub prefix: String,
+    /// The control rate the replies are sized for (nc of the load configuration).
+    #[arg(long, default_value_t = 100.0)]
+    pub rate: f64,
+}
+
+impl LoadArgs {
+    fn options(&self, connect: Vec<String>, echo: bool, pid: Option<u32>) -> anyhow::Result<load::LoadOptions> {
+        anyhow::ensure!(
+            self.sessions >= 1 && self.sessions <= 100_000,
+            "--sessions must be between 1 and 100000"
+        );
+        anyhow::ensure!(
+            self.rate.is_finite() && self.rate > 0.0 && self.rate <= 10_000.0,
+            "--rate must be in (0, 10000] Hz"
+        );
+        anyhow::ensure!(
+            self.duration.is_finite() && self.duration > 0.0,
+            "--duration must be positive"
+        );
+        Ok(load::LoadOptions {
+            connect,
+            prefix: self.prefix.clone(),
+            sessions: self.sessions,
+            rate_hz: self.rate,
+            duration: std::time::Duration::from_secs_f64(self.duration),
+            mode: self.mode,
+            echo,
+            server_pid: pid,
+        })
+    }
+}
+
+/// `zmpc-agent load`: the run against the server, then, with --baseline, against an
+/// echo peer started for it, and the ratios.
+fn run_load(args: &LoadArgs) -> anyhow::Result<()> {
+    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    let server = runtime.block_on(load::run(&args.options(
+        args.connect.clone(),
+        false,
+        args.server_pid,
+    )?))?;
+    println!(
+        "load               {} sessions at {} Hz for {} s, {:?} mode, against the server",
+        args.sessions, args.rate, args.duration, args.mode
+    );
+    println!("{server}");
+    if !args.baseline {
+        if args.json {
+            println!("json {}", serde_json::json!({"server": server.to_json()}));
+        }
+        return Ok(());
+    }
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let mut echo = std::process::Command::new(std::env::current_exe()?)
+        .args([
+            "echo",
+            "--listen",
+            &endpoint,
+            "--prefix",
+            &args.prefix,
+            "--rate",
+            &args.rate.to_string(),
+        ])
+        .stdout(std::process::Stdio::piped())
+        .spawn()?;
+    let mut ready = String::new();
+    std::io::BufRead::read_line(
+        &mut std::io::BufReader::new(
+            echo.stdout
+                .take()
+                .ok_or_else(|| anyhow::anyhow!("echo has no stdout"))?,
+        ),
+        &mut ready,
+    )?;
+    anyhow::ensure!(ready.contains("echo ready"), "the echo peer did not start: {ready:?}");
+    let baseline = runtime.block_on(load::run(&args.options(vec![endpoint], true, Some(echo.id()))?));
+    let _ = echo.kill();
+    let _ = echo.wait();
+    let baseline = baseline?;
+    println!("baseline           the same traffic against a zenoh echo peer (no controller)");
+    println!("{baseline}");
+    for (label, p) in [("p50", 0.5), ("p99", 0.99)] {
+        if let (Some(ours), Some(raw)) = (server.round_trip_us(p), baseline.round_trip_us(p)) {
+            println!("ratio {label}          {:.2}× the raw zenoh round trip", ours / raw);
+        }
+    }
+    if args.json {
+        println!(
+            "json {}",
+            serde_json::json!({"server": server.to_json(), "baseline": baseline.to_json()})
+        );
+    }
+    Ok(())
 }
 
 /// Arguments of `zmpc-agent run`.
@@ -140,6 +283,16 @@ pub fn main() -> anyhow::Result<()> {
                 args.plot.as_deref(),
                 &options.session_id,
             )
+        }
+        Command::Load(args) => run_load(&args),
+        Command::Echo(args) => {
+            let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+            let ctrl_c = async {
+                let _ = tokio::signal::ctrl_c().await;
+            };
+            let listen = args.listen.clone();
+            let ready = move || println!("echo ready on {listen:?}");
+            Ok(runtime.block_on(load::echo(&args.listen, &args.prefix, args.rate, ready, ctrl_c))?)
         }
     }
 }

@@ -235,6 +235,35 @@ impl Stepper {
     }
 }
 
+/// One session's path to the server: a step query per sample, or the stream.
+#[derive(Debug)]
+pub enum SessionLink {
+    /// `step` queries through a declared querier.
+    Query(Stepper),
+    /// Measurements published, Commands received.
+    Stream(CommandStream),
+}
+
+impl SessionLink {
+    /// Sends one Measurement and waits for its Command until `deadline`.
+    pub async fn exchange(
+        &self,
+        measurement: &Measurement,
+        deadline: tokio::time::Instant,
+    ) -> Result<Command, ClientError> {
+        match self {
+            SessionLink::Query(stepper) => stepper.step(measurement).await,
+            SessionLink::Stream(stream) => {
+                stream.send(measurement).await?;
+                match stream.recv_for(measurement.seq, deadline).await? {
+                    StreamReply::Command(command) => Ok(command),
+                    StreamReply::Error(error) => Err(ClientError::Server(error)),
+                }
+            }
+        }
+    }
+}
+
 /// The streaming path of one session.
 #[derive(Debug)]
 pub struct CommandStream {

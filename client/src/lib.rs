@@ -11,6 +11,8 @@
 //! - [`agent`]: the edge agent: a plant closed loop against the server, with fallbacks.
 //! - [`fallback`]: the plan buffer and the local gain law.
 //! - [`plant`]: plant adapters: simulated, or a bridge process (`exec:CMD`).
+//! - [`load`]: `zmpc-agent load` (many carts from one process) and `zmpc-agent echo`
+//!   (the trivial zenoh peer of the baseline).
 //! - [`cli`]: the `zmpc-agent` command line; `src/bin/zmpc-agent.rs` only calls it.
 //!
 //! Invariant: every wire or file format comes from `zmpc-proto`; every number from
@@ -20,6 +22,7 @@ pub mod agent;
 pub mod cli;
 pub mod client;
 pub mod fallback;
+pub mod load;
 pub mod output;
 pub mod plant;
 pub mod scenario;

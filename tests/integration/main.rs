@@ -7,4 +7,5 @@ mod bridge;
 mod closed_loop;
 mod config_round_trip;
 mod fallback;
+mod load;
 mod persistence;

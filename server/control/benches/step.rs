@@ -32,19 +32,8 @@ struct Case {
 
 fn cases() -> Vec<Case> {
     let track_and_angle = Constraints {
-        states: vec![
-            StateBound {
-                index: 0,
-                min: -0.3,
-                max: 1.2,
-            },
-            StateBound {
-                index: 2,
-                min: -0.1,
-                max: 0.1,
-            },
-        ],
-        ..Constraints::paper()
+        u: None,
+        ..common::paper_bounded()
     };
     let angle_only = Constraints {
         states: vec![StateBound {

@@ -4,11 +4,13 @@
 //! tests running on other threads do not disturb the count.
 #![allow(unsafe_code)]
 
+mod common;
+
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
 use zmpc_control::{Controller, Reference, simulation::SimulatedPlant};
-use zmpc_proto::{Constraints, SessionConfig, SolverKind, StateBound};
+use zmpc_proto::{Constraints, SessionConfig, SolverKind};
 
 struct CountingAllocator;
 
@@ -44,22 +46,7 @@ fn allocations() -> usize {
 
 #[test]
 fn step_does_not_allocate() {
-    let bounded = Constraints {
-        u: Some([-40.0, 40.0].into()),
-        states: vec![
-            StateBound {
-                index: 0,
-                min: -0.3,
-                max: 1.2,
-            },
-            StateBound {
-                index: 2,
-                min: -0.1,
-                max: 0.1,
-            },
-        ],
-        ..Constraints::paper()
-    };
+    let bounded = common::paper_bounded();
     let cases = [Constraints::default(), Constraints::paper(), bounded]
         .into_iter()
         .flat_map(|constraints| [SolverKind::Hildreth, SolverKind::ActiveSet].map(|kind| (constraints.clone(), kind)));

@@ -1,9 +1,11 @@
 //! Property tests: whatever the input, `Controller::step` either returns a finite force
 //! or refuses the input, and a refusal leaves the controller untouched.
 
+mod common;
+
 use proptest::prelude::*;
 use zmpc_control::{Controller, Reference};
-use zmpc_proto::{Constraints, SessionConfig, SolverKind, StateBound};
+use zmpc_proto::{Constraints, SessionConfig, SolverKind};
 
 fn any_number() -> impl Strategy<Value = f64> {
     prop_oneof![
@@ -16,22 +18,7 @@ fn any_number() -> impl Strategy<Value = f64> {
 }
 
 fn controllers() -> Vec<Controller> {
-    let bounded = Constraints {
-        u: Some([-40.0, 40.0].into()),
-        states: vec![
-            StateBound {
-                index: 0,
-                min: -0.3,
-                max: 1.2,
-            },
-            StateBound {
-                index: 2,
-                min: -0.1,
-                max: 0.1,
-            },
-        ],
-        ..Constraints::paper()
-    };
+    let bounded = common::paper_bounded();
     [Constraints::default(), Constraints::paper(), bounded]
         .into_iter()
         .flat_map(|constraints| [SolverKind::Hildreth, SolverKind::ActiveSet].map(|kind| (constraints.clone(), kind)))

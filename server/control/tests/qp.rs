@@ -7,8 +7,8 @@ mod common;
 
 use common::{ClarabelQp, Random};
 use nalgebra::{DMatrix, DVector};
-use zmpc_control::{ActiveSet, Controller, DualQp, Hildreth, Reference, SolveStatus};
-use zmpc_proto::{Constraints, SessionConfig, SolverKind, StateBound};
+use zmpc_control::{ActiveSet, Controller, DualQp, Hildreth, Reference, SolveStatus, StepOutput};
+use zmpc_proto::{SessionConfig, SolverKind};
 
 /// Checks the KKT conditions (eq. 28) of (x, λ) within `tolerance`.
 fn assert_kkt(E: &DMatrix<f64>, M: &DMatrix<f64>, g: &[f64], b: &[f64], x: &[f64], lambda: &[f64], tolerance: f64) {
@@ -26,6 +26,27 @@ fn assert_kkt(E: &DMatrix<f64>, M: &DMatrix<f64>, g: &[f64], b: &[f64], x: &[f64
             lambda[i] * slack[i]
         );
     }
+}
+
+/// E = 2(ΦᵀΦ + rw·I) of a controller.
+fn hessian_of(controller: &Controller) -> DMatrix<f64> {
+    let (_, phi) = controller.prediction_matrices();
+    let nc = phi.ncols();
+    (phi.transpose() * phi + DMatrix::identity(nc, nc) * controller.config().rw) * 2.0
+}
+
+/// ΔU from a step's plan: u(k+j) − u(k+j−1), with u(k−1) = u(k) − Δu(k).
+fn delta_u_of(output: &StepOutput<'_>) -> Vec<f64> {
+    let mut last = output.u - output.delta_u;
+    output
+        .u_plan
+        .iter()
+        .map(|planned| {
+            let delta = planned - last;
+            last = *planned;
+            delta
+        })
+        .collect()
 }
 
 #[test]
@@ -68,32 +89,14 @@ fn random_qps_agree_with_clarabel_and_satisfy_kkt() {
 #[test]
 fn controller_qps_agree_with_clarabel() {
     let mut config = SessionConfig {
-        constraints: Constraints {
-            u: Some([-40.0, 40.0].into()),
-            states: vec![
-                StateBound {
-                    index: 0,
-                    min: -0.3,
-                    max: 1.2,
-                },
-                StateBound {
-                    index: 2,
-                    min: -0.1,
-                    max: 0.1,
-                },
-            ],
-            ..Constraints::paper()
-        },
+        constraints: common::paper_bounded(),
         ..SessionConfig::default()
     };
     config.solver.max_iterations = 10_000;
     config.solver.tolerance = 1e-22;
     let mut controller = Controller::new(&config).expect("valid");
     let plant = zmpc_control::simulation::SimulatedPlant::new(&config.plant).expect("valid");
-    let E = {
-        let (_, phi) = controller.prediction_matrices();
-        (phi.transpose() * phi + DMatrix::identity(3, 3) * config.rw) * 2.0
-    };
+    let E = hessian_of(&controller);
     let M = controller.qp().constraint_matrix().clone();
     let mut state = vec![0.0; 4];
     let mut clarabel: Option<ClarabelQp> = None;
@@ -102,17 +105,7 @@ fn controller_qps_agree_with_clarabel() {
         let r = if k >= 10 { 1.0 } else { 0.0 };
         let output = controller.step(&state, Reference::SetPoint(r), None).expect("step");
         let (u, status) = (output.u, output.status);
-        // ΔU from the plan: u(k+j) − u(k+j−1), with u(k−1) = u(k) − Δu(k).
-        let mut last = u - output.delta_u;
-        let delta_u: Vec<f64> = output
-            .u_plan
-            .iter()
-            .map(|planned| {
-                let delta = planned - last;
-                last = *planned;
-                delta
-            })
-            .collect();
+        let delta_u = delta_u_of(&output);
         if status == SolveStatus::Optimal {
             let (g, b) = controller.last_qp_data();
             let solver = clarabel.get_or_insert_with(|| ClarabelQp::new(&E, &M, g, b, true));
@@ -210,31 +203,13 @@ fn active_set_is_exact_on_random_qps_and_detects_infeasibility() {
 #[test]
 fn active_set_controller_solves_the_hard_bounded_qps_exactly() {
     let mut config = SessionConfig {
-        constraints: Constraints {
-            u: Some([-40.0, 40.0].into()),
-            states: vec![
-                StateBound {
-                    index: 0,
-                    min: -0.3,
-                    max: 1.2,
-                },
-                StateBound {
-                    index: 2,
-                    min: -0.1,
-                    max: 0.1,
-                },
-            ],
-            ..Constraints::paper()
-        },
+        constraints: common::paper_bounded(),
         ..SessionConfig::default()
     };
     config.solver.kind = SolverKind::ActiveSet;
     let mut controller = Controller::new(&config).expect("valid");
     let plant = zmpc_control::simulation::SimulatedPlant::new(&config.plant).expect("valid");
-    let E = {
-        let (_, phi) = controller.prediction_matrices();
-        (phi.transpose() * phi + DMatrix::identity(3, 3) * config.rw) * 2.0
-    };
+    let E = hessian_of(&controller);
     let M = controller.qp().constraint_matrix().clone();
     let mut clarabel: Option<ClarabelQp> = None;
     let mut state = vec![0.0; 4];
@@ -249,16 +224,7 @@ fn active_set_controller_solves_the_hard_bounded_qps_exactly() {
         );
         assert!(violation < 1e-9, "k={k}: violation {violation}");
         if status == SolveStatus::Optimal {
-            let mut last = u - output.delta_u;
-            let delta_u: Vec<f64> = output
-                .u_plan
-                .iter()
-                .map(|p| {
-                    let d = p - last;
-                    last = *p;
-                    d
-                })
-                .collect();
+            let delta_u = delta_u_of(&output);
             let (g, b) = controller.last_qp_data();
             let lambda = controller.qp().multipliers().to_vec();
             assert_kkt(

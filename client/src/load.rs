@@ -1,0 +1,387 @@
+//! `zmpc-agent load`: many simulated carts from one process, each on its own session,
+//! closed loop at a fixed rate, with round-trip statistics; and `zmpc-agent echo`, the
+//! trivial zenoh peer that answers the same traffic for a baseline.
+//!
+//! Each cart configures `load-{i}` for the paper's cart sampled at the given rate with a
+//! 2 s prediction horizon (np = 2 s / ts, nc = max(3, 0.1 s / ts): the paper's Np = 20,
+//! Nc = 3 at 10 Hz; at 100 Hz np = 200, nc = 10, whose unconstrained loop is stable),
+//! then at every tick measures its plant, sends the Measurement, and waits for the
+//! Command up to 0.5·ts. A miss is counted, and the cart applies its fallback. The
+//! carts' ticks are spread evenly over the period.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use tokio::time::{Instant, MissedTickBehavior};
+use zmpc_control::simulation::SimulatedPlant;
+use zmpc_proto::{
+    Channel, Command, Constraints, KeySpace, Measurement, ReferenceValue, SessionConfig, SolveStatus, decode_json,
+    limits::MAX_PAYLOAD_BYTES,
+};
+
+use crate::agent::Mode;
+use crate::client::{Client, ClientError, SessionLink};
+use crate::fallback::{FallbackLaw, PlanBuffer};
+
+/// What one load run does.
+#[derive(Debug, Clone)]
+pub struct LoadOptions {
+    /// Zenoh endpoints of the server (or the echo peer).
+    pub connect: Vec<String>,
+    /// The key prefix.
+    pub prefix: String,
+    /// Number of carts, one session each.
+    pub sessions: usize,
+    /// Control rate, in Hz.
+    pub rate_hz: f64,
+    /// How long the carts run.
+    pub duration: Duration,
+    /// Stream or query.
+    pub mode: Mode,
+    /// Against the echo peer: no configuration, no controller.
+    pub echo: bool,
+    /// The server's pid, to read its CPU time and memory from /proc.
+    pub server_pid: Option<u32>,
+}
+
+/// The controller configuration of the load carts at `rate_hz`.
+pub fn load_config(rate_hz: f64) -> SessionConfig {
+    let ts = 1.0 / rate_hz;
+    SessionConfig {
+        ts,
+        np: (2.0 / ts).round().max(1.0) as usize,
+        nc: ((0.1 / ts).round() as usize).max(3),
+        constraints: Constraints::paper(),
+        ..SessionConfig::default()
+    }
+}
+
+/// The outcome of a run.
+#[derive(Debug, Clone, Default)]
+pub struct LoadReport {
+    /// Measurements sent.
+    pub sent: u64,
+    /// Commands received within their deadline.
+    pub answered: u64,
+    /// Samples without a command within 0.5·ts (each one a fallback).
+    pub deadline_misses: u64,
+    /// Error replies.
+    pub errors: u64,
+    /// Carts that fell (|θ| > 0.35 rad) and were set upright again.
+    pub falls: u64,
+    /// Round-trip times of the answered samples, sorted, in ns.
+    pub round_trip_ns: Vec<u64>,
+    /// Server CPU over the run, in % of one core.
+    pub server_cpu_percent: Option<f64>,
+    /// Server resident memory before configuring and at the end, in bytes.
+    pub server_rss_bytes: Option<(u64, u64)>,
+    /// Wall time of the measured run.
+    pub elapsed: Duration,
+}
+
+impl LoadReport {
+    /// A round-trip percentile p ∈ [0, 1], in µs.
+    pub fn round_trip_us(&self, p: f64) -> Option<f64> {
+        let sorted = &self.round_trip_ns;
+        (!sorted.is_empty()).then(|| sorted[((sorted.len() - 1) as f64 * p).round() as usize] as f64 / 1e3)
+    }
+
+    fn merge(&mut self, cart: CartStats) {
+        self.sent += cart.sent;
+        self.answered += cart.round_trip_ns.len() as u64;
+        self.deadline_misses += cart.misses;
+        self.errors += cart.errors;
+        self.falls += cart.falls;
+        self.round_trip_ns.extend(cart.round_trip_ns);
+    }
+}
+
+impl LoadReport {
+    /// The report as JSON, for scripts.
+    pub fn to_json(&self) -> serde_json::Value {
+        serde_json::json!({
+            "sent": self.sent,
+            "answered": self.answered,
+            "deadline_misses": self.deadline_misses,
+            "errors": self.errors,
+            "falls": self.falls,
+            "round_trip_us": {
+                "p50": self.round_trip_us(0.5),
+                "p90": self.round_trip_us(0.9),
+                "p99": self.round_trip_us(0.99),
+                "max": self.round_trip_us(1.0),
+            },
+            "server_cpu_percent": self.server_cpu_percent,
+            "server_rss_bytes": self.server_rss_bytes.map(|(before, after)| [before, after]),
+            "elapsed_s": self.elapsed.as_secs_f64(),
+        })
+    }
+}
+
+impl std::fmt::Display for LoadReport {
+    fn fmt(&self, formatter: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let us = |p: f64| self.round_trip_us(p).map_or("–".to_string(), |v| format!("{v:.0}"));
+        writeln!(
+            formatter,
+            "round trip µs      p50 {} p90 {} p99 {} max {}",
+            us(0.5),
+            us(0.9),
+            us(0.99),
+            us(1.0)
+        )?;
+        writeln!(
+            formatter,
+            "samples            sent {}, answered {}, deadline misses {}, errors {}, falls {}",
+            self.sent, self.answered, self.deadline_misses, self.errors, self.falls
+        )?;
+        if let Some(cpu) = self.server_cpu_percent {
+            writeln!(formatter, "server CPU         {cpu:.1} % of one core")?;
+        }
+        if let Some((before, after)) = self.server_rss_bytes {
+            writeln!(
+                formatter,
+                "server RSS         {:.1} MiB before, {:.1} MiB after",
+                before as f64 / 1048576.0,
+                after as f64 / 1048576.0
+            )?;
+        }
+        write!(formatter, "elapsed            {:.2} s", self.elapsed.as_secs_f64())
+    }
+}
+
+/// CPU time (user + system) of a process, in seconds, from /proc (USER_HZ = 100).
+pub fn process_cpu_seconds(pid: u32) -> Option<f64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // Fields after the command name, which is in parentheses and may hold spaces.
+    let fields: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
+    let ticks: u64 = fields.get(11)?.parse::<u64>().ok()? + fields.get(12)?.parse::<u64>().ok()?;
+    Some(ticks as f64 / 100.0)
+}
+
+/// Resident memory of a process, in bytes, from /proc.
+pub fn process_rss_bytes(pid: u32) -> Option<u64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let line = status.lines().find(|line| line.starts_with("VmRSS:"))?;
+    Some(line.split_whitespace().nth(1)?.parse::<u64>().ok()? * 1024)
+}
+
+#[derive(Debug, Default)]
+struct CartStats {
+    sent: u64,
+    misses: u64,
+    errors: u64,
+    falls: u64,
+    round_trip_ns: Vec<u64>,
+}
+
+/// Runs the load and returns its report.
+pub async fn run(options: &LoadOptions) -> Result<LoadReport, ClientError> {
+    let config = load_config(options.rate_hz);
+    let ts = config.ts;
+    let deadline = Duration::from_secs_f64(0.5 * ts);
+    let client = Arc::new(Client::connect(&options.connect, &options.prefix).await?);
+    let rss_before = options.server_pid.and_then(process_rss_bytes);
+
+    // Configure every session first (at most 16 at a time), then start together.
+    let mut laws = Vec::with_capacity(options.sessions);
+    for chunk in (0..options.sessions).collect::<Vec<_>>().chunks(16) {
+        let mut pending = Vec::new();
+        for &i in chunk {
+            let (client, config, echo) = (Arc::clone(&client), config.clone(), options.echo);
+            pending.push(tokio::spawn(async move {
+                if echo {
+                    return Ok(None);
+                }
+                client
+                    .configure(&format!("load-{i}"), &config, Duration::from_secs(10))
+                    .await
+                    .map(Some)
+            }));
+        }
+        for task in pending {
+            let info = task.await.map_err(|error| ClientError::Zenoh(error.to_string()))??;
+            laws.push(info.map(|info| FallbackLaw::from_session_info(&info)));
+        }
+    }
+
+    let cpu_before = options.server_pid.and_then(process_cpu_seconds);
+    let started = Instant::now();
+    let end = started + options.duration;
+    let mut carts = Vec::with_capacity(options.sessions);
+    for (i, law) in laws.into_iter().enumerate() {
+        let id = format!("load-{i}");
+        let link = match options.mode {
+            Mode::Query => SessionLink::Query(client.stepper(&id, deadline).await?),
+            Mode::Stream => SessionLink::Stream(client.stream(&id).await?),
+        };
+        let phase = Duration::from_secs_f64(ts * i as f64 / options.sessions.max(1) as f64);
+        let plant = SimulatedPlant::new(&config.plant).map_err(|error| ClientError::Zenoh(error.to_string()))?;
+        carts.push(tokio::spawn(cart(link, plant, law, ts, deadline, started + phase, end)));
+    }
+    let mut report = LoadReport::default();
+    for cart in carts {
+        report.merge(cart.await.map_err(|error| ClientError::Zenoh(error.to_string()))?);
+    }
+    report.elapsed = started.elapsed();
+    report.round_trip_ns.sort_unstable();
+    if let (Some(pid), Some(before)) = (options.server_pid, cpu_before) {
+        report.server_cpu_percent =
+            process_cpu_seconds(pid).map(|after| 100.0 * (after - before) / report.elapsed.as_secs_f64());
+    }
+    if let (Some(before), Some(after)) = (rss_before, options.server_pid.and_then(process_rss_bytes)) {
+        report.server_rss_bytes = Some((before, after));
+    }
+    if let Ok(client) = Arc::try_unwrap(client) {
+        client.close().await;
+    }
+    Ok(report)
+}
+
+/// One cart: a tilted pendulum held upright, at the rate, until `end`.
+async fn cart(
+    link: SessionLink,
+    plant: SimulatedPlant,
+    law: Option<FallbackLaw>,
+    ts: f64,
+    deadline: Duration,
+    first_tick: Instant,
+    end: Instant,
+) -> CartStats {
+    let mut stats = CartStats::default();
+    let upright = [0.0, 0.0, 0.05, 0.0];
+    let mut state = upright.to_vec();
+    let mut previous: Option<(Vec<f64>, f64)> = None;
+    let mut plan = PlanBuffer::default();
+    let mut ticks = tokio::time::interval_at(first_tick, Duration::from_secs_f64(ts));
+    ticks.set_missed_tick_behavior(MissedTickBehavior::Skip);
+    let mut seq = 0;
+    loop {
+        let tick = ticks.tick().await;
+        if tick >= end {
+            break;
+        }
+        seq += 1;
+        let measurement = Measurement {
+            seq,
+            t: None,
+            state: state.clone(),
+            reference: ReferenceValue::SetPoint(0.0),
+            u_applied: previous.as_ref().map(|(_, u)| *u),
+        };
+        let sent = Instant::now();
+        stats.sent += 1;
+        let reply = tokio::time::timeout(deadline, link.exchange(&measurement, sent + deadline)).await;
+        let previous_u = previous.as_ref().map_or(0.0, |(_, u)| *u);
+        let u = match reply {
+            Ok(Ok(command)) if command.u.is_finite() => {
+                stats.round_trip_ns.push(sent.elapsed().as_nanos() as u64);
+                plan.refill(&command.u_plan);
+                command.u
+            }
+            other => {
+                if let Ok(Err(ClientError::Server(_))) = other {
+                    stats.errors += 1;
+                }
+                stats.misses += 1;
+                plan.take_next().unwrap_or_else(|| {
+                    law.as_ref().map_or(previous_u, |law| {
+                        law.control(&state, previous.as_ref().map(|(x, _)| x.as_slice()), previous_u, 0.0)
+                    })
+                })
+            }
+        };
+        previous = Some((state.clone(), u));
+        plant.advance(&mut state, u, ts, 4);
+        if !(state.iter().all(|value| value.is_finite()) && state[2].abs() < 0.35) {
+            // Against the echo peer (no law, canned forces) a fall means nothing.
+            stats.falls += u64::from(law.is_some());
+            state = upright.to_vec();
+        }
+    }
+    stats
+}
+
+/// Only the seq of a Measurement: all the echo peer reads.
+#[derive(serde::Deserialize)]
+struct SeqOnly {
+    seq: u64,
+}
+
+/// A Command of the size the server sends, for the echo peer to answer with.
+fn echo_command(seq: u64, nc: usize) -> Vec<u8> {
+    let command = Command {
+        seq,
+        u: 1.234_567_890_123,
+        du: 0.123_456_789_012,
+        u_plan: vec![1.234_567_890_123; nc],
+        cost: 12.345_678_901_23,
+        status: SolveStatus::Unconstrained,
+        iterations: 0,
+        active: Vec::new(),
+        violation: 0.0,
+        solve_ns: 1000,
+    };
+    serde_json::to_vec(&command).unwrap_or_default()
+}
+
+/// `zmpc-agent echo`: answers `P/session/*/step` queries and `P/session/*/measurement`
+/// puts with a Command of the usual size, without any controller. Calls `on_ready` once
+/// it answers, and runs until `shutdown` resolves.
+pub async fn echo(
+    listen: &[String],
+    prefix: &str,
+    rate_hz: f64,
+    on_ready: impl FnOnce(),
+    shutdown: impl std::future::Future<Output = ()>,
+) -> Result<(), ClientError> {
+    let keys = KeySpace::new(prefix)?;
+    let mut config = zenoh::Config::default();
+    let zenoh_error = |error: zenoh::Error| ClientError::Zenoh(error.to_string());
+    config.insert_json5("mode", "\"router\"").map_err(zenoh_error)?;
+    config
+        .insert_json5("scouting/multicast/enabled", "false")
+        .map_err(zenoh_error)?;
+    let endpoints = serde_json::to_string(listen).map_err(|error| ClientError::Zenoh(error.to_string()))?;
+    config
+        .insert_json5("listen/endpoints", &endpoints)
+        .map_err(zenoh_error)?;
+    let session = zenoh::open(config).await.map_err(zenoh_error)?;
+    let nc = load_config(rate_hz).nc;
+    let steps = session
+        .declare_queryable(keys.all_sessions(Channel::Step))
+        .await
+        .map_err(zenoh_error)?;
+    let measurements = session
+        .declare_subscriber(keys.all_sessions(Channel::Measurement))
+        .await
+        .map_err(zenoh_error)?;
+    on_ready();
+    let query_loop = async {
+        while let Ok(query) = steps.recv_async().await {
+            let payload = query
+                .payload()
+                .map(|bytes| bytes.to_bytes().into_owned())
+                .unwrap_or_default();
+            let seq = decode_json::<SeqOnly>(&payload, MAX_PAYLOAD_BYTES).map_or(0, |m| m.seq);
+            let _ = query.reply(query.key_expr().clone(), echo_command(seq, nc)).await;
+        }
+    };
+    let stream_loop = async {
+        while let Ok(sample) = measurements.recv_async().await {
+            let Some(id) = keys.session_id_of(sample.key_expr().as_str(), Channel::Measurement) else {
+                continue;
+            };
+            let seq = decode_json::<SeqOnly>(&sample.payload().to_bytes(), MAX_PAYLOAD_BYTES).map_or(0, |m| m.seq);
+            let _ = session
+                .put(keys.session(id, Channel::Command), echo_command(seq, nc))
+                .express(true)
+                .await;
+        }
+    };
+    tokio::select! {
+        () = query_loop => {}
+        () = stream_loop => {}
+        () = shutdown => {}
+    }
+    session.close().await.map_err(zenoh_error)
+}

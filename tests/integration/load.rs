@@ -1,0 +1,80 @@
+//! `zmpc-agent load` against a real server and against the echo peer of its baseline.
+
+use std::time::Duration;
+
+use zmpc_client::agent::Mode;
+use zmpc_client::load::{self, LoadOptions};
+use zmpc_tests::{TempDir, free_port, start_server, within};
+
+fn options(endpoint: &str, mode: Mode, echo: bool) -> LoadOptions {
+    LoadOptions {
+        connect: vec![endpoint.to_string()],
+        prefix: "zmpc".to_string(),
+        sessions: 4,
+        rate_hz: 50.0,
+        duration: Duration::from_millis(1000),
+        mode,
+        echo,
+        server_pid: Some(std::process::id()),
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn load_runs_carts_against_the_server_and_the_echo_peer() {
+    let data = TempDir::new("load");
+    let server = start_server(data.path(), None).await;
+    for mode in [Mode::Stream, Mode::Query] {
+        let report = within(30.0, load::run(&options(&server.endpoint, mode, false)))
+            .await
+            .expect("load runs");
+        // 4 carts × 50 Hz × 1 s, give or take the first and last tick.
+        assert!((180..=204).contains(&report.sent), "{mode:?}: sent {}", report.sent);
+        assert!(
+            report.answered * 10 >= report.sent * 9,
+            "{mode:?}: answered {} of {}",
+            report.answered,
+            report.sent
+        );
+        assert_eq!(report.answered + report.deadline_misses, report.sent);
+        assert_eq!(report.errors, 0);
+        assert_eq!(report.falls, 0, "{mode:?}: the carts stay up");
+        assert!(report.round_trip_us(0.5).expect("p50") > 0.0);
+        assert!(report.server_cpu_percent.is_some() && report.server_rss_bytes.is_some());
+    }
+    let status = server
+        .server
+        .registry()
+        .status("load-3")
+        .expect("the carts configured their sessions");
+    assert!(status.stats.steps > 0);
+    within(20.0, server.server.shutdown()).await;
+
+    let port = free_port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let (ready, is_ready) = tokio::sync::oneshot::channel::<()>();
+    let echo = tokio::spawn(async move {
+        let on_ready = move || {
+            let _ = ready.send(());
+        };
+        load::echo(&[format!("tcp/127.0.0.1:{port}")], "zmpc", 50.0, on_ready, async {
+            let _ = stopped.await;
+        })
+        .await
+    });
+    within(20.0, is_ready).await.expect("the echo peer starts");
+    let report = within(30.0, load::run(&options(&endpoint, Mode::Query, true)))
+        .await
+        .expect("load runs");
+    assert!(
+        report.answered * 10 >= report.sent * 9,
+        "answered {} of {}",
+        report.answered,
+        report.sent
+    );
+    let _ = stop.send(());
+    within(10.0, echo)
+        .await
+        .expect("echo task")
+        .expect("echo stops cleanly");
+}
