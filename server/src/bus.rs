@@ -8,6 +8,7 @@
 //! cart that has already fallen back.
 
 use std::collections::{HashMap, VecDeque};
+use std::future::Future;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -15,7 +16,8 @@ use tokio::sync::Notify;
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 use zenoh::Session;
-use zenoh::query::Query;
+use zenoh::handlers::FifoChannelHandler;
+use zenoh::query::{Query, Queryable};
 use zenoh::sample::Sample;
 use zmpc_proto::{Channel, ErrorReply, KeySpace};
 
@@ -71,28 +73,11 @@ pub async fn start(session: Session, keys: KeySpace, registry: Arc<Registry>) ->
         tasks: tasks.clone(),
     });
 
-    let (ctx, stop) = (Arc::clone(&context), cancel.clone());
-    tasks.spawn(async move {
-        loop {
-            let query = tokio::select! {
-                _ = stop.cancelled() => break,
-                query = config_queryable.recv_async() => match query { Ok(query) => query, Err(_) => break },
-            };
-            let task_ctx = Arc::clone(&ctx);
-            ctx.tasks.spawn(async move { handle_config(&task_ctx, query).await });
-        }
+    serve_queries(&context, &cancel, config_queryable, |ctx, query| async move {
+        handle_config(&ctx, query).await
     });
-
-    let (ctx, stop) = (Arc::clone(&context), cancel.clone());
-    tasks.spawn(async move {
-        loop {
-            let query = tokio::select! {
-                _ = stop.cancelled() => break,
-                query = step_queryable.recv_async() => match query { Ok(query) => query, Err(_) => break },
-            };
-            let task_ctx = Arc::clone(&ctx);
-            ctx.tasks.spawn(async move { handle_step(&task_ctx, query).await });
-        }
+    serve_queries(&context, &cancel, step_queryable, |ctx, query| async move {
+        handle_step(&ctx, query).await
     });
 
     let (ctx, stop) = (Arc::clone(&context), cancel.clone());
@@ -113,6 +98,28 @@ pub async fn start(session: Session, keys: KeySpace, registry: Arc<Registry>) ->
     });
     tasks.close();
     Ok(Bus { cancel, tasks })
+}
+
+/// Receives the queries of `queryable` until `stop`, each handled in its own task.
+fn serve_queries<Handle, Handling>(
+    context: &Arc<Context>,
+    stop: &CancellationToken,
+    queryable: Queryable<FifoChannelHandler<Query>>,
+    handle: Handle,
+) where
+    Handle: Fn(Arc<Context>, Query) -> Handling + Send + 'static,
+    Handling: Future<Output = ()> + Send + 'static,
+{
+    let (ctx, stop) = (Arc::clone(context), stop.clone());
+    context.tasks.spawn(async move {
+        loop {
+            let query = tokio::select! {
+                _ = stop.cancelled() => break,
+                query = queryable.recv_async() => match query { Ok(query) => query, Err(_) => break },
+            };
+            ctx.tasks.spawn(handle(Arc::clone(&ctx), query));
+        }
+    });
 }
 
 impl Bus {

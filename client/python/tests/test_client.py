@@ -25,7 +25,7 @@ def test_config_round_trip(server):
         assert fetched == info.config
         # Every default is filled in.
         assert fetched["plant"]["cart_pendulum"]["cart_mass"] == 4.0
-        assert fetched["solver"] == {"max_iterations": 38, "tolerance": 1e-7}
+        assert fetched["solver"] == {"kind": "hildreth", "max_iterations": 38, "tolerance": 1e-7}
 
 
 def rust_trajectory(binaries, tmp_path):
