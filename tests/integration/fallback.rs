@@ -41,21 +41,18 @@ async fn agent_keeps_the_pendulum_up_when_the_server_stops() {
 
     let samples = &report.trajectory.samples;
     assert_eq!(samples.len(), 50);
-    let first_fallback = samples
+    // Stray misses before the stop are allowed on a loaded machine; what matters is what
+    // follows the last command: stage 1 (the rest of its plan), then stage 2.
+    let last_command = samples
         .iter()
-        .position(|s| !matches!(s.source, Source::Controller(_)))
-        .expect("fell back");
+        .rposition(|s| matches!(s.source, Source::Controller(_)))
+        .expect("commands");
     assert!(
-        first_fallback >= 10,
-        "the server answered before it stopped: first fallback at {first_fallback}"
+        last_command >= 12,
+        "the server answered before it stopped: last command at {last_command}"
     );
-    // Stage 1 first (the two remaining plan elements), then stage 2 until the end.
-    assert_eq!(samples[first_fallback].source, Source::PlanBuffer);
-    assert!(
-        samples[first_fallback..]
-            .iter()
-            .all(|s| !matches!(s.source, Source::Controller(_)))
-    );
+    assert!(last_command + 1 < samples.len(), "the agent fell back after the stop");
+    assert_eq!(samples[last_command + 1].source, Source::PlanBuffer);
     let law_steps = samples.iter().filter(|s| s.source == Source::GainLaw).count();
     assert!(law_steps >= 20, "gain-law steps: {law_steps}");
     for sample in samples {

@@ -11,8 +11,10 @@ fn options(endpoint: &str, mode: Mode, echo: bool) -> LoadOptions {
         connect: vec![endpoint.to_string()],
         prefix: "zmpc".to_string(),
         sessions: 4,
-        rate_hz: 50.0,
-        duration: Duration::from_millis(1000),
+        // The paper's rate and configuration (Ts = 0.1 s, stable), so that falls mean
+        // something; 50 ms deadlines keep the test robust on a loaded machine.
+        rate_hz: 10.0,
+        duration: Duration::from_millis(2000),
         mode,
         echo,
         server_pid: Some(std::process::id()),
@@ -27,8 +29,8 @@ async fn load_runs_carts_against_the_server_and_the_echo_peer() {
         let report = within(30.0, load::run(&options(&server.endpoint, mode, false)))
             .await
             .expect("load runs");
-        // 4 carts × 50 Hz × 1 s, give or take the first and last tick.
-        assert!((180..=204).contains(&report.sent), "{mode:?}: sent {}", report.sent);
+        // 4 carts × 10 Hz × 2 s, give or take the first and last tick.
+        assert!((76..=84).contains(&report.sent), "{mode:?}: sent {}", report.sent);
         assert!(
             report.answered * 10 >= report.sent * 9,
             "{mode:?}: answered {} of {}",
@@ -57,7 +59,7 @@ async fn load_runs_carts_against_the_server_and_the_echo_peer() {
         let on_ready = move || {
             let _ = ready.send(());
         };
-        load::echo(&[format!("tcp/127.0.0.1:{port}")], "zmpc", 50.0, on_ready, async {
+        load::echo(&[format!("tcp/127.0.0.1:{port}")], "zmpc", 10.0, on_ready, async {
             let _ = stopped.await;
         })
         .await

@@ -44,8 +44,11 @@ def advance(s, force):
     return s
 
 
-def run(client, session_id, mode="stream", steps=STEPS):
-    """Runs the experiment; returns one dict per sample (k, t, r, state, u, source, rtt)."""
+def run(client, session_id, mode="stream", steps=STEPS, deadline=TS / 2):
+    """Runs the experiment; returns one dict per sample (k, t, r, state, u, source, rtt).
+
+    `deadline` (s) is how long each sample waits for its command before falling back.
+    """
     info = client.configure(session_id, {"constraints": {"du": [-10, 10]}})
     law = FallbackLaw.from_session_info(info)
     stream = client.stream(session_id) if mode == "stream" else None
@@ -57,9 +60,9 @@ def run(client, session_id, mode="stream", steps=STEPS):
         try:
             if stream is not None:
                 stream.send(state, r, seq=k + 1, u_applied=u_applied, t=t)
-                command = stream.recv(timeout=TS / 2)
+                command = stream.recv(timeout=deadline)
             else:
-                command = client.step(session_id, state, r, seq=k + 1, u_applied=u_applied, t=t, timeout=TS / 2)
+                command = client.step(session_id, state, r, seq=k + 1, u_applied=u_applied, t=t, timeout=deadline)
             u, source, plan = command.u, command.status, command.u_plan[1:]
         except ZmpcTimeout:
             if plan:

@@ -42,7 +42,8 @@ def rust_trajectory(binaries, tmp_path):
 @pytest.mark.parametrize("mode", ["step", "stream"])
 def test_paper_scenario_matches_the_rust_simulation(server, binaries, agent_module, tmp_path, mode):
     with Client(server.endpoint, timeout=2.0) as client:
-        rows = agent_module.run(client, f"py-{mode}", mode=mode)
+        # A generous deadline: the comparison needs every command, even on a loaded machine.
+        rows = agent_module.run(client, f"py-{mode}", mode=mode, deadline=2.0)
     expected = rust_trajectory(binaries, tmp_path)
     assert len(rows) == len(expected) == 150
     for row, reference in zip(rows, expected):
