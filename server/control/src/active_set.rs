@@ -149,7 +149,9 @@ impl ActiveSet {
     fn warm_start(&mut self) {
         let rows = self.dual.n_constraints();
         self.working.clear();
-        self.working.extend(self.warm.iter().copied().filter(|&row| row < rows));
+        let n = self.dual.n_variables();
+        self.working
+            .extend(self.warm.iter().copied().filter(|&row| row < rows).take(n));
         loop {
             if self.working.is_empty() {
                 self.lambda_working.clear();
@@ -247,11 +249,10 @@ impl ActiveSet {
                         *value -= coefficient * scale;
                     }
                 }
-                let full_step = if schur > 1e-12 * self.dual.H[(p, p)].max(f64::MIN_POSITIVE) {
-                    excess / schur
-                } else {
-                    f64::INFINITY
-                };
+                // With n unknowns at most n rows are independent: when W is full, p is
+                // dependent on it whatever rounding makes of its Schur complement.
+                let independent = q < n && schur > 1e-12 * self.dual.H[(p, p)].max(f64::MIN_POSITIVE);
+                let full_step = if independent { excess / schur } else { f64::INFINITY };
                 let (partial_step, blocking) = (0..q)
                     .filter(|&j| self.r[j] < 0.0)
                     .map(|j| (self.lambda_working[j] / -self.r[j], j))
