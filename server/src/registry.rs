@@ -305,41 +305,42 @@ impl Registry {
         Ok(())
     }
 
-    /// Decodes a Measurement payload and steps session `id`. On error, returns the seq
+    /// Counts a refusal in the metrics and pairs it with the seq, for the error reply.
+    fn refused(&self, seq: Option<u64>, error: ServiceError) -> (Option<u64>, ServiceError) {
+        self.metrics.record_error(error.code());
+        (seq, error)
+    }
+
+    /// Decodes a Measurement payload and steps `session`. On error, returns the seq
     /// when it could be read, for the error reply.
-    pub fn step_payload(
+    fn step_payload(
         &self,
-        id: &str,
+        session: &Session,
         payload: &[u8],
         transport: Transport,
     ) -> Result<Command, (Option<u64>, ServiceError)> {
-        let result = self.session(id).map_err(|error| (None, error)).and_then(|session| {
-            let measurement: Measurement = decode_json(payload, MAX_PAYLOAD_BYTES)
-                .map_err(|error| (None, ServiceError::decode("Measurement", error)))?;
-            self.step_session(&session, &measurement, transport)
-                .map_err(|error| (Some(measurement.seq), error))
-        });
-        if let Err((_, error)) = &result {
-            self.metrics.record_error(error.code());
-        }
-        result
+        let measurement: Measurement = decode_json(payload, MAX_PAYLOAD_BYTES)
+            .map_err(|error| self.refused(None, ServiceError::decode("Measurement", error)))?;
+        self.step_session(session, &measurement, transport)
+            .map_err(|error| self.refused(Some(measurement.seq), error))
     }
 
-    /// [`Registry::step_payload`] on the right pool: inline for ordinary sessions, on the
-    /// blocking pool for sessions whose worst-case step is heavy (large QPs), so that
-    /// no async worker stalls.
+    /// Decodes a Measurement payload and steps session `id`, on the right pool: inline
+    /// for ordinary sessions, on the blocking pool for sessions whose worst-case step is
+    /// heavy (large QPs), so that no async worker stalls. On error, returns the seq when
+    /// it could be read, for the error reply.
     pub async fn step_on_pool(
         registry: &Arc<Registry>,
         id: &str,
         payload: Vec<u8>,
         transport: Transport,
     ) -> Result<Command, (Option<u64>, ServiceError)> {
-        let heavy = registry.session(id).map(|session| session.is_heavy()).unwrap_or(false);
-        if !heavy {
-            return registry.step_payload(id, &payload, transport);
+        let session = registry.session(id).map_err(|error| registry.refused(None, error))?;
+        if !session.is_heavy() {
+            return registry.step_payload(&session, &payload, transport);
         }
-        let (registry, id) = (Arc::clone(registry), id.to_string());
-        tokio::task::spawn_blocking(move || registry.step_payload(&id, &payload, transport))
+        let registry = Arc::clone(registry);
+        tokio::task::spawn_blocking(move || registry.step_payload(&session, &payload, transport))
             .await
             .unwrap_or_else(|error| Err((None, ServiceError::Internal(error.to_string()))))
     }

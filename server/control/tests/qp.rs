@@ -35,6 +35,15 @@ fn hessian_of(controller: &Controller) -> DMatrix<f64> {
     (phi.transpose() * phi + DMatrix::identity(nc, nc) * controller.config().rw) * 2.0
 }
 
+/// ΔU agrees with Clarabel's to 1e-3 N: on the controller's ill-conditioned Hessian
+/// (rw = 0.001) Clarabel's interior-point tolerance shows in x long before it shows in
+/// the objective or the KKT conditions, which the callers check tightly.
+fn assert_near_clarabel(k: usize, delta_u: &[f64], x_reference: &[f64]) {
+    for (j, (ours, theirs)) in delta_u.iter().zip(x_reference).enumerate() {
+        assert!((ours - theirs).abs() < 1e-3, "k={k} ΔU[{j}] {ours} vs {theirs}");
+    }
+}
+
 /// ΔU from a step's plan: u(k+j) − u(k+j−1), with u(k−1) = u(k) − Δu(k).
 fn delta_u_of(output: &StepOutput<'_>) -> Vec<f64> {
     let mut last = output.u - output.delta_u;
@@ -125,14 +134,7 @@ fn controller_qps_agree_with_clarabel() {
                 (hildreth_objective - clarabel_objective).abs() <= 1e-10 * clarabel_objective.abs().max(1.0),
                 "k={k} objective {hildreth_objective} vs {clarabel_objective}"
             );
-            for j in 0..3 {
-                assert!(
-                    (delta_u[j] - x_reference[j]).abs() < 1e-3,
-                    "k={k} ΔU[{j}] {} vs {}",
-                    delta_u[j],
-                    x_reference[j]
-                );
-            }
+            assert_near_clarabel(k, &delta_u, &x_reference);
             compared += 1;
         }
         plant.advance(&mut state, u, config.ts, 10);
@@ -238,14 +240,7 @@ fn active_set_controller_solves_the_hard_bounded_qps_exactly() {
             );
             let solver = clarabel.get_or_insert_with(|| ClarabelQp::new(&E, &M, g, b, true));
             let (x_reference, _) = solver.solve(g, b);
-            for j in 0..3 {
-                assert!(
-                    (delta_u[j] - x_reference[j]).abs() < 1e-3,
-                    "k={k} ΔU[{j}] {} vs {}",
-                    delta_u[j],
-                    x_reference[j]
-                );
-            }
+            assert_near_clarabel(k, &delta_u, &x_reference);
             compared += 1;
         }
         plant.advance(&mut state, u, config.ts, 10);
