@@ -27,7 +27,7 @@ pub use config::{
 pub use decode::{DecodeError, decode_json};
 pub use keys::{Channel, KeyError, KeySpace, validate_session_id};
 pub use message::{
-    Command, ErrorBody, ErrorCode, ErrorReply, Gains, Measurement, ReferenceValue, SessionInfo, SessionList,
+    Command, ErrorBody, ErrorCode, ErrorReply, Gains, Measurement, ReferenceValue, SeqOrder, SessionInfo, SessionList,
     SessionListEntry, SessionStats, SessionStatus, SolveStatus,
 };
 pub use scenario::{Scenario, SetPointChange};

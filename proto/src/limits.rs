@@ -15,6 +15,9 @@ pub const MAX_STATES: usize = 32;
 pub const MAX_CONSTRAINT_ROWS: usize = 1000;
 /// Largest accepted `solver.max_iterations` (Hildreth sweeps per step).
 pub const MAX_ITERATIONS: usize = 10_000;
+/// Largest accepted `lead` of a Measurement, in samples (delay compensation at the
+/// server keeps this many past Commands per session).
+pub const MAX_LEAD: u32 = 50;
 /// Largest accepted number of steps in one offline scenario.
 pub const MAX_SCENARIO_STEPS: usize = 10_000_000;
 /// Largest accepted number of RK4 substeps per sample in one offline scenario.

@@ -26,6 +26,43 @@ pub struct Measurement {
     /// last command (clipped at the edge, or a fallback). Replaces the controller's u(k−1).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub u_applied: Option<f64>,
+    /// Delay compensation at the server: `state` is x(k), measured `lead` samples before
+    /// the sample this seq is for (k = seq − 1 − lead), and `u_applied` is the force the
+    /// edge applies from sample k on. The server predicts x(seq − 1) from x(k) with the
+    /// plant model through u_applied and its own Commands for the samples in between (a
+    /// missing one replaced by the plan the edge falls back on), then solves for that
+    /// sample. At most `limits::MAX_LEAD`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lead: Option<u32>,
+}
+
+/// Where a Measurement's seq stands against the last one a controller answered: the
+/// seq rules every transport applies.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SeqOrder {
+    /// The first Measurement of the controller's life: any seq.
+    First,
+    /// The next seq: x(k−1) is one period old.
+    Next,
+    /// A seq past the next one: the edge ran on a fallback meanwhile.
+    AfterGap,
+    /// The last seq again: answered with the same Command.
+    Repeat,
+    /// An older seq: refused as `stale_measurement`.
+    Stale,
+}
+
+impl SeqOrder {
+    /// Classifies `seq` against the last answered seq, if any.
+    pub fn of(seq: u64, last: Option<u64>) -> Self {
+        match last {
+            None => SeqOrder::First,
+            Some(last) if seq == last => SeqOrder::Repeat,
+            Some(last) if seq < last => SeqOrder::Stale,
+            Some(last) if seq == last + 1 => SeqOrder::Next,
+            Some(_) => SeqOrder::AfterGap,
+        }
+    }
 }
 
 /// A set-point held over the window, or a preview of np future set-points.

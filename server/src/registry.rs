@@ -9,12 +9,11 @@
 
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex, MutexGuard, RwLock};
-use std::time::Instant;
 
-use zmpc_control::{Controller, Reference};
+use zmpc_control::{Controller, Refusal, SessionController};
 use zmpc_proto::{
-    Command, Measurement, ReferenceValue, SessionConfig, SessionInfo, SessionList, SessionListEntry, SessionStats,
-    SessionStatus, decode_json, limits::MAX_PAYLOAD_BYTES, validate_session_id,
+    Command, Measurement, SessionConfig, SessionInfo, SessionList, SessionListEntry, SessionStats, SessionStatus,
+    decode_json, limits::MAX_PAYLOAD_BYTES, validate_session_id,
 };
 
 use crate::error::ServiceError;
@@ -52,12 +51,11 @@ impl Session {
 
 #[derive(Debug)]
 struct SessionState {
-    /// The controller; its memory is x(k−1), u(k−1).
-    controller: Controller,
+    /// The controller behind the seq rules; its memory is x(k−1), u(k−1), the last
+    /// Command (replayed for a repeated seq) and the recent plans (for `lead`).
+    session: SessionController,
     /// What `configure` returned.
     info: SessionInfo,
-    /// The last Command sent, replayed for a repeated seq.
-    last_command: Option<Command>,
     /// Steps answered.
     steps: u64,
     /// Measurements refused.
@@ -69,11 +67,10 @@ struct SessionState {
 }
 
 impl SessionState {
-    fn new(controller: Controller, info: SessionInfo) -> Self {
+    fn new(session: SessionController, info: SessionInfo) -> Self {
         Self {
-            controller,
+            session,
             info,
-            last_command: None,
             steps: 0,
             errors: 0,
             solve_ns: Vec::with_capacity(SOLVE_TIME_WINDOW),
@@ -98,7 +95,7 @@ impl SessionState {
         SessionStats {
             steps: self.steps,
             errors: self.errors,
-            last_command: self.last_command.clone(),
+            last_command: self.session.last_command().cloned(),
             solve_ns_p50: percentile(0.5),
             solve_ns_p99: percentile(0.99),
         }
@@ -119,30 +116,18 @@ pub struct Registry {
 }
 
 /// Builds the controller and its SessionInfo from a config.
-fn build(id: &str, config: &SessionConfig) -> Result<(Controller, SessionInfo), ServiceError> {
+fn build(id: &str, config: &SessionConfig) -> Result<(SessionController, SessionInfo), ServiceError> {
     let controller = Controller::new(config).map_err(ServiceError::BadConfig)?;
-    let info = SessionInfo {
-        id: id.to_string(),
-        config: controller.config().clone(),
-        gains: controller.gains().clone(),
-        spectral_radius: controller.spectral_radius(),
-        warnings: controller.warnings().to_vec(),
-    };
-    Ok((controller, info))
+    let info = controller.info(id);
+    let session = SessionController::new(controller).map_err(ServiceError::BadConfig)?;
+    Ok((session, info))
 }
 
-fn new_session(controller: Controller, info: SessionInfo) -> Arc<Session> {
+fn new_session(controller: SessionController, info: SessionInfo) -> Arc<Session> {
     Arc::new(Session {
-        heavy: controller.worst_case_work() > HEAVY_STEP_WORK,
+        heavy: controller.controller().worst_case_work() > HEAVY_STEP_WORK,
         state: Mutex::new(SessionState::new(controller, info)),
     })
-}
-
-fn reference_of(measurement: &Measurement) -> Reference<'_> {
-    match &measurement.reference {
-        ReferenceValue::SetPoint(value) => Reference::SetPoint(*value),
-        ReferenceValue::Preview(values) => Reference::Preview(values),
-    }
 }
 
 impl Registry {
@@ -300,8 +285,7 @@ impl Registry {
     pub fn reset(&self, id: &str) -> Result<(), ServiceError> {
         let session = self.session(id)?;
         let mut state = session.lock()?;
-        state.controller.reset();
-        state.last_command = None;
+        state.session.reset();
         Ok(())
     }
 
@@ -355,51 +339,19 @@ impl Registry {
         transport: Transport,
     ) -> Result<Command, ServiceError> {
         let mut state = session.lock()?;
-        let mut samples_missed = false;
-        if let Some(last) = &state.last_command {
-            if measurement.seq == last.seq {
-                return Ok(last.clone());
-            }
-            let last_seq = last.seq;
-            if measurement.seq < last_seq {
+        let command = match state.session.answer(measurement) {
+            Ok(command) => command,
+            Err(refusal) => {
                 state.errors += 1;
-                return Err(ServiceError::StaleMeasurement {
-                    seq: measurement.seq,
-                    last: last_seq,
+                return Err(match refusal {
+                    Refusal::Stale { seq, last } => ServiceError::StaleMeasurement { seq, last },
+                    Refusal::Step(error) => ServiceError::BadMeasurement(error),
                 });
             }
-            // A gap in seq: the edge ran on its fallback meanwhile (see `step_after_gap`).
-            samples_missed = measurement.seq > last_seq + 1;
-        }
-        let started = Instant::now();
-        let stepped = state.controller.step_after_gap(
-            &measurement.state,
-            reference_of(measurement),
-            measurement.u_applied,
-            samples_missed,
-        );
-        let solve_ns = started.elapsed().as_nanos() as u64;
-        let command = match stepped {
-            Ok(output) => Command {
-                seq: measurement.seq,
-                u: output.u,
-                du: output.delta_u,
-                u_plan: output.u_plan.to_vec(),
-                cost: output.cost,
-                status: output.status,
-                iterations: output.iterations as u32,
-                active: output.active.iter().map(|&row| row as u32).collect(),
-                violation: output.violation,
-                solve_ns,
-            },
-            Err(error) => {
-                state.errors += 1;
-                return Err(ServiceError::BadMeasurement(error));
-            }
         };
+        let solve_ns = command.solve_ns;
         state.steps += 1;
         state.record_solve(solve_ns);
-        state.last_command = Some(command.clone());
         drop(state);
         self.metrics.record_step(transport, solve_ns);
         Ok(command)

@@ -46,6 +46,15 @@ pub enum Reference<'a> {
     Preview(&'a [f64]),
 }
 
+impl<'a> From<&'a zmpc_proto::ReferenceValue> for Reference<'a> {
+    fn from(value: &'a zmpc_proto::ReferenceValue) -> Self {
+        match value {
+            zmpc_proto::ReferenceValue::SetPoint(r) => Reference::SetPoint(*r),
+            zmpc_proto::ReferenceValue::Preview(values) => Reference::Preview(values),
+        }
+    }
+}
+
 /// The outcome of one [`Controller::step`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct StepOutput<'a> {
@@ -65,6 +74,25 @@ pub struct StepOutput<'a> {
     pub active: &'a [usize],
     /// Largest constraint violation of the returned ΔU (0 when feasible).
     pub violation: f64,
+}
+
+impl StepOutput<'_> {
+    /// The Command that answers Measurement `seq` with this output; `solve_ns` is the
+    /// measured solve time.
+    pub fn command(&self, seq: u64, solve_ns: u64) -> zmpc_proto::Command {
+        zmpc_proto::Command {
+            seq,
+            u: self.u,
+            du: self.delta_u,
+            u_plan: self.u_plan.to_vec(),
+            cost: self.cost,
+            status: self.status,
+            iterations: self.iterations as u32,
+            active: self.active.iter().map(|&row| row as u32).collect(),
+            violation: self.violation,
+            solve_ns,
+        }
+    }
 }
 
 /// Prediction of one constrained plant state over the horizon.
@@ -110,6 +138,8 @@ struct Workspace {
     u_plan: Vec<f64>,
     /// The right-hand side b of the constraints (rows).
     b: Vec<f64>,
+    /// x(k) − Bm·u(k−1) (n), for the estimate of x(k−1) after a gap.
+    scratch_state: Vec<f64>,
 }
 
 /// An MPC controller for one plant: built once from a validated configuration, then
@@ -124,6 +154,8 @@ pub struct Controller {
     am: DMatrix<f64>,
     /// The discrete plant input vector Bm.
     bm: DVector<f64>,
+    /// Am⁻¹, to estimate x(k−1) after a gap (None if Am is singular).
+    am_inverse: Option<DMatrix<f64>>,
     /// The tracked output row (first row of C).
     c: RowDVector<f64>,
     /// The augmented model of the tracked output (eq. 10).
@@ -257,6 +289,7 @@ impl Controller {
             config: config.clone(),
             n_states,
             minus_two_phi_t: phi.transpose() * -2.0,
+            am_inverse: am.clone().try_inverse(),
             am,
             bm,
             c,
@@ -274,6 +307,7 @@ impl Controller {
                 previous_u: 0.0,
             },
             work: Workspace {
+                scratch_state: vec![0.0; n_states],
                 x_aug: vec![0.0; n_aug],
                 x_aug_state: vec![0.0; n_aug],
                 tracking_error: vec![0.0; np],
@@ -303,8 +337,10 @@ impl Controller {
 
     /// As [`Controller::step`], but with `samples_missed` the controller's x(k−1) is
     /// more than one period old (the edge ran on a fallback), so x(k) − x(k−1) is not
-    /// the one-sample increment the augmented model needs: the step takes Δx = 0, as
-    /// after creation. `u_applied` re-syncs u(k−1).
+    /// the one-sample increment the augmented model needs. The step estimates x(k−1)
+    /// from the model instead, as the state that u(k−1) carried to x(k):
+    /// x̂(k−1) = Am⁻¹(x(k) − Bm·u(k−1)), so Δx = x(k) − x̂(k−1); for a singular Am it
+    /// takes Δx = 0, as after creation. `u_applied` re-syncs u(k−1).
     pub fn step_after_gap(
         &mut self,
         state: &[f64],
@@ -319,13 +355,24 @@ impl Controller {
         let continuous = self.memory.has_previous && !samples_missed;
         let work = &mut self.work;
 
-        // x_aug(k) = [Δx(k); y(k)], with Δx = 0 on the first step and after a gap.
-        for i in 0..n {
-            work.x_aug[i] = if continuous {
-                state[i] - self.memory.previous_state[i]
-            } else {
-                0.0
-            };
+        // x_aug(k) = [Δx(k); y(k)], with Δx = 0 on the first step, and after a gap
+        // Δx = x(k) − Am⁻¹(x(k) − Bm·u(k−1)).
+        match (&self.am_inverse, continuous, samples_missed) {
+            (_, true, _) => {
+                for i in 0..n {
+                    work.x_aug[i] = state[i] - self.memory.previous_state[i];
+                }
+            }
+            (Some(am_inverse), false, true) => {
+                for i in 0..n {
+                    work.scratch_state[i] = state[i] - self.bm[i] * previous_u;
+                }
+                for i in 0..n {
+                    let previous: f64 = (0..n).map(|j| am_inverse[(i, j)] * work.scratch_state[j]).sum();
+                    work.x_aug[i] = state[i] - previous;
+                }
+            }
+            _ => work.x_aug[..n].fill(0.0),
         }
         work.x_aug[n] = self.c.iter().zip(state).map(|(c, x)| c * x).sum();
 
@@ -463,6 +510,18 @@ impl Controller {
     /// augmented model needs.
     pub fn forget_previous_state(&mut self) {
         self.memory.has_previous = false;
+    }
+
+    /// What a session with this controller reports: config, gains, spectral radius and
+    /// warnings.
+    pub fn info(&self, id: &str) -> zmpc_proto::SessionInfo {
+        zmpc_proto::SessionInfo {
+            id: id.to_string(),
+            config: self.config().clone(),
+            gains: self.gains().clone(),
+            spectral_radius: self.spectral_radius(),
+            warnings: self.warnings().to_vec(),
+        }
     }
 
     /// The configuration, with all defaults filled in.

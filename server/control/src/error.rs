@@ -46,6 +46,14 @@ pub enum StepError {
     /// `u_applied` is not finite.
     #[error("u_applied must be finite, got {0}")]
     BadAppliedInput(f64),
+    /// `lead` is beyond the largest accepted prediction lead.
+    #[error("lead must be at most {max} samples, got {got}")]
+    BadLead {
+        /// The largest accepted lead.
+        max: u32,
+        /// The lead received.
+        got: u32,
+    },
     /// The optimisation produced a non-finite force, e.g. from a state so large that the
     /// prediction overflows. Nothing is returned, so that no NaN reaches a cart.
     #[error("the solution is not finite (inputs too large for the model)")]

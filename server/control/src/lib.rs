@@ -14,6 +14,9 @@
 //!   `SessionConfig`: constraints (eq. 18–25), cost (eq. 16), `Controller::step`.
 //! - [`analysis`]: unconstrained gains K_y, K_mpc and the closed-loop spectral radius.
 //! - [`simulation`]: the plant integrated by RK4 for offline closed-loop runs.
+//! - [`lead`]: delay compensation at the server: a state predicted over `lead` samples.
+//! - [`session`]: a controller behind the protocol's seq rules and `lead`, as every
+//!   transport answers a Measurement.
 //! - [`error`]: configuration and step-input errors.
 //!
 //! Invariants: this crate does no IO, no async, and knows nothing of zenoh or axum.
@@ -27,9 +30,11 @@ pub mod controller;
 pub mod discretise;
 pub mod error;
 pub mod hildreth;
+pub mod lead;
 pub mod plant;
 pub mod prediction;
 pub mod qp;
+pub mod session;
 pub mod simulation;
 
 pub use active_set::ActiveSet;
@@ -38,3 +43,4 @@ pub use controller::{Controller, Reference, StepOutput};
 pub use error::{ConfigError, StepError};
 pub use hildreth::Hildreth;
 pub use qp::{DualQp, QpSolution, QpSolver, SolveStatus};
+pub use session::{Refusal, SessionController};

@@ -154,20 +154,34 @@ fn bounded_step_builds_the_same_qp_and_truncates_hildreth_identically() {
     assert_close("delta_u", &delta_u, &numbers(&case["delta_u"]), 1e-7);
 }
 
-/// After a gap the step takes Δx = 0, exactly as a first step with the same u(k−1).
+/// After a gap the step estimates x(k−1) from the model: when the plant moved exactly
+/// as the discrete model says, x(k) = Am·x(k−1) + Bm·u(k−1), the step after the gap
+/// equals the step that saw x(k−1).
 #[test]
-fn a_step_after_a_gap_takes_zero_increment() {
+fn a_step_after_a_gap_recovers_the_increment_from_the_model() {
     let config = SessionConfig::default();
-    let mut resumed = Controller::new(&config).expect("valid");
-    resumed
-        .step(&[0.3, 0.2, -0.01, 0.1], Reference::SetPoint(1.0), None)
+    let mut continuous = Controller::new(&config).expect("valid");
+    let (am, bm) = continuous.discrete_model();
+    let previous = nalgebra::DVector::from_column_slice(&[0.3, 0.2, -0.01, 0.1]);
+    let u_previous = 2.0;
+    let state = am * &previous + bm * u_previous;
+    continuous
+        .step(previous.as_slice(), Reference::SetPoint(1.0), None)
         .expect("step");
-    let state = [0.5, 0.4, 0.02, -0.1];
-    let after_gap = resumed
-        .step_after_gap(&state, Reference::SetPoint(1.0), Some(2.0), true)
+    let expected = continuous
+        .step(state.as_slice(), Reference::SetPoint(1.0), Some(u_previous))
         .expect("step")
         .u;
-    let mut fresh = Controller::new(&config).expect("valid");
-    let first = fresh.step(&state, Reference::SetPoint(1.0), Some(2.0)).expect("step").u;
-    assert_eq!(after_gap, first);
+    let mut resumed = Controller::new(&config).expect("valid");
+    resumed
+        .step(&[-0.4, 0.0, 0.05, 0.0], Reference::SetPoint(0.0), None)
+        .expect("step");
+    let after_gap = resumed
+        .step_after_gap(state.as_slice(), Reference::SetPoint(1.0), Some(u_previous), true)
+        .expect("step")
+        .u;
+    assert!(
+        (after_gap - expected).abs() < 1e-9 * expected.abs().max(1.0),
+        "{after_gap} vs {expected}"
+    );
 }

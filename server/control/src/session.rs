@@ -1,0 +1,107 @@
+//! A controller behind the protocol's rules: what every transport, and the fault
+//! study's server model, answers a Measurement with.
+//!
+//! - seq: a repeat of the last seq gets the same Command again; an older seq is
+//!   refused; a gap means the edge ran on a fallback, so the step takes Δx = 0
+//!   ([`Controller::step_after_gap`]).
+//! - `lead`: the state is predicted forward first ([`crate::lead`]).
+
+use std::time::Instant;
+
+use zmpc_proto::{Command, Measurement, SeqOrder};
+
+use crate::controller::Controller;
+use crate::error::{ConfigError, StepError};
+use crate::lead::LeadPredictor;
+
+/// Why a Measurement was refused. The session is left untouched.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Refusal {
+    /// Its seq is older than the last answered one.
+    #[error("seq {seq} is older than the last answered seq {last}")]
+    Stale {
+        /// The Measurement's seq.
+        seq: u64,
+        /// The last answered seq.
+        last: u64,
+    },
+    /// Its contents are invalid for this controller.
+    #[error(transparent)]
+    Step(#[from] StepError),
+}
+
+/// A session's controller with its seq memory and delay-compensation history.
+#[derive(Debug, Clone)]
+pub struct SessionController {
+    controller: Controller,
+    lead: LeadPredictor,
+    last_command: Option<Command>,
+}
+
+impl SessionController {
+    /// Wraps a fresh controller.
+    pub fn new(controller: Controller) -> Result<Self, ConfigError> {
+        let config = controller.config();
+        let lead = LeadPredictor::new(&config.plant, config.ts, config.nc)?;
+        Ok(Self {
+            controller,
+            lead,
+            last_command: None,
+        })
+    }
+
+    /// The controller.
+    pub fn controller(&self) -> &Controller {
+        &self.controller
+    }
+
+    /// The last Command answered, if any.
+    pub fn last_command(&self) -> Option<&Command> {
+        self.last_command.as_ref()
+    }
+
+    /// Forgets everything but the configuration: as after creation, or after a restart.
+    pub fn reset(&mut self) {
+        self.controller.reset();
+        self.lead.clear();
+        self.last_command = None;
+    }
+
+    /// Answers one Measurement, or refuses it leaving the session untouched.
+    pub fn answer(&mut self, measurement: &Measurement) -> Result<Command, Refusal> {
+        let last = self.last_command.as_ref().map(|command| command.seq);
+        let order = SeqOrder::of(measurement.seq, last);
+        match (order, &self.last_command) {
+            (SeqOrder::Repeat, Some(command)) => return Ok(command.clone()),
+            (SeqOrder::Stale, _) => {
+                return Err(Refusal::Stale {
+                    seq: measurement.seq,
+                    last: last.unwrap_or_default(),
+                });
+            }
+            _ => {}
+        }
+        let started = Instant::now();
+        let (state, u_applied) = match measurement.lead {
+            Some(lead) => {
+                let u_known = measurement.u_applied.unwrap_or(self.controller.previous_u());
+                if !u_known.is_finite() {
+                    return Err(StepError::BadAppliedInput(u_known).into());
+                }
+                let (state, u_before) = self.lead.predict(&measurement.state, u_known, measurement.seq, lead)?;
+                (state, Some(u_before))
+            }
+            None => (measurement.state.as_slice(), measurement.u_applied),
+        };
+        let output = self.controller.step_after_gap(
+            state,
+            (&measurement.reference).into(),
+            u_applied,
+            order == SeqOrder::AfterGap,
+        )?;
+        let command = output.command(measurement.seq, started.elapsed().as_nanos() as u64);
+        self.lead.record(command.seq, &command.u_plan);
+        self.last_command = Some(command.clone());
+        Ok(command)
+    }
+}
