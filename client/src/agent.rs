@@ -170,6 +170,7 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
             state: state.clone(),
             reference,
             u_applied: previous.as_ref().map(|(_, u)| *u),
+            lead: None,
         };
         let sent = Instant::now();
         let reply = tokio::time::timeout_at(sent + deadline, link.exchange(&measurement, sent + deadline))

@@ -8,7 +8,7 @@
 //!
 //! let client = Client::connect(&["tcp/127.0.0.1:7447".to_string()], "zmpc").await?;
 //! let info = client.configure("cart-1", &SessionConfig::default(), Duration::from_secs(2)).await?;
-//! let measurement = Measurement { seq: 1, t: None, state: vec![0.0; 4], reference: ReferenceValue::SetPoint(1.0), u_applied: None };
+//! let measurement = Measurement { seq: 1, t: None, state: vec![0.0; 4], reference: ReferenceValue::SetPoint(1.0), u_applied: None, lead: None };
 //! let command = client.step("cart-1", &measurement, Duration::from_millis(50)).await?;
 //! println!("apply {} N (K_y = {})", command.u, info.gains.ky);
 //! client.close().await;

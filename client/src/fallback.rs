@@ -44,6 +44,8 @@ pub struct FallbackLaw {
     output_row: Vec<f64>,
     /// The session's input amplitude bounds, if any.
     u_bounds: Option<Bounds>,
+    /// The session's input move bounds, if any.
+    du_bounds: Option<Bounds>,
 }
 
 impl FallbackLaw {
@@ -58,11 +60,13 @@ impl FallbackLaw {
             kmpc: info.gains.kmpc.clone(),
             output_row,
             u_bounds: info.config.constraints.u,
+            du_bounds: info.config.constraints.du,
         }
     }
 
     /// u(k) from x(k), x(k−1) (None: take Δx = 0), u(k−1) and r(k). Always finite for
-    /// finite inputs; clamped to the input bounds.
+    /// finite inputs; the move is clamped to the Δu bounds, then u to the input bounds,
+    /// as the constrained controller would keep them.
     pub fn control(&self, state: &[f64], previous_state: Option<&[f64]>, previous_u: f64, reference: f64) -> f64 {
         let n = self.output_row.len();
         let mut feedback = 0.0;
@@ -72,7 +76,12 @@ impl FallbackLaw {
         }
         let output: f64 = self.output_row.iter().zip(state).map(|(c, x)| c * x).sum();
         feedback += self.kmpc[n] * output;
-        let u = previous_u + self.ky * reference - feedback;
+        let du = self.ky * reference - feedback;
+        let du = match self.du_bounds {
+            Some(bounds) => du.clamp(bounds.min, bounds.max),
+            None => du,
+        };
+        let u = previous_u + du;
         let u = match self.u_bounds {
             Some(bounds) => u.clamp(bounds.min, bounds.max),
             None => u,
@@ -88,14 +97,7 @@ mod tests {
     use zmpc_proto::{Constraints, SessionConfig};
 
     fn info(config: &SessionConfig) -> SessionInfo {
-        let controller = Controller::new(config).expect("valid");
-        SessionInfo {
-            id: "t".into(),
-            config: controller.config().clone(),
-            gains: controller.gains().clone(),
-            spectral_radius: controller.spectral_radius(),
-            warnings: vec![],
-        }
+        Controller::new(config).expect("valid").info("t")
     }
 
     /// Without constraints, the law equals the controller's first move.
@@ -131,6 +133,18 @@ mod tests {
         };
         let law = FallbackLaw::from_session_info(&info(&config));
         assert_eq!(law.control(&[0.0; 4], None, 0.0, 10.0).abs(), 2.0);
+    }
+
+    #[test]
+    fn law_moves_at_most_the_du_bound() {
+        let law = FallbackLaw::from_session_info(&info(&SessionConfig::default()));
+        let unclamped = FallbackLaw {
+            du_bounds: None,
+            ..law.clone()
+        };
+        let free_move = unclamped.control(&[0.0; 4], None, 1.0, 10.0) - 1.0;
+        assert!(free_move.abs() > 10.0, "the test needs a large move, got {free_move}");
+        assert_eq!(law.control(&[0.0; 4], None, 1.0, 10.0), 1.0 + 10.0 * free_move.signum());
     }
 
     #[test]

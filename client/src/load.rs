@@ -267,6 +267,7 @@ async fn cart(
             state: state.clone(),
             reference: ReferenceValue::SetPoint(0.0),
             u_applied: previous.as_ref().map(|(_, u)| *u),
+            lead: None,
         };
         let sent = Instant::now();
         stats.sent += 1;

@@ -11,7 +11,7 @@ use crate::simulate::{Sample, Trajectory};
 /// `k,t,r,<state names>,u,du,cost,status,iterations` (for the cart-pendulum:
 /// `k,t,r,x,xdot,theta,thetadot,u,du,cost,status,iterations`). Numbers are written in
 /// the shortest form that reads back to the identical f64. `cost` is empty, and
-/// `status` is `fallback_plan` or `fallback_law`, for a sample whose force came from a
+/// `status` is `fallback_plan`, `fallback_law` or `fallback_hold`, for a sample whose force came from a
 /// fallback.
 pub fn write_csv(trajectory: &Trajectory, mut out: impl Write) -> io::Result<()> {
     writeln!(

@@ -43,6 +43,8 @@ pub enum Source {
     PlanBuffer,
     /// Fallback stage 2: the local unconstrained gain law.
     GainLaw,
+    /// No new force this sample: the last one is held (the hold-last policy).
+    Held,
 }
 
 impl Source {
@@ -52,6 +54,7 @@ impl Source {
             Source::Controller(status) => status.as_str(),
             Source::PlanBuffer => "fallback_plan",
             Source::GainLaw => "fallback_law",
+            Source::Held => "fallback_hold",
         }
     }
 }
@@ -163,8 +166,9 @@ pub struct Summary {
     pub max_violation: f64,
     /// Steps by solve status, in the order of `SolveStatus::ALL`.
     pub status_counts: [usize; SolveStatus::ALL.len()],
-    /// Samples whose force came from fallback stage 1 (plan buffer) and stage 2 (gain law).
-    pub fallback_counts: [usize; 2],
+    /// Samples whose force came from fallback stage 1 (plan buffer), stage 2 (gain law),
+    /// or was held from an earlier sample.
+    pub fallback_counts: [usize; 3],
     /// The tracked output at the last sample.
     pub final_output: f64,
 }
@@ -176,7 +180,7 @@ impl Summary {
         let max_abs = |value: fn(&Sample) -> f64| samples.iter().map(value).fold(0.0, |a: f64, b| a.max(b.abs()));
         let squared_error: f64 = samples.iter().map(|s| (s.r - s.state[0]).powi(2)).sum();
         let mut status_counts = [0; SolveStatus::ALL.len()];
-        let mut fallback_counts = [0; 2];
+        let mut fallback_counts = [0; 3];
         for sample in samples {
             match sample.source {
                 Source::Controller(status) => {
@@ -186,6 +190,7 @@ impl Summary {
                 }
                 Source::PlanBuffer => fallback_counts[0] += 1,
                 Source::GainLaw => fallback_counts[1] += 1,
+                Source::Held => fallback_counts[2] += 1,
             }
         }
         Self {
@@ -218,9 +223,12 @@ impl std::fmt::Display for Summary {
         for (i, (status, count)) in SolveStatus::ALL.iter().zip(self.status_counts).enumerate() {
             write!(formatter, "{}{status} {count}", if i == 0 { "" } else { ", " })?;
         }
-        let [plan, law] = self.fallback_counts;
-        if plan + law > 0 {
-            write!(formatter, "\nfallbacks          plan buffer {plan}, gain law {law}")?;
+        let [plan, law, held] = self.fallback_counts;
+        if plan + law + held > 0 {
+            write!(
+                formatter,
+                "\nfallbacks          plan buffer {plan}, gain law {law}, held {held}"
+            )?;
         }
         Ok(())
     }

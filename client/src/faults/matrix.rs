@@ -1,0 +1,301 @@
+//! The fault matrix: every cell × every policy variant × N seeded runs, in simulated
+//! time, and its report (`docs/reliability.md`).
+
+use std::fmt::Write as _;
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use zmpc_control::{ConfigError, Controller};
+use zmpc_proto::SessionConfig;
+
+use super::network::{Conditions, OutageClass};
+use super::sim::{self, RunOutcome, Task};
+use crate::load::load_config;
+use crate::policy::Policy;
+
+/// Outages per run in the link-outage cells.
+pub const LINK_OUTAGES_PER_RUN: usize = 3;
+/// The server outage of the crash cells, in seconds.
+pub const SERVER_OUTAGE: f64 = 2.0;
+/// Jitter width as a fraction of the one-way delay, in every cell.
+pub const JITTER_FRACTION: f64 = 0.2;
+
+/// One cell: a sampling period and the network's faults.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Cell {
+    /// Sampling period, in seconds.
+    pub ts: f64,
+    /// The faults.
+    pub conditions: Conditions,
+}
+
+impl Cell {
+    /// The outage column of the report.
+    pub fn outage_label(&self) -> String {
+        match self.conditions.outage {
+            OutageClass::None => "none".into(),
+            OutageClass::Link { duration, count } => {
+                format!("{count} × {:.0}·ts", duration / self.ts)
+            }
+            OutageClass::Server { duration } => format!("server {duration:.0} s"),
+        }
+    }
+}
+
+/// A policy as compared in the report: the edge policy, and the plan length.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Variant {
+    /// The edge policy.
+    pub policy: Policy,
+    /// Configure the session with a longer control horizon (nc ≥ 10), so that `u_plan`
+    /// covers more lost Commands.
+    pub long_plan: bool,
+}
+
+impl Variant {
+    /// The policies of the report.
+    pub const ALL: [Variant; 5] = [
+        Variant::plain(Policy::HoldLast),
+        Variant::plain(Policy::TwoStage),
+        Variant::plain(Policy::Compensated),
+        Variant::plain(Policy::ServerCompensated),
+        Variant {
+            policy: Policy::ServerCompensated,
+            long_plan: true,
+        },
+    ];
+
+    const fn plain(policy: Policy) -> Self {
+        Self {
+            policy,
+            long_plan: false,
+        }
+    }
+
+    /// The report's name.
+    pub fn label(&self) -> String {
+        if self.long_plan {
+            format!("{} + long plan", self.policy.as_str())
+        } else {
+            self.policy.as_str().to_string()
+        }
+    }
+
+    /// The session configuration at period `ts`.
+    pub fn config(&self, ts: f64) -> SessionConfig {
+        let mut config = load_config(1.0 / ts);
+        if self.long_plan {
+            config.nc = (2 * config.nc).max(10);
+        }
+        config
+    }
+}
+
+/// The cells of the issue: ts × round trip × loss without outages, then each outage
+/// class at every ts under a moderate and the worst network.
+pub fn standard_cells() -> Vec<Cell> {
+    let periods = [0.01, 0.025, 0.1];
+    let mut cells = Vec::new();
+    for ts in periods {
+        for round_trip in [0.001, 0.015, 0.040] {
+            for loss in [0.0, 0.05, 0.13] {
+                cells.push(Cell {
+                    ts,
+                    conditions: Conditions {
+                        round_trip,
+                        jitter_fraction: JITTER_FRACTION,
+                        loss,
+                        outage: OutageClass::None,
+                    },
+                });
+            }
+        }
+    }
+    for ts in periods {
+        for outage in [
+            OutageClass::Link {
+                duration: 2.0 * ts,
+                count: LINK_OUTAGES_PER_RUN,
+            },
+            OutageClass::Link {
+                duration: 10.0 * ts,
+                count: LINK_OUTAGES_PER_RUN,
+            },
+            OutageClass::Server {
+                duration: SERVER_OUTAGE,
+            },
+        ] {
+            for (round_trip, loss) in [(0.015, 0.05), (0.040, 0.13)] {
+                cells.push(Cell {
+                    ts,
+                    conditions: Conditions {
+                        round_trip,
+                        jitter_fraction: JITTER_FRACTION,
+                        loss,
+                        outage,
+                    },
+                });
+            }
+        }
+    }
+    cells
+}
+
+/// The aggregate of N runs of one variant in one cell.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Aggregate {
+    /// Runs.
+    pub runs: usize,
+    /// Runs that fell.
+    pub falls: usize,
+    /// The largest |θ| of any run, in rad (capped near the fall angle for a fallen run).
+    pub max_abs_theta: f64,
+    /// Mean tracking RMS of the runs that did not fall, in m (`None` if every run fell).
+    pub tracking_rms: Option<f64>,
+    /// Samples by source over all runs: controller, plan, gain law, held.
+    pub sources: [usize; 4],
+}
+
+impl Aggregate {
+    fn of(outcomes: &[RunOutcome]) -> Self {
+        let standing: Vec<&RunOutcome> = outcomes.iter().filter(|outcome| !outcome.fallen()).collect();
+        let mut sources = [0; 4];
+        for outcome in outcomes {
+            for (total, count) in sources.iter_mut().zip(outcome.sources) {
+                *total += count;
+            }
+        }
+        Self {
+            runs: outcomes.len(),
+            falls: outcomes.len() - standing.len(),
+            max_abs_theta: outcomes.iter().map(|o| o.max_abs_theta).fold(0.0, f64::max),
+            tracking_rms: (!standing.is_empty())
+                .then(|| standing.iter().map(|o| o.tracking_rms).sum::<f64>() / standing.len() as f64),
+            sources,
+        }
+    }
+
+    /// The share of samples from each source, in %.
+    pub fn source_percent(&self) -> [f64; 4] {
+        let total = self.sources.iter().sum::<usize>().max(1) as f64;
+        self.sources.map(|count| 100.0 * count as f64 / total)
+    }
+}
+
+/// The result of one cell.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CellResult {
+    /// The cell.
+    pub cell: Cell,
+    /// One aggregate per variant, in the order given.
+    pub variants: Vec<(Variant, Aggregate)>,
+}
+
+/// Runs `runs` seeds (1..=runs) of every variant in every cell, on `threads` threads.
+/// Every variant of a cell meets the same draws for the same seed.
+pub fn run_matrix(
+    cells: &[Cell],
+    variants: &[Variant],
+    runs: u64,
+    task: &Task,
+    threads: usize,
+) -> Result<Vec<CellResult>, ConfigError> {
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<Option<Result<CellResult, ConfigError>>>> = Mutex::new(cells.iter().map(|_| None).collect());
+    std::thread::scope(|scope| {
+        for _ in 0..threads.max(1) {
+            scope.spawn(|| {
+                loop {
+                    let index = next.fetch_add(1, Ordering::Relaxed);
+                    let Some(cell) = cells.get(index) else { break };
+                    let result = run_cell(cell, variants, runs, task);
+                    if let Ok(mut slots) = results.lock() {
+                        slots[index] = Some(result);
+                    }
+                }
+            });
+        }
+    });
+    results.into_inner().unwrap_or_default().into_iter().flatten().collect()
+}
+
+/// Every variant of one cell.
+pub fn run_cell(cell: &Cell, variants: &[Variant], runs: u64, task: &Task) -> Result<CellResult, ConfigError> {
+    let mut aggregates = Vec::with_capacity(variants.len());
+    for variant in variants {
+        let controller = Controller::new(&variant.config(cell.ts))?;
+        let info = controller.info("fault-study");
+        let outcomes = (1..=runs)
+            .map(|seed| sim::run(&info, &controller, variant.policy, cell.conditions, task, seed))
+            .collect::<Result<Vec<_>, _>>()?;
+        aggregates.push((*variant, Aggregate::of(&outcomes)));
+    }
+    Ok(CellResult {
+        cell: *cell,
+        variants: aggregates,
+    })
+}
+
+/// The two tables of the report, in Markdown: falls by cell and policy, then every figure.
+pub fn markdown_tables(results: &[CellResult]) -> String {
+    let mut out = String::new();
+    let Some(first) = results.first() else {
+        return out;
+    };
+    let labels: Vec<String> = first.variants.iter().map(|(variant, _)| variant.label()).collect();
+    let runs = first.variants.first().map_or(0, |(_, aggregate)| aggregate.runs);
+    let _ = writeln!(out, "### Falls out of {runs}\n");
+    let _ = writeln!(out, "| ts (s) | RTT (ms) | loss | outages | {} |", labels.join(" | "));
+    let _ = writeln!(out, "|---|---|---|---|{}", "---:|".repeat(labels.len()));
+    for result in results {
+        let cell = &result.cell;
+        let falls: Vec<String> = result
+            .variants
+            .iter()
+            .map(|(_, aggregate)| aggregate.falls.to_string())
+            .collect();
+        let _ = writeln!(
+            out,
+            "| {} | {:.0} | {:.0} % | {} | {} |",
+            cell.ts,
+            cell.conditions.round_trip * 1e3,
+            cell.conditions.loss * 100.0,
+            cell.outage_label(),
+            falls.join(" | ")
+        );
+    }
+    let _ = writeln!(out, "\n### Every figure\n");
+    let _ = writeln!(
+        out,
+        "max |θ| is the largest of any run (a fallen run stops just past {} rad); RMS is the mean \
+         tracking RMS of the runs that stood; the last four columns are the share of samples whose \
+         force came from the server's Command, the buffered plan, the local gain law, or was held.\n",
+        sim::FALL_ANGLE
+    );
+    let _ = writeln!(
+        out,
+        "| ts (s) | RTT (ms) | loss | outages | policy | falls | max \\|θ\\| (rad) | RMS (m) | MPC % | plan % | law % | held % |"
+    );
+    let _ = writeln!(out, "|---|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|");
+    for result in results {
+        let cell = &result.cell;
+        for (variant, aggregate) in &result.variants {
+            let [mpc, plan, law, held] = aggregate.source_percent();
+            let _ = writeln!(
+                out,
+                "| {} | {:.0} | {:.0} % | {} | {} | {} | {:.3} | {} | {mpc:.1} | {plan:.1} | {law:.1} | {held:.1} |",
+                cell.ts,
+                cell.conditions.round_trip * 1e3,
+                cell.conditions.loss * 100.0,
+                cell.outage_label(),
+                variant.label(),
+                aggregate.falls,
+                aggregate.max_abs_theta,
+                aggregate
+                    .tracking_rms
+                    .map_or_else(|| "–".into(), |rms| format!("{rms:.3}")),
+            );
+        }
+    }
+    out
+}

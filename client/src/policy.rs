@@ -1,0 +1,375 @@
+//! What the edge applies, and when, as Commands arrive late, out of order or not at all.
+//!
+//! An [`EdgePolicy`] is a state machine without IO or clocks: the caller reports three
+//! kinds of event with their time (a sample instant, a Command arriving, a deadline
+//! passing) and applies the force it returns at once. The agent drives it with the wall
+//! clock and a Zenoh link, the fault study (`crate::faults`) with simulated time and a
+//! modelled network, so both run the same decisions. The policies:
+//!
+//! - [`Policy::HoldLast`]: apply each Command's `u` when it arrives, hold it otherwise
+//!   (the actuator of CLEAVE's baseline).
+//! - [`Policy::TwoStage`]: wait for the Command of this sample until the deadline
+//!   (0.5·ts); without it, apply the next element of the last `u_plan`, then the local
+//!   gain law. A late Command is never applied.
+//! - [`Policy::Compensated`]: the two stages, plus delay compensation at the edge. The
+//!   edge measures the round-trip time from its own send and receive timestamps (no clock
+//!   sync), picks a lead of L = ⌈(max recent round trip + guard)/ts⌉ samples, and sends at
+//!   sample k not x(k) but x̂(k+L): the state predicted by the plant model from x(k)
+//!   through the forces it will apply meanwhile (the Commands already received for those
+//!   samples, else the newest plan, else the force held). Its Command targets sample k+L
+//!   and is applied exactly at that instant, so the server's MPC sees no delay. The
+//!   prediction runs at the edge because only the edge knows the forces it really applies.
+//!
+//! Seq numbers: a Measurement for sample j carries seq j+1, so that a Command's seq names
+//! the sample it is for.
+
+use std::collections::VecDeque;
+
+use zmpc_control::simulation::SimulatedPlant;
+use zmpc_proto::{Command, Measurement, ReferenceValue, SessionInfo};
+
+use crate::fallback::FallbackLaw;
+use crate::scenario::ReferenceSchedule;
+use crate::simulate::Source;
+
+/// How many recent round trips the lead of [`Policy::Compensated`] looks at.
+const ROUND_TRIP_WINDOW: usize = 32;
+/// How many sent Measurements are remembered to time their Commands.
+const SENT_WINDOW: usize = 64;
+/// The largest lead, in samples: beyond it a Command is treated as lost.
+pub const MAX_LEAD: u64 = 50;
+/// Added to the round-trip estimate before rounding up to whole samples, in seconds.
+const LEAD_GUARD: f64 = 0.001;
+
+/// The edge's policy for Commands that are late or lost.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, clap::ValueEnum)]
+pub enum Policy {
+    /// Apply each Command on arrival and hold it (no fallback).
+    HoldLast,
+    /// Deadline 0.5·ts, then the buffered plan, then the local gain law.
+    TwoStage,
+    /// Two stages plus delay compensation: predict over the measured round trip.
+    Compensated,
+    /// As `compensated`, but the server predicts (Measurement `lead`), with the forces
+    /// it commanded itself for the samples in flight.
+    ServerCompensated,
+}
+
+impl Policy {
+    /// Every policy, in the order of the reports.
+    pub const ALL: [Policy; 4] = [
+        Policy::HoldLast,
+        Policy::TwoStage,
+        Policy::Compensated,
+        Policy::ServerCompensated,
+    ];
+
+    /// The name used on the command line and in reports.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Policy::HoldLast => "hold-last",
+            Policy::TwoStage => "two-stage",
+            Policy::Compensated => "compensated",
+            Policy::ServerCompensated => "server-compensated",
+        }
+    }
+}
+
+/// The newest Command's plan: u_plan[i] is the force for sample `first + i`.
+#[derive(Debug, Clone, Default)]
+struct Plan {
+    first: u64,
+    u_plan: Vec<f64>,
+}
+
+impl Plan {
+    fn at(&self, sample: u64) -> Option<f64> {
+        let offset = usize::try_from(sample.checked_sub(self.first)?).ok()?;
+        self.u_plan.get(offset).copied()
+    }
+
+    fn replace(&mut self, first: u64, u_plan: &[f64]) {
+        self.first = first;
+        self.u_plan.clear();
+        self.u_plan.extend_from_slice(u_plan);
+    }
+}
+
+/// What to do at a sample instant.
+#[derive(Debug, Clone)]
+pub struct SampleAction {
+    /// The Measurement to send now.
+    pub measurement: Measurement,
+    /// A force to apply now, if it changes at this instant.
+    pub force: Option<f64>,
+    /// When to report [`EdgePolicy::on_deadline`], in seconds, if at all.
+    pub deadline: Option<f64>,
+}
+
+/// The edge's state between events. See the module docs.
+#[derive(Debug, Clone)]
+pub struct EdgePolicy {
+    policy: Policy,
+    ts: f64,
+    /// Two-stage deadline after a sample instant, in seconds.
+    deadline: f64,
+    law: FallbackLaw,
+    /// The model that predicts over the lead (compensated).
+    model: SimulatedPlant,
+    substeps: usize,
+    /// Send r(k+1..k+np) instead of r(k).
+    preview: Option<usize>,
+    /// The force in effect.
+    u: f64,
+    /// x(k−1) as measured, for the gain law.
+    previous_state: Option<Vec<f64>>,
+    plan: Option<Plan>,
+    /// The sample whose Command the two-stage policy awaits, with its deadline time.
+    awaiting: Option<(u64, f64)>,
+    /// Commands received ahead of their sample (compensated), oldest first.
+    ahead: VecDeque<Command>,
+    /// (seq, time sent) of recent Measurements.
+    sent: VecDeque<(u64, f64)>,
+    /// Recent round-trip times, in seconds.
+    round_trips: VecDeque<f64>,
+    /// The sample the last Measurement was for.
+    last_target: Option<u64>,
+    /// The highest seq applied on arrival (hold-last).
+    last_applied_seq: u64,
+    /// The current sample and the source of its force.
+    sample: u64,
+    source: Source,
+    /// Scratch for the prediction.
+    predicted: Vec<f64>,
+}
+
+impl EdgePolicy {
+    /// A policy for a configured session. `deadline` is the two-stage wait (0.5·ts by
+    /// default); `preview` sends r(k+1..k+np); `substeps` are the model's RK4 steps per
+    /// sample.
+    pub fn new(
+        policy: Policy,
+        info: &SessionInfo,
+        deadline: Option<f64>,
+        preview: bool,
+        substeps: usize,
+    ) -> Result<Self, zmpc_control::ConfigError> {
+        let model = SimulatedPlant::new(&info.config.plant)?;
+        let ts = info.config.ts;
+        Ok(Self {
+            policy,
+            ts,
+            deadline: deadline.unwrap_or(0.5 * ts),
+            law: FallbackLaw::from_session_info(info),
+            predicted: vec![0.0; model.n_states()],
+            model,
+            substeps: substeps.max(1),
+            preview: preview.then_some(info.config.np),
+            u: 0.0,
+            previous_state: None,
+            plan: None,
+            awaiting: None,
+            ahead: VecDeque::new(),
+            sent: VecDeque::with_capacity(SENT_WINDOW),
+            round_trips: VecDeque::with_capacity(ROUND_TRIP_WINDOW),
+            last_target: None,
+            last_applied_seq: 0,
+            sample: 0,
+            source: Source::Held,
+        })
+    }
+
+    /// The policy.
+    pub fn policy(&self) -> Policy {
+        self.policy
+    }
+
+    /// The force in effect.
+    pub fn force(&self) -> f64 {
+        self.u
+    }
+
+    /// Where the force of the current sample came from (final once the next sample starts).
+    pub fn source(&self) -> Source {
+        self.source
+    }
+
+    /// The compensation lead in samples, from the recent round trips (1 without any).
+    pub fn lead(&self) -> u64 {
+        let worst = self.round_trips.iter().copied().fold(0.0, f64::max);
+        (((worst + LEAD_GUARD) / self.ts).ceil() as u64).clamp(1, MAX_LEAD)
+    }
+
+    /// Sample `k` at time `now`: `state` is the measured x(k).
+    pub fn on_sample(&mut self, k: u64, now: f64, state: &[f64], schedule: &ReferenceSchedule) -> SampleAction {
+        self.sample = k;
+        let r = schedule.value_at(k as f64 * self.ts);
+        let mut force = None;
+        let target = match self.policy {
+            Policy::HoldLast => {
+                self.source = Source::Held;
+                k
+            }
+            Policy::TwoStage => {
+                self.source = Source::Held;
+                self.awaiting = Some((k, now + self.deadline));
+                k
+            }
+            Policy::Compensated | Policy::ServerCompensated => {
+                while self.ahead.front().is_some_and(|command| command.seq < k + 1) {
+                    self.ahead.pop_front();
+                }
+                let (u, source) = match self.ahead.front().filter(|command| command.seq == k + 1) {
+                    Some(command) => {
+                        let (u, status) = (command.u, command.status);
+                        let plan = self.plan.get_or_insert_with(Plan::default);
+                        plan.replace(k, &command.u_plan);
+                        self.ahead.pop_front();
+                        (u, Source::Controller(status))
+                    }
+                    None => self.fallback(k, state, r),
+                };
+                self.apply(u, source);
+                force = Some(u);
+                let lead_target = k + self.lead();
+                self.last_target.map_or(lead_target, |last| lead_target.max(last + 1))
+            }
+        };
+        let (state_sent, u_applied, lead) = match self.policy {
+            Policy::Compensated => {
+                let (predicted, u_before) = self.predict(k, target, state);
+                (predicted, Some(u_before), None)
+            }
+            // The server predicts: x(k), the force applied from k on, and the lead.
+            Policy::ServerCompensated => (state.to_vec(), Some(self.u), u32::try_from(target - k).ok()),
+            // The force held over the last period (none before the first sample).
+            Policy::HoldLast | Policy::TwoStage => {
+                (state.to_vec(), self.previous_state.is_some().then_some(self.u), None)
+            }
+        };
+        self.previous_state = Some(state.to_vec());
+        self.last_target = Some(target);
+        let seq = target + 1;
+        if self.sent.len() == SENT_WINDOW {
+            self.sent.pop_front();
+        }
+        self.sent.push_back((seq, now));
+        let reference = match self.preview {
+            Some(np) => ReferenceValue::Preview(
+                (1..=np as u64)
+                    .map(|i| schedule.value_at((target + i) as f64 * self.ts))
+                    .collect(),
+            ),
+            None => ReferenceValue::SetPoint(schedule.value_at(target as f64 * self.ts)),
+        };
+        SampleAction {
+            measurement: Measurement {
+                seq,
+                t: Some(target as f64 * self.ts),
+                state: state_sent,
+                reference,
+                u_applied,
+                lead,
+            },
+            force,
+            deadline: self.awaiting.map(|(_, at)| at),
+        }
+    }
+
+    /// A Command arrived at `now`. Returns the force to apply now, if any. A Command with
+    /// a non-finite force is ignored.
+    pub fn on_command(&mut self, now: f64, command: &Command) -> Option<f64> {
+        if !command.u.is_finite() || !command.u_plan.iter().all(|u| u.is_finite()) {
+            return None;
+        }
+        if let Some(&(_, sent)) = self.sent.iter().find(|(seq, _)| *seq == command.seq) {
+            if self.round_trips.len() == ROUND_TRIP_WINDOW {
+                self.round_trips.pop_front();
+            }
+            self.round_trips.push_back(now - sent);
+        }
+        let for_sample = command.seq.checked_sub(1)?;
+        match self.policy {
+            Policy::HoldLast => {
+                if command.seq <= self.last_applied_seq {
+                    return None;
+                }
+                self.last_applied_seq = command.seq;
+                self.apply(command.u, Source::Controller(command.status));
+                Some(command.u)
+            }
+            Policy::TwoStage => {
+                let (awaited, deadline) = self.awaiting?;
+                if for_sample != awaited || now > deadline {
+                    return None;
+                }
+                self.awaiting = None;
+                self.plan
+                    .get_or_insert_with(Plan::default)
+                    .replace(for_sample, &command.u_plan);
+                self.apply(command.u, Source::Controller(command.status));
+                Some(command.u)
+            }
+            Policy::Compensated | Policy::ServerCompensated => {
+                if for_sample > self.sample {
+                    if self.ahead.len() < MAX_LEAD as usize && !self.ahead.iter().any(|c| c.seq == command.seq) {
+                        let at = self.ahead.partition_point(|c| c.seq < command.seq);
+                        self.ahead.insert(at, command.clone());
+                    }
+                } else if self.plan.as_ref().is_none_or(|plan| plan.first < for_sample) {
+                    // Too late for its sample, but the newest plan there is.
+                    self.plan
+                        .get_or_insert_with(Plan::default)
+                        .replace(for_sample, &command.u_plan);
+                }
+                None
+            }
+        }
+    }
+
+    /// The two-stage deadline passed at `now` without the Command: the fallback force.
+    pub fn on_deadline(&mut self, _now: f64, state: &[f64], schedule: &ReferenceSchedule) -> Option<f64> {
+        let (sample, _) = self.awaiting.take()?;
+        let r = schedule.value_at(sample as f64 * self.ts);
+        let (u, source) = self.fallback(sample, state, r);
+        self.apply(u, source);
+        Some(u)
+    }
+
+    /// Stage 1, the plan; stage 2, the gain law on x(k), x(k−1).
+    fn fallback(&self, sample: u64, state: &[f64], r: f64) -> (f64, Source) {
+        match self.plan.as_ref().and_then(|plan| plan.at(sample)) {
+            Some(u) => (u, Source::PlanBuffer),
+            None => (
+                self.law.control(state, self.previous_state.as_deref(), self.u, r),
+                Source::GainLaw,
+            ),
+        }
+    }
+
+    fn apply(&mut self, u: f64, source: Source) {
+        self.u = u;
+        self.source = source;
+    }
+
+    /// x̂(target) from x(k) through the forces expected over samples k..target−1, and the
+    /// last of those forces (the u_applied of the Measurement).
+    fn predict(&mut self, k: u64, target: u64, state: &[f64]) -> (Vec<f64>, f64) {
+        self.predicted.copy_from_slice(state);
+        let mut u = self.u;
+        for sample in k..target {
+            if sample > k {
+                u = self
+                    .ahead
+                    .iter()
+                    .find(|command| command.seq == sample + 1)
+                    .map(|command| command.u)
+                    .or_else(|| self.plan.as_ref().and_then(|plan| plan.at(sample)))
+                    .unwrap_or(u);
+            }
+            self.model.advance(&mut self.predicted, u, self.ts, self.substeps);
+        }
+        let finite = self.predicted.iter().all(|x| x.is_finite());
+        (if finite { self.predicted.clone() } else { state.to_vec() }, u)
+    }
+}
