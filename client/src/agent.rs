@@ -1,23 +1,34 @@
 //! The edge agent: runs a plant closed loop against the controller on the server.
 //!
 //! Each sample it measures the plant, sends the Measurement (by query or on the stream)
-//! and waits for the Command up to a deadline (default 0.5·ts). On a timeout or an
-//! error it falls back in two stages: the next element of the last command's `u_plan`,
-//! then, once that is used up, the local gain law from the SessionInfo. A command that
-//! arrives after its deadline is never applied. The next Measurement reports the force
-//! actually applied in `u_applied`, so the server's controller stays in sync.
+//! and applies what its [`Policy`] decides (`crate::policy`). The default, two-stage,
+//! waits for the Command up to a deadline (default 0.5·ts); on a timeout or an error it
+//! falls back in two stages: the next element of the last command's `u_plan`, then,
+//! once that is used up, the local gain law from the SessionInfo. A command that
+//! arrives after its deadline is never applied. `server-compensated` asks for the
+//! Command of a later sample (Measurement `lead`) when the round trip exceeds a period.
+//! Every Measurement reports the force actually applied in `u_applied`, so the server's
+//! controller stays in sync.
 
+use std::collections::VecDeque;
+use std::sync::Arc;
 use std::time::Duration;
 
+use tokio::sync::mpsc;
 use tokio::time::Instant;
 use zmpc_control::simulation::SimulatedPlant;
-use zmpc_proto::{Measurement, ReferenceValue, Scenario, SessionConfig, SessionInfo};
+use zmpc_proto::{Command, Measurement, Scenario, SessionConfig, SessionInfo};
 
-use crate::client::{Client, ClientError, SessionLink};
-use crate::fallback::{FallbackLaw, PlanBuffer};
+use crate::client::{Client, ClientError, SessionLink, StreamReply};
 use crate::plant::{ExecBridge, Plant, PlantError};
+use crate::policy::{EdgePolicy, MAX_LEAD, Policy};
 use crate::scenario::{self, ReferenceSchedule, ScenarioError};
-use crate::simulate::{Sample, Source, Trajectory, state_names};
+use crate::simulate::{Sample, Trajectory, state_names};
+
+/// Commands queued between the link and the loop.
+const REPLY_QUEUE: usize = 256;
+/// Sent Measurements remembered to time their Commands.
+const SENT_WINDOW: usize = 64;
 
 /// How Measurements reach the server.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -59,6 +70,8 @@ pub struct AgentOptions {
     pub deadline: Option<Duration>,
     /// The plant.
     pub plant: PlantSpec,
+    /// What to do with late and lost Commands.
+    pub policy: Policy,
 }
 
 /// Why a run failed (a missing command is not a failure: it is a fallback).
@@ -112,7 +125,68 @@ impl std::fmt::Display for AgentReport {
     }
 }
 
+/// Feeds the stream's Commands to `sender` (step queries feed it from [`send`]).
+fn start_replies(link: &Arc<SessionLink>, sender: mpsc::Sender<Command>) {
+    if let SessionLink::Stream(_) = link.as_ref() {
+        let link = Arc::clone(link);
+        tokio::spawn(async move {
+            let SessionLink::Stream(stream) = link.as_ref() else {
+                return;
+            };
+            loop {
+                match stream.recv(Duration::from_secs(3600)).await {
+                    Ok(StreamReply::Command(command)) => {
+                        if sender.send(command).await.is_err() {
+                            break;
+                        }
+                    }
+                    Ok(StreamReply::Error(error)) => {
+                        tracing::warn!(code = %error.error.code, message = %error.error.message, "server refused a measurement");
+                    }
+                    Err(ClientError::Timeout(_) | ClientError::Decode(_)) => {}
+                    Err(_) => break,
+                }
+            }
+        });
+    }
+}
+
+/// Sends one Measurement: published on the stream, or as a step query whose Command is
+/// queued for the loop.
+async fn send(link: &Arc<SessionLink>, replies: &mpsc::Sender<Command>, measurement: Measurement) {
+    match link.as_ref() {
+        SessionLink::Stream(stream) => {
+            if let Err(error) = stream.send(&measurement).await {
+                tracing::warn!(%error, "publishing the measurement failed");
+            }
+        }
+        SessionLink::Query(_) => {
+            let link = Arc::clone(link);
+            let replies = replies.clone();
+            tokio::spawn(async move {
+                let SessionLink::Query(stepper) = link.as_ref() else {
+                    return;
+                };
+                match stepper.step(&measurement).await {
+                    Ok(command) => {
+                        let _ = replies.send(command).await;
+                    }
+                    Err(error) => tracing::warn!(seq = measurement.seq, %error, "step failed"),
+                }
+            });
+        }
+    }
+}
+
 /// Runs the scenario against the server and returns the trajectory.
+///
+/// Each sample the agent measures the plant and hands the state to its [`EdgePolicy`],
+/// sends the Measurement the policy makes, and reports every Command and deadline to
+/// it, applying the force it returns. With `realtime`, events happen at their wall-clock
+/// times and a simulated plant is integrated between them (a bridge takes one force per
+/// period: the one in effect at the end of it). Without, time stands still while the
+/// agent waits: each sample ends when this sample's Command arrives or the deadline
+/// passes, and the plant then advances one period under the force decided.
 pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
     let mut scenario = options.scenario.clone();
     if let Some(config) = &options.config {
@@ -129,11 +203,24 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
     for warning in &info.warnings {
         tracing::warn!(session = %options.session_id, %warning, "configuration warning");
     }
-    let law = FallbackLaw::from_session_info(&info);
-    let link = match options.mode {
-        Mode::Query => SessionLink::Query(client.stepper(&options.session_id, deadline).await?),
-        Mode::Stream => SessionLink::Stream(client.stream(&options.session_id).await?),
+    let mut policy = EdgePolicy::new(
+        options.policy,
+        &info,
+        Some(deadline.as_secs_f64()),
+        scenario.preview,
+        scenario.substeps,
+    )?;
+    // A query may be answered up to the largest lead later than it was sent.
+    let query_timeout = match options.policy {
+        Policy::TwoStage => deadline,
+        _ => Duration::from_secs_f64(ts * MAX_LEAD as f64).max(deadline),
     };
+    let link = Arc::new(match options.mode {
+        Mode::Query => SessionLink::Query(client.stepper(&options.session_id, query_timeout).await?),
+        Mode::Stream => SessionLink::Stream(client.stream(&options.session_id).await?),
+    });
+    let (reply_sender, mut replies) = mpsc::channel(REPLY_QUEUE);
+    start_replies(&link, reply_sender.clone());
     let simulated = SimulatedPlant::new(&scenario.session.plant)?;
     let n_states = simulated.n_states();
     let mut plant = match &options.plant {
@@ -144,91 +231,110 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
         },
         PlantSpec::Exec(command) => Plant::Exec(ExecBridge::spawn(command, n_states)?),
     };
+    let partial_periods = options.realtime && plant.holds_partial_periods();
 
     let schedule = ReferenceSchedule::new(&scenario.reference, ts);
     let mut samples = Vec::with_capacity(scenario.steps);
     let mut round_trip_ns = Vec::with_capacity(scenario.steps);
-    let mut plan = PlanBuffer::default();
-    let mut previous: Option<(Vec<f64>, f64)> = None;
+    let mut sent_at: VecDeque<(u64, Instant)> = VecDeque::with_capacity(SENT_WINDOW);
     let started = Instant::now();
+    let mut previous_u = 0.0;
     for k in 0..scenario.steps {
+        let sample_end = started + Duration::from_secs_f64((k + 1) as f64 * ts);
         let state = plant.measure().await?;
         let t = k as f64 * ts;
-        let r = schedule.value_at(t);
-        let reference = if scenario.preview {
-            ReferenceValue::Preview(
-                (1..=scenario.session.np)
-                    .map(|i| schedule.value_at((k + i) as f64 * ts))
-                    .collect(),
-            )
+        // The policy's clock: the wall clock in real time, the sample instant otherwise.
+        let clock = |now: Instant| {
+            if options.realtime {
+                now.duration_since(started).as_secs_f64()
+            } else {
+                t
+            }
+        };
+        let action = policy.on_sample(k as u64, clock(Instant::now()), &state, &schedule);
+        let seq = action.measurement.seq;
+        let mut held_since = Instant::now();
+        if sent_at.len() == SENT_WINDOW {
+            sent_at.pop_front();
+        }
+        sent_at.push_back((seq, Instant::now()));
+        send(&link, &reply_sender, action.measurement).await;
+        let mut pending_deadline = action.deadline.map(|_| Instant::now() + deadline);
+        // Without real time, the sample waits at most the deadline for its own Command.
+        let wait_until = if options.realtime {
+            sample_end
         } else {
-            ReferenceValue::SetPoint(r)
+            Instant::now() + deadline
         };
-        let measurement = Measurement {
-            seq: k as u64 + 1,
-            t: Some(t),
-            state: state.clone(),
-            reference,
-            u_applied: previous.as_ref().map(|(_, u)| *u),
-            lead: None,
-        };
-        let sent = Instant::now();
-        let reply = tokio::time::timeout_at(sent + deadline, link.exchange(&measurement, sent + deadline))
-            .await
-            .unwrap_or(Err(ClientError::Timeout(deadline)));
-        let previous_u = previous.as_ref().map_or(0.0, |(_, u)| *u);
-        let (u, cost, source, iterations, violation) = match reply {
-            // A command is applied only in time and only if every force in it is finite.
-            Ok(command)
-                if sent.elapsed() <= deadline
-                    && command.u.is_finite()
-                    && command.u_plan.iter().all(|u| u.is_finite()) =>
-            {
-                round_trip_ns.push(sent.elapsed().as_nanos() as u64);
-                plan.refill(&command.u_plan);
-                (
-                    command.u,
-                    Some(command.cost),
-                    Source::Controller(command.status),
-                    command.iterations as usize,
-                    command.violation,
-                )
+        loop {
+            let deadline_sleep = async {
+                match pending_deadline {
+                    Some(at) => tokio::time::sleep_until(at).await,
+                    None => std::future::pending().await,
+                }
+            };
+            tokio::select! {
+                Some(command) = replies.recv() => {
+                    let now = Instant::now();
+                    if partial_periods {
+                        plant.hold(policy.force(), now.duration_since(held_since).as_secs_f64(), ts);
+                        held_since = now;
+                    }
+                    if let Some(&(_, sent)) = sent_at.iter().find(|(s, _)| *s == command.seq) {
+                        round_trip_ns.push(now.duration_since(sent).as_nanos() as u64);
+                    }
+                    policy.on_command(clock(now), &command);
+                    if !options.realtime && command.seq == seq {
+                        break;
+                    }
+                }
+                () = deadline_sleep => {
+                    let now = Instant::now();
+                    if partial_periods {
+                        plant.hold(policy.force(), now.duration_since(held_since).as_secs_f64(), ts);
+                        held_since = now;
+                    }
+                    pending_deadline = None;
+                    if let Some(u) = policy.on_deadline(clock(now), &state, &schedule) {
+                        tracing::warn!(k, stage = policy.source().as_str(), u, "fallback: no command in time");
+                    }
+                    if !options.realtime {
+                        break;
+                    }
+                }
+                () = tokio::time::sleep_until(wait_until) => break,
             }
-            failure => {
-                let reason = match failure {
-                    Ok(_) => "the command arrived after its deadline, or held a non-finite force".to_string(),
-                    Err(error) => error.to_string(),
-                };
-                let (u, source) = match plan.take_next() {
-                    Some(u) => (u, Source::PlanBuffer),
-                    None => (
-                        law.control(&state, previous.as_ref().map(|(x, _)| x.as_slice()), previous_u, r),
-                        Source::GainLaw,
-                    ),
-                };
-                tracing::warn!(k, stage = source.as_str(), %reason, "fallback");
-                (u, None, source, 0, 0.0)
-            }
-        };
-        plant.apply(u, ts).await?;
+        }
+        if pending_deadline.is_some() {
+            policy.on_deadline(clock(Instant::now()), &state, &schedule);
+        }
+        let u = policy.force();
+        if partial_periods {
+            let end = sample_end.max(held_since);
+            plant.hold(u, end.duration_since(held_since).as_secs_f64(), ts);
+        } else {
+            plant.apply(u, ts).await?;
+        }
+        let applied = policy.applied_command();
         samples.push(Sample {
             k,
             t,
-            r,
-            state: state.clone(),
+            r: schedule.value_at(t),
+            state,
             u,
             du: u - previous_u,
-            cost,
-            source,
-            iterations,
-            violation,
+            cost: applied.map(|command| command.cost),
+            source: policy.source(),
+            iterations: applied.map_or(0, |command| command.iterations as usize),
+            violation: applied.map_or(0.0, |command| command.violation),
         });
-        previous = Some((state, u));
+        previous_u = u;
         if options.realtime {
-            tokio::time::sleep_until(started + Duration::from_secs_f64((k + 1) as f64 * ts)).await;
+            tokio::time::sleep_until(sample_end).await;
         }
     }
     plant.close().await;
+    drop(replies);
     drop(link);
     client.close().await;
     Ok(AgentReport {

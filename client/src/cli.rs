@@ -8,6 +8,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 
 use crate::agent::{self, AgentOptions, Mode, PlantSpec};
+use crate::policy::Policy;
 use crate::{load, output, scenario, simulate};
 
 /// The zmpc edge agent.
@@ -203,6 +204,9 @@ pub struct RunArgs {
     /// Key prefix of the service.
     #[arg(long, default_value = "zmpc")]
     pub prefix: String,
+    /// What to do with late and lost Commands (see docs/reliability.md).
+    #[arg(long, value_enum, default_value = "two-stage")]
+    pub policy: Policy,
     /// Where to write the trajectory CSV.
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -248,6 +252,7 @@ impl RunArgs {
             realtime: self.realtime,
             deadline,
             plant,
+            policy: self.policy,
         })
     }
 }

@@ -74,6 +74,23 @@ impl Plant {
         }
     }
 
+    /// Whether the force can change within a period (a simulator), or only once per
+    /// period (a bridge: one force line per state line).
+    pub fn holds_partial_periods(&self) -> bool {
+        matches!(self, Plant::Simulated { .. })
+    }
+
+    /// Advances a simulator by `dt` seconds (at most one period) under `u`, keeping its
+    /// RK4 step length; a bridge ignores it and is told its force by [`Plant::apply`].
+    pub fn hold(&mut self, u: f64, dt: f64, ts: f64) {
+        if let Plant::Simulated { plant, state, substeps } = self
+            && dt > 0.0
+        {
+            let steps = ((dt / ts) * *substeps as f64).ceil().max(1.0) as usize;
+            plant.advance(state, u, dt, steps);
+        }
+    }
+
     /// Ends the run: a bridge's stdin is closed and the process is waited for.
     pub async fn close(self) {
         if let Plant::Exec(bridge) = self {

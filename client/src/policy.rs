@@ -10,7 +10,9 @@
 //!   (the actuator of CLEAVE's baseline).
 //! - [`Policy::TwoStage`]: wait for the Command of this sample until the deadline
 //!   (0.5·ts); without it, apply the next element of the last `u_plan`, then the local
-//!   gain law. A late Command is never applied.
+//!   gain law. A late Command is never applied. Once on a fallback, the next sample
+//!   applies its fallback at once (not half a period late), replaced by its Command if
+//!   that arrives in time.
 //! - [`Policy::Compensated`]: the two stages, plus delay compensation at the edge. The
 //!   edge measures the round-trip time from its own send and receive timestamps (no clock
 //!   sync), picks a lead of L = ⌈(max recent round trip + guard)/ts⌉ samples, and sends at
@@ -139,6 +141,8 @@ pub struct EdgePolicy {
     /// The current sample and the source of its force.
     sample: u64,
     source: Source,
+    /// The Command whose force is in effect, if the force came from one.
+    applied: Option<Command>,
     /// Scratch for the prediction.
     predicted: Vec<f64>,
 }
@@ -176,6 +180,7 @@ impl EdgePolicy {
             last_applied_seq: 0,
             sample: 0,
             source: Source::Held,
+            applied: None,
         })
     }
 
@@ -192,6 +197,13 @@ impl EdgePolicy {
     /// Where the force of the current sample came from (final once the next sample starts).
     pub fn source(&self) -> Source {
         self.source
+    }
+
+    /// The Command whose force is in effect, when the force came from the server.
+    pub fn applied_command(&self) -> Option<&Command> {
+        self.applied
+            .as_ref()
+            .filter(|_| matches!(self.source, Source::Controller(_)))
     }
 
     /// The compensation lead in samples, from the recent round trips (1 without any).
@@ -211,8 +223,16 @@ impl EdgePolicy {
                 k
             }
             Policy::TwoStage => {
-                self.source = Source::Held;
                 self.awaiting = Some((k, now + self.deadline));
+                if self.source.is_fallback() {
+                    // Already on a fallback: apply it now rather than half a period late;
+                    // a Command in time still replaces it.
+                    let (u, source) = self.fallback(k, state, r);
+                    self.apply(u, source);
+                    force = Some(u);
+                } else {
+                    self.source = Source::Held;
+                }
                 k
             }
             Policy::Compensated | Policy::ServerCompensated => {
@@ -224,7 +244,7 @@ impl EdgePolicy {
                         let (u, status) = (command.u, command.status);
                         let plan = self.plan.get_or_insert_with(Plan::default);
                         plan.replace(k, &command.u_plan);
-                        self.ahead.pop_front();
+                        self.applied = self.ahead.pop_front();
                         (u, Source::Controller(status))
                     }
                     None => self.fallback(k, state, r),
@@ -295,6 +315,7 @@ impl EdgePolicy {
                     return None;
                 }
                 self.last_applied_seq = command.seq;
+                self.applied = Some(command.clone());
                 self.apply(command.u, Source::Controller(command.status));
                 Some(command.u)
             }
@@ -307,6 +328,7 @@ impl EdgePolicy {
                 self.plan
                     .get_or_insert_with(Plan::default)
                     .replace(for_sample, &command.u_plan);
+                self.applied = Some(command.clone());
                 self.apply(command.u, Source::Controller(command.status));
                 Some(command.u)
             }
@@ -330,6 +352,9 @@ impl EdgePolicy {
     /// The two-stage deadline passed at `now` without the Command: the fallback force.
     pub fn on_deadline(&mut self, _now: f64, state: &[f64], schedule: &ReferenceSchedule) -> Option<f64> {
         let (sample, _) = self.awaiting.take()?;
+        if self.source.is_fallback() {
+            return None;
+        }
         let r = schedule.value_at(sample as f64 * self.ts);
         let (u, source) = self.fallback(sample, state, r);
         self.apply(u, source);

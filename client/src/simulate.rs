@@ -59,6 +59,13 @@ impl Source {
     }
 }
 
+impl Source {
+    /// Whether the force came from a fallback stage (plan or gain law).
+    pub fn is_fallback(self) -> bool {
+        matches!(self, Source::PlanBuffer | Source::GainLaw)
+    }
+}
+
 impl std::fmt::Display for Source {
     fn fmt(&self, formatter: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         formatter.write_str(self.as_str())

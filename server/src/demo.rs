@@ -31,6 +31,7 @@ pub async fn run(config: &ServerConfig, out: &Path) -> anyhow::Result<()> {
         realtime: false,
         deadline: None,
         plant: PlantSpec::Simulated,
+        policy: zmpc_client::policy::Policy::TwoStage,
     };
     let result = agent::run(&options).await;
     server.shutdown().await;

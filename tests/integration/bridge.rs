@@ -2,6 +2,7 @@
 //! here the example bridge that simulates the cart in Python.
 
 use zmpc_client::agent::{self, AgentOptions, Mode, PlantSpec};
+use zmpc_client::policy::Policy;
 use zmpc_client::scenario;
 use zmpc_client::simulate::{Source, simulate};
 use zmpc_tests::{TempDir, start_server, within};
@@ -22,6 +23,7 @@ async fn agent_drives_a_bridge_process() {
         realtime: false,
         deadline: Some(std::time::Duration::from_millis(500)),
         plant: PlantSpec::Exec(format!("python3 {bridge}")),
+        policy: Policy::TwoStage,
     };
     let report = within(60.0, agent::run(&options)).await.expect("agent runs");
     let offline = simulate(&scenario).expect("runs");

@@ -2,6 +2,7 @@
 //! the forces equal those of the in-process controller.
 
 use zmpc_client::agent::{self, AgentOptions, Mode, PlantSpec};
+use zmpc_client::policy::Policy;
 use zmpc_client::scenario;
 use zmpc_client::simulate::{Source, simulate};
 use zmpc_tests::{TempDir, start_server, within};
@@ -18,6 +19,7 @@ fn options(endpoint: &str, mode: Mode, session_id: &str) -> AgentOptions {
         // Generous: on a loaded 2-core CI machine a round trip can take milliseconds.
         deadline: Some(std::time::Duration::from_millis(500)),
         plant: PlantSpec::Simulated,
+        policy: Policy::TwoStage,
     }
 }
 

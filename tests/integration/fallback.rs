@@ -2,6 +2,7 @@
 //! fallbacks: the rest of the last plan, then the local gain law.
 
 use zmpc_client::agent::{self, AgentOptions, Mode, PlantSpec};
+use zmpc_client::policy::Policy;
 use zmpc_client::scenario;
 use zmpc_client::simulate::Source;
 use zmpc_tests::{TempDir, start_server, within, zenoh_client};
@@ -22,6 +23,7 @@ async fn agent_keeps_the_pendulum_up_when_the_server_stops() {
         realtime: true,
         deadline: None,
         plant: PlantSpec::Simulated,
+        policy: Policy::ServerCompensated,
     };
     // Watch the commands the server sends, to stop it at a known point.
     let watcher = zenoh_client(&server.endpoint).await;
@@ -52,7 +54,12 @@ async fn agent_keeps_the_pendulum_up_when_the_server_stops() {
         "the server answered before it stopped: last command at {last_command}"
     );
     assert!(last_command + 1 < samples.len(), "the agent fell back after the stop");
-    assert_eq!(samples[last_command + 1].source, Source::PlanBuffer);
+    let sources: Vec<&str> = samples.iter().map(|s| s.source.as_str()).collect();
+    assert_eq!(
+        samples[last_command + 1].source,
+        Source::PlanBuffer,
+        "sources: {sources:?}"
+    );
     let law_steps = samples.iter().filter(|s| s.source == Source::GainLaw).count();
     assert!(law_steps >= 20, "gain-law steps: {law_steps}");
     for sample in samples {
