@@ -6,6 +6,7 @@ mod bad_input;
 mod bridge;
 mod closed_loop;
 mod config_round_trip;
+mod crash_restart;
 mod fallback;
 mod load;
 mod persistence;
