@@ -5,7 +5,7 @@
 
 use std::time::Duration;
 
-use zmpc_tests::{ServerProcess, TempDir, binary, free_port, within};
+use zmpc_tests::{ServerProcess, TempDir, binary, free_port, server_process_args, within};
 
 /// The paper's Δu bound, in N per sample.
 const DU_BOUND: f64 = 10.0;
@@ -44,17 +44,7 @@ async fn agent_rides_out_a_server_crash_and_resumes() {
     let zenoh_port = free_port();
     let http_port = free_port();
     let endpoint = format!("tcp/127.0.0.1:{zenoh_port}");
-    let server_args: Vec<String> = [
-        "--listen",
-        endpoint.as_str(),
-        "--http",
-        &format!("127.0.0.1:{http_port}"),
-        "--data-dir",
-        &data.path().display().to_string(),
-    ]
-    .iter()
-    .map(|arg| arg.to_string())
-    .collect();
+    let server_args = server_process_args(zenoh_port, http_port, data.path());
     let csv = data.path().join("agent.csv");
     let server = ServerProcess::start(&server_args).await;
     let mut agent = tokio::process::Command::new(binary("zmpc-agent"))

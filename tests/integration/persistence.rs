@@ -1,24 +1,14 @@
 //! An acknowledged configuration survives `kill -9` of the server process.
 
 use zmpc_proto::{SessionConfig, SessionStatus};
-use zmpc_tests::{ServerProcess, TempDir, free_port, http, raw_get, within, zenoh_client};
+use zmpc_tests::{ServerProcess, TempDir, free_port, http, raw_get, server_process_args, within, zenoh_client};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn configs_survive_kill_9_and_restart() {
     let data = TempDir::new("persistence");
     let zenoh_port = free_port();
     let http_port = free_port();
-    let args: Vec<String> = [
-        "--listen",
-        &format!("tcp/127.0.0.1:{zenoh_port}"),
-        "--http",
-        &format!("127.0.0.1:{http_port}"),
-        "--data-dir",
-        &data.path().display().to_string(),
-    ]
-    .iter()
-    .map(|arg| arg.to_string())
-    .collect();
+    let args = server_process_args(zenoh_port, http_port, data.path());
     let address = format!("127.0.0.1:{http_port}").parse().expect("address");
 
     let server = ServerProcess::start(&args).await;

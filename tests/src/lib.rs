@@ -197,6 +197,19 @@ pub fn error_code(bytes: &[u8]) -> String {
     value["error"]["code"].as_str().expect("code").to_string()
 }
 
+/// The flags of a `zmpc-server` process on loopback: zenoh on `zenoh_port`, HTTP on
+/// `http_port`, data in `data_dir`.
+pub fn server_process_args(zenoh_port: u16, http_port: u16, data_dir: &Path) -> Vec<String> {
+    vec![
+        "--listen".into(),
+        format!("tcp/127.0.0.1:{zenoh_port}"),
+        "--http".into(),
+        format!("127.0.0.1:{http_port}"),
+        "--data-dir".into(),
+        data_dir.display().to_string(),
+    ]
+}
+
 /// A `zmpc-server` process, started with `args`, ready once it logs that HTTP is up.
 #[derive(Debug)]
 pub struct ServerProcess {

@@ -40,6 +40,17 @@ impl Cell {
             OutageClass::Server { duration } => format!("server {duration:.0} s"),
         }
     }
+
+    /// The report's columns ts, RTT, loss and outages, joined by ` | `.
+    fn columns(&self) -> String {
+        format!(
+            "{} | {:.0} | {:.0} % | {}",
+            self.ts,
+            self.conditions.round_trip * 1e3,
+            self.conditions.loss * 100.0,
+            self.outage_label()
+        )
+    }
 }
 
 /// A policy as compared in the report: the edge policy, and the plan length.
@@ -254,15 +265,7 @@ pub fn markdown_tables(results: &[CellResult]) -> String {
             .iter()
             .map(|(_, aggregate)| aggregate.falls.to_string())
             .collect();
-        let _ = writeln!(
-            out,
-            "| {} | {:.0} | {:.0} % | {} | {} |",
-            cell.ts,
-            cell.conditions.round_trip * 1e3,
-            cell.conditions.loss * 100.0,
-            cell.outage_label(),
-            falls.join(" | ")
-        );
+        let _ = writeln!(out, "| {} | {} |", cell.columns(), falls.join(" | "));
     }
     let _ = writeln!(out, "\n### Every figure\n");
     let _ = writeln!(
@@ -283,11 +286,8 @@ pub fn markdown_tables(results: &[CellResult]) -> String {
             let [mpc, plan, law, held] = aggregate.source_percent();
             let _ = writeln!(
                 out,
-                "| {} | {:.0} | {:.0} % | {} | {} | {} | {:.3} | {} | {mpc:.1} | {plan:.1} | {law:.1} | {held:.1} |",
-                cell.ts,
-                cell.conditions.round_trip * 1e3,
-                cell.conditions.loss * 100.0,
-                cell.outage_label(),
+                "| {} | {} | {} | {:.3} | {} | {mpc:.1} | {plan:.1} | {law:.1} | {held:.1} |",
+                cell.columns(),
                 variant.label(),
                 aggregate.falls,
                 aggregate.max_abs_theta,
