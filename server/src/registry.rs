@@ -340,7 +340,9 @@ impl Registry {
     ) -> Result<Command, ServiceError> {
         let mut state = session.lock()?;
         let command = match state.session.answer(measurement) {
-            Ok(command) => command,
+            // A repeated seq: the same Command again, nothing solved, nothing counted.
+            Ok(answer) if answer.replayed => return Ok(answer.command),
+            Ok(answer) => answer.command,
             Err(refusal) => {
                 state.errors += 1;
                 return Err(match refusal {

@@ -207,10 +207,10 @@ pub fn run(
                     server.reset();
                     crash_pending = None;
                 }
-                if let Ok(command) = server.answer(&measurement)
+                if let Ok(answer) = server.answer(&measurement)
                     && let Some(arrival) = network.downlink(k, now)
                 {
-                    agenda.push(arrival, Event::AtAgent(command));
+                    agenda.push(arrival, Event::AtAgent(answer.command));
                 }
             }
             Event::AtAgent(command) => {

@@ -43,4 +43,4 @@ pub use controller::{Controller, Reference, StepOutput};
 pub use error::{ConfigError, StepError};
 pub use hildreth::Hildreth;
 pub use qp::{DualQp, QpSolution, QpSolver, SolveStatus};
-pub use session::{Refusal, SessionController};
+pub use session::{Answer, Refusal, SessionController};

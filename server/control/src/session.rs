@@ -30,6 +30,16 @@ pub enum Refusal {
     Step(#[from] StepError),
 }
 
+/// A Command, and whether it is the replay of the last one (a repeated seq: nothing
+/// was solved).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Answer {
+    /// The Command to send.
+    pub command: Command,
+    /// True for a repeat of the last seq.
+    pub replayed: bool,
+}
+
 /// A session's controller with its seq memory and delay-compensation history.
 #[derive(Debug, Clone)]
 pub struct SessionController {
@@ -68,11 +78,16 @@ impl SessionController {
     }
 
     /// Answers one Measurement, or refuses it leaving the session untouched.
-    pub fn answer(&mut self, measurement: &Measurement) -> Result<Command, Refusal> {
+    pub fn answer(&mut self, measurement: &Measurement) -> Result<Answer, Refusal> {
         let last = self.last_command.as_ref().map(|command| command.seq);
         let order = SeqOrder::of(measurement.seq, last);
         match (order, &self.last_command) {
-            (SeqOrder::Repeat, Some(command)) => return Ok(command.clone()),
+            (SeqOrder::Repeat, Some(command)) => {
+                return Ok(Answer {
+                    command: command.clone(),
+                    replayed: true,
+                });
+            }
             (SeqOrder::Stale, _) => {
                 return Err(Refusal::Stale {
                     seq: measurement.seq,
@@ -102,6 +117,39 @@ impl SessionController {
         let command = output.command(measurement.seq, started.elapsed().as_nanos() as u64);
         self.lead.record(command.seq, &command.u_plan);
         self.last_command = Some(command.clone());
-        Ok(command)
+        Ok(Answer {
+            command,
+            replayed: false,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use zmpc_proto::{ReferenceValue, SessionConfig};
+
+    fn measurement(seq: u64) -> Measurement {
+        Measurement {
+            seq,
+            t: None,
+            state: vec![0.0, 0.0, 0.05, 0.0],
+            reference: ReferenceValue::SetPoint(1.0),
+            u_applied: None,
+            lead: None,
+        }
+    }
+
+    #[test]
+    fn a_repeat_is_a_replay_and_an_older_seq_is_refused() {
+        let controller = Controller::new(&SessionConfig::default()).expect("valid");
+        let mut session = SessionController::new(controller).expect("valid");
+        let first = session.answer(&measurement(5)).expect("answer");
+        assert!(!first.replayed);
+        let again = session.answer(&measurement(5)).expect("answer");
+        assert!(again.replayed);
+        assert_eq!(again.command, first.command);
+        assert_eq!(session.answer(&measurement(4)), Err(Refusal::Stale { seq: 4, last: 5 }));
+        assert!(!session.answer(&measurement(6)).expect("answer").replayed);
     }
 }
