@@ -8,28 +8,32 @@
 
 use zmpc_proto::{Bounds, Plant, SessionInfo};
 
-/// The rest of the last command's plan.
+/// The last command's plan, by sample: u_plan[i] is the force for sample `first + i`.
 #[derive(Debug, Clone, Default)]
 pub struct PlanBuffer {
-    /// u(k..k+nc−1) of the last command.
+    /// The sample of u_plan[0].
+    first: u64,
+    /// u(first..first+nc−1) of the last command.
     plan: Vec<f64>,
-    /// Index of the next element to apply.
-    next: usize,
 }
 
 impl PlanBuffer {
-    /// Replaces the plan with that of a fresh command, whose first element is being applied.
-    pub fn refill(&mut self, plan: &[f64]) {
+    /// Replaces the plan with that of a fresh command for sample `first`.
+    pub fn refill(&mut self, first: u64, plan: &[f64]) {
+        self.first = first;
         self.plan.clear();
         self.plan.extend_from_slice(plan);
-        self.next = 1;
     }
 
-    /// The next planned force, if the plan is not used up.
-    pub fn take_next(&mut self) -> Option<f64> {
-        let value = self.plan.get(self.next).copied()?;
-        self.next += 1;
-        Some(value)
+    /// The sample the plan starts at, if there is one.
+    pub fn first(&self) -> Option<u64> {
+        (!self.plan.is_empty()).then_some(self.first)
+    }
+
+    /// The planned force for `sample`, if the plan covers it.
+    pub fn at(&self, sample: u64) -> Option<f64> {
+        let offset = usize::try_from(sample.checked_sub(self.first)?).ok()?;
+        self.plan.get(offset).copied()
     }
 }
 
@@ -150,11 +154,12 @@ mod tests {
     #[test]
     fn plan_buffer_yields_the_rest_of_the_plan_once() {
         let mut buffer = PlanBuffer::default();
-        assert_eq!(buffer.take_next(), None);
-        buffer.refill(&[1.0, 2.0, 3.0]);
+        assert_eq!(buffer.at(0), None);
+        buffer.refill(10, &[1.0, 2.0, 3.0]);
         assert_eq!(
-            (buffer.take_next(), buffer.take_next(), buffer.take_next()),
+            (buffer.at(11), buffer.at(12), buffer.at(13)),
             (Some(2.0), Some(3.0), None)
         );
+        assert_eq!(buffer.at(9), None);
     }
 }

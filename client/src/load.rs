@@ -276,7 +276,7 @@ async fn cart(
         let u = match reply {
             Ok(Ok(command)) if command.u.is_finite() => {
                 stats.round_trip_ns.push(sent.elapsed().as_nanos() as u64);
-                plan.refill(&command.u_plan);
+                plan.refill(seq, &command.u_plan);
                 command.u
             }
             other => {
@@ -284,7 +284,7 @@ async fn cart(
                     stats.errors += 1;
                 }
                 stats.misses += 1;
-                plan.take_next().unwrap_or_else(|| {
+                plan.at(seq).unwrap_or_else(|| {
                     law.as_ref().map_or(previous_u, |law| {
                         law.control(&state, previous.as_ref().map(|(x, _)| x.as_slice()), previous_u, 0.0)
                     })

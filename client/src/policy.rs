@@ -30,7 +30,7 @@ use std::collections::VecDeque;
 use zmpc_control::simulation::SimulatedPlant;
 use zmpc_proto::{Command, Measurement, ReferenceValue, SessionInfo};
 
-use crate::fallback::FallbackLaw;
+use crate::fallback::{FallbackLaw, PlanBuffer};
 use crate::scenario::ReferenceSchedule;
 use crate::simulate::Source;
 
@@ -77,26 +77,6 @@ impl Policy {
     }
 }
 
-/// The newest Command's plan: u_plan[i] is the force for sample `first + i`.
-#[derive(Debug, Clone, Default)]
-struct Plan {
-    first: u64,
-    u_plan: Vec<f64>,
-}
-
-impl Plan {
-    fn at(&self, sample: u64) -> Option<f64> {
-        let offset = usize::try_from(sample.checked_sub(self.first)?).ok()?;
-        self.u_plan.get(offset).copied()
-    }
-
-    fn replace(&mut self, first: u64, u_plan: &[f64]) {
-        self.first = first;
-        self.u_plan.clear();
-        self.u_plan.extend_from_slice(u_plan);
-    }
-}
-
 /// What to do at a sample instant.
 #[derive(Debug, Clone)]
 pub struct SampleAction {
@@ -125,7 +105,8 @@ pub struct EdgePolicy {
     u: f64,
     /// x(k−1) as measured, for the gain law.
     previous_state: Option<Vec<f64>>,
-    plan: Option<Plan>,
+    /// The newest Command's plan.
+    plan: PlanBuffer,
     /// The sample whose Command the two-stage policy awaits, with its deadline time.
     awaiting: Option<(u64, f64)>,
     /// Commands received ahead of their sample (compensated), oldest first.
@@ -171,7 +152,7 @@ impl EdgePolicy {
             preview: preview.then_some(info.config.np),
             u: 0.0,
             previous_state: None,
-            plan: None,
+            plan: PlanBuffer::default(),
             awaiting: None,
             ahead: VecDeque::new(),
             sent: VecDeque::with_capacity(SENT_WINDOW),
@@ -239,17 +220,16 @@ impl EdgePolicy {
                 while self.ahead.front().is_some_and(|command| command.seq < k + 1) {
                     self.ahead.pop_front();
                 }
-                let (u, source) = match self.ahead.front().filter(|command| command.seq == k + 1) {
-                    Some(command) => {
-                        let (u, status) = (command.u, command.status);
-                        let plan = self.plan.get_or_insert_with(Plan::default);
-                        plan.replace(k, &command.u_plan);
-                        self.applied = self.ahead.pop_front();
-                        (u, Source::Controller(status))
+                let due = self.ahead.front().is_some_and(|command| command.seq == k + 1);
+                let command = if due { self.ahead.pop_front() } else { None };
+                let u = match command {
+                    Some(command) => self.apply_command(k, command),
+                    None => {
+                        let (u, source) = self.fallback(k, state, r);
+                        self.apply(u, source);
+                        u
                     }
-                    None => self.fallback(k, state, r),
                 };
-                self.apply(u, source);
                 force = Some(u);
                 let lead_target = k + self.lead();
                 self.last_target.map_or(lead_target, |last| lead_target.max(last + 1))
@@ -315,9 +295,7 @@ impl EdgePolicy {
                     return None;
                 }
                 self.last_applied_seq = command.seq;
-                self.applied = Some(command.clone());
-                self.apply(command.u, Source::Controller(command.status));
-                Some(command.u)
+                Some(self.apply_command(for_sample, command.clone()))
             }
             Policy::TwoStage => {
                 let (awaited, deadline) = self.awaiting?;
@@ -325,12 +303,7 @@ impl EdgePolicy {
                     return None;
                 }
                 self.awaiting = None;
-                self.plan
-                    .get_or_insert_with(Plan::default)
-                    .replace(for_sample, &command.u_plan);
-                self.applied = Some(command.clone());
-                self.apply(command.u, Source::Controller(command.status));
-                Some(command.u)
+                Some(self.apply_command(for_sample, command.clone()))
             }
             Policy::Compensated | Policy::ServerCompensated => {
                 if for_sample > self.sample {
@@ -338,11 +311,9 @@ impl EdgePolicy {
                         let at = self.ahead.partition_point(|c| c.seq < command.seq);
                         self.ahead.insert(at, command.clone());
                     }
-                } else if self.plan.as_ref().is_none_or(|plan| plan.first < for_sample) {
+                } else if self.plan.first().is_none_or(|first| first < for_sample) {
                     // Too late for its sample, but the newest plan there is.
-                    self.plan
-                        .get_or_insert_with(Plan::default)
-                        .replace(for_sample, &command.u_plan);
+                    self.plan.refill(for_sample, &command.u_plan);
                 }
                 None
             }
@@ -363,13 +334,22 @@ impl EdgePolicy {
 
     /// Stage 1, the plan; stage 2, the gain law on x(k), x(k−1).
     fn fallback(&self, sample: u64, state: &[f64], r: f64) -> (f64, Source) {
-        match self.plan.as_ref().and_then(|plan| plan.at(sample)) {
+        match self.plan.at(sample) {
             Some(u) => (u, Source::PlanBuffer),
             None => (
                 self.law.control(state, self.previous_state.as_deref(), self.u, r),
                 Source::GainLaw,
             ),
         }
+    }
+
+    /// Applies the Command for `sample`: its force, and its plan for the samples after.
+    fn apply_command(&mut self, sample: u64, command: Command) -> f64 {
+        self.plan.refill(sample, &command.u_plan);
+        self.apply(command.u, Source::Controller(command.status));
+        let u = command.u;
+        self.applied = Some(command);
+        u
     }
 
     fn apply(&mut self, u: f64, source: Source) {
@@ -389,7 +369,7 @@ impl EdgePolicy {
                     .iter()
                     .find(|command| command.seq == sample + 1)
                     .map(|command| command.u)
-                    .or_else(|| self.plan.as_ref().and_then(|plan| plan.at(sample)))
+                    .or_else(|| self.plan.at(sample))
                     .unwrap_or(u);
             }
             self.model.advance(&mut self.predicted, u, self.ts, self.substeps);
