@@ -178,6 +178,12 @@ async fn send(link: &Arc<SessionLink>, replies: &mpsc::Sender<Command>, measurem
     }
 }
 
+/// Integrates a simulated plant in real time: from `since` to `until` under `u`.
+fn catch_up(plant: &mut Plant, u: f64, since: &mut Instant, until: Instant, ts: f64) {
+    plant.hold(u, until.saturating_duration_since(*since).as_secs_f64(), ts);
+    *since = (*since).max(until);
+}
+
 /// Runs the scenario against the server and returns the trajectory.
 ///
 /// Each sample the agent measures the plant and hands the state to its [`EdgePolicy`],
@@ -277,8 +283,7 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
                 Some(command) = replies.recv() => {
                     let now = Instant::now();
                     if partial_periods {
-                        plant.hold(policy.force(), now.duration_since(held_since).as_secs_f64(), ts);
-                        held_since = now;
+                        catch_up(&mut plant, policy.force(), &mut held_since, now, ts);
                     }
                     if let Some(&(_, sent)) = sent_at.iter().find(|(s, _)| *s == command.seq) {
                         round_trip_ns.push(now.duration_since(sent).as_nanos() as u64);
@@ -291,8 +296,7 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
                 () = deadline_sleep => {
                     let now = Instant::now();
                     if partial_periods {
-                        plant.hold(policy.force(), now.duration_since(held_since).as_secs_f64(), ts);
-                        held_since = now;
+                        catch_up(&mut plant, policy.force(), &mut held_since, now, ts);
                     }
                     pending_deadline = None;
                     if let Some(u) = policy.on_deadline(clock(now), &state, &schedule) {
@@ -310,8 +314,7 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
         }
         let u = policy.force();
         if partial_periods {
-            let end = sample_end.max(held_since);
-            plant.hold(u, end.duration_since(held_since).as_secs_f64(), ts);
+            catch_up(&mut plant, u, &mut held_since, sample_end, ts);
         } else {
             plant.apply(u, ts).await?;
         }
