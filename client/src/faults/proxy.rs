@@ -15,6 +15,7 @@
 use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
 
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -66,12 +67,28 @@ impl FaultSpec {
 /// Counts of what the proxy did, for its log.
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
 pub struct ProxyCounts {
-    /// Messages (datagrams, or TCP reads) forwarded.
+    /// Datagrams forwarded (UDP), or connections accepted (TCP).
     pub forwarded: u64,
     /// Datagrams dropped by loss or an outage.
     pub dropped: u64,
     /// TCP connections reset.
     pub resets: u64,
+}
+
+/// The UDP counts, shared by the uplink loop and the downlink pumps.
+#[derive(Debug, Default)]
+struct Tally {
+    forwarded: AtomicU64,
+    dropped: AtomicU64,
+}
+
+impl Tally {
+    /// Counts one datagram's fate and passes it on.
+    fn count(&self, due: Option<Instant>) -> Option<Instant> {
+        let counter = if due.is_some() { &self.forwarded } else { &self.dropped };
+        counter.fetch_add(1, Ordering::Relaxed);
+        due
+    }
 }
 
 /// Forwards UDP datagrams between clients of `listen` and `upstream` until `shutdown`
@@ -84,18 +101,14 @@ pub async fn udp(
 ) -> std::io::Result<ProxyCounts> {
     let started = Instant::now();
     let draws = Draws::new(spec.seed);
-    let (counts_tx, mut counts_rx) = mpsc::unbounded_channel::<bool>();
+    let tally = Arc::new(Tally::default());
     let mut clients: HashMap<SocketAddr, Arc<UdpSocket>> = HashMap::new();
     let mut buffer = vec![0u8; MAX_DATAGRAM];
     let mut uplink_index = 0u64;
-    let downlink_index = Arc::new(std::sync::atomic::AtomicU64::new(0));
-    let mut counts = ProxyCounts::default();
+    let downlink_index = Arc::new(AtomicU64::new(0));
     loop {
         tokio::select! {
             _ = shutdown.changed() => break,
-            Some(forwarded) = counts_rx.recv() => {
-                if forwarded { counts.forwarded += 1 } else { counts.dropped += 1 }
-            }
             received = listen.recv_from(&mut buffer) => {
                 let (length, client) = received?;
                 let socket = match clients.get(&client) {
@@ -104,18 +117,23 @@ pub async fn udp(
                         let socket = Arc::new(UdpSocket::bind("127.0.0.1:0").await?);
                         socket.connect(upstream).await?;
                         clients.insert(client, Arc::clone(&socket));
-                        tokio::spawn(pump_downlink(
-                            Arc::clone(&socket), Arc::clone(&listen), client, spec.clone(), started,
-                            Arc::clone(&downlink_index), counts_tx.clone(),
-                        ));
+                        let downlink = Downlink {
+                            upstream: Arc::clone(&socket),
+                            listen: Arc::clone(&listen),
+                            client,
+                            spec: spec.clone(),
+                            started,
+                            index: Arc::clone(&downlink_index),
+                            tally: Arc::clone(&tally),
+                        };
+                        tokio::spawn(downlink.pump(shutdown.clone()));
                         socket
                     }
                     None => continue,
                 };
                 uplink_index += 1;
                 let verdict = fate(spec, &draws, started, Stream::UplinkLoss, Stream::UplinkJitter, uplink_index);
-                let _ = counts_tx.send(verdict.is_some());
-                if let Some(due) = verdict {
+                if let Some(due) = tally.count(verdict) {
                     let datagram = buffer[..length].to_vec();
                     tokio::spawn(async move {
                         tokio::time::sleep_until(due).await;
@@ -125,7 +143,11 @@ pub async fn udp(
             }
         }
     }
-    Ok(counts)
+    Ok(ProxyCounts {
+        forwarded: tally.forwarded.load(Ordering::Relaxed),
+        dropped: tally.dropped.load(Ordering::Relaxed),
+        resets: 0,
+    })
 }
 
 /// When a message is due, or `None` if it is lost.
@@ -144,30 +166,49 @@ fn fate(
     Some(now + spec.delay_of(draws, jitter, index))
 }
 
-async fn pump_downlink(
+/// The server-to-client direction of one UDP client.
+#[derive(Debug)]
+struct Downlink {
     upstream: Arc<UdpSocket>,
     listen: Arc<UdpSocket>,
     client: SocketAddr,
     spec: FaultSpec,
     started: Instant,
-    index: Arc<std::sync::atomic::AtomicU64>,
-    counts: mpsc::UnboundedSender<bool>,
-) {
-    let draws = Draws::new(spec.seed);
-    let mut buffer = vec![0u8; MAX_DATAGRAM];
-    while let Ok(length) = upstream.recv(&mut buffer).await {
-        let n = index.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-        let verdict = fate(&spec, &draws, started, Stream::DownlinkLoss, Stream::DownlinkJitter, n);
-        if counts.send(verdict.is_some()).is_err() {
-            break;
-        }
-        if let Some(due) = verdict {
-            let datagram = buffer[..length].to_vec();
-            let listen = Arc::clone(&listen);
-            tokio::spawn(async move {
-                tokio::time::sleep_until(due).await;
-                let _ = listen.send_to(&datagram, client).await;
-            });
+    /// Datagrams of every client's downlink so far (the draw index).
+    index: Arc<AtomicU64>,
+    tally: Arc<Tally>,
+}
+
+impl Downlink {
+    /// Forwards the server's datagrams to the client until `shutdown` changes.
+    async fn pump(self, mut shutdown: watch::Receiver<bool>) {
+        let draws = Draws::new(self.spec.seed);
+        let mut buffer = vec![0u8; MAX_DATAGRAM];
+        loop {
+            let length = tokio::select! {
+                _ = shutdown.changed() => break,
+                received = self.upstream.recv(&mut buffer) => match received {
+                    Ok(length) => length,
+                    Err(_) => break,
+                },
+            };
+            let n = self.index.fetch_add(1, Ordering::Relaxed) + 1;
+            let verdict = fate(
+                &self.spec,
+                &draws,
+                self.started,
+                Stream::DownlinkLoss,
+                Stream::DownlinkJitter,
+                n,
+            );
+            if let Some(due) = self.tally.count(verdict) {
+                let datagram = buffer[..length].to_vec();
+                let (listen, client) = (Arc::clone(&self.listen), self.client);
+                tokio::spawn(async move {
+                    tokio::time::sleep_until(due).await;
+                    let _ = listen.send_to(&datagram, client).await;
+                });
+            }
         }
     }
 }
