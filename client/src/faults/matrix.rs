@@ -2,7 +2,6 @@
 //! time, and its report (`docs/reliability.md`).
 
 use std::fmt::Write as _;
-use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use zmpc_control::{ConfigError, Controller};
@@ -106,19 +105,20 @@ impl Variant {
 /// class at every ts under a moderate and the worst network.
 pub fn standard_cells() -> Vec<Cell> {
     let periods = [0.01, 0.025, 0.1];
+    let cell = |ts, round_trip, loss, outage| Cell {
+        ts,
+        conditions: Conditions {
+            round_trip,
+            jitter_fraction: JITTER_FRACTION,
+            loss,
+            outage,
+        },
+    };
     let mut cells = Vec::new();
     for ts in periods {
         for round_trip in [0.001, 0.015, 0.040] {
             for loss in [0.0, 0.05, 0.13] {
-                cells.push(Cell {
-                    ts,
-                    conditions: Conditions {
-                        round_trip,
-                        jitter_fraction: JITTER_FRACTION,
-                        loss,
-                        outage: OutageClass::None,
-                    },
-                });
+                cells.push(cell(ts, round_trip, loss, OutageClass::None));
             }
         }
     }
@@ -137,15 +137,7 @@ pub fn standard_cells() -> Vec<Cell> {
             },
         ] {
             for (round_trip, loss) in [(0.015, 0.05), (0.040, 0.13)] {
-                cells.push(Cell {
-                    ts,
-                    conditions: Conditions {
-                        round_trip,
-                        jitter_fraction: JITTER_FRACTION,
-                        loss,
-                        outage,
-                    },
-                });
+                cells.push(cell(ts, round_trip, loss, outage));
             }
         }
     }
@@ -212,22 +204,27 @@ pub fn run_matrix(
     threads: usize,
 ) -> Result<Vec<CellResult>, ConfigError> {
     let next = AtomicUsize::new(0);
-    let results: Mutex<Vec<Option<Result<CellResult, ConfigError>>>> = Mutex::new(cells.iter().map(|_| None).collect());
-    std::thread::scope(|scope| {
-        for _ in 0..threads.max(1) {
-            scope.spawn(|| {
-                loop {
-                    let index = next.fetch_add(1, Ordering::Relaxed);
-                    let Some(cell) = cells.get(index) else { break };
-                    let result = run_cell(cell, variants, runs, task);
-                    if let Ok(mut slots) = results.lock() {
-                        slots[index] = Some(result);
+    let mut done: Vec<(usize, Result<CellResult, ConfigError>)> = std::thread::scope(|scope| {
+        let workers: Vec<_> = (0..threads.max(1))
+            .map(|_| {
+                scope.spawn(|| {
+                    let mut done = Vec::new();
+                    loop {
+                        let index = next.fetch_add(1, Ordering::Relaxed);
+                        let Some(cell) = cells.get(index) else { break };
+                        done.push((index, run_cell(cell, variants, runs, task)));
                     }
-                }
-            });
-        }
+                    done
+                })
+            })
+            .collect();
+        workers
+            .into_iter()
+            .flat_map(|worker| worker.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic)))
+            .collect()
     });
-    results.into_inner().unwrap_or_default().into_iter().flatten().collect()
+    done.sort_by_key(|(index, _)| *index);
+    done.into_iter().map(|(_, result)| result).collect()
 }
 
 /// Every variant of one cell.
