@@ -3,7 +3,7 @@
 use std::path::Path;
 
 use zmpc_proto::{
-    Constraints, Scenario, SessionConfig, SetPointChange, StateBound, decode_json,
+    Constraints, Scenario, SessionConfig, SetPointChange, decode_json,
     limits::{MAX_SCENARIO_STEPS, MAX_SUBSTEPS},
 };
 
@@ -49,22 +49,7 @@ pub fn builtin(name: &str) -> Option<Scenario> {
     let constraints = match name {
         "paper-unconstrained" => Constraints::default(),
         "paper-constrained" => Constraints::paper(),
-        "paper-bounded" => Constraints {
-            u: Some([-40.0, 40.0].into()),
-            states: vec![
-                StateBound {
-                    index: 0,
-                    min: -0.3,
-                    max: 1.2,
-                },
-                StateBound {
-                    index: 2,
-                    min: -0.1,
-                    max: 0.1,
-                },
-            ],
-            ..Constraints::paper()
-        },
+        "paper-bounded" => Constraints::paper_bounded(),
         _ => return None,
     };
     Some(Scenario {

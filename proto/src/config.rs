@@ -180,6 +180,28 @@ impl Constraints {
             states: Vec::new(),
         }
     }
+
+    /// The paper's Δu bound with its two modes of operation made explicit: track limits
+    /// −0.3 ≤ x ≤ 1.2 m, angle limits |θ| ≤ 0.1 rad, and |u| ≤ 40 N (the `paper-bounded`
+    /// scenario, and the hard case of the solver benchmarks).
+    pub fn paper_bounded() -> Self {
+        Self {
+            u: Some(Bounds { min: -40.0, max: 40.0 }),
+            states: vec![
+                StateBound {
+                    index: 0,
+                    min: -0.3,
+                    max: 1.2,
+                },
+                StateBound {
+                    index: 2,
+                    min: -0.1,
+                    max: 0.1,
+                },
+            ],
+            ..Self::paper()
+        }
+    }
 }
 
 /// A closed interval, written on the wire as `[min, max]`.

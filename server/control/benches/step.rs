@@ -33,7 +33,7 @@ struct Case {
 fn cases() -> Vec<Case> {
     let track_and_angle = Constraints {
         u: None,
-        ..common::paper_bounded()
+        ..Constraints::paper_bounded()
     };
     let angle_only = Constraints {
         states: vec![StateBound {

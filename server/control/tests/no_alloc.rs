@@ -46,7 +46,7 @@ fn allocations() -> usize {
 
 #[test]
 fn step_does_not_allocate() {
-    let bounded = common::paper_bounded();
+    let bounded = Constraints::paper_bounded();
     let cases = [Constraints::default(), Constraints::paper(), bounded]
         .into_iter()
         .flat_map(|constraints| [SolverKind::Hildreth, SolverKind::ActiveSet].map(|kind| (constraints.clone(), kind)));

@@ -18,7 +18,7 @@ fn any_number() -> impl Strategy<Value = f64> {
 }
 
 fn controllers() -> Vec<Controller> {
-    let bounded = common::paper_bounded();
+    let bounded = Constraints::paper_bounded();
     [Constraints::default(), Constraints::paper(), bounded]
         .into_iter()
         .flat_map(|constraints| [SolverKind::Hildreth, SolverKind::ActiveSet].map(|kind| (constraints.clone(), kind)))

@@ -8,7 +8,7 @@ mod common;
 use common::{ClarabelQp, Random};
 use nalgebra::{DMatrix, DVector};
 use zmpc_control::{ActiveSet, Controller, DualQp, Hildreth, Reference, SolveStatus, StepOutput};
-use zmpc_proto::{SessionConfig, SolverKind};
+use zmpc_proto::{Constraints, SessionConfig, SolverKind};
 
 /// Checks the KKT conditions (eq. 28) of (x, λ) within `tolerance`.
 fn assert_kkt(E: &DMatrix<f64>, M: &DMatrix<f64>, g: &[f64], b: &[f64], x: &[f64], lambda: &[f64], tolerance: f64) {
@@ -41,6 +41,16 @@ fn hessian_of(controller: &Controller) -> DMatrix<f64> {
 fn assert_near_clarabel(k: usize, delta_u: &[f64], x_reference: &[f64]) {
     for (j, (ours, theirs)) in delta_u.iter().zip(x_reference).enumerate() {
         assert!((ours - theirs).abs() < 1e-3, "k={k} ΔU[{j}] {ours} vs {theirs}");
+    }
+}
+
+/// x is Clarabel's solution of the same random QP, to 1e-6.
+fn assert_solves_like_clarabel(case: usize, E: &DMatrix<f64>, M: &DMatrix<f64>, g: &[f64], b: &[f64], x: &[f64]) {
+    let (x_reference, status) = ClarabelQp::new(E, M, g, b, true).solve(g, b);
+    assert_eq!(status, clarabel::solver::SolverStatus::Solved, "case {case}");
+    assert_eq!(x_reference.len(), x.len(), "case {case}");
+    for (i, (ours, theirs)) in x.iter().zip(&x_reference).enumerate() {
+        assert!((ours - theirs).abs() < 1e-6, "case {case}: x[{i}] {ours} vs {theirs}");
     }
 }
 
@@ -79,16 +89,7 @@ fn random_qps_agree_with_clarabel_and_satisfy_kkt() {
         constrained += usize::from(solution.status == SolveStatus::Optimal);
         assert_kkt(&E, &M, &g, &b, &x, qp.multipliers(), 1e-7);
 
-        let (x_reference, status) = ClarabelQp::new(&E, &M, &g, &b, true).solve(&g, &b);
-        assert_eq!(status, clarabel::solver::SolverStatus::Solved, "case {case}");
-        for i in 0..n {
-            assert!(
-                (x[i] - x_reference[i]).abs() < 1e-6,
-                "case {case}: x[{i}] {} vs {}",
-                x[i],
-                x_reference[i]
-            );
-        }
+        assert_solves_like_clarabel(case, &E, &M, &g, &b, &x);
     }
     assert!(constrained > 50, "enough cases have active constraints: {constrained}");
 }
@@ -98,7 +99,7 @@ fn random_qps_agree_with_clarabel_and_satisfy_kkt() {
 #[test]
 fn controller_qps_agree_with_clarabel() {
     let mut config = SessionConfig {
-        constraints: common::paper_bounded(),
+        constraints: Constraints::paper_bounded(),
         ..SessionConfig::default()
     };
     config.solver.max_iterations = 10_000;
@@ -167,16 +168,7 @@ fn active_set_is_exact_on_random_qps_and_detects_infeasibility() {
         );
         constrained += usize::from(solution.status == SolveStatus::Optimal);
         assert_kkt(&E, &M, &g, &b, &x, qp.multipliers(), 1e-9);
-        let (x_reference, status) = ClarabelQp::new(&E, &M, &g, &b, true).solve(&g, &b);
-        assert_eq!(status, clarabel::solver::SolverStatus::Solved, "case {case}");
-        for i in 0..n {
-            assert!(
-                (x[i] - x_reference[i]).abs() < 1e-6,
-                "case {case}: x[{i}] {} vs {}",
-                x[i],
-                x_reference[i]
-            );
-        }
+        assert_solves_like_clarabel(case, &E, &M, &g, &b, &x);
         // Warm-started from this active set, the same problem needs no change at all.
         let again = qp.solve(&g, &b, &mut x);
         if solution.status == SolveStatus::Optimal {
@@ -205,7 +197,7 @@ fn active_set_is_exact_on_random_qps_and_detects_infeasibility() {
 #[test]
 fn active_set_controller_solves_the_hard_bounded_qps_exactly() {
     let mut config = SessionConfig {
-        constraints: common::paper_bounded(),
+        constraints: Constraints::paper_bounded(),
         ..SessionConfig::default()
     };
     config.solver.kind = SolverKind::ActiveSet;

@@ -5,29 +5,6 @@
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{DefaultSettingsBuilder, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus};
 use nalgebra::DMatrix;
-use zmpc_proto::{Constraints, StateBound};
-
-/// The paper's Δu bound with its two modes of operation made explicit: track limits
-/// −0.3 ≤ x ≤ 1.2 m, angle limits |θ| ≤ 0.1 rad, and |u| ≤ 40 N (as the built-in
-/// `paper-bounded` scenario of the agent).
-pub fn paper_bounded() -> Constraints {
-    Constraints {
-        u: Some([-40.0, 40.0].into()),
-        states: vec![
-            StateBound {
-                index: 0,
-                min: -0.3,
-                max: 1.2,
-            },
-            StateBound {
-                index: 2,
-                min: -0.1,
-                max: 0.1,
-            },
-        ],
-        ..Constraints::paper()
-    }
-}
 
 /// Clarabel set up once for min ½xᵀEx + gᵀx s.t. Mx ≤ b, then re-solved for new (g, b).
 pub struct ClarabelQp {
