@@ -145,13 +145,24 @@ async fn reply_error(query: &Query, reply: &ErrorReply) {
     }
 }
 
-async fn handle_config(ctx: &Context, query: Query) {
-    let key = query.key_expr().as_str().to_string();
-    let id = ctx.keys.session_id_of(&key, Channel::Config).unwrap_or("");
+/// The session id a query's key names on `channel` (empty if none: the registry refuses
+/// it with a coded error), and the query's payload.
+fn session_and_payload(ctx: &Context, query: &Query, channel: Channel) -> (String, Vec<u8>) {
+    let id = ctx
+        .keys
+        .session_id_of(query.key_expr().as_str(), channel)
+        .unwrap_or("")
+        .to_string();
     let payload = query
         .payload()
         .map(|bytes| bytes.to_bytes().into_owned())
         .unwrap_or_default();
+    (id, payload)
+}
+
+async fn handle_config(ctx: &Context, query: Query) {
+    let (id, payload) = session_and_payload(ctx, &query, Channel::Config);
+    let id = id.as_str();
     let result = if payload.is_empty() {
         ctx.registry.config(id).map(|config| encode(&config))
     } else {
@@ -175,12 +186,8 @@ async fn handle_config(ctx: &Context, query: Query) {
 }
 
 async fn handle_step(ctx: &Context, query: Query) {
-    let key = query.key_expr().as_str().to_string();
-    let id = ctx.keys.session_id_of(&key, Channel::Step).unwrap_or("");
-    let payload = query
-        .payload()
-        .map(|bytes| bytes.to_bytes().into_owned())
-        .unwrap_or_default();
+    let (id, payload) = session_and_payload(ctx, &query, Channel::Step);
+    let id = id.as_str();
     match Registry::step_on_pool(&ctx.registry, id, payload, Transport::Query).await {
         Ok(command) => {
             if let Err(error) = query.reply(query.key_expr().clone(), encode(&command)).await {
