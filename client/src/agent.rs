@@ -11,6 +11,7 @@
 //! controller stays in sync.
 
 use std::collections::VecDeque;
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -19,7 +20,7 @@ use tokio::time::Instant;
 use zmpc_control::simulation::SimulatedPlant;
 use zmpc_proto::{Command, Measurement, Scenario, SessionConfig, SessionInfo};
 
-use crate::client::{Client, ClientError, SessionLink, StreamReply};
+use crate::client::{Client, ClientError, SessionLink, StreamReply, client_config_from};
 use crate::plant::{ExecBridge, Plant, PlantError};
 use crate::policy::{EdgePolicy, MAX_LEAD, Policy};
 use crate::scenario::{self, ReferenceSchedule, ScenarioError};
@@ -53,6 +54,9 @@ pub enum PlantSpec {
 pub struct AgentOptions {
     /// Zenoh endpoints of the server or a router.
     pub connect: Vec<String>,
+    /// A zenoh configuration file (credentials, TLS); `connect`, when not empty,
+    /// replaces its endpoints.
+    pub zenoh_config: Option<PathBuf>,
     /// The service's key prefix.
     pub prefix: String,
     /// The session to configure and drive.
@@ -202,7 +206,8 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
     let ts = scenario.session.ts;
     let deadline = options.deadline.unwrap_or_else(|| Duration::from_secs_f64(0.5 * ts));
 
-    let client = Client::connect(&options.connect, &options.prefix).await?;
+    let zenoh_config = client_config_from(options.zenoh_config.as_deref(), &options.connect)?;
+    let client = Client::open(zenoh_config, &options.prefix).await?;
     let info = client
         .configure(&options.session_id, &scenario.session, Duration::from_secs(5))
         .await?;

@@ -173,12 +173,20 @@ fn run_load(args: &LoadArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The endpoint of a server's embedded router on this machine, the default of `run`.
+pub const DEFAULT_CONNECT: &str = "tcp/127.0.0.1:7447";
+
 /// Arguments of `zmpc-agent run`.
 #[derive(Debug, clap::Args)]
 pub struct RunArgs {
-    /// Zenoh endpoint of the server or a router (repeatable).
-    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+    /// Zenoh endpoint of the server or a router (repeatable). Default:
+    /// tcp/127.0.0.1:7447, unless a --zenoh-config file sets connect endpoints.
+    #[arg(long)]
     pub connect: Vec<String>,
+    /// A zenoh configuration file (JSON5): credentials, TLS (see
+    /// deploy/agent-cart-1.json5). The agent always runs in client mode.
+    #[arg(long = "zenoh-config", value_name = "FILE")]
+    pub zenoh_config: Option<PathBuf>,
     /// The session id to configure and drive, [A-Za-z0-9_-]{1,64}.
     #[arg(long)]
     pub session: String,
@@ -243,7 +251,12 @@ impl RunArgs {
         };
         zmpc_proto::validate_session_id(&self.session)?;
         Ok(AgentOptions {
-            connect: self.connect.clone(),
+            connect: if self.connect.is_empty() && self.zenoh_config.is_none() {
+                vec![DEFAULT_CONNECT.to_string()]
+            } else {
+                self.connect.clone()
+            },
+            zenoh_config: self.zenoh_config.clone(),
             prefix: self.prefix.clone(),
             session_id: self.session.clone(),
             scenario,

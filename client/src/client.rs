@@ -15,6 +15,7 @@
 //! # Ok(()) }
 //! ```
 
+use std::path::Path;
 use std::time::Duration;
 
 use serde::de::DeserializeOwned;
@@ -65,12 +66,26 @@ fn encode<T: serde::Serialize>(value: &T) -> Vec<u8> {
 /// The zenoh configuration of a client: client mode, these endpoints, no multicast
 /// scouting.
 pub fn client_config(endpoints: &[String]) -> Result<zenoh::Config, ClientError> {
-    let mut config = zenoh::Config::default();
+    client_config_from(None, endpoints)
+}
+
+/// The zenoh configuration of a client from a zenoh configuration file (credentials,
+/// TLS; see `deploy/agent-cart-1.json5`), or the defaults without one. Whatever the
+/// file says, the session is a client with multicast scouting off; `endpoints`, when
+/// not empty, replace the file's `connect/endpoints`.
+pub fn client_config_from(file: Option<&Path>, endpoints: &[String]) -> Result<zenoh::Config, ClientError> {
+    let mut config = match file {
+        Some(path) => zenoh::Config::from_file(path)
+            .map_err(|error| ClientError::Zenoh(format!("zenoh config {}: {error}", path.display())))?,
+        None => zenoh::Config::default(),
+    };
     config.insert_json5("mode", "\"client\"").map_err(ClientError::zenoh)?;
-    let endpoints = serde_json::to_string(endpoints).map_err(ClientError::zenoh)?;
-    config
-        .insert_json5("connect/endpoints", &endpoints)
-        .map_err(ClientError::zenoh)?;
+    if !endpoints.is_empty() {
+        let endpoints = serde_json::to_string(endpoints).map_err(ClientError::zenoh)?;
+        config
+            .insert_json5("connect/endpoints", &endpoints)
+            .map_err(ClientError::zenoh)?;
+    }
     config
         .insert_json5("scouting/multicast/enabled", "false")
         .map_err(ClientError::zenoh)?;

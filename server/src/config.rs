@@ -49,6 +49,11 @@ pub struct ServerArgs {
     /// Flags given on the command line override it.
     #[arg(long = "zenoh-config", value_name = "FILE")]
     pub zenoh_config: Option<PathBuf>,
+    /// One zenoh configuration value, as zenohd's --cfg: `KEY:VALUE` with VALUE in
+    /// JSON5, e.g. `transport/auth/usrpwd/dictionary_file:"/etc/zmpc/users.txt"`
+    /// (repeatable). Applied over the file, under the other flags.
+    #[arg(long = "zenoh-cfg", value_name = "KEY:VALUE")]
+    pub zenoh_cfg: Vec<String>,
     /// Key prefix of the service.
     #[arg(long, default_value = "zmpc")]
     pub prefix: String,
@@ -94,6 +99,8 @@ pub struct ServerConfig {
     pub mode: Option<ZenohMode>,
     /// A zenoh configuration file, if given.
     pub zenoh_config: Option<PathBuf>,
+    /// `--zenoh-cfg` values: (key, JSON5 value), in order.
+    pub zenoh_cfg: Vec<(String, String)>,
     /// Key expressions under the prefix.
     pub keys: KeySpace,
     /// HTTP listen address.
@@ -143,6 +150,17 @@ impl ServerConfig {
                 ),
             });
         }
+        let zenoh_cfg = args
+            .zenoh_cfg
+            .iter()
+            .map(|entry| match entry.split_once(':') {
+                Some((key, value)) if !key.trim().is_empty() => Ok((key.trim().to_string(), value.to_string())),
+                _ => Err(ConfigError::Flag {
+                    flag: "zenoh-cfg",
+                    reason: format!("expected KEY:VALUE (VALUE in JSON5), got {entry:?}"),
+                }),
+            })
+            .collect::<Result<Vec<_>, _>>()?;
         let listen = if args.listen.is_empty() && args.zenoh_config.is_none() {
             vec![DEFAULT_LISTEN.to_string()]
         } else {
@@ -153,6 +171,7 @@ impl ServerConfig {
             connect: args.connect.clone(),
             mode: args.mode,
             zenoh_config: args.zenoh_config.clone(),
+            zenoh_cfg,
             keys,
             http,
             data_dir: args.data_dir.clone(),
@@ -172,6 +191,9 @@ impl ServerConfig {
                 config
             }
         };
+        for (key, value) in &self.zenoh_cfg {
+            config.insert_json5(key, value)?;
+        }
         if let Some(mode) = self.mode {
             config.insert_json5("mode", &format!("\"{}\"", mode.as_str()))?;
         }
@@ -216,10 +238,40 @@ mod tests {
     }
 
     #[test]
+    fn zenoh_cfg_values_go_over_the_file_and_under_the_flags() {
+        let config = ServerConfig::from_args(
+            &args(&[
+                "--zenoh-config",
+                concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/zenoh-router.json5"),
+                "--zenoh-cfg",
+                "listen/endpoints:[\"tcp/127.0.0.1:1\"]",
+                "--zenoh-cfg",
+                "transport/auth/usrpwd/dictionary_file:\"/tmp/users.txt\"",
+                "--listen",
+                "tcp/127.0.0.1:2",
+            ]),
+            None,
+        )
+        .expect("valid");
+        let zenoh = config.zenoh_config().expect("zenoh config");
+        assert_eq!(
+            zenoh.get_json("transport/auth/usrpwd/dictionary_file").expect("set"),
+            "\"/tmp/users.txt\""
+        );
+        assert_eq!(
+            zenoh.get_json("listen/endpoints").expect("set"),
+            "[\"tcp/127.0.0.1:2\"]"
+        );
+        let bad = ServerConfig::from_args(&args(&["--zenoh-cfg", "a/b:not json"]), None).expect("parsed");
+        assert!(bad.zenoh_config().is_err());
+    }
+
+    #[test]
     fn bad_flags_are_named() {
         for (flags, flag) in [
             (&["--prefix", "a/*"][..], "--prefix"),
             (&["--http", "localhost"][..], "--http"),
+            (&["--zenoh-cfg", "no-colon"][..], "--zenoh-cfg"),
         ] {
             let error = ServerConfig::from_args(&args(flags), None).expect_err("refused");
             assert!(error.to_string().starts_with(flag), "{error}");

@@ -23,6 +23,7 @@ pub async fn run(config: &ServerConfig, out: &Path) -> anyhow::Result<()> {
         scenario::builtin("paper-constrained").ok_or_else(|| anyhow::anyhow!("built-in scenario missing"))?;
     let options = AgentOptions {
         connect: vec![connect.clone()],
+        zenoh_config: None,
         prefix: config.keys.prefix().to_string(),
         session_id: "demo".to_string(),
         scenario: scenario.clone(),

@@ -15,6 +15,7 @@ async fn agent_drives_a_bridge_process() {
     let scenario = scenario::builtin("paper-constrained").expect("built-in");
     let options = AgentOptions {
         connect: vec![server.endpoint.clone()],
+        zenoh_config: None,
         prefix: "zmpc".to_string(),
         session_id: "bridged".to_string(),
         scenario: scenario.clone(),

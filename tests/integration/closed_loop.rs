@@ -10,6 +10,7 @@ use zmpc_tests::{TempDir, start_server, within};
 fn options(endpoint: &str, mode: Mode, session_id: &str) -> AgentOptions {
     AgentOptions {
         connect: vec![endpoint.to_string()],
+        zenoh_config: None,
         prefix: "zmpc".to_string(),
         session_id: session_id.to_string(),
         scenario: scenario::builtin("paper-constrained").expect("built-in"),

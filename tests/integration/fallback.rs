@@ -15,6 +15,7 @@ async fn agent_keeps_the_pendulum_up_when_the_server_stops() {
     scenario.steps = 50;
     let options = AgentOptions {
         connect: vec![server.endpoint.clone()],
+        zenoh_config: None,
         prefix: "zmpc".to_string(),
         session_id: "falls-back".to_string(),
         scenario,

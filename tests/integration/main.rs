@@ -1,6 +1,7 @@
 //! zmpc integration tests: a real server with real zenoh on loopback, real HTTP and a
 //! real database file. One module per area; every await has a timeout.
 
+mod acl;
 mod auth;
 mod bad_input;
 mod bridge;
