@@ -2,6 +2,7 @@
 //! real database file. One module per area; every await has a timeout.
 
 mod acl;
+mod adversarial;
 mod auth;
 mod bad_input;
 mod bridge;

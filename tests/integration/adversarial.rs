@@ -1,0 +1,432 @@
+//! Hostile input against a live server process: 10⁴ seeded random or malformed payloads
+//! go to every key of a live session (step, config, measurement) and of a neighbouring
+//! id that has no session, while a clean session runs the paper's scenario closed loop
+//! by query and by stream, again and again.
+//!
+//! - Every payload is answered with a coded Error (never `internal`), on the query's
+//!   reply or on the session's command key.
+//! - The attacked session keeps its config and its step count, the neighbour id gets no
+//!   session, and the server keeps running.
+//! - Every clean run's forces are bit for bit those of the same run before the attack.
+//! - The server's resident memory is reported before and after, and stays bounded.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use serde_json::{Value, json};
+use zenoh::handlers::FifoChannelHandler;
+use zenoh::pubsub::Subscriber;
+use zenoh::sample::Sample;
+use zmpc_client::agent::{self, AgentOptions, Mode, PlantSpec};
+use zmpc_client::policy::Policy;
+use zmpc_client::scenario;
+use zmpc_proto::SessionConfig;
+use zmpc_proto::limits::{MAX_LEAD, MAX_NC, MAX_NP, MAX_PAYLOAD_BYTES};
+use zmpc_tests::{ServerProcess, TempDir, error_code, free_port, raw_get, server_process_args, within, zenoh_client};
+
+/// Payloads in the attack.
+const PAYLOADS: usize = 10_000;
+/// Queries in flight at once.
+const IN_FLIGHT: usize = 16;
+/// Streamed measurements sent ahead of their error replies (the server's stream queue
+/// holds 8 and drops the oldest: a flood is answered only in part, by design).
+const STREAM_WINDOW: usize = 4;
+
+const CLEAN: &str = "cart-7";
+const VICTIM: &str = "cart-8";
+const NEIGHBOUR: &str = "cart-9";
+
+/// SplitMix64: a seeded, fixed generator, so a failing payload can be replayed.
+struct Rng(u64);
+
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+
+    fn below(&mut self, n: usize) -> usize {
+        (self.next() % n as u64) as usize
+    }
+
+    fn bytes(&mut self, len: usize) -> Vec<u8> {
+        (0..len).map(|_| self.next() as u8).collect()
+    }
+
+    fn printable(&mut self, len: usize) -> Vec<u8> {
+        (0..len).map(|_| b' ' + (self.next() % 95) as u8).collect()
+    }
+}
+
+/// A valid measurement of the victim, as JSON, to be broken.
+fn measurement_value(seq: u64) -> Value {
+    json!({"seq": seq, "state": [0.01, 0.0, 0.02, 0.0], "reference": 1.0, "u_applied": 0.5})
+}
+
+/// A payload that no endpoint may accept: random or structurally broken bytes.
+fn broken_bytes(rng: &mut Rng, template: &Value) -> Vec<u8> {
+    let text = template.to_string().into_bytes();
+    match rng.below(7) {
+        0 => {
+            let len = 1 + rng.below(512);
+            rng.bytes(len)
+        }
+        1 => {
+            let len = 1 + rng.below(512);
+            rng.printable(len)
+        }
+        2 => text[..1 + rng.below(text.len() - 1)].to_vec(),
+        3 => {
+            let depth = 1 + rng.below(20_000);
+            let mut nested = "[".repeat(depth);
+            nested.push_str(&"]".repeat(depth));
+            nested.into_bytes()
+        }
+        4 => {
+            let mut padded = text.clone();
+            padded.resize(MAX_PAYLOAD_BYTES + 1 + rng.below(4096), b' ');
+            padded
+        }
+        5 => {
+            let mut invalid_utf8 = text.clone();
+            let at = rng.below(invalid_utf8.len());
+            invalid_utf8.insert(at, 0xff);
+            invalid_utf8
+        }
+        _ => {
+            let mut extra = template.clone();
+            extra["unexpected"] = json!(rng.next());
+            extra.to_string().into_bytes()
+        }
+    }
+}
+
+/// A Measurement for the victim that is refused: broken bytes, or one bad field.
+fn bad_measurement(rng: &mut Rng, seq: u64) -> Vec<u8> {
+    let mut value = measurement_value(seq);
+    let field = rng.below(12);
+    match field {
+        0 => return broken_bytes(rng, &value),
+        1 => {
+            let len = [0, 1, 3, 5, 33, 30_000][rng.below(6)];
+            value["state"] = json!(vec![0.0; len]);
+        }
+        2 => return value.to_string().replace("0.02", "1e999").into_bytes(),
+        3 => value["state"][rng.below(4)] = json!(["NaN", null, "inf", {}])[rng.below(4)].clone(),
+        4 => value["seq"] = json!([-1, -9_000_000_000i64][rng.below(2)]),
+        5 => return value.to_string().replace(&seq.to_string(), "1e30").into_bytes(),
+        6 => value["reference"] = json!([[1.0, 2.0], [], "up", {"r": 1}])[rng.below(4)].clone(),
+        7 => value["lead"] = json!(MAX_LEAD as u64 + 1 + rng.below(1_000_000) as u64),
+        8 => return value.to_string().replace("0.5", "-1e400").into_bytes(),
+        9 => value["u_applied"] = json!("half"),
+        10 => value["seq"] = json!(1 + rng.below(10)), // stale: the victim is far ahead
+        _ => {
+            value.as_object_mut().expect("object").remove("state");
+        }
+    }
+    value.to_string().into_bytes()
+}
+
+/// A SessionConfig that is refused: broken bytes, or one bad field.
+fn bad_config(rng: &mut Rng) -> Vec<u8> {
+    let mut value = serde_json::to_value(SessionConfig::default()).expect("config JSON");
+    match rng.below(14) {
+        0 => return broken_bytes(rng, &value),
+        1 => value["np"] = json!([0, MAX_NP + 1, 1_000_000_000_000usize][rng.below(3)]),
+        2 => value["nc"] = json!([0, 21, MAX_NC + 1][rng.below(3)]),
+        3 => value["ts"] = json!([0.0, -0.1, 1e300][rng.below(3)]),
+        4 => return value.to_string().replace("0.1", "1e999").into_bytes(),
+        5 => value["rw"] = json!(-1.0),
+        6 => value["plant"]["cart_pendulum"]["cart_mass"] = json!([-4.0, 0.0][rng.below(2)]),
+        7 => value["constraints"]["du"] = json!([10.0, -10.0]),
+        8 => value["constraints"]["states"] = json!([{"index": 99, "min": -1.0, "max": 1.0}]),
+        9 => value["solver"]["max_iterations"] = json!(10_000_000_000u64),
+        10 => value["solver"]["tolerance"] = json!(-1.0),
+        11 => value["solver"]["kind"] = json!("guess"),
+        12 => value["plant"] = json!({"state_space": {"a": [[1.0]], "b": [[1.0, 2.0]], "c": [[1.0]]}}),
+        _ => value["np"] = json!("twenty"),
+    }
+    value.to_string().into_bytes()
+}
+
+/// Where one payload goes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+enum Target {
+    Step(&'static str),
+    Config(&'static str),
+    Measurement(&'static str),
+}
+
+impl Target {
+    const ALL: [Target; 6] = [
+        Target::Step(VICTIM),
+        Target::Config(VICTIM),
+        Target::Measurement(VICTIM),
+        Target::Step(NEIGHBOUR),
+        Target::Config(NEIGHBOUR),
+        Target::Measurement(NEIGHBOUR),
+    ];
+
+    fn key(self) -> String {
+        match self {
+            Target::Step(id) => format!("zmpc/session/{id}/step"),
+            Target::Config(id) => format!("zmpc/session/{id}/config"),
+            Target::Measurement(id) => format!("zmpc/session/{id}/measurement"),
+        }
+    }
+}
+
+/// The codes a hostile payload may get; `internal` would be a server bug.
+const EXPECTED_CODES: [&str; 6] = [
+    "bad_request",
+    "bad_measurement",
+    "bad_config",
+    "unknown_session",
+    "stale_measurement",
+    "payload_too_large",
+];
+
+fn options(endpoint: &str, mode: Mode) -> AgentOptions {
+    AgentOptions {
+        connect: vec![endpoint.to_string()],
+        zenoh_config: None,
+        prefix: "zmpc".to_string(),
+        session_id: CLEAN.to_string(),
+        scenario: scenario::builtin("paper-constrained").expect("built-in"),
+        config: None,
+        mode,
+        realtime: false,
+        // Far beyond any round trip here: a fallback would change the forces for a reason
+        // that is not the attack.
+        deadline: Some(Duration::from_secs(5)),
+        plant: PlantSpec::Simulated,
+        policy: Policy::TwoStage,
+    }
+}
+
+/// The forces of one clean closed-loop run (configuring the clean session afresh).
+async fn clean_forces(endpoint: &str, mode: Mode) -> Vec<u64> {
+    let report = within(120.0, agent::run(&options(endpoint, mode)))
+        .await
+        .expect("clean run");
+    report.trajectory.samples.iter().map(|s| s.u.to_bits()).collect()
+}
+
+fn resident_kib(pid: u32) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).expect("/proc status");
+    status
+        .lines()
+        .find_map(|line| line.strip_prefix("VmRSS:"))
+        .and_then(|rest| rest.split_whitespace().next())
+        .and_then(|kib| kib.parse().ok())
+        .expect("VmRSS")
+}
+
+/// Waits until `subscriber` has delivered `expected` Errors, recording their codes.
+async fn collect_errors(
+    subscriber: &Subscriber<FifoChannelHandler<Sample>>,
+    received: &mut usize,
+    expected: usize,
+    codes: &mut BTreeMap<String, usize>,
+) {
+    while *received < expected {
+        let sample = within(10.0, subscriber.recv_async())
+            .await
+            .expect("an Error for every streamed payload");
+        *codes.entry(error_code(&sample.payload().to_bytes())).or_default() += 1;
+        *received += 1;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ten_thousand_hostile_payloads_leave_a_clean_session_untouched() {
+    let data = TempDir::new("adversarial");
+    let zenoh_port = free_port();
+    let server = ServerProcess::start(&server_process_args(zenoh_port, free_port(), data.path())).await;
+    let pid = server.child.id().expect("pid");
+    let endpoint = format!("tcp/127.0.0.1:{zenoh_port}");
+    let zenoh = zenoh_client(&endpoint).await;
+
+    // The unattacked runs, and the victim, live and far ahead in seq.
+    let reference_query = clean_forces(&endpoint, Mode::Query).await;
+    let reference_stream = clean_forces(&endpoint, Mode::Stream).await;
+    let victim_config = SessionConfig {
+        rw: 0.02,
+        ..SessionConfig::default()
+    };
+    raw_get(
+        &zenoh,
+        &Target::Config(VICTIM).key(),
+        Some(serde_json::to_vec(&victim_config).expect("json")),
+    )
+    .await
+    .expect("victim configured");
+    raw_get(
+        &zenoh,
+        &Target::Step(VICTIM).key(),
+        Some(measurement_value(1_000_000).to_string().into_bytes()),
+    )
+    .await
+    .expect("victim stepped");
+    let rss_before = resident_kib(pid);
+
+    // The clean session runs closed loop, by query then by stream, until the attack ends.
+    let attack_done = Arc::new(AtomicBool::new(false));
+    let clean = {
+        let endpoint = endpoint.clone();
+        let attack_done = Arc::clone(&attack_done);
+        tokio::spawn(async move {
+            let mut runs = Vec::new();
+            while !attack_done.load(Ordering::Acquire) || runs.len() < 2 {
+                let mode = if runs.len() % 2 == 0 { Mode::Query } else { Mode::Stream };
+                runs.push((mode, clean_forces(&endpoint, mode).await));
+            }
+            runs
+        })
+    };
+
+    // The attack: queries IN_FLIGHT at a time, streamed payloads in small windows.
+    let victim_commands = within(10.0, zenoh.declare_subscriber(format!("zmpc/session/{VICTIM}/command")))
+        .await
+        .expect("subscriber");
+    let neighbour_commands = within(
+        10.0,
+        zenoh.declare_subscriber(format!("zmpc/session/{NEIGHBOUR}/command")),
+    )
+    .await
+    .expect("subscriber");
+    let mut rng = Rng(0x5eed_0005);
+    let mut codes: BTreeMap<(Target, String), usize> = BTreeMap::new();
+    let mut stream_codes: BTreeMap<String, usize> = BTreeMap::new();
+    let (mut victim_sent, mut victim_received) = (0, 0);
+    let (mut neighbour_sent, mut neighbour_received) = (0, 0);
+    let mut queries = tokio::task::JoinSet::new();
+    for index in 0..PAYLOADS {
+        let target = Target::ALL[rng.below(Target::ALL.len())];
+        let payload = match target {
+            Target::Config(_) => bad_config(&mut rng),
+            Target::Step(_) | Target::Measurement(_) => bad_measurement(&mut rng, 2_000_000 + index as u64),
+        };
+        match target {
+            Target::Measurement(id) => {
+                within(5.0, zenoh.put(target.key(), payload)).await.expect("put");
+                if id == VICTIM {
+                    victim_sent += 1;
+                    if victim_sent - victim_received >= STREAM_WINDOW {
+                        collect_errors(&victim_commands, &mut victim_received, victim_sent, &mut stream_codes).await;
+                    }
+                } else {
+                    neighbour_sent += 1;
+                    if neighbour_sent - neighbour_received >= STREAM_WINDOW {
+                        collect_errors(
+                            &neighbour_commands,
+                            &mut neighbour_received,
+                            neighbour_sent,
+                            &mut stream_codes,
+                        )
+                        .await;
+                    }
+                }
+            }
+            Target::Step(_) | Target::Config(_) => {
+                if queries.len() >= IN_FLIGHT {
+                    let (target, code) = within(30.0, queries.join_next())
+                        .await
+                        .expect("a query")
+                        .expect("joins");
+                    *codes.entry((target, code)).or_default() += 1;
+                }
+                let zenoh = zenoh.clone();
+                queries.spawn(async move {
+                    match raw_get(&zenoh, &target.key(), Some(payload.clone())).await {
+                        Ok(reply) => panic!(
+                            "{target:?} accepted a hostile payload {:?}: {:?}",
+                            String::from_utf8_lossy(&payload[..payload.len().min(200)]),
+                            String::from_utf8_lossy(&reply)
+                        ),
+                        Err(error) => (target, error_code(&error)),
+                    }
+                });
+            }
+        }
+    }
+    while let Some(joined) = within(30.0, queries.join_next()).await {
+        let (target, code) = joined.expect("joins");
+        *codes.entry((target, code)).or_default() += 1;
+    }
+    collect_errors(&victim_commands, &mut victim_received, victim_sent, &mut stream_codes).await;
+    collect_errors(
+        &neighbour_commands,
+        &mut neighbour_received,
+        neighbour_sent,
+        &mut stream_codes,
+    )
+    .await;
+    attack_done.store(true, Ordering::Release);
+    let runs = within(300.0, clean).await.expect("clean runs");
+    let rss_after = resident_kib(pid);
+
+    // Every payload got a coded, expected Error.
+    let answered: usize = codes.values().sum::<usize>() + stream_codes.values().sum::<usize>();
+    assert_eq!(answered, PAYLOADS);
+    for ((target, code), count) in &codes {
+        println!("{target:?}: {count} × {code}");
+        assert!(EXPECTED_CODES.contains(&code.as_str()), "{target:?} got {code}");
+    }
+    for (code, count) in &stream_codes {
+        println!("streamed: {count} × {code}");
+        assert!(EXPECTED_CODES.contains(&code.as_str()), "stream got {code}");
+    }
+    // The clean session's forces are those of the unattacked runs, bit for bit.
+    for (run, (mode, forces)) in runs.iter().enumerate() {
+        let reference = if *mode == Mode::Query {
+            &reference_query
+        } else {
+            &reference_stream
+        };
+        assert_eq!(forces, reference, "clean run {run} ({mode:?}) moved under attack");
+    }
+    println!(
+        "{} clean runs under attack; server RSS {rss_before} KiB before, {rss_after} KiB after",
+        runs.len()
+    );
+    // The attacked session kept its config and its steps; the neighbour got no session.
+    let config: SessionConfig = serde_json::from_slice(
+        &raw_get(&zenoh, &Target::Config(VICTIM).key(), None)
+            .await
+            .expect("victim config"),
+    )
+    .expect("config");
+    assert_eq!(config, victim_config, "the victim's config changed");
+    assert_eq!(
+        error_code(
+            &raw_get(&zenoh, &Target::Config(NEIGHBOUR).key(), None)
+                .await
+                .expect_err("none")
+        ),
+        "unknown_session"
+    );
+    let next: zmpc_proto::Command = serde_json::from_slice(
+        &raw_get(
+            &zenoh,
+            &Target::Step(VICTIM).key(),
+            Some(measurement_value(1_000_001).to_string().into_bytes()),
+        )
+        .await
+        .expect("the victim still steps"),
+    )
+    .expect("Command");
+    assert!(next.u.is_finite());
+    // Bounded memory: 10⁴ payloads of up to 68 KiB went through; the server keeps none.
+    assert!(
+        rss_after < rss_before + 64 * 1024,
+        "RSS grew from {rss_before} KiB to {rss_after} KiB"
+    );
+    within(10.0, zenoh.close()).await.expect("close");
+    server.kill_9().await;
+}
