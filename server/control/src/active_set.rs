@@ -38,6 +38,8 @@ pub struct ActiveSet {
     lambda_working: Vec<f64>,
     /// The working set of the last solve, to warm-start the next one.
     warm: Vec<usize>,
+    /// `warm` as it was before the last solve, for [`ActiveSet::discard_last_solve`].
+    warm_before: Vec<usize>,
     /// The full multiplier vector of the last solve.
     lambda: Vec<f64>,
     /// The active set of the last solve, sorted.
@@ -65,6 +67,7 @@ impl ActiveSet {
             working: Vec::with_capacity(n + 1),
             lambda_working: Vec::with_capacity(n + 1),
             warm: Vec::with_capacity(n + 1),
+            warm_before: Vec::with_capacity(n + 1),
             lambda: vec![0.0; rows],
             active: Vec::with_capacity(n + 1),
             factor: vec![0.0; (n + 1) * (n + 1)],
@@ -146,6 +149,12 @@ impl ActiveSet {
 
     /// Warm start: the previous working set, less dependent rows and rows whose
     /// multiplier is negative for the new (g, b).
+    /// Restores the warm start that the last solve replaced, as if it had not run: for
+    /// a step that the controller refuses after solving. Allocates nothing.
+    pub fn discard_last_solve(&mut self) {
+        std::mem::swap(&mut self.warm, &mut self.warm_before);
+    }
+
     fn warm_start(&mut self) {
         let rows = self.dual.n_constraints();
         self.working.clear();
@@ -186,6 +195,8 @@ impl ActiveSet {
         let n = self.dual.n_variables();
         let rows = self.dual.n_constraints();
         assert!(g.len() == n && x.len() == n && b.len() == rows, "QP dimensions");
+        self.warm_before.clear();
+        self.warm_before.extend_from_slice(&self.warm);
         self.lambda.fill(0.0);
         self.active.clear();
 

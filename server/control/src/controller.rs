@@ -431,6 +431,7 @@ impl Controller {
         }
         let u = work.u_plan[0];
         if !(u.is_finite() && cost.is_finite() && work.u_plan.iter().all(|value| value.is_finite())) {
+            self.qp.discard_last_solve();
             return Err(StepError::NonFiniteResult);
         }
 

@@ -111,6 +111,16 @@ impl QpSolver {
         }
     }
 
+    /// Undoes what the last solve would carry into the next one (the active-set warm
+    /// start; Hildreth starts every solve from λ = 0 and carries nothing), for a step
+    /// that the controller refuses after solving, so that a refusal leaves no trace.
+    pub fn discard_last_solve(&mut self) {
+        match self {
+            QpSolver::Hildreth(_) => {}
+            QpSolver::ActiveSet(solver) => solver.discard_last_solve(),
+        }
+    }
+
     /// The precomputed matrices.
     pub fn dual(&self) -> &DualQp {
         match self {

@@ -2,8 +2,8 @@
 //! study's server model, answers a Measurement with.
 //!
 //! - seq: a repeat of the last seq gets the same Command again; an older seq is
-//!   refused; a gap means the edge ran on a fallback, so the step takes Δx = 0
-//!   ([`Controller::step_after_gap`]).
+//!   refused; a gap means the edge ran on a fallback, so the step estimates the
+//!   increment from the model ([`Controller::step_after_gap`]).
 //! - `lead`: the state is predicted forward first ([`crate::lead`]).
 
 use std::time::Instant;

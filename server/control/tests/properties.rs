@@ -1,11 +1,16 @@
 //! Property tests: whatever the input, `Controller::step` either returns a finite force
-//! or refuses the input, and a refusal leaves the controller untouched.
+//! or refuses the input, and a refusal leaves the controller untouched; the same holds
+//! for `SessionController::answer`, the whole path from a Measurement to the Command the
+//! server sends (seq rules, delay compensation by `lead`, the step after a gap).
+//!
+//! CI runs the default case counts; for a long run (10⁵ cases per property):
+//! `PROPTEST_CASES=100000 cargo test --release -p zmpc-control --test properties`
 
 mod common;
 
 use proptest::prelude::*;
-use zmpc_control::{Controller, Reference};
-use zmpc_proto::{Constraints, SessionConfig, SolverKind};
+use zmpc_control::{Controller, Reference, SessionController};
+use zmpc_proto::{Command, Constraints, Measurement, ReferenceValue, SessionConfig, SolverKind};
 
 fn any_number() -> impl Strategy<Value = f64> {
     prop_oneof![
@@ -33,8 +38,87 @@ fn controllers() -> Vec<Controller> {
         .collect()
 }
 
+/// `PROPTEST_CASES` when set (long runs), else `default` (CI).
+fn cases(default: u32) -> u32 {
+    std::env::var("PROPTEST_CASES")
+        .ok()
+        .and_then(|value| value.parse().ok())
+        .unwrap_or(default)
+}
+
+fn all_finite(command: &Command) -> bool {
+    [command.u, command.du, command.cost, command.violation]
+        .iter()
+        .chain(&command.u_plan)
+        .all(|value| value.is_finite())
+}
+
+/// A Measurement with any state, reference, applied force and lead, and a seq that
+/// repeats, goes back, follows or jumps.
+fn measurements() -> impl Strategy<Value = Vec<Measurement>> {
+    let one = (
+        prop_oneof![3 => Just(1u64), 1 => Just(0u64), 1 => 2u64..6, 1 => Just(u64::MAX / 2)],
+        prop::collection::vec(any_number(), 3..=5),
+        prop_oneof![
+            any_number().prop_map(ReferenceValue::SetPoint),
+            prop::collection::vec(any_number(), 19..=21).prop_map(ReferenceValue::Preview),
+        ],
+        prop::option::of(any_number()),
+        prop::option::of(prop_oneof![4 => 0u32..=4, 1 => 5u32..=60]),
+    );
+    prop::collection::vec(one, 1..12).prop_map(|steps| {
+        let mut seq = 0u64;
+        steps
+            .into_iter()
+            .map(|(advance, state, reference, u_applied, lead)| {
+                seq = match advance {
+                    0 => seq.saturating_sub(1),
+                    _ => seq.saturating_add(advance),
+                };
+                Measurement {
+                    seq,
+                    t: None,
+                    state,
+                    reference,
+                    u_applied,
+                    lead,
+                }
+            })
+            .collect()
+    })
+}
+
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(512))]
+    #![proptest_config(ProptestConfig::with_cases(cases(512)))]
+
+    #[test]
+    fn no_command_leaving_a_session_holds_a_non_finite_number(measurements in measurements()) {
+        for controller in controllers() {
+            let mut session = SessionController::new(controller).expect("session");
+            for measurement in &measurements {
+                let before = session.clone();
+                match session.answer(measurement) {
+                    Ok(answer) => prop_assert!(all_finite(&answer.command), "{:?}", answer.command),
+                    Err(_) => {
+                        // Untouched: the next good Measurement gets the same force either way.
+                        prop_assert_eq!(session.last_command(), before.last_command());
+                        let probe = Measurement {
+                            seq: measurement.seq.max(before.last_command().map_or(0, |c| c.seq)).saturating_add(1),
+                            t: None,
+                            state: vec![0.01, 0.0, 0.02, 0.0],
+                            reference: ReferenceValue::SetPoint(1.0),
+                            u_applied: None,
+                            lead: Some(1),
+                        };
+                        let (mut refused, mut untouched) = (session.clone(), before);
+                        let a = refused.answer(&probe).map(|answer| answer.command.u.to_bits());
+                        let b = untouched.answer(&probe).map(|answer| answer.command.u.to_bits());
+                        prop_assert_eq!(a, b);
+                    }
+                }
+            }
+        }
+    }
 
     #[test]
     fn step_never_returns_a_non_finite_force(
