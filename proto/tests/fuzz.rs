@@ -10,7 +10,9 @@ use serde::de::DeserializeOwned;
 use serde_json::Value;
 use zmpc_proto::bridge::{ForceLine, StateLine};
 use zmpc_proto::limits::MAX_PAYLOAD_BYTES;
-use zmpc_proto::{Command, ErrorReply, Measurement, Scenario, SessionConfig, SessionInfo, decode_json};
+use zmpc_proto::{
+    Command, ErrorReply, Measurement, Scenario, SessionConfig, SessionInfo, SessionList, SessionStatus, decode_json,
+};
 
 /// Decodes, and if that succeeds, checks the round trip.
 fn check<T: Serialize + DeserializeOwned + PartialEq + std::fmt::Debug>(bytes: &[u8]) -> Result<(), TestCaseError> {
@@ -28,6 +30,8 @@ fn check_all(bytes: &[u8]) -> Result<(), TestCaseError> {
     check::<Command>(bytes)?;
     check::<SessionInfo>(bytes)?;
     check::<ErrorReply>(bytes)?;
+    check::<SessionStatus>(bytes)?;
+    check::<SessionList>(bytes)?;
     check::<Scenario>(bytes)?;
     check::<StateLine>(bytes)?;
     check::<ForceLine>(bytes)
@@ -88,6 +92,13 @@ fn json() -> impl Strategy<Value = Value> {
         "length",
         "inertia",
         "gravity",
+        "lead",
+        "stats",
+        "errors",
+        "last_command",
+        "solve_ns_p50",
+        "solve_ns_p99",
+        "sessions",
     ]);
     let leaf = prop_oneof![
         Just(Value::Null),
