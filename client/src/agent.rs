@@ -15,7 +15,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
-use tokio::sync::mpsc;
+use tokio::sync::{Notify, mpsc};
 use tokio::time::Instant;
 use zmpc_control::simulation::SimulatedPlant;
 use zmpc_proto::{Command, Measurement, Scenario, SessionConfig, SessionInfo};
@@ -76,6 +76,8 @@ pub struct AgentOptions {
     pub plant: PlantSpec,
     /// What to do with late and lost Commands.
     pub policy: Policy,
+    /// Notified once connected and configured, as the first sample is taken.
+    pub loop_started: Option<Arc<Notify>>,
 }
 
 /// Why a run failed (a missing command is not a failure: it is a fallback).
@@ -125,6 +127,27 @@ impl std::fmt::Display for AgentReport {
                 self.round_trip_ns.len()
             ),
             _ => write!(formatter, "round trip         no command arrived in time"),
+        }
+    }
+}
+
+/// Attempts at configuring the session before giving up, and the wait for each.
+const CONFIGURE_ATTEMPTS: u32 = 5;
+const CONFIGURE_TIMEOUT: Duration = Duration::from_secs(2);
+const CONFIGURE_RETRY_PAUSE: Duration = Duration::from_millis(200);
+
+/// Configures the session, again if the query or its reply is lost (a lossy link, a
+/// server still starting): configuring is idempotent, and the loop has not started.
+async fn configure(client: &Client, id: &str, config: &SessionConfig) -> Result<SessionInfo, ClientError> {
+    let mut attempt = 1;
+    loop {
+        match client.configure(id, config, CONFIGURE_TIMEOUT).await {
+            Err(ClientError::Timeout(_) | ClientError::NoReply) if attempt < CONFIGURE_ATTEMPTS => {
+                tracing::warn!(session = %id, attempt, "no answer to configure; trying again");
+                attempt += 1;
+                tokio::time::sleep(CONFIGURE_RETRY_PAUSE).await;
+            }
+            result => return result,
         }
     }
 }
@@ -208,9 +231,7 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
 
     let zenoh_config = client_config_from(options.zenoh_config.as_deref(), &options.connect)?;
     let client = Client::open(zenoh_config, &options.prefix).await?;
-    let info = client
-        .configure(&options.session_id, &scenario.session, Duration::from_secs(5))
-        .await?;
+    let info = configure(&client, &options.session_id, &scenario.session).await?;
     for warning in &info.warnings {
         tracing::warn!(session = %options.session_id, %warning, "configuration warning");
     }
@@ -248,6 +269,9 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
     let mut samples = Vec::with_capacity(scenario.steps);
     let mut round_trip_ns = Vec::with_capacity(scenario.steps);
     let mut sent_at: VecDeque<(u64, Instant)> = VecDeque::with_capacity(SENT_WINDOW);
+    if let Some(loop_started) = &options.loop_started {
+        loop_started.notify_one();
+    }
     let started = Instant::now();
     let mut previous_u = 0.0;
     for k in 0..scenario.steps {

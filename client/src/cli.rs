@@ -266,6 +266,7 @@ impl RunArgs {
             deadline,
             plant,
             policy: self.policy,
+            loop_started: None,
         })
     }
 }

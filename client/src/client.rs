@@ -71,8 +71,9 @@ pub fn client_config(endpoints: &[String]) -> Result<zenoh::Config, ClientError>
 
 /// The zenoh configuration of a client from a zenoh configuration file (credentials,
 /// TLS; see `deploy/agent-cart-1.json5`), or the defaults without one. Whatever the
-/// file says, the session is a client with multicast scouting off; `endpoints`, when
-/// not empty, replace the file's `connect/endpoints`.
+/// file says, the session is a client with multicast scouting off that keeps trying to
+/// connect for [`CONNECT_TIMEOUT_MS`]; `endpoints`, when not empty, replace the file's
+/// `connect/endpoints`.
 pub fn client_config_from(file: Option<&Path>, endpoints: &[String]) -> Result<zenoh::Config, ClientError> {
     let mut config = match file {
         Some(path) => zenoh::Config::from_file(path)
@@ -89,8 +90,16 @@ pub fn client_config_from(file: Option<&Path>, endpoints: &[String]) -> Result<z
     config
         .insert_json5("scouting/multicast/enabled", "false")
         .map_err(ClientError::zenoh)?;
+    // Keep trying to reach the router for a while rather than failing at the first lost
+    // handshake (a lossy link, a server still starting); zenoh's client default is 0.
+    config
+        .insert_json5("connect/timeout_ms", &CONNECT_TIMEOUT_MS.to_string())
+        .map_err(ClientError::zenoh)?;
     Ok(config)
 }
+
+/// How long a client keeps trying to open its session, in ms.
+pub const CONNECT_TIMEOUT_MS: u64 = 10_000;
 
 /// A connection to the service.
 #[derive(Debug)]

@@ -33,6 +33,7 @@ pub async fn run(config: &ServerConfig, out: &Path) -> anyhow::Result<()> {
         deadline: None,
         plant: PlantSpec::Simulated,
         policy: zmpc_client::policy::Policy::TwoStage,
+        loop_started: None,
     };
     let result = agent::run(&options).await;
     server.shutdown().await;

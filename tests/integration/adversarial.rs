@@ -206,6 +206,7 @@ fn options(endpoint: &str, mode: Mode) -> AgentOptions {
         deadline: Some(Duration::from_secs(5)),
         plant: PlantSpec::Simulated,
         policy: Policy::TwoStage,
+        loop_started: None,
     }
 }
 

@@ -25,6 +25,7 @@ async fn agent_drives_a_bridge_process() {
         deadline: Some(std::time::Duration::from_millis(500)),
         plant: PlantSpec::Exec(format!("python3 {bridge}")),
         policy: Policy::TwoStage,
+        loop_started: None,
     };
     let report = within(60.0, agent::run(&options)).await.expect("agent runs");
     let offline = simulate(&scenario).expect("runs");

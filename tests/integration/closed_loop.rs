@@ -21,6 +21,7 @@ fn options(endpoint: &str, mode: Mode, session_id: &str) -> AgentOptions {
         deadline: Some(std::time::Duration::from_millis(500)),
         plant: PlantSpec::Simulated,
         policy: Policy::TwoStage,
+        loop_started: None,
     }
 }
 

@@ -25,6 +25,7 @@ async fn agent_keeps_the_pendulum_up_when_the_server_stops() {
         deadline: None,
         plant: PlantSpec::Simulated,
         policy: Policy::ServerCompensated,
+        loop_started: None,
     };
     // Watch the commands the server sends, to stop it at a known point.
     let watcher = zenoh_client(&server.endpoint).await;
