@@ -3,8 +3,8 @@
 //! `tcp/` for stalls and connection resets.
 //!
 //! - UDP: each datagram, in each direction, is dropped with probability `loss`, or
-//!   delayed by `delay` plus jitter uniform in [−jitter/2, jitter/2] (so datagrams can
-//!   reorder); during an outage every datagram is dropped.
+//!   delayed by `delay` plus jitter uniform in [−jitter/2, jitter/2], kept in order
+//!   (see [`InOrder`]); during an outage every datagram is dropped.
 //! - TCP: bytes are delayed by `delay` plus jitter, kept in order; during an outage they
 //!   are held (a stall) and flow on after it; at each reset time every connection is
 //!   closed with a TCP reset.
@@ -14,8 +14,8 @@
 
 use std::collections::HashMap;
 use std::net::SocketAddr;
-use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, OnceLock};
 use std::time::Duration;
 
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -64,6 +64,31 @@ impl FaultSpec {
     }
 }
 
+/// When the faults of a UDP proxy begin. Until it is armed, datagrams are delayed (with
+/// jitter) but never lost, so that a zenoh session can open and declare what it needs
+/// (zenoh sends its handshake and declarations over the same unreliable link, and a
+/// lost one leaves the session deaf: docs/faults.md); outage times count from the arming.
+#[derive(Debug, Clone, Default)]
+pub struct FaultClock(Arc<OnceLock<Instant>>);
+
+impl FaultClock {
+    /// A clock armed now: faults from the first datagram (the CLI's proxy).
+    pub fn armed_now() -> Self {
+        let clock = Self::default();
+        clock.arm();
+        clock
+    }
+
+    /// Starts the faults now (once; later calls change nothing).
+    pub fn arm(&self) {
+        let _ = self.0.set(Instant::now());
+    }
+
+    fn epoch(&self) -> Option<Instant> {
+        self.0.get().copied()
+    }
+}
+
 /// Counts of what the proxy did, for its log.
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
 pub struct ProxyCounts {
@@ -91,18 +116,18 @@ impl Tally {
     }
 }
 
-/// Forwards UDP datagrams between clients of `listen` and `upstream` until `shutdown`
-/// turns true.
+/// Forwards UDP datagrams between clients of `listen` and `upstream`, with faults from
+/// the arming of `clock`, until `shutdown` turns true.
 pub async fn udp(
     listen: Arc<UdpSocket>,
     upstream: SocketAddr,
     spec: &FaultSpec,
+    clock: FaultClock,
     mut shutdown: watch::Receiver<bool>,
 ) -> std::io::Result<ProxyCounts> {
-    let started = Instant::now();
     let draws = Draws::new(spec.seed);
     let tally = Arc::new(Tally::default());
-    let mut clients: HashMap<SocketAddr, Arc<UdpSocket>> = HashMap::new();
+    let mut clients: HashMap<SocketAddr, InOrder> = HashMap::new();
     let mut buffer = vec![0u8; MAX_DATAGRAM];
     let mut uplink_index = 0u64;
     let downlink_index = Arc::new(AtomicU64::new(0));
@@ -111,34 +136,27 @@ pub async fn udp(
             _ = shutdown.changed() => break,
             received = listen.recv_from(&mut buffer) => {
                 let (length, client) = received?;
-                let socket = match clients.get(&client) {
-                    Some(socket) => Arc::clone(socket),
-                    None if clients.len() < MAX_UDP_CLIENTS => {
-                        let socket = Arc::new(UdpSocket::bind("127.0.0.1:0").await?);
-                        socket.connect(upstream).await?;
-                        clients.insert(client, Arc::clone(&socket));
-                        let downlink = Downlink {
-                            upstream: Arc::clone(&socket),
-                            listen: Arc::clone(&listen),
-                            client,
-                            spec: spec.clone(),
-                            started,
-                            index: Arc::clone(&downlink_index),
-                            tally: Arc::clone(&tally),
-                        };
-                        tokio::spawn(downlink.pump(shutdown.clone()));
-                        socket
+                if !clients.contains_key(&client) {
+                    if clients.len() == MAX_UDP_CLIENTS {
+                        continue;
                     }
-                    None => continue,
-                };
+                    let socket = Arc::new(UdpSocket::bind("127.0.0.1:0").await?);
+                    socket.connect(upstream).await?;
+                    let downlink = Downlink {
+                        upstream: Arc::clone(&socket),
+                        to_client: InOrder::new(Arc::clone(&listen), Some(client)),
+                        spec: spec.clone(),
+                        clock: clock.clone(),
+                        index: Arc::clone(&downlink_index),
+                        tally: Arc::clone(&tally),
+                    };
+                    tokio::spawn(downlink.pump(shutdown.clone()));
+                    clients.insert(client, InOrder::new(socket, None));
+                }
                 uplink_index += 1;
-                let verdict = fate(spec, &draws, started, Stream::UplinkLoss, Stream::UplinkJitter, uplink_index);
-                if let Some(due) = tally.count(verdict) {
-                    let datagram = buffer[..length].to_vec();
-                    tokio::spawn(async move {
-                        tokio::time::sleep_until(due).await;
-                        let _ = socket.send(&datagram).await;
-                    });
+                let verdict = fate(spec, &draws, &clock, Stream::UplinkLoss, Stream::UplinkJitter, uplink_index);
+                if let (Some(due), Some(to_server)) = (tally.count(verdict), clients.get_mut(&client)) {
+                    to_server.send_at(due, &buffer[..length]);
                 }
             }
         }
@@ -150,30 +168,70 @@ pub async fn udp(
     })
 }
 
-/// When a message is due, or `None` if it is lost.
+/// When a datagram is due, or `None` if it is lost (only once `clock` is armed).
 fn fate(
     spec: &FaultSpec,
     draws: &Draws,
-    started: Instant,
+    clock: &FaultClock,
     loss: Stream,
     jitter: Stream,
     index: u64,
 ) -> Option<Instant> {
     let now = Instant::now();
-    if spec.outage_end(started, now).is_some() || draws.uniform(loss, index) < spec.loss {
+    if let Some(started) = clock.epoch()
+        && (spec.outage_end(started, now).is_some() || draws.uniform(loss, index) < spec.loss)
+    {
         return None;
     }
     Some(now + spec.delay_of(draws, jitter, index))
+}
+
+/// Datagrams queued for one direction at most; more are dropped (and not counted).
+const DIRECTION_QUEUE: usize = 4096;
+
+/// One direction of one UDP client: sends datagrams at their due times in the order they
+/// came. A datagram due before the one ahead of it waits for it, so jitter never
+/// reorders: zenoh drops a reliable message that arrives after a later one, so a
+/// reordering proxy would add loss of its own (and tokio may wake timers of the same
+/// millisecond in any order).
+#[derive(Debug)]
+struct InOrder {
+    queue: mpsc::Sender<(Instant, Vec<u8>)>,
+    last_due: Instant,
+}
+
+impl InOrder {
+    /// Sends on `socket`, to `to` (or to its connected peer).
+    fn new(socket: Arc<UdpSocket>, to: Option<SocketAddr>) -> Self {
+        let (queue, mut queued) = mpsc::channel::<(Instant, Vec<u8>)>(DIRECTION_QUEUE);
+        tokio::spawn(async move {
+            while let Some((due, datagram)) = queued.recv().await {
+                tokio::time::sleep_until(due).await;
+                let _ = match to {
+                    Some(address) => socket.send_to(&datagram, address).await,
+                    None => socket.send(&datagram).await,
+                };
+            }
+        });
+        Self {
+            queue,
+            last_due: Instant::now(),
+        }
+    }
+
+    fn send_at(&mut self, due: Instant, datagram: &[u8]) {
+        self.last_due = due.max(self.last_due);
+        let _ = self.queue.try_send((self.last_due, datagram.to_vec()));
+    }
 }
 
 /// The server-to-client direction of one UDP client.
 #[derive(Debug)]
 struct Downlink {
     upstream: Arc<UdpSocket>,
-    listen: Arc<UdpSocket>,
-    client: SocketAddr,
+    to_client: InOrder,
     spec: FaultSpec,
-    started: Instant,
+    clock: FaultClock,
     /// Datagrams of every client's downlink so far (the draw index).
     index: Arc<AtomicU64>,
     tally: Arc<Tally>,
@@ -181,7 +239,7 @@ struct Downlink {
 
 impl Downlink {
     /// Forwards the server's datagrams to the client until `shutdown` changes.
-    async fn pump(self, mut shutdown: watch::Receiver<bool>) {
+    async fn pump(mut self, mut shutdown: watch::Receiver<bool>) {
         let draws = Draws::new(self.spec.seed);
         let mut buffer = vec![0u8; MAX_DATAGRAM];
         loop {
@@ -196,18 +254,13 @@ impl Downlink {
             let verdict = fate(
                 &self.spec,
                 &draws,
-                self.started,
+                &self.clock,
                 Stream::DownlinkLoss,
                 Stream::DownlinkJitter,
                 n,
             );
             if let Some(due) = self.tally.count(verdict) {
-                let datagram = buffer[..length].to_vec();
-                let (listen, client) = (Arc::clone(&self.listen), self.client);
-                tokio::spawn(async move {
-                    tokio::time::sleep_until(due).await;
-                    let _ = listen.send_to(&datagram, client).await;
-                });
+                self.to_client.send_at(due, &buffer[..length]);
             }
         }
     }
@@ -323,4 +376,77 @@ async fn tcp_direction(
         let _ = to.shutdown().await;
     };
     tokio::join!(reader, writer);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Sends `count` numbered datagrams from a client through a UDP proxy with `spec`
+    /// and `clock`, and returns the numbers the upstream receives, in arrival order.
+    async fn through_udp_proxy(spec: FaultSpec, clock: FaultClock, count: u32) -> (Vec<u32>, ProxyCounts) {
+        let upstream = UdpSocket::bind("127.0.0.1:0").await.expect("upstream");
+        let listen = Arc::new(UdpSocket::bind("127.0.0.1:0").await.expect("listen"));
+        let proxy_address = listen.local_addr().expect("address");
+        let upstream_address = upstream.local_addr().expect("address");
+        let (stop, stopped) = watch::channel(false);
+        let proxy = tokio::spawn(async move { udp(listen, upstream_address, &spec, clock, stopped).await });
+        let client = UdpSocket::bind("127.0.0.1:0").await.expect("client");
+        // Paced, so that no socket buffer on the way overflows (that loss is not the proxy's).
+        let sender = tokio::spawn(async move {
+            for n in 0..count {
+                client.send_to(&n.to_be_bytes(), proxy_address).await.expect("send");
+                if n % 10 == 9 {
+                    tokio::time::sleep(Duration::from_millis(1)).await;
+                }
+            }
+        });
+        let mut received = Vec::new();
+        let mut buffer = [0u8; 16];
+        while let Ok(Ok(length)) = tokio::time::timeout(Duration::from_millis(300), upstream.recv(&mut buffer)).await {
+            assert_eq!(length, 4);
+            received.push(u32::from_be_bytes(buffer[..4].try_into().expect("4 bytes")));
+        }
+        tokio::time::timeout(Duration::from_secs(5), sender)
+            .await
+            .expect("sent")
+            .expect("joins");
+        stop.send(true).expect("stop");
+        let counts = tokio::time::timeout(Duration::from_secs(5), proxy)
+            .await
+            .expect("proxy stops")
+            .expect("joins")
+            .expect("no io error");
+        (received, counts)
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn udp_jitter_delays_but_never_reorders() {
+        let spec = FaultSpec {
+            delay: Duration::from_millis(5),
+            jitter: Duration::from_millis(10),
+            seed: 7,
+            ..FaultSpec::default()
+        };
+        let (received, counts) = through_udp_proxy(spec, FaultClock::armed_now(), 300).await;
+        assert_eq!(received, (0..300).collect::<Vec<_>>());
+        assert_eq!((counts.forwarded, counts.dropped), (300, 0));
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn udp_loss_waits_for_the_clock_and_then_drops_its_share() {
+        let lossy = FaultSpec {
+            loss: 0.3,
+            seed: 11,
+            ..FaultSpec::default()
+        };
+        let (received, counts) = through_udp_proxy(lossy.clone(), FaultClock::default(), 200).await;
+        assert_eq!(received.len(), 200, "nothing is lost before the clock is armed");
+        assert_eq!(counts.dropped, 0);
+        let (received, counts) = through_udp_proxy(lossy, FaultClock::armed_now(), 1000).await;
+        assert_eq!(received.len() as u64, counts.forwarded);
+        // Binomial(1000, 0.3): mean 300, standard deviation 14.5.
+        assert!((230..=370).contains(&counts.dropped), "dropped {}", counts.dropped);
+        assert!(received.windows(2).all(|pair| pair[0] < pair[1]), "in order");
+    }
 }
