@@ -60,6 +60,16 @@ impl Source {
 }
 
 impl Source {
+    /// The sources in the order of the reports' columns: controller, plan, gain law, held.
+    pub fn slot(self) -> usize {
+        match self {
+            Source::Controller(_) => 0,
+            Source::PlanBuffer => 1,
+            Source::GainLaw => 2,
+            Source::Held => 3,
+        }
+    }
+
     /// Whether the force came from a fallback stage (plan or gain law).
     pub fn is_fallback(self) -> bool {
         matches!(self, Source::PlanBuffer | Source::GainLaw)

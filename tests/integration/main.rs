@@ -11,4 +11,5 @@ mod config_round_trip;
 mod crash_restart;
 mod fallback;
 mod load;
+mod model_vs_proxy;
 mod persistence;

@@ -12,6 +12,8 @@ use super::matrix::{self, Cell, Variant};
 use super::network::{Conditions, OutageClass};
 use super::proxy::{self, FaultSpec};
 use super::sim::Task;
+use super::validate;
+use crate::policy::Policy;
 
 /// Fault injection for zmpc: the simulated fault matrix and a real proxy.
 #[derive(Debug, Parser)]
@@ -31,6 +33,26 @@ pub enum Command {
     Cell(CellArgs),
     /// A userspace proxy that injects delay, jitter, loss, outages and resets.
     Proxy(ProxyArgs),
+    /// Runs cells of the matrix for real (a real-time agent over zenoh udp/ through the
+    /// proxy, to a running server) and compares them with the model's runs.
+    Validate(ValidateArgs),
+}
+
+/// Arguments of `zmpc-faults validate`.
+#[derive(Debug, clap::Args)]
+pub struct ValidateArgs {
+    /// The UDP address of the server's zenoh endpoint (`zmpc-server --listen udp/ADDR`).
+    #[arg(long)]
+    pub server: SocketAddr,
+    /// Real runs per cell and policy (each lasts the task's 10 s).
+    #[arg(long, default_value_t = 3)]
+    pub runs: u64,
+    /// Seeded model runs per cell and policy.
+    #[arg(long = "model-runs", default_value_t = 100)]
+    pub model_runs: u64,
+    /// Write the Markdown report here; otherwise print the table.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
 }
 
 /// Arguments of `zmpc-faults matrix`.
@@ -160,6 +182,7 @@ pub fn main() -> anyhow::Result<()> {
         Command::Matrix(args) => run_matrix(&args),
         Command::Cell(args) => run_cell(&args),
         Command::Proxy(args) => run_proxy(&args),
+        Command::Validate(args) => run_validate(&args),
     }
 }
 
@@ -255,7 +278,14 @@ fn run_proxy(args: &ProxyArgs) -> anyhow::Result<()> {
             Protocol::Udp => {
                 let socket = tokio::net::UdpSocket::bind(args.listen).await?;
                 println!("proxy udp {} -> {}", args.listen, args.upstream);
-                proxy::udp(Arc::new(socket), args.upstream, &spec, stopped).await?
+                proxy::udp(
+                    Arc::new(socket),
+                    args.upstream,
+                    &spec,
+                    proxy::FaultClock::armed_now(),
+                    stopped,
+                )
+                .await?
             }
             Protocol::Tcp => {
                 let listener = tokio::net::TcpListener::bind(args.listen).await?;
@@ -269,6 +299,109 @@ fn run_proxy(args: &ProxyArgs) -> anyhow::Result<()> {
         );
         anyhow::Ok(())
     })
+}
+
+/// The cells that `validate` runs for real: the target cell, and a moderate network
+/// without and with link outages, at ts = 0.025 s.
+pub fn validation_cells() -> Vec<Cell> {
+    let cell = |round_trip: f64, loss: f64, outage| Cell {
+        ts: 0.025,
+        conditions: Conditions {
+            round_trip,
+            jitter_fraction: matrix::JITTER_FRACTION,
+            loss,
+            outage,
+        },
+    };
+    vec![
+        cell(0.040, 0.13, OutageClass::None),
+        cell(0.015, 0.05, OutageClass::None),
+        cell(
+            0.015,
+            0.05,
+            OutageClass::Link {
+                duration: 10.0 * 0.025,
+                count: matrix::LINK_OUTAGES_PER_RUN,
+            },
+        ),
+    ]
+}
+
+fn run_validate(args: &ValidateArgs) -> anyhow::Result<()> {
+    anyhow::ensure!((1..=100).contains(&args.runs), "--runs must be in [1, 100]");
+    anyhow::ensure!(
+        (1..=100_000).contains(&args.model_runs),
+        "--model-runs must be in [1, 100000]"
+    );
+    let started = std::time::Instant::now();
+    let task = Task::default();
+    let variants = [
+        Variant::plain(Policy::HoldLast),
+        Variant::plain(Policy::ServerCompensated),
+    ];
+    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    let mut comparisons = Vec::new();
+    for cell in validation_cells() {
+        let model = matrix::run_cell(&cell, &variants, args.model_runs, &task)?;
+        for (variant, aggregate) in model.variants {
+            let mut real = Vec::new();
+            for seed in 1..=args.runs {
+                let session = format!("validate-{}", comparisons.len() * 100 + seed as usize);
+                let run = runtime.block_on(validate::real_run(args.server, &cell, variant, &task, seed, &session))?;
+                eprintln!(
+                    "{} | {} | seed {seed}: sources {:?}, max |θ| {:.3}, dropped {} of {}",
+                    cell.outage_label(),
+                    variant.label(),
+                    run.outcome.sources,
+                    run.outcome.max_abs_theta,
+                    run.proxy.dropped,
+                    run.proxy.dropped + run.proxy.forwarded
+                );
+                real.push(run);
+            }
+            comparisons.push(validate::Comparison {
+                cell,
+                variant,
+                model: aggregate,
+                real,
+            });
+        }
+    }
+    let table = validate::markdown_table(&comparisons);
+    let elapsed = started.elapsed().as_secs_f64();
+    match &args.out {
+        None => println!("{table}"),
+        Some(path) => {
+            let analysis_path = path.with_file_name("reliability-validation-analysis.md");
+            let analysis = std::fs::read_to_string(&analysis_path).unwrap_or_default();
+            let report = format!(
+                "# Reliability: the network model against the real proxy\n\n\
+                 Generated in {elapsed:.0} s on {machine}, {date}, commit {commit}, by\n\n\
+                 ```sh\n\
+                 cargo run --release -p zmpc-server -- --listen udp/{server} --data-dir /tmp/zmpc-validate &\n\
+                 cargo run --release -p zmpc-client --bin zmpc-faults -- validate --server {server} --runs {runs} --out {out}\n\
+                 ```\n\n\
+                 Each cell is run {runs} times for real, per policy: the agent of `zmpc-agent run --realtime` (in process) over \
+                 zenoh `udp/` through the proxy of `zmpc-faults proxy`, with the model's delay, jitter, loss and outage times \
+                 for the run's seed, to a real server; next to it the model's {model_runs} seeded runs of the same cell \
+                 (as in `docs/reliability.md`). Task: a 1 m step at 1 s, then hold, 10 s. The proxy's faults begin \
+                 {warm_up} ms into the run (see the analysis). Edit the analysis in \
+                 `docs/reliability-validation-analysis.md`, appended below.\n\n\
+                 {table}\n{analysis}",
+                machine = machine(),
+                date = command_output("date", &["-u", "+%Y-%m-%d %H:%M UTC"]),
+                commit = command_output("git", &["rev-parse", "--short", "HEAD"]),
+                server = args.server,
+                runs = args.runs,
+                model_runs = args.model_runs,
+                warm_up = validate::WARM_UP.as_millis(),
+                out = path.display(),
+            );
+            std::fs::write(path, report).with_context(|| format!("writing {}", path.display()))?;
+            println!("wrote {} in {elapsed:.0} s", path.display());
+        }
+    }
+    Ok(())
 }
 
 fn command_output(program: &str, args: &[&str]) -> String {

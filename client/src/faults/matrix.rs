@@ -75,7 +75,8 @@ impl Variant {
         },
     ];
 
-    const fn plain(policy: Policy) -> Self {
+    /// The policy with the default plan length.
+    pub const fn plain(policy: Policy) -> Self {
         Self {
             policy,
             long_plan: false,
@@ -160,7 +161,8 @@ pub struct Aggregate {
 }
 
 impl Aggregate {
-    fn of(outcomes: &[RunOutcome]) -> Self {
+    /// The aggregate of these runs.
+    pub fn of(outcomes: &[RunOutcome]) -> Self {
         let standing: Vec<&RunOutcome> = outcomes.iter().filter(|outcome| !outcome.fallen()).collect();
         let mut sources = [0; 4];
         for outcome in outcomes {

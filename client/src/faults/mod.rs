@@ -15,3 +15,4 @@ pub mod network;
 pub mod proxy;
 pub mod rng;
 pub mod sim;
+pub mod validate;

@@ -171,7 +171,7 @@ pub fn run(
             plant.advance(&mut state, edge.force(), now - t_plant, substeps);
             t_plant = now;
             outcome.max_abs_theta = outcome.max_abs_theta.max(state[2].abs());
-            if state[2].abs() > FALL_ANGLE || state[0].abs() > TRACK_HALF_LENGTH || !state[2].is_finite() {
+            if has_fallen(&state) {
                 outcome.fell_at = Some(now);
                 break;
             }
@@ -227,11 +227,10 @@ pub fn run(
 }
 
 fn count(sources: &mut [usize; 4], source: Source) {
-    let slot = match source {
-        Source::Controller(_) => 0,
-        Source::PlanBuffer => 1,
-        Source::GainLaw => 2,
-        Source::Held => 3,
-    };
-    sources[slot] += 1;
+    sources[source.slot()] += 1;
+}
+
+/// Whether the cart-pendulum in `state` (x, ẋ, θ, θ̇) has fallen or left the track.
+pub fn has_fallen(state: &[f64]) -> bool {
+    state[2].abs() > FALL_ANGLE || state[0].abs() > TRACK_HALF_LENGTH || !state[2].is_finite()
 }
