@@ -139,7 +139,7 @@ fn bad_config(rng: &mut Rng) -> Vec<u8> {
         0 => return broken_bytes(rng, &value),
         1 => value["np"] = json!([0, MAX_NP + 1, 1_000_000_000_000usize][rng.below(3)]),
         2 => value["nc"] = json!([0, 21, MAX_NC + 1][rng.below(3)]),
-        3 => value["ts"] = json!([0.0, -0.1, 1e300][rng.below(3)]),
+        3 => value["ts"] = json!([0.0, -0.1, 1e40, 1e300][rng.below(4)]),
         4 => return value.to_string().replace("0.1", "1e999").into_bytes(),
         5 => value["rw"] = json!(-1.0),
         6 => value["plant"]["cart_pendulum"]["cart_mass"] = json!([-4.0, 0.0][rng.below(2)]),

@@ -190,17 +190,18 @@ impl Controller {
         let n_states = model.n_states();
         let (np, nc, rw) = (config.np, config.nc, config.rw);
 
-        let (am, bm) = if model.discrete {
-            (model.a.clone(), model.b.clone())
+        let discretised = if model.discrete {
+            Some((model.a.clone(), model.b.clone()))
         } else {
             zero_order_hold(&model.a, &model.b, config.ts)
         };
-        if am.iter().chain(bm.iter()).any(|value| !value.is_finite()) {
+        let Some((am, bm)) = discretised.filter(|(am, bm)| am.iter().chain(bm.iter()).all(|value| value.is_finite()))
+        else {
             return Err(ConfigError::field(
                 "ts",
                 "the discretised model is not finite; ts is too large for this plant",
             ));
-        }
+        };
         let c = model.c.row(0).into_owned();
         let augmented = augment(&am, &bm, &c);
         let (F, phi) = prediction_matrices(&augmented, np, nc);

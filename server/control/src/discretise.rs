@@ -7,16 +7,30 @@
 
 use nalgebra::{DMatrix, DVector};
 
-/// Discretises (A, B) by zero-order hold with period `ts` (s). Returns (Am, Bm).
-pub fn zero_order_hold(a: &DMatrix<f64>, b: &DVector<f64>, ts: f64) -> (DMatrix<f64>, DVector<f64>) {
+/// The largest 1-norm of [[A, B], [0, 0]]·ts that is discretised. A sampled plant is
+/// far below it (the paper's cart: of order 1 at ts = 0.1 s); above it e^{A·ts} describes no
+/// sampled plant, and nalgebra's exponential never returns once the 8th power of the
+/// matrix overflows (its scaling count becomes u64::MAX), from about 1e30.
+pub const MAX_EXPONENT_NORM: f64 = 1e6;
+
+/// Discretises (A, B) by zero-order hold with period `ts` (s). Returns (Am, Bm), or
+/// `None` when ‖[A B]·ts‖₁ is not finite or exceeds [`MAX_EXPONENT_NORM`].
+pub fn zero_order_hold(a: &DMatrix<f64>, b: &DVector<f64>, ts: f64) -> Option<(DMatrix<f64>, DVector<f64>)> {
     let n = a.nrows();
     let mut block = DMatrix::zeros(n + 1, n + 1);
     block.view_mut((0, 0), (n, n)).copy_from(&(a * ts));
     block.view_mut((0, n), (n, 1)).copy_from(&(b * ts));
+    let norm = block
+        .column_iter()
+        .map(|column| column.iter().map(|value| value.abs()).sum::<f64>())
+        .fold(0.0, f64::max);
+    if !(norm <= MAX_EXPONENT_NORM) {
+        return None;
+    }
     let exponential = block.exp();
     let am = exponential.view((0, 0), (n, n)).into_owned();
     let bm = exponential.view((0, n), (n, 1)).column(0).into_owned();
-    (am, bm)
+    Some((am, bm))
 }
 
 #[cfg(test)]
@@ -24,12 +38,25 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_norm_beyond_the_bound_is_refused_at_once() {
+        // ts = 1e40 on the cart's scale: nalgebra's exponential would never return.
+        let a = DMatrix::from_row_slice(2, 2, &[0.0, 1.0, -3.0, -0.5]);
+        let b = DVector::from_column_slice(&[0.0, 1.0]);
+        for ts in [1e40, 1e300, 1e6] {
+            assert!(zero_order_hold(&a, &b, ts).is_none(), "ts = {ts}");
+        }
+        let huge = DMatrix::from_row_slice(1, 1, &[f64::MAX]);
+        assert!(zero_order_hold(&huge, &DVector::from_column_slice(&[1.0]), 10.0).is_none());
+        assert!(zero_order_hold(&a, &b, 1e5).is_some());
+    }
+
+    #[test]
     fn double_integrator_has_the_closed_form() {
         // x'' = u: Am = [[1, ts], [0, 1]], Bm = [ts²/2, ts].
         let a = DMatrix::from_row_slice(2, 2, &[0.0, 1.0, 0.0, 0.0]);
         let b = DVector::from_column_slice(&[0.0, 1.0]);
         let ts = 0.1;
-        let (am, bm) = zero_order_hold(&a, &b, ts);
+        let (am, bm) = zero_order_hold(&a, &b, ts).expect("small norm");
         let expected_a = DMatrix::from_row_slice(2, 2, &[1.0, ts, 0.0, 1.0]);
         assert!((am - expected_a).abs().max() < 1e-15);
         assert!((bm[0] - ts * ts / 2.0).abs() < 1e-15);
@@ -42,7 +69,7 @@ mod tests {
         let a = DMatrix::from_element(1, 1, -2.0);
         let b = DVector::from_element(1, 3.0);
         let ts = 0.25;
-        let (am, bm) = zero_order_hold(&a, &b, ts);
+        let (am, bm) = zero_order_hold(&a, &b, ts).expect("small norm");
         let decay = (-2.0f64 * ts).exp();
         assert!((am[(0, 0)] - decay).abs() < 1e-14);
         assert!((bm[0] - 1.5 * (1.0 - decay)).abs() < 1e-14);
