@@ -263,12 +263,15 @@ impl ActiveSet {
                 // With n unknowns at most n rows are independent: when W is full, p is
                 // dependent on it whatever rounding makes of its Schur complement.
                 let independent = q < n && schur > 1e-12 * self.dual.H[(p, p)].max(f64::MIN_POSITIVE);
-                let full_step = if independent { excess / schur } else { f64::INFINITY };
-                let (partial_step, blocking) = (0..q)
+                // A step that is not a number (huge bounds overflow the excess) is no step.
+                let finite_or_none = |step: f64| if step.is_nan() { f64::INFINITY } else { step };
+                let full_step = finite_or_none(if independent { excess / schur } else { f64::INFINITY });
+                let blocking = (0..q)
                     .filter(|&j| self.r[j] < 0.0)
-                    .map(|j| (self.lambda_working[j] / -self.r[j], j))
-                    .min_by(|a, b| a.0.total_cmp(&b.0))
-                    .unwrap_or((f64::INFINITY, usize::MAX));
+                    .map(|j| (finite_or_none(self.lambda_working[j] / -self.r[j]), j))
+                    .filter(|(step, _)| step.is_finite())
+                    .min_by(|a, b| a.0.total_cmp(&b.0));
+                let partial_step = blocking.map_or(f64::INFINITY, |(step, _)| step);
                 if full_step.is_infinite() && partial_step.is_infinite() {
                     break 'outer SolveStatus::Infeasible;
                 }
@@ -293,6 +296,10 @@ impl ActiveSet {
                     }
                     break;
                 }
+                // partial_step < full_step, so it is finite and a blocking row exists.
+                let Some((_, blocking)) = blocking else {
+                    break 'outer SolveStatus::Infeasible;
+                };
                 self.working.remove(blocking);
                 self.lambda_working.remove(blocking);
                 if !self.working.is_empty() {

@@ -239,3 +239,29 @@ fn active_set_controller_solves_the_hard_bounded_qps_exactly() {
     }
     assert!(compared >= 10, "constrained steps: {compared}");
 }
+
+/// Found by the 10⁵-case config fuzz run: bounds at the edge of f64 overflow the active
+/// set's step to NaN, which once chose a blocking row that did not exist (a panic).
+#[test]
+fn bounds_near_the_largest_float_end_in_a_status_not_a_panic() {
+    let mut config = SessionConfig {
+        np: 32,
+        nc: 26,
+        constraints: Constraints {
+            u: Some(zmpc_proto::Bounds { min: 1e308, max: 1e308 }),
+            du: None,
+            states: Vec::new(),
+        },
+        ..SessionConfig::default()
+    };
+    for kind in [SolverKind::ActiveSet, SolverKind::Hildreth] {
+        config.solver.kind = kind;
+        let mut controller = Controller::new(&config).expect("valid");
+        for state in [[0.01, 0.0, 0.01, 0.0], [0.5, -1.0, 0.1, 0.3]] {
+            match controller.step(&state, Reference::SetPoint(1.0), None) {
+                Ok(output) => assert!(output.u.is_finite(), "{kind:?}: {}", output.u),
+                Err(error) => assert_eq!(error, zmpc_control::StepError::NonFiniteResult, "{kind:?}"),
+            }
+        }
+    }
+}
