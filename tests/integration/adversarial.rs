@@ -18,6 +18,7 @@ use std::time::Duration;
 use serde_json::{Value, json};
 use zenoh::handlers::FifoChannelHandler;
 use zenoh::pubsub::Subscriber;
+use zenoh::qos::CongestionControl;
 use zenoh::sample::Sample;
 use zmpc_client::agent::{self, AgentOptions, Mode, PlantSpec};
 use zmpc_client::policy::Policy;
@@ -228,19 +229,31 @@ fn resident_kib(pid: u32) -> u64 {
         .expect("VmRSS")
 }
 
-/// Waits until `subscriber` has delivered `expected` Errors, recording their codes.
-async fn collect_errors(
-    subscriber: &Subscriber<FifoChannelHandler<Sample>>,
-    received: &mut usize,
-    expected: usize,
-    codes: &mut BTreeMap<String, usize>,
-) {
-    while *received < expected {
-        let sample = within(10.0, subscriber.recv_async())
-            .await
-            .expect("an Error for every streamed payload");
-        *codes.entry(error_code(&sample.payload().to_bytes())).or_default() += 1;
-        *received += 1;
+/// The streamed payloads to one session id, and the Errors its command key answered.
+struct StreamedTo {
+    commands: Subscriber<FifoChannelHandler<Sample>>,
+    sent: usize,
+    answered: usize,
+}
+
+impl StreamedTo {
+    /// Counts one more payload sent; waits for the answers once STREAM_WINDOW are out.
+    async fn sent_one(&mut self, codes: &mut BTreeMap<String, usize>) {
+        self.sent += 1;
+        if self.sent - self.answered >= STREAM_WINDOW {
+            self.collect(codes).await;
+        }
+    }
+
+    /// Waits until every payload sent has its Error, recording their codes.
+    async fn collect(&mut self, codes: &mut BTreeMap<String, usize>) {
+        while self.answered < self.sent {
+            let sample = within(10.0, self.commands.recv_async())
+                .await
+                .expect("an Error for every streamed payload");
+            *codes.entry(error_code(&sample.payload().to_bytes())).or_default() += 1;
+            self.answered += 1;
+        }
     }
 }
 
@@ -292,20 +305,23 @@ async fn ten_thousand_hostile_payloads_leave_a_clean_session_untouched() {
     };
 
     // The attack: queries IN_FLIGHT at a time, streamed payloads in small windows.
-    let victim_commands = within(10.0, zenoh.declare_subscriber(format!("zmpc/session/{VICTIM}/command")))
-        .await
-        .expect("subscriber");
-    let neighbour_commands = within(
-        10.0,
-        zenoh.declare_subscriber(format!("zmpc/session/{NEIGHBOUR}/command")),
-    )
-    .await
-    .expect("subscriber");
+    let mut streamed = BTreeMap::new();
+    for id in [VICTIM, NEIGHBOUR] {
+        let commands = within(10.0, zenoh.declare_subscriber(format!("zmpc/session/{id}/command")))
+            .await
+            .expect("subscriber");
+        streamed.insert(
+            id,
+            StreamedTo {
+                commands,
+                sent: 0,
+                answered: 0,
+            },
+        );
+    }
     let mut rng = Rng(0x5eed_0005);
     let mut codes: BTreeMap<(Target, String), usize> = BTreeMap::new();
     let mut stream_codes: BTreeMap<String, usize> = BTreeMap::new();
-    let (mut victim_sent, mut victim_received) = (0, 0);
-    let (mut neighbour_sent, mut neighbour_received) = (0, 0);
     let mut queries = tokio::task::JoinSet::new();
     for index in 0..PAYLOADS {
         let target = Target::ALL[rng.below(Target::ALL.len())];
@@ -315,24 +331,16 @@ async fn ten_thousand_hostile_payloads_leave_a_clean_session_untouched() {
         };
         match target {
             Target::Measurement(id) => {
-                within(5.0, zenoh.put(target.key(), payload)).await.expect("put");
-                if id == VICTIM {
-                    victim_sent += 1;
-                    if victim_sent - victim_received >= STREAM_WINDOW {
-                        collect_errors(&victim_commands, &mut victim_received, victim_sent, &mut stream_codes).await;
-                    }
-                } else {
-                    neighbour_sent += 1;
-                    if neighbour_sent - neighbour_received >= STREAM_WINDOW {
-                        collect_errors(
-                            &neighbour_commands,
-                            &mut neighbour_received,
-                            neighbour_sent,
-                            &mut stream_codes,
-                        )
-                        .await;
-                    }
-                }
+                // Block, not drop, when zenoh's queue is full: every payload must arrive.
+                let put = zenoh
+                    .put(target.key(), payload)
+                    .congestion_control(CongestionControl::Block);
+                within(5.0, put).await.expect("put");
+                streamed
+                    .get_mut(id)
+                    .expect("a streamed id")
+                    .sent_one(&mut stream_codes)
+                    .await;
             }
             Target::Step(_) | Target::Config(_) => {
                 if queries.len() >= IN_FLIGHT {
@@ -360,14 +368,9 @@ async fn ten_thousand_hostile_payloads_leave_a_clean_session_untouched() {
         let (target, code) = joined.expect("joins");
         *codes.entry((target, code)).or_default() += 1;
     }
-    collect_errors(&victim_commands, &mut victim_received, victim_sent, &mut stream_codes).await;
-    collect_errors(
-        &neighbour_commands,
-        &mut neighbour_received,
-        neighbour_sent,
-        &mut stream_codes,
-    )
-    .await;
+    for target in streamed.values_mut() {
+        target.collect(&mut stream_codes).await;
+    }
     attack_done.store(true, Ordering::Release);
     let runs = within(300.0, clean).await.expect("clean runs");
     let rss_after = resident_kib(pid);
