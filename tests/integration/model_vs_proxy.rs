@@ -48,9 +48,9 @@ async fn the_target_cell_through_the_real_proxy_agrees_with_the_model() {
         .await
         .expect("the real run completes");
 
+    assert!(!real.outcome.fallen(), "the real run fell: {real:?}");
     let samples = real.outcome.sources.iter().sum::<usize>();
     assert_eq!(samples, 200);
-    assert!(!real.outcome.fallen(), "the real run fell: {real:?}");
     let commands_real = 100.0 * real.outcome.sources[0] as f64 / samples as f64;
     let commands_model = model.source_percent()[0];
     println!(

@@ -100,7 +100,7 @@ pub fn fault_spec(cell: &Cell, task: &Task, seed: u64) -> Result<FaultSpec, Vali
             .map(|outage| {
                 (
                     // Outages count from the arming, WARM_UP into the run.
-                    Duration::from_secs_f64(outage.start - WARM_UP.as_secs_f64()),
+                    Duration::from_secs_f64((outage.start - WARM_UP.as_secs_f64()).max(0.0)),
                     Duration::from_secs_f64(outage.end - outage.start),
                 )
             })
@@ -110,19 +110,23 @@ pub fn fault_spec(cell: &Cell, task: &Task, seed: u64) -> Result<FaultSpec, Vali
     })
 }
 
-/// What a real trajectory comes to, counted as the model counts its runs.
+/// What a real trajectory comes to, counted as the model counts its runs: up to the
+/// sample at which it fell, if it did.
 pub fn outcome_of(trajectory: &Trajectory) -> RunOutcome {
     let mut outcome = RunOutcome::default();
     let mut squared_error = 0.0;
+    let mut counted = 0;
     for sample in &trajectory.samples {
-        outcome.sources[sample.source.slot()] += 1;
         outcome.max_abs_theta = outcome.max_abs_theta.max(sample.state[2].abs());
-        squared_error += (sample.r - sample.state[0]).powi(2);
-        if outcome.fell_at.is_none() && has_fallen(&sample.state) {
+        if has_fallen(&sample.state) {
             outcome.fell_at = Some(sample.t);
+            break;
         }
+        outcome.sources[sample.source.slot()] += 1;
+        squared_error += (sample.r - sample.state[0]).powi(2);
+        counted += 1;
     }
-    outcome.tracking_rms = (squared_error / trajectory.samples.len().max(1) as f64).sqrt();
+    outcome.tracking_rms = (squared_error / counted.max(1) as f64).sqrt();
     outcome
 }
 
