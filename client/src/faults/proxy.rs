@@ -108,11 +108,10 @@ struct Tally {
 }
 
 impl Tally {
-    /// Counts one datagram's fate and passes it on.
-    fn count(&self, due: Option<Instant>) -> Option<Instant> {
-        let counter = if due.is_some() { &self.forwarded } else { &self.dropped };
+    /// Counts one datagram: forwarded, or dropped (by loss, an outage or a full queue).
+    fn record(&self, forwarded: bool) {
+        let counter = if forwarded { &self.forwarded } else { &self.dropped };
         counter.fetch_add(1, Ordering::Relaxed);
-        due
     }
 }
 
@@ -155,8 +154,8 @@ pub async fn udp(
                 }
                 uplink_index += 1;
                 let verdict = fate(spec, &draws, &clock, Stream::UplinkLoss, Stream::UplinkJitter, uplink_index);
-                if let (Some(due), Some(to_server)) = (tally.count(verdict), clients.get_mut(&client)) {
-                    to_server.send_at(due, &buffer[..length]);
+                if let Some(to_server) = clients.get_mut(&client) {
+                    tally.record(verdict.is_some_and(|due| to_server.send_at(due, &buffer[..length])));
                 }
             }
         }
@@ -186,8 +185,8 @@ fn fate(
     Some(now + spec.delay_of(draws, jitter, index))
 }
 
-/// Datagrams queued for one direction at most; more are dropped (and not counted).
-const DIRECTION_QUEUE: usize = 4096;
+/// Datagrams queued for one direction at most; more are dropped, and counted so.
+const DIRECTION_QUEUE: usize = 1024;
 
 /// One direction of one UDP client: sends datagrams at their due times in the order they
 /// came. A datagram due before the one ahead of it waits for it, so jitter never
@@ -219,9 +218,11 @@ impl InOrder {
         }
     }
 
-    fn send_at(&mut self, due: Instant, datagram: &[u8]) {
+    /// Queues `datagram` for `due` (or later, behind the one ahead); false if the queue
+    /// is full.
+    fn send_at(&mut self, due: Instant, datagram: &[u8]) -> bool {
         self.last_due = due.max(self.last_due);
-        let _ = self.queue.try_send((self.last_due, datagram.to_vec()));
+        self.queue.try_send((self.last_due, datagram.to_vec())).is_ok()
     }
 }
 
@@ -259,9 +260,8 @@ impl Downlink {
                 Stream::DownlinkJitter,
                 n,
             );
-            if let Some(due) = self.tally.count(verdict) {
-                self.to_client.send_at(due, &buffer[..length]);
-            }
+            let forwarded = verdict.is_some_and(|due| self.to_client.send_at(due, &buffer[..length]));
+            self.tally.record(forwarded);
         }
     }
 }
