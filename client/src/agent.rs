@@ -80,6 +80,28 @@ pub struct AgentOptions {
     pub loop_started: Option<Arc<Notify>>,
 }
 
+impl AgentOptions {
+    /// A run of `scenario` on session `session_id` through `connect`, with the defaults
+    /// of `zmpc-agent run`: prefix `zmpc`, the scenario's config, stream mode, not in
+    /// real time, a deadline of 0.5·ts, the simulated plant, the two-stage policy.
+    pub fn new(connect: Vec<String>, session_id: impl Into<String>, scenario: Scenario) -> Self {
+        Self {
+            connect,
+            zenoh_config: None,
+            prefix: "zmpc".to_string(),
+            session_id: session_id.into(),
+            scenario,
+            config: None,
+            mode: Mode::Stream,
+            realtime: false,
+            deadline: None,
+            plant: PlantSpec::Simulated,
+            policy: Policy::TwoStage,
+            loop_started: None,
+        }
+    }
+}
+
 /// Why a run failed (a missing command is not a failure: it is a fallback).
 #[derive(Debug, thiserror::Error)]
 pub enum AgentError {

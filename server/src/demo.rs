@@ -5,7 +5,7 @@
 
 use std::path::Path;
 
-use zmpc_client::agent::{self, AgentOptions, Mode, PlantSpec};
+use zmpc_client::agent::{self, AgentOptions};
 use zmpc_client::{cli, scenario, simulate};
 
 use crate::{RunningServer, ServerConfig, config::DEFAULT_LISTEN};
@@ -22,18 +22,8 @@ pub async fn run(config: &ServerConfig, out: &Path) -> anyhow::Result<()> {
     let scenario =
         scenario::builtin("paper-constrained").ok_or_else(|| anyhow::anyhow!("built-in scenario missing"))?;
     let options = AgentOptions {
-        connect: vec![connect.clone()],
-        zenoh_config: None,
         prefix: config.keys.prefix().to_string(),
-        session_id: "demo".to_string(),
-        scenario: scenario.clone(),
-        config: None,
-        mode: Mode::Stream,
-        realtime: false,
-        deadline: None,
-        plant: PlantSpec::Simulated,
-        policy: zmpc_client::policy::Policy::TwoStage,
-        loop_started: None,
+        ..AgentOptions::new(vec![connect.clone()], "demo", scenario.clone())
     };
     let result = agent::run(&options).await;
     server.shutdown().await;

@@ -20,8 +20,7 @@ use zenoh::handlers::FifoChannelHandler;
 use zenoh::pubsub::Subscriber;
 use zenoh::qos::CongestionControl;
 use zenoh::sample::Sample;
-use zmpc_client::agent::{self, AgentOptions, Mode, PlantSpec};
-use zmpc_client::policy::Policy;
+use zmpc_client::agent::{self, AgentOptions, Mode};
 use zmpc_client::scenario;
 use zmpc_proto::SessionConfig;
 use zmpc_proto::limits::{MAX_LEAD, MAX_NC, MAX_NP, MAX_PAYLOAD_BYTES};
@@ -194,20 +193,15 @@ const EXPECTED_CODES: [&str; 6] = [
 
 fn options(endpoint: &str, mode: Mode) -> AgentOptions {
     AgentOptions {
-        connect: vec![endpoint.to_string()],
-        zenoh_config: None,
-        prefix: "zmpc".to_string(),
-        session_id: CLEAN.to_string(),
-        scenario: scenario::builtin("paper-constrained").expect("built-in"),
-        config: None,
         mode,
-        realtime: false,
         // Far beyond any round trip here: a fallback would change the forces for a reason
         // that is not the attack.
         deadline: Some(Duration::from_secs(5)),
-        plant: PlantSpec::Simulated,
-        policy: Policy::TwoStage,
-        loop_started: None,
+        ..AgentOptions::new(
+            vec![endpoint.to_string()],
+            CLEAN,
+            scenario::builtin("paper-constrained").expect("built-in"),
+        )
     }
 }
 

@@ -2,7 +2,6 @@
 //! here the example bridge that simulates the cart in Python.
 
 use zmpc_client::agent::{self, AgentOptions, Mode, PlantSpec};
-use zmpc_client::policy::Policy;
 use zmpc_client::scenario;
 use zmpc_client::simulate::{Source, simulate};
 use zmpc_tests::{TempDir, start_server, within};
@@ -14,18 +13,10 @@ async fn agent_drives_a_bridge_process() {
     let bridge = concat!(env!("CARGO_MANIFEST_DIR"), "/../client/bridges/sim_cart.py");
     let scenario = scenario::builtin("paper-constrained").expect("built-in");
     let options = AgentOptions {
-        connect: vec![server.endpoint.clone()],
-        zenoh_config: None,
-        prefix: "zmpc".to_string(),
-        session_id: "bridged".to_string(),
-        scenario: scenario.clone(),
-        config: None,
         mode: Mode::Query,
-        realtime: false,
         deadline: Some(std::time::Duration::from_millis(500)),
         plant: PlantSpec::Exec(format!("python3 {bridge}")),
-        policy: Policy::TwoStage,
-        loop_started: None,
+        ..AgentOptions::new(vec![server.endpoint.clone()], "bridged", scenario.clone())
     };
     let report = within(60.0, agent::run(&options)).await.expect("agent runs");
     let offline = simulate(&scenario).expect("runs");

@@ -1,27 +1,21 @@
 //! The paper's constrained scenario closed loop through the query and the stream paths:
 //! the forces equal those of the in-process controller.
 
-use zmpc_client::agent::{self, AgentOptions, Mode, PlantSpec};
-use zmpc_client::policy::Policy;
+use zmpc_client::agent::{self, AgentOptions, Mode};
 use zmpc_client::scenario;
 use zmpc_client::simulate::{Source, simulate};
 use zmpc_tests::{TempDir, start_server, within};
 
 fn options(endpoint: &str, mode: Mode, session_id: &str) -> AgentOptions {
     AgentOptions {
-        connect: vec![endpoint.to_string()],
-        zenoh_config: None,
-        prefix: "zmpc".to_string(),
-        session_id: session_id.to_string(),
-        scenario: scenario::builtin("paper-constrained").expect("built-in"),
-        config: None,
         mode,
-        realtime: false,
         // Generous: on a loaded 2-core CI machine a round trip can take milliseconds.
         deadline: Some(std::time::Duration::from_millis(500)),
-        plant: PlantSpec::Simulated,
-        policy: Policy::TwoStage,
-        loop_started: None,
+        ..AgentOptions::new(
+            vec![endpoint.to_string()],
+            session_id,
+            scenario::builtin("paper-constrained").expect("built-in"),
+        )
     }
 }
 

@@ -1,7 +1,7 @@
 //! The server stops answering mid-run; the agent keeps the pendulum up on its
 //! fallbacks: the rest of the last plan, then the local gain law.
 
-use zmpc_client::agent::{self, AgentOptions, Mode, PlantSpec};
+use zmpc_client::agent::{self, AgentOptions};
 use zmpc_client::policy::Policy;
 use zmpc_client::scenario;
 use zmpc_client::simulate::Source;
@@ -14,18 +14,9 @@ async fn agent_keeps_the_pendulum_up_when_the_server_stops() {
     let mut scenario = scenario::builtin("paper-constrained").expect("built-in");
     scenario.steps = 50;
     let options = AgentOptions {
-        connect: vec![server.endpoint.clone()],
-        zenoh_config: None,
-        prefix: "zmpc".to_string(),
-        session_id: "falls-back".to_string(),
-        scenario,
-        config: None,
-        mode: Mode::Stream,
         realtime: true,
-        deadline: None,
-        plant: PlantSpec::Simulated,
         policy: Policy::ServerCompensated,
-        loop_started: None,
+        ..AgentOptions::new(vec![server.endpoint.clone()], "falls-back", scenario)
     };
     // Watch the commands the server sends, to stop it at a known point.
     let watcher = zenoh_client(&server.endpoint).await;

@@ -22,7 +22,7 @@ use super::network::{NetworkModel, OutageClass};
 use super::proxy::{self, FaultClock, FaultSpec, ProxyCounts};
 use super::rng::Draws;
 use super::sim::{RunOutcome, Task, has_fallen};
-use crate::agent::{self, AgentError, AgentOptions, Mode, PlantSpec};
+use crate::agent::{self, AgentError, AgentOptions};
 use crate::simulate::Trajectory;
 
 /// How long after the first sample the proxy's faults begin. Zenoh sends the
@@ -158,18 +158,10 @@ pub async fn real_run(
     });
     let proxy = tokio::spawn(async move { proxy::udp(socket, server, &spec, clock, stopped).await });
     let options = AgentOptions {
-        connect: vec![format!("udp/{listen}")],
-        zenoh_config: None,
-        prefix: "zmpc".to_string(),
-        session_id: session.to_string(),
-        scenario: scenario(cell, variant, task),
-        config: None,
-        mode: Mode::Stream,
         realtime: true,
-        deadline: None,
-        plant: PlantSpec::Simulated,
         policy: variant.policy,
         loop_started: Some(loop_started),
+        ..AgentOptions::new(vec![format!("udp/{listen}")], session, scenario(cell, variant, task))
     };
     let report = agent::run(&options).await;
     let _ = stop.send(true);
