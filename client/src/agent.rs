@@ -20,7 +20,7 @@ use tokio::time::Instant;
 use zmpc_control::simulation::SimulatedPlant;
 use zmpc_proto::{Command, Measurement, Scenario, SessionConfig, SessionInfo};
 
-use crate::client::{Client, ClientError, SessionLink, StreamReply, client_config_from};
+use crate::client::{Client, ClientError, SessionLink, StreamReply, client_config_from, set_low_latency};
 use crate::plant::{ExecBridge, Plant, PlantError};
 use crate::policy::{EdgePolicy, MAX_LEAD, Policy};
 use crate::scenario::{self, ReferenceSchedule, ScenarioError};
@@ -57,6 +57,8 @@ pub struct AgentOptions {
     /// A zenoh configuration file (credentials, TLS); `connect`, when not empty,
     /// replaces its endpoints.
     pub zenoh_config: Option<PathBuf>,
+    /// Zenoh's low-latency transport (`--low-latency`; the server must ask for it too).
+    pub low_latency: bool,
     /// The service's key prefix.
     pub prefix: String,
     /// The session to configure and drive.
@@ -88,6 +90,7 @@ impl AgentOptions {
         Self {
             connect,
             zenoh_config: None,
+            low_latency: false,
             prefix: "zmpc".to_string(),
             session_id: session_id.into(),
             scenario,
@@ -251,7 +254,10 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
     let ts = scenario.session.ts;
     let deadline = options.deadline.unwrap_or_else(|| Duration::from_secs_f64(0.5 * ts));
 
-    let zenoh_config = client_config_from(options.zenoh_config.as_deref(), &options.connect)?;
+    let mut zenoh_config = client_config_from(options.zenoh_config.as_deref(), &options.connect)?;
+    if options.low_latency {
+        set_low_latency(&mut zenoh_config)?;
+    }
     let client = Client::open(zenoh_config, &options.prefix).await?;
     let info = configure(&client, &options.session_id, &scenario.session).await?;
     for warning in &info.warnings {

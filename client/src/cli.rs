@@ -60,6 +60,11 @@ pub struct LoadArgs {
     /// The server's pid, to report its CPU and memory from /proc.
     #[arg(long = "server-pid")]
     pub server_pid: Option<u32>,
+    /// Opt-in low-latency mode for the carts and the echo peer (zenoh's low-latency
+    /// transport with QoS off); against the server, in effect with `zmpc-server
+    /// --low-latency`.
+    #[arg(long = "low-latency")]
+    pub low_latency: bool,
     /// Key prefix of the service.
     #[arg(long, default_value = "zmpc")]
     pub prefix: String,
@@ -80,6 +85,9 @@ pub struct EchoArgs {
     /// The control rate the replies are sized for (nc of the load configuration).
     #[arg(long, default_value_t = 100.0)]
     pub rate: f64,
+    /// Zenoh's low-latency transport with QoS off (see `load --low-latency`).
+    #[arg(long = "low-latency")]
+    pub low_latency: bool,
 }
 
 impl LoadArgs {
@@ -105,6 +113,7 @@ impl LoadArgs {
             mode: self.mode,
             echo,
             server_pid: pid,
+            low_latency: self.low_latency,
         })
     }
 }
@@ -141,6 +150,7 @@ fn run_load(args: &LoadArgs) -> anyhow::Result<()> {
             "--rate",
             &args.rate.to_string(),
         ])
+        .args(args.low_latency.then_some("--low-latency"))
         .stdout(std::process::Stdio::piped())
         .spawn()?;
     let mut ready = String::new();
@@ -187,6 +197,10 @@ pub struct RunArgs {
     /// deploy/agent-cart-1.json5). The agent always runs in client mode.
     #[arg(long = "zenoh-config", value_name = "FILE")]
     pub zenoh_config: Option<PathBuf>,
+    /// Opt-in low-latency mode: zenoh's low-latency transport with QoS off, in effect
+    /// when the server runs with --low-latency too (docs/benchmarks.md).
+    #[arg(long = "low-latency")]
+    pub low_latency: bool,
     /// The session id to configure and drive, [A-Za-z0-9_-]{1,64}.
     #[arg(long)]
     pub session: String,
@@ -257,6 +271,7 @@ impl RunArgs {
                 self.connect.clone()
             },
             zenoh_config: self.zenoh_config.clone(),
+            low_latency: self.low_latency,
             prefix: self.prefix.clone(),
             session_id: self.session.clone(),
             scenario,
@@ -309,9 +324,14 @@ pub fn main() -> anyhow::Result<()> {
             let ctrl_c = async {
                 let _ = tokio::signal::ctrl_c().await;
             };
-            let listen = args.listen.clone();
-            let ready = move || println!("echo ready on {listen:?}");
-            Ok(runtime.block_on(load::echo(&args.listen, &args.prefix, args.rate, ready, ctrl_c))?)
+            let options = load::EchoOptions {
+                listen: args.listen.clone(),
+                prefix: args.prefix.clone(),
+                rate_hz: args.rate,
+                low_latency: args.low_latency,
+            };
+            let ready = || println!("echo ready on {:?}", options.listen);
+            Ok(runtime.block_on(load::echo(&options, ready, ctrl_c))?)
         }
     }
 }

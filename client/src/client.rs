@@ -98,6 +98,15 @@ pub fn client_config_from(file: Option<&Path>, endpoints: &[String]) -> Result<z
     Ok(config)
 }
 
+/// Turns on the low-latency transport mode ([`zmpc_proto::transport::LOW_LATENCY`]);
+/// it takes effect on links whose other end (`zmpc-server --low-latency`) asks for it too.
+pub fn set_low_latency(config: &mut zenoh::Config) -> Result<(), ClientError> {
+    for (key, value) in zmpc_proto::transport::LOW_LATENCY {
+        config.insert_json5(key, value).map_err(ClientError::zenoh)?;
+    }
+    Ok(())
+}
+
 /// How long a client keeps trying to open its session, in ms.
 pub const CONNECT_TIMEOUT_MS: u64 = 10_000;
 

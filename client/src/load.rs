@@ -9,10 +9,13 @@
 //! Command up to 0.5·ts. A miss is counted, and the cart applies its fallback. The
 //! carts' ticks are spread evenly over the period.
 
-use std::sync::Arc;
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, PoisonError};
 use std::time::Duration;
 
 use tokio::time::{Instant, MissedTickBehavior};
+use zenoh::Wait;
+use zenoh::pubsub::Publisher;
 use zmpc_control::simulation::SimulatedPlant;
 use zmpc_proto::{
     Channel, Command, Constraints, KeySpace, Measurement, ReferenceValue, SessionConfig, SolveStatus, decode_json,
@@ -20,7 +23,7 @@ use zmpc_proto::{
 };
 
 use crate::agent::Mode;
-use crate::client::{Client, ClientError, SessionLink};
+use crate::client::{Client, ClientError, SessionLink, client_config, set_low_latency};
 use crate::fallback::{FallbackLaw, PlanBuffer};
 
 /// What one load run does.
@@ -42,6 +45,8 @@ pub struct LoadOptions {
     pub echo: bool,
     /// The server's pid, to read its CPU time and memory from /proc.
     pub server_pid: Option<u32>,
+    /// Zenoh's low-latency transport with QoS off.
+    pub low_latency: bool,
 }
 
 /// The controller configuration of the load carts at `rate_hz`.
@@ -179,7 +184,11 @@ pub async fn run(options: &LoadOptions) -> Result<LoadReport, ClientError> {
     let config = load_config(options.rate_hz);
     let ts = config.ts;
     let deadline = Duration::from_secs_f64(0.5 * ts);
-    let client = Arc::new(Client::connect(&options.connect, &options.prefix).await?);
+    let mut zenoh_config = client_config(&options.connect)?;
+    if options.low_latency {
+        set_low_latency(&mut zenoh_config)?;
+    }
+    let client = Arc::new(Client::open(zenoh_config, &options.prefix).await?);
     let rss_before = options.server_pid.and_then(process_rss_bytes);
 
     // Configure every session first (at most 16 at a time), then start together.
@@ -325,64 +334,85 @@ fn echo_command(seq: u64, nc: usize) -> Vec<u8> {
     serde_json::to_vec(&command).unwrap_or_default()
 }
 
+/// What the echo peer listens on and answers.
+#[derive(Debug, Clone)]
+pub struct EchoOptions {
+    /// Zenoh endpoints to listen on (an embedded router, like the server's).
+    pub listen: Vec<String>,
+    /// The key prefix to answer under.
+    pub prefix: String,
+    /// The control rate the replies are sized for (nc of [`load_config`]).
+    pub rate_hz: f64,
+    /// Zenoh's low-latency transport with QoS off.
+    pub low_latency: bool,
+}
+
 /// `zmpc-agent echo`: answers `P/session/*/step` queries and `P/session/*/measurement`
 /// puts with a Command of the usual size, without any controller. Calls `on_ready` once
 /// it answers, and runs until `shutdown` resolves.
 pub async fn echo(
-    listen: &[String],
-    prefix: &str,
-    rate_hz: f64,
+    options: &EchoOptions,
     on_ready: impl FnOnce(),
     shutdown: impl std::future::Future<Output = ()>,
 ) -> Result<(), ClientError> {
-    let keys = KeySpace::new(prefix)?;
+    let keys = KeySpace::new(&options.prefix)?;
     let mut config = zenoh::Config::default();
     let zenoh_error = |error: zenoh::Error| ClientError::Zenoh(error.to_string());
     config.insert_json5("mode", "\"router\"").map_err(zenoh_error)?;
     config
         .insert_json5("scouting/multicast/enabled", "false")
         .map_err(zenoh_error)?;
-    let endpoints = serde_json::to_string(listen).map_err(|error| ClientError::Zenoh(error.to_string()))?;
+    if options.low_latency {
+        set_low_latency(&mut config)?;
+    }
+    let endpoints = serde_json::to_string(&options.listen).map_err(|error| ClientError::Zenoh(error.to_string()))?;
     config
         .insert_json5("listen/endpoints", &endpoints)
         .map_err(zenoh_error)?;
     let session = zenoh::open(config).await.map_err(zenoh_error)?;
-    let nc = load_config(rate_hz).nc;
+    let nc = load_config(options.rate_hz).nc;
+    // Like the server, and like zenoh's own ping-pong example, both are answered in
+    // zenoh callbacks on its receive threads, each stream through its own publisher.
     let steps = session
         .declare_queryable(keys.all_sessions(Channel::Step))
+        .callback(move |query| {
+            let payload = query.payload().map(|bytes| bytes.to_bytes()).unwrap_or_default();
+            let seq = decode_json::<SeqOnly>(&payload, MAX_PAYLOAD_BYTES).map_or(0, |m| m.seq);
+            let _ = query.reply(query.key_expr().clone(), echo_command(seq, nc)).wait();
+        })
         .await
         .map_err(zenoh_error)?;
+    let publishers: Mutex<HashMap<String, Arc<Publisher<'static>>>> = Mutex::default();
+    let (publishing, stream_keys) = (session.clone(), keys.clone());
     let measurements = session
         .declare_subscriber(keys.all_sessions(Channel::Measurement))
+        .callback(move |sample| {
+            let Some(id) = stream_keys.session_id_of(sample.key_expr().as_str(), Channel::Measurement) else {
+                return;
+            };
+            let seq = decode_json::<SeqOnly>(&sample.payload().to_bytes(), MAX_PAYLOAD_BYTES).map_or(0, |m| m.seq);
+            let publisher = {
+                let mut publishers = publishers.lock().unwrap_or_else(PoisonError::into_inner);
+                match publishers.get(id) {
+                    Some(publisher) => Arc::clone(publisher),
+                    None => {
+                        let declared = publishing
+                            .declare_publisher(stream_keys.session(id, Channel::Command))
+                            .express(true)
+                            .wait();
+                        let Ok(publisher) = declared else { return };
+                        Arc::clone(publishers.entry(id.to_string()).or_insert(Arc::new(publisher)))
+                    }
+                }
+            };
+            let _ = publisher.put(echo_command(seq, nc)).wait();
+        })
         .await
         .map_err(zenoh_error)?;
     on_ready();
-    let query_loop = async {
-        while let Ok(query) = steps.recv_async().await {
-            let payload = query
-                .payload()
-                .map(|bytes| bytes.to_bytes().into_owned())
-                .unwrap_or_default();
-            let seq = decode_json::<SeqOnly>(&payload, MAX_PAYLOAD_BYTES).map_or(0, |m| m.seq);
-            let _ = query.reply(query.key_expr().clone(), echo_command(seq, nc)).await;
-        }
-    };
-    let stream_loop = async {
-        while let Ok(sample) = measurements.recv_async().await {
-            let Some(id) = keys.session_id_of(sample.key_expr().as_str(), Channel::Measurement) else {
-                continue;
-            };
-            let seq = decode_json::<SeqOnly>(&sample.payload().to_bytes(), MAX_PAYLOAD_BYTES).map_or(0, |m| m.seq);
-            let _ = session
-                .put(keys.session(id, Channel::Command), echo_command(seq, nc))
-                .express(true)
-                .await;
-        }
-    };
-    tokio::select! {
-        () = query_loop => {}
-        () = stream_loop => {}
-        () = shutdown => {}
+    shutdown.await;
+    for result in [steps.undeclare().await, measurements.undeclare().await] {
+        result.map_err(zenoh_error)?;
     }
     session.close().await.map_err(zenoh_error)
 }

@@ -7,6 +7,7 @@
 //! - [`limits`]: documented bounds that stop one message from exhausting memory or CPU.
 //! - [`message`]: Measurement, Command, SessionInfo, ErrorReply and the admin views.
 //! - [`keys`]: the Zenoh key space and session-id rules.
+//! - [`transport`]: zenoh transport settings both ends must share (low-latency mode).
 //! - [`decode`]: the one place where bytes become typed values, with errors that name
 //!   the offending field.
 //!
@@ -20,6 +21,7 @@ pub mod keys;
 pub mod limits;
 pub mod message;
 pub mod scenario;
+pub mod transport;
 
 pub use config::{
     Bounds, CartPendulumParams, Constraints, Plant, SessionConfig, SolverKind, SolverSettings, StateBound, StateSpace,

@@ -1,30 +1,36 @@
 //! The Zenoh side of the service: queryables for config and step, the measurement
-//! subscriber with its per-session workers, and the server's liveliness token.
+//! subscriber, and the server's liveliness token.
 //!
-//! Every query is handled in its own task, so a slow session never delays another. A
-//! step whose worst case is heavy (large QPs) runs on the blocking pool. Streamed
-//! measurements go to one worker per session, which keeps their order; its queue holds
-//! the newest few and drops the oldest, since a late measurement is worth nothing to a
-//! cart that has already fallen back.
+//! Steps are answered where they arrive. The step queryable and the measurement
+//! subscriber are zenoh callbacks: an ordinary session's step (about a microsecond) is
+//! decoded, solved, encoded and sent on zenoh's receive thread, with no hop through
+//! tokio, since every thread wake-up costs more than the solve (docs/benchmarks.md). A
+//! session whose worst-case step is heavy (large QPs) never runs there: its queries are
+//! handled in tasks on the blocking pool, and its streamed measurements go to one worker
+//! per session, which keeps their order and whose queue holds the newest few, dropping
+//! the oldest, since a late measurement is worth nothing to a cart that has already
+//! fallen back. Configuration queries, which write the store, are handled in tasks.
 
 use std::collections::{HashMap, VecDeque};
-use std::future::Future;
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::time::Duration;
 
 use tokio::sync::Notify;
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
-use zenoh::Session;
 use zenoh::handlers::FifoChannelHandler;
+use zenoh::liveliness::LivelinessToken;
+use zenoh::pubsub::{Publisher, Subscriber};
 use zenoh::query::{Query, Queryable};
 use zenoh::sample::Sample;
-use zmpc_proto::{Channel, ErrorReply, KeySpace};
+use zenoh::{Session, Wait};
+use zmpc_proto::{Channel, Command, KeySpace};
 
+use crate::error::ServiceError;
 use crate::metrics::Transport;
-use crate::registry::Registry;
+use crate::registry::{self, Registry};
 
-/// Measurements a session's stream worker buffers before dropping the oldest.
+/// Measurements a heavy session's stream worker buffers before dropping the oldest.
 const STREAM_QUEUE: usize = 8;
 
 /// How long `stop` waits for in-flight replies.
@@ -33,13 +39,17 @@ const DRAIN_TIMEOUT: Duration = Duration::from_secs(5);
 /// The running Zenoh interface. Dropping it without `stop` leaves tasks running.
 #[derive(Debug)]
 pub struct Bus {
-    /// Tells every loop to stop taking work.
-    cancel: CancellationToken,
-    /// Every task started by the bus, to wait for at shutdown.
-    tasks: TaskTracker,
+    /// What the callbacks and tasks share.
+    context: Arc<Context>,
+    /// The measurement subscriber (a callback).
+    measurements: Subscriber<()>,
+    /// The step queryable (a callback).
+    steps: Queryable<()>,
+    /// The server's liveliness token, held until the server stops serving.
+    token: LivelinessToken,
 }
 
-/// What the loops share.
+/// What the callbacks and loops share.
 #[derive(Debug)]
 struct Context {
     /// The zenoh session, for publishing.
@@ -50,85 +60,164 @@ struct Context {
     registry: Arc<Registry>,
     /// Tasks, so that `stop` waits for in-flight replies.
     tasks: TaskTracker,
+    /// The tokio runtime, for the tasks that callbacks start.
+    runtime: tokio::runtime::Handle,
+    /// Tells every callback and loop to stop taking work.
+    stop: CancellationToken,
+    /// The command publisher of each streaming session, and the worker of a heavy one.
+    streams: Mutex<HashMap<String, SessionStream>>,
+}
+
+/// What streaming needs for one session.
+#[derive(Debug, Clone)]
+struct SessionStream {
+    /// Publishes the session's Commands.
+    publisher: Arc<Publisher<'static>>,
+    /// The queue of the session's worker, for a heavy session.
+    worker: Option<Arc<StreamQueue>>,
 }
 
 /// Declares the queryables, the subscriber and the liveliness token, and starts
 /// serving them.
 pub async fn start(session: Session, keys: KeySpace, registry: Arc<Registry>) -> zenoh::Result<Bus> {
-    let cancel = CancellationToken::new();
-    let tasks = TaskTracker::new();
+    let context = Arc::new(Context {
+        session: session.clone(),
+        keys: keys.clone(),
+        registry,
+        tasks: TaskTracker::new(),
+        runtime: tokio::runtime::Handle::current(),
+        stop: CancellationToken::new(),
+        streams: Mutex::new(HashMap::new()),
+    });
     let config_queryable = session.declare_queryable(keys.all_sessions(Channel::Config)).await?;
-    let step_queryable = session.declare_queryable(keys.all_sessions(Channel::Step)).await?;
+    serve_config(&context, config_queryable);
+    let ctx = Arc::clone(&context);
+    let steps = session
+        .declare_queryable(keys.all_sessions(Channel::Step))
+        .callback(move |query| on_step_query(&ctx, query))
+        .await?;
+    let ctx = Arc::clone(&context);
     let measurements = session
         .declare_subscriber(keys.all_sessions(Channel::Measurement))
+        .callback(move |sample| on_measurement(&ctx, sample))
         .await?;
     let token = session
         .liveliness()
         .declare_token(keys.server_token(&session.zid().to_string()))
         .await?;
-    let context = Arc::new(Context {
-        session,
-        keys,
-        registry,
-        tasks: tasks.clone(),
-    });
-
-    serve_queries(&context, &cancel, config_queryable, |ctx, query| async move {
-        handle_config(&ctx, query).await
-    });
-    serve_queries(&context, &cancel, step_queryable, |ctx, query| async move {
-        handle_step(&ctx, query).await
-    });
-
-    let (ctx, stop) = (Arc::clone(&context), cancel.clone());
-    tasks.spawn(async move {
-        let mut workers: HashMap<String, Arc<StreamQueue>> = HashMap::new();
-        loop {
-            let sample = tokio::select! {
-                _ = stop.cancelled() => break,
-                sample = measurements.recv_async() => match sample { Ok(sample) => sample, Err(_) => break },
-            };
-            dispatch_measurement(&ctx, &mut workers, &stop, sample).await;
-        }
-        for queue in workers.values() {
-            queue.close();
-        }
-        // Held until the loops end, so that the token disappears when the server stops serving.
-        drop(token);
-    });
-    tasks.close();
-    Ok(Bus { cancel, tasks })
+    Ok(Bus {
+        context,
+        measurements,
+        steps,
+        token,
+    })
 }
 
-/// Receives the queries of `queryable` until `stop`, each handled in its own task.
-fn serve_queries<Handle, Handling>(
-    context: &Arc<Context>,
-    stop: &CancellationToken,
-    queryable: Queryable<FifoChannelHandler<Query>>,
-    handle: Handle,
-) where
-    Handle: Fn(Arc<Context>, Query) -> Handling + Send + 'static,
-    Handling: Future<Output = ()> + Send + 'static,
-{
-    let (ctx, stop) = (Arc::clone(context), stop.clone());
+/// Receives the config queries until `stop`, each handled in its own task.
+fn serve_config(context: &Arc<Context>, queryable: Queryable<FifoChannelHandler<Query>>) {
+    let ctx = Arc::clone(context);
     context.tasks.spawn(async move {
         loop {
             let query = tokio::select! {
-                _ = stop.cancelled() => break,
+                _ = ctx.stop.cancelled() => break,
                 query = queryable.recv_async() => match query { Ok(query) => query, Err(_) => break },
             };
-            ctx.tasks.spawn(handle(Arc::clone(&ctx), query));
+            let ctx = Arc::clone(&ctx);
+            ctx.tasks.clone().spawn(async move { handle_config(&ctx, query).await });
         }
     });
 }
 
 impl Bus {
-    /// Stops taking work, then waits (bounded) for in-flight replies. The queryables and
-    /// the subscriber are undeclared as their loops end.
+    /// Stops taking work, undeclares the callbacks, then waits (bounded) for in-flight
+    /// replies; the liveliness token goes last.
     pub async fn stop(self) {
-        self.cancel.cancel();
-        if tokio::time::timeout(DRAIN_TIMEOUT, self.tasks.wait()).await.is_err() {
+        let ctx = self.context;
+        ctx.stop.cancel();
+        for result in [self.measurements.undeclare().await, self.steps.undeclare().await] {
+            if let Err(error) = result {
+                tracing::warn!(%error, "undeclaring a callback failed");
+            }
+        }
+        for stream in ctx.lock_streams().drain().map(|(_, stream)| stream) {
+            if let Some(worker) = stream.worker {
+                worker.close();
+            }
+        }
+        ctx.tasks.close();
+        if tokio::time::timeout(DRAIN_TIMEOUT, ctx.tasks.wait()).await.is_err() {
             tracing::warn!("in-flight zenoh replies did not finish within {DRAIN_TIMEOUT:?}");
+        }
+        drop(self.token);
+    }
+}
+
+impl Context {
+    fn lock_streams(&self) -> MutexGuard<'_, HashMap<String, SessionStream>> {
+        self.streams.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+
+    /// The stream of session `id`, declaring its publisher the first time, and with a
+    /// worker if and only if the session is heavy (a reconfiguration may change that).
+    fn stream_of(self: &Arc<Self>, id: &str, session: &registry::Session) -> zenoh::Result<SessionStream> {
+        let mut streams = self.lock_streams();
+        if let Some(stream) = streams.get(id)
+            && stream.worker.is_some() == session.is_heavy()
+        {
+            return Ok(stream.clone());
+        }
+        let publisher = match streams.remove(id) {
+            Some(stream) => {
+                if let Some(worker) = stream.worker {
+                    worker.close();
+                }
+                stream.publisher
+            }
+            None => Arc::new(
+                self.session
+                    .declare_publisher(self.keys.session(id, Channel::Command))
+                    .express(true)
+                    .wait()?,
+            ),
+        };
+        let stream = SessionStream {
+            publisher,
+            worker: session.is_heavy().then(|| Arc::new(StreamQueue::new())),
+        };
+        if let Some(queue) = &stream.worker {
+            let (ctx, queue, publisher, id) = (
+                Arc::clone(self),
+                Arc::clone(queue),
+                Arc::clone(&stream.publisher),
+                id.to_string(),
+            );
+            self.tasks.spawn_on(
+                async move { stream_worker(&ctx, &id, &queue, &publisher).await },
+                &self.runtime,
+            );
+        }
+        streams.insert(id.to_string(), stream.clone());
+        // Streams of deleted sessions are dropped when a measurement next names them;
+        // bound the map in case it never does.
+        if streams.len() > 2 * self.registry.len() + 16 {
+            streams.retain(|id, stream| {
+                let keep = self.registry.contains(id);
+                if let (false, Some(worker)) = (keep, &stream.worker) {
+                    worker.close();
+                }
+                keep
+            });
+        }
+        Ok(stream)
+    }
+
+    /// Forgets the stream of `id`, stopping its worker.
+    fn forget_stream(&self, id: &str) {
+        if let Some(SessionStream {
+            worker: Some(worker), ..
+        }) = self.lock_streams().remove(id)
+        {
+            worker.close();
         }
     }
 }
@@ -137,12 +226,6 @@ fn encode<T: serde::Serialize>(value: &T) -> Vec<u8> {
     // Serialising these plain structs cannot fail; an empty payload would be refused by
     // every client as undecodable rather than misread.
     serde_json::to_vec(value).unwrap_or_default()
-}
-
-async fn reply_error(query: &Query, reply: &ErrorReply) {
-    if let Err(error) = query.reply_err(encode(reply)).await {
-        tracing::debug!(%error, "could not send an error reply");
-    }
 }
 
 /// The session id a query's key names on `channel` (empty if none: the registry refuses
@@ -171,32 +254,119 @@ async fn handle_config(ctx: &Context, query: Query) {
             .await
             .map(|(info, _)| encode(&info))
     };
-    match result {
-        Ok(bytes) => {
-            if let Err(error) = query.reply(query.key_expr().clone(), bytes).await {
-                tracing::debug!(%error, session = %id, "could not send a config reply");
-            }
-        }
+    let reply = match result {
+        Ok(bytes) => query.reply(query.key_expr().clone(), bytes).await,
         Err(error) => {
             ctx.registry.metrics().record_error(error.code());
             tracing::info!(session = %id, code = %error.code(), %error, "config refused");
-            reply_error(&query, &error.reply(None)).await;
+            query.reply_err(encode(&error.reply(None))).await
+        }
+    };
+    if let Err(error) = reply {
+        tracing::debug!(%error, session = %id, "could not send a config reply");
+    }
+}
+
+/// The bytes a step outcome is answered with: the Command, or the coded error.
+fn step_reply(id: &str, outcome: Result<Command, (Option<u64>, ServiceError)>) -> Result<Vec<u8>, Vec<u8>> {
+    match outcome {
+        Ok(command) => Ok(encode(&command)),
+        Err((seq, error)) => {
+            tracing::debug!(session = %id, ?seq, code = %error.code(), %error, "step refused");
+            Err(encode(&error.reply(seq)))
         }
     }
 }
 
-async fn handle_step(ctx: &Context, query: Query) {
+/// A step query, on zenoh's receive thread: an ordinary session is answered at once; a
+/// heavy one, and any refusal of the id, in a task.
+fn on_step_query(ctx: &Arc<Context>, query: Query) {
+    if ctx.stop.is_cancelled() {
+        return;
+    }
     let (id, payload) = session_and_payload(ctx, &query, Channel::Step);
-    let id = id.as_str();
-    match Registry::step_on_pool(&ctx.registry, id, payload, Transport::Query).await {
-        Ok(command) => {
-            if let Err(error) = query.reply(query.key_expr().clone(), encode(&command)).await {
+    match ctx.registry.session(&id) {
+        Ok(session) if !session.is_heavy() => {
+            let reply = match step_reply(&id, ctx.registry.step_payload(&session, &payload, Transport::Query)) {
+                Ok(bytes) => query.reply(query.key_expr().clone(), bytes).wait(),
+                Err(bytes) => query.reply_err(bytes).wait(),
+            };
+            if let Err(error) = reply {
                 tracing::debug!(%error, session = %id, "could not send a step reply");
             }
         }
-        Err((seq, error)) => {
-            tracing::debug!(session = %id, ?seq, code = %error.code(), %error, "step refused");
-            reply_error(&query, &error.reply(seq)).await;
+        _ => {
+            let registry = Arc::clone(&ctx.registry);
+            let task = async move {
+                let outcome = Registry::step_on_pool(&registry, &id, payload, Transport::Query).await;
+                let reply = match step_reply(&id, outcome) {
+                    Ok(bytes) => query.reply(query.key_expr().clone(), bytes).await,
+                    Err(bytes) => query.reply_err(bytes).await,
+                };
+                if let Err(error) = reply {
+                    tracing::debug!(%error, session = %id, "could not send a step reply");
+                }
+            };
+            ctx.tasks.spawn_on(task, &ctx.runtime);
+        }
+    }
+}
+
+/// A streamed measurement, on zenoh's receive thread: an ordinary session is stepped
+/// and its Command published at once; a heavy one's goes to its worker.
+fn on_measurement(ctx: &Arc<Context>, sample: Sample) {
+    if ctx.stop.is_cancelled() {
+        return;
+    }
+    let Some(id) = ctx.keys.session_id_of(sample.key_expr().as_str(), Channel::Measurement) else {
+        return;
+    };
+    let session = match ctx.registry.session(id) {
+        Ok(session) => session,
+        Err(error) => {
+            // Unknown or malformed id: answer at once and forget any stream left over.
+            ctx.forget_stream(id);
+            ctx.registry.metrics().record_error(error.code());
+            let key = ctx.keys.session(id, Channel::Command);
+            if let Err(error) = ctx.session.put(key, encode(&error.reply(None))).wait() {
+                tracing::debug!(%error, session = %id, "could not publish");
+            }
+            return;
+        }
+    };
+    let stream = match ctx.stream_of(id, &session) {
+        Ok(stream) => stream,
+        Err(error) => {
+            tracing::error!(%error, session = %id, "cannot declare the command publisher");
+            return;
+        }
+    };
+    let payload = sample.payload().to_bytes();
+    if let Some(worker) = &stream.worker {
+        if worker.push(payload.into_owned()).is_err() {
+            // Its worker stopped; the next measurement starts a new one.
+            ctx.forget_stream(id);
+        }
+        return;
+    }
+    let bytes = step_reply(id, ctx.registry.step_payload(&session, &payload, Transport::Stream))
+        .unwrap_or_else(|error_bytes| error_bytes);
+    if let Err(error) = stream.publisher.put(bytes).wait() {
+        tracing::debug!(%error, session = %id, "could not publish a command");
+    }
+}
+
+/// A heavy session's stream worker: steps its queue in order on the blocking pool.
+async fn stream_worker(ctx: &Context, id: &str, queue: &StreamQueue, publisher: &Publisher<'static>) {
+    loop {
+        let payload = tokio::select! {
+            _ = ctx.stop.cancelled() => break,
+            payload = queue.pop() => match payload { Some(payload) => payload, None => break },
+        };
+        let outcome = Registry::step_on_pool(&ctx.registry, id, payload, Transport::Stream).await;
+        let bytes = step_reply(id, outcome).unwrap_or_else(|error_bytes| error_bytes);
+        if let Err(error) = publisher.put(bytes).await {
+            tracing::debug!(%error, session = %id, "could not publish a command");
         }
     }
 }
@@ -256,78 +426,4 @@ impl StreamQueue {
         *self.items.lock().unwrap_or_else(std::sync::PoisonError::into_inner) = None;
         self.ready.notify_one();
     }
-}
-
-async fn publish(ctx: &Context, id: &str, bytes: Vec<u8>) {
-    let key = ctx.keys.session(id, Channel::Command);
-    if let Err(error) = ctx.session.put(key, bytes).await {
-        tracing::debug!(%error, session = %id, "could not publish");
-    }
-}
-
-async fn dispatch_measurement(
-    ctx: &Arc<Context>,
-    workers: &mut HashMap<String, Arc<StreamQueue>>,
-    stop: &CancellationToken,
-    sample: Sample,
-) {
-    let key = sample.key_expr().as_str();
-    let Some(id) = ctx.keys.session_id_of(key, Channel::Measurement).map(str::to_string) else {
-        return;
-    };
-    if let Err(error) = ctx.registry.session(&id) {
-        // Unknown or malformed id: answer at once and forget any worker left over.
-        if let Some(queue) = workers.remove(&id) {
-            queue.close();
-        }
-        ctx.registry.metrics().record_error(error.code());
-        publish(ctx, &id, encode(&error.reply(None))).await;
-        return;
-    }
-    let mut payload = sample.payload().to_bytes().into_owned();
-    if let Some(queue) = workers.get(&id) {
-        match queue.push(payload) {
-            Ok(()) => return,
-            Err(returned) => payload = returned,
-        }
-    }
-    let queue = Arc::new(StreamQueue::new());
-    let _ = queue.push(payload);
-    workers.insert(id.clone(), Arc::clone(&queue));
-    // Workers of deleted sessions are closed when a measurement next names them; bound
-    // the map in case it never does.
-    if workers.len() > 2 * ctx.registry.len() + 16 {
-        workers.retain(|id, queue| {
-            let keep = ctx.registry.contains(id);
-            if !keep {
-                queue.close();
-            }
-            keep
-        });
-    }
-    let (worker_ctx, stop) = (Arc::clone(ctx), stop.clone());
-    ctx.tasks.spawn(async move {
-        let command_key = worker_ctx.keys.session(&id, Channel::Command);
-        let publisher = match worker_ctx.session.declare_publisher(command_key).express(true).await {
-            Ok(publisher) => publisher,
-            Err(error) => {
-                tracing::error!(%error, session = %id, "cannot declare the command publisher");
-                queue.close();
-                return;
-            }
-        };
-        loop {
-            let payload = tokio::select! {
-                _ = stop.cancelled() => break,
-                payload = queue.pop() => match payload { Some(payload) => payload, None => break },
-            };
-            let bytes = match Registry::step_on_pool(&worker_ctx.registry, &id, payload, Transport::Stream).await {
-                Ok(command) => encode(&command),
-                Err((seq, error)) => encode(&error.reply(seq)),
-            };
-            if let Err(error) = publisher.put(bytes).await {
-                tracing::debug!(%error, session = %id, "could not publish a command");
-            }
-        }
-    });
 }

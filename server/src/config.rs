@@ -54,6 +54,12 @@ pub struct ServerArgs {
     /// (repeatable). Applied over the file, under the other flags.
     #[arg(long = "zenoh-cfg", value_name = "KEY:VALUE")]
     pub zenoh_cfg: Vec<String>,
+    /// Opt-in low-latency mode: zenoh's low-latency transport with QoS off, on every
+    /// link whose other end asks for it too (`zmpc-agent --low-latency`); other links
+    /// stay ordinary. Trades priorities and batching for one thread wake-up less per
+    /// message (docs/benchmarks.md).
+    #[arg(long = "low-latency")]
+    pub low_latency: bool,
     /// Key prefix of the service.
     #[arg(long, default_value = "zmpc")]
     pub prefix: String,
@@ -101,6 +107,8 @@ pub struct ServerConfig {
     pub zenoh_config: Option<PathBuf>,
     /// `--zenoh-cfg` values: (key, JSON5 value), in order.
     pub zenoh_cfg: Vec<(String, String)>,
+    /// The low-latency transport mode.
+    pub low_latency: bool,
     /// Key expressions under the prefix.
     pub keys: KeySpace,
     /// HTTP listen address.
@@ -172,6 +180,7 @@ impl ServerConfig {
             mode: args.mode,
             zenoh_config: args.zenoh_config.clone(),
             zenoh_cfg,
+            low_latency: args.low_latency,
             keys,
             http,
             data_dir: args.data_dir.clone(),
@@ -180,7 +189,7 @@ impl ServerConfig {
     }
 
     /// The zenoh configuration: the file if given, else defaults, with multicast
-    /// scouting off, then the flags on top.
+    /// scouting off, then the `--zenoh-cfg` values, then the other flags on top.
     pub fn zenoh_config(&self) -> zenoh::Result<zenoh::Config> {
         let mut config = match &self.zenoh_config {
             Some(path) => zenoh::Config::from_file(path)?,
@@ -193,6 +202,11 @@ impl ServerConfig {
         };
         for (key, value) in &self.zenoh_cfg {
             config.insert_json5(key, value)?;
+        }
+        if self.low_latency {
+            for (key, value) in zmpc_proto::transport::LOW_LATENCY {
+                config.insert_json5(key, value)?;
+            }
         }
         if let Some(mode) = self.mode {
             config.insert_json5("mode", &format!("\"{}\"", mode.as_str()))?;
@@ -264,6 +278,17 @@ mod tests {
         );
         let bad = ServerConfig::from_args(&args(&["--zenoh-cfg", "a/b:not json"]), None).expect("parsed");
         assert!(bad.zenoh_config().is_err());
+    }
+
+    #[test]
+    fn low_latency_sets_zenoh_low_latency_transport_without_qos() {
+        let config = ServerConfig::from_args(&args(&["--low-latency"]), None).expect("valid");
+        let zenoh = config.zenoh_config().expect("zenoh config");
+        assert_eq!(zenoh.get_json("transport/unicast/lowlatency").expect("set"), "true");
+        assert_eq!(zenoh.get_json("transport/unicast/qos/enabled").expect("set"), "false");
+        let ordinary = ServerConfig::from_args(&args(&[]), None).expect("valid");
+        let zenoh = ordinary.zenoh_config().expect("zenoh config");
+        assert_eq!(zenoh.get_json("transport/unicast/lowlatency").expect("set"), "false");
     }
 
     #[test]

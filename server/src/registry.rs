@@ -297,7 +297,7 @@ impl Registry {
 
     /// Decodes a Measurement payload and steps `session`. On error, returns the seq
     /// when it could be read, for the error reply.
-    fn step_payload(
+    pub fn step_payload(
         &self,
         session: &Session,
         payload: &[u8],

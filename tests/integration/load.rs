@@ -6,7 +6,7 @@ use zmpc_client::agent::Mode;
 use zmpc_client::load::{self, LoadOptions};
 use zmpc_tests::{TempDir, free_port, start_server, within};
 
-fn options(endpoint: &str, mode: Mode, echo: bool) -> LoadOptions {
+fn options(endpoint: &str, mode: Mode, echo: bool, low_latency: bool) -> LoadOptions {
     LoadOptions {
         connect: vec![endpoint.to_string()],
         prefix: "zmpc".to_string(),
@@ -18,6 +18,7 @@ fn options(endpoint: &str, mode: Mode, echo: bool) -> LoadOptions {
         mode,
         echo,
         server_pid: Some(std::process::id()),
+        low_latency,
     }
 }
 
@@ -26,7 +27,7 @@ async fn load_runs_carts_against_the_server_and_the_echo_peer() {
     let data = TempDir::new("load");
     let server = start_server(data.path(), None).await;
     for mode in [Mode::Stream, Mode::Query] {
-        let report = within(30.0, load::run(&options(&server.endpoint, mode, false)))
+        let report = within(30.0, load::run(&options(&server.endpoint, mode, false, false)))
             .await
             .expect("load runs");
         // 4 carts × 10 Hz × 2 s, give or take the first and last tick.
@@ -59,13 +60,20 @@ async fn load_runs_carts_against_the_server_and_the_echo_peer() {
         let on_ready = move || {
             let _ = ready.send(());
         };
-        load::echo(&[format!("tcp/127.0.0.1:{port}")], "zmpc", 10.0, on_ready, async {
+        let echo_options = load::EchoOptions {
+            listen: vec![format!("tcp/127.0.0.1:{port}")],
+            prefix: "zmpc".to_string(),
+            rate_hz: 10.0,
+            low_latency: true,
+        };
+        load::echo(&echo_options, on_ready, async {
             let _ = stopped.await;
         })
         .await
     });
     within(20.0, is_ready).await.expect("the echo peer starts");
-    let report = within(30.0, load::run(&options(&endpoint, Mode::Query, true)))
+    // Both ends in the low-latency mode, so that its transport is the one used.
+    let report = within(30.0, load::run(&options(&endpoint, Mode::Query, true, true)))
         .await
         .expect("load runs");
     assert!(
