@@ -106,6 +106,53 @@ struct StatePrediction {
     bounds: Bounds,
 }
 
+/// The set-point path, precomputed. For a reference held over the horizon, Rs = r·1,
+/// the QP's linear term and the cost need no product with F or Φ at all:
+/// g = −2Φᵀ(r·1 − F·x_aug) = r·g_r + G_x·x_aug, and
+/// ‖Rs − F·x_aug‖² = np·r² − 2r·(1ᵀF)·x_aug + x_augᵀ(FᵀF)x_aug,
+/// which costs O(nc·n + n²) per step instead of O(np·(n + nc)).
+#[derive(Debug, Clone)]
+#[allow(non_snake_case)]
+struct SetPointTerms {
+    /// g_r = −2Φᵀ·1 (nc).
+    g_r: Vec<f64>,
+    /// G_x = 2ΦᵀF (nc × (n+1)).
+    G_x: DMatrix<f64>,
+    /// 1ᵀF (n+1).
+    ones_F: Vec<f64>,
+    /// FᵀF ((n+1) × (n+1)).
+    FtF: DMatrix<f64>,
+    /// ΦᵀΦ + rw·I (nc × nc), so that J = ‖e‖² + gᵀΔU + ΔUᵀ(ΦᵀΦ + rw·I)ΔU.
+    hessian: DMatrix<f64>,
+}
+
+impl SetPointTerms {
+    #[allow(non_snake_case)]
+    fn new(F: &DMatrix<f64>, phi: &DMatrix<f64>, hessian: &DMatrix<f64>) -> Self {
+        let phi_t = phi.transpose();
+        Self {
+            g_r: phi_t.column_sum().iter().map(|sum| -2.0 * sum).collect(),
+            G_x: &phi_t * F * 2.0,
+            ones_F: F.row_sum().iter().copied().collect(),
+            FtF: F.transpose() * F,
+            hessian: hessian.clone(),
+        }
+    }
+}
+
+/// vᵀ·w.
+fn dot(v: &[f64], w: &[f64]) -> f64 {
+    v.iter().zip(w).map(|(a, b)| a * b).sum()
+}
+
+/// vᵀ·M·v for a column-major M, without allocating.
+fn quadratic_form(m: &DMatrix<f64>, v: &[f64]) -> f64 {
+    m.column_iter()
+        .zip(v)
+        .map(|(column, &v_j)| v_j * dot(column.as_slice(), v))
+        .sum()
+}
+
 /// What the controller remembers between samples.
 #[derive(Debug, Clone)]
 struct Memory {
@@ -164,8 +211,10 @@ pub struct Controller {
     F: DMatrix<f64>,
     /// Φ (np × nc) of eq. 15.
     phi: DMatrix<f64>,
-    /// −2·Φᵀ (nc × np): g = −2Φᵀ(Rs − F·x_aug).
+    /// −2·Φᵀ (nc × np): g = −2Φᵀ(Rs − F·x_aug), for a previewed reference.
     minus_two_phi_t: DMatrix<f64>,
+    /// The same for a set point, precomputed.
+    set_point: SetPointTerms,
     /// The QP (E = 2(ΦᵀΦ + R) and the constraint matrix M).
     qp: QpSolver,
     /// Predictions of the constrained states, in configuration order.
@@ -290,6 +339,7 @@ impl Controller {
             config: config.clone(),
             n_states,
             minus_two_phi_t: phi.transpose() * -2.0,
+            set_point: SetPointTerms::new(&F, &phi, &hessian),
             am_inverse: am.clone().try_inverse(),
             am,
             bm,
@@ -377,16 +427,22 @@ impl Controller {
         }
         work.x_aug[n] = self.c.iter().zip(state).map(|(c, x)| c * x).sum();
 
-        // Rs − F·x_aug.
-        multiply(&self.F, &work.x_aug, &mut work.free_response);
-        for i in 0..np {
-            let set_point = match reference {
-                Reference::SetPoint(value) => value,
-                Reference::Preview(values) => values[i],
-            };
-            work.tracking_error[i] = set_point - work.free_response[i];
+        // g = −2Φᵀ(Rs − F·x_aug).
+        match reference {
+            Reference::SetPoint(r) => {
+                multiply(&self.set_point.G_x, &work.x_aug, &mut work.g);
+                for (g, g_r) in work.g.iter_mut().zip(&self.set_point.g_r) {
+                    *g += r * g_r;
+                }
+            }
+            Reference::Preview(values) => {
+                multiply(&self.F, &work.x_aug, &mut work.free_response);
+                for i in 0..np {
+                    work.tracking_error[i] = values[i] - work.free_response[i];
+                }
+                multiply(&self.minus_two_phi_t, &work.tracking_error, &mut work.g);
+            }
         }
-        multiply(&self.minus_two_phi_t, &work.tracking_error, &mut work.g);
 
         // Right-hand side b, in the row order of M.
         let nc = self.config.nc;
@@ -415,15 +471,27 @@ impl Controller {
         let solution = self.qp.solve(&work.g, &work.b, &mut work.delta_u);
 
         // J of eq. (16) at the returned ΔU: ‖Rs − F·x_aug − Φ·ΔU‖² + rw·‖ΔU‖².
-        multiply(&self.phi, &work.delta_u, &mut work.forced_response);
-        let tracking: f64 = work
-            .tracking_error
-            .iter()
-            .zip(&work.forced_response)
-            .map(|(error, forced)| (error - forced) * (error - forced))
-            .sum();
-        let effort: f64 = work.delta_u.iter().map(|move_| move_ * move_).sum();
-        let cost = tracking + self.config.rw * effort;
+        let cost = match reference {
+            Reference::SetPoint(r) => {
+                // Expanded: ‖e‖² + gᵀΔU + ΔUᵀ(ΦᵀΦ + rw·I)ΔU with e = Rs − F·x_aug. J is a
+                // sum of squares; the clamp only removes rounding below zero.
+                let terms = &self.set_point;
+                let error_squared = np as f64 * r * r - 2.0 * r * dot(&terms.ones_F, &work.x_aug)
+                    + quadratic_form(&terms.FtF, &work.x_aug);
+                (error_squared + dot(&work.g, &work.delta_u) + quadratic_form(&terms.hessian, &work.delta_u)).max(0.0)
+            }
+            Reference::Preview(_) => {
+                multiply(&self.phi, &work.delta_u, &mut work.forced_response);
+                let tracking: f64 = work
+                    .tracking_error
+                    .iter()
+                    .zip(&work.forced_response)
+                    .map(|(error, forced)| (error - forced) * (error - forced))
+                    .sum();
+                let effort: f64 = work.delta_u.iter().map(|move_| move_ * move_).sum();
+                tracking + self.config.rw * effort
+            }
+        };
 
         let mut planned = previous_u;
         for (plan, move_) in work.u_plan.iter_mut().zip(&work.delta_u) {

@@ -185,3 +185,51 @@ fn a_step_after_a_gap_recovers_the_increment_from_the_model() {
         "{after_gap} vs {expected}"
     );
 }
+
+/// The set-point path is precomputed (g = r·g_r + G_x·x_aug, J expanded); it must give
+/// what the general path gives for the same value previewed over the whole horizon
+/// (Rs − F·x_aug and Φ·ΔU formed in full), at the paper's horizons and at the load
+/// configuration's np = 200, nc = 10, with and without active constraints.
+#[test]
+fn a_set_point_and_the_same_value_previewed_give_the_same_step() {
+    let load = SessionConfig {
+        ts: 0.01,
+        np: 200,
+        nc: 10,
+        constraints: Constraints::paper(),
+        ..SessionConfig::default()
+    };
+    for config in [unconstrained_paper(), SessionConfig::default(), load] {
+        let mut by_set_point = Controller::new(&config).expect("valid");
+        let mut by_preview = Controller::new(&config).expect("valid");
+        let mut state = vec![0.1, 0.0, 0.05, 0.0];
+        for k in 0..40 {
+            let r = if k < 10 { 0.0 } else { 1.5 - 0.01 * k as f64 };
+            let preview = vec![r; config.np];
+            let u_applied = (k % 7 == 3).then_some(0.5);
+            let a = by_set_point
+                .step(&state, Reference::SetPoint(r), u_applied)
+                .expect("step");
+            let (a_plan, a_cost, a_status) = (a.u_plan.to_vec(), a.cost, a.status);
+            let g_set_point = by_set_point.last_qp_data().0.to_vec();
+            let b = by_preview
+                .step(&state, Reference::Preview(&preview), u_applied)
+                .expect("step");
+            let (b_plan, b_cost, b_status) = (b.u_plan.to_vec(), b.cost, b.status);
+            assert_eq!(a_status, b_status, "np {} step {k}", config.np);
+            assert_close("g", &g_set_point, by_preview.last_qp_data().0, 1e-11);
+            // An unconstrained step is exact; Hildreth's constrained points are not (it stops
+            // at its tolerance or its sweep cap), so a rounding-level difference in g moves
+            // them further (up to 1e-10 seen at np = 200).
+            let tolerance = if a_status == SolveStatus::Unconstrained {
+                1e-11
+            } else {
+                1e-8
+            };
+            assert_close("u_plan", &a_plan, &b_plan, tolerance);
+            assert_close("cost", &[a_cost], &[b_cost], 10.0 * tolerance);
+            // A state that moves, so that Δx ≠ 0 and y ≠ r.
+            state = vec![state[0] + 0.02, 0.2 * (k as f64).sin(), 0.9 * state[2], -0.01];
+        }
+    }
+}
