@@ -211,8 +211,8 @@ impl Client {
             .map_err(ClientError::zenoh)?;
         let publisher = self
             .session
+            // Not `express`: zenoh batches only under back-pressure (docs/benchmarks.md).
             .declare_publisher(self.keys.session(id, Channel::Measurement))
-            .express(true)
             .await
             .map_err(ClientError::zenoh)?;
         Ok(CommandStream { publisher, subscriber })

@@ -398,7 +398,6 @@ pub async fn echo(
                     None => {
                         let declared = publishing
                             .declare_publisher(stream_keys.session(id, Channel::Command))
-                            .express(true)
                             .wait();
                         let Ok(publisher) = declared else { return };
                         Arc::clone(publishers.entry(id.to_string()).or_insert(Arc::new(publisher)))

@@ -173,10 +173,11 @@ impl Context {
                 }
                 stream.publisher
             }
+            // Not `express`: zenoh batches only under back-pressure, so a lone Command
+            // still leaves at once, while many carts cost half the CPU (docs/benchmarks.md).
             None => Arc::new(
                 self.session
                     .declare_publisher(self.keys.session(id, Channel::Command))
-                    .express(true)
                     .wait()?,
             ),
         };
