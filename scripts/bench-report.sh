@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # Regenerates docs/benchmarks.md: the in-process step benchmark (criterion, with
 # Clarabel on the identical QPs) and the networked round trips at N ∈ {1, 100, 1000}
-# sessions × {10, 100} Hz × {stream, query}, each against the server and, in the same
-# run, against a trivial zenoh echo peer (the baseline). The hand-written reading of
-# the figures, docs/benchmarks-analysis.md, is appended.
+# sessions × {10, 100} Hz × {stream, query}, plus N ∈ {1, 100} at 100 Hz in the
+# low-latency mode (--low-latency on both ends), each against the server and, in the
+# same run, against a trivial zenoh echo peer (the baseline). The hand-written reading
+# of the figures, docs/benchmarks-analysis.md, is appended.
 #
 #   scripts/bench-report.sh [SECONDS_PER_RUN]      (default 10)
 set -euo pipefail
@@ -23,20 +24,30 @@ cargo bench -p zmpc-control --bench step -- --warm-up-time 1 --measurement-time 
 echo "== networked round trips" >&2
 rows="$work/rows.md"
 : > "$rows"
-for sessions in 1 100 1000; do
-    for rate in 10 100; do
-        for mode in stream query; do
-            zport=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])')
-            hport=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])')
-            rm -rf "$work/data"
-            RUST_LOG=warn "$server" --listen "tcp/127.0.0.1:$zport" --http "127.0.0.1:$hport" --data-dir "$work/data" 2> "$work/server.log" &
-            server_pid=$!
-            for _ in $(seq 100); do curl -sf "127.0.0.1:$hport/healthz" > /dev/null && break; sleep 0.1; done
-            echo "   $sessions sessions, $rate Hz, $mode" >&2
-            "$agent" load --connect "tcp/127.0.0.1:$zport" --sessions "$sessions" --rate "$rate" --duration "$seconds" \
-                --mode "$mode" --baseline --server-pid "$server_pid" --json | grep '^json ' | cut -c6- > "$work/run.json"
-            kill -TERM "$server_pid"; wait "$server_pid" || true
-            python3 - "$work/run.json" "$sessions" "$rate" "$mode" >> "$rows" <<'PY'
+runs() {
+    for sessions in 1 100 1000; do
+        for rate in 10 100; do
+            for mode in stream query; do echo "$sessions $rate $mode ordinary"; done
+        done
+    done
+    for sessions in 1 100; do
+        for mode in stream query; do echo "$sessions 100 $mode low-latency"; done
+    done
+}
+while read -r sessions rate mode transport; do
+    flag=()
+    [ "$transport" = low-latency ] && flag=(--low-latency)
+    zport=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])')
+    hport=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])')
+    rm -rf "$work/data"
+    RUST_LOG=warn "$server" --listen "tcp/127.0.0.1:$zport" --http "127.0.0.1:$hport" --data-dir "$work/data" "${flag[@]}" < /dev/null 2> "$work/server.log" &
+    server_pid=$!
+    for _ in $(seq 100); do curl -sf "127.0.0.1:$hport/healthz" > /dev/null && break; sleep 0.1; done
+    echo "   $sessions sessions, $rate Hz, $mode, $transport" >&2
+    "$agent" load --connect "tcp/127.0.0.1:$zport" --sessions "$sessions" --rate "$rate" --duration "$seconds" \
+        --mode "$mode" --baseline --server-pid "$server_pid" "${flag[@]}" --json < /dev/null | grep '^json ' | cut -c6- > "$work/run.json"
+    kill -TERM "$server_pid"; wait "$server_pid" || true
+    python3 - "$work/run.json" "$sessions" "$rate" "$mode" "$transport" >> "$rows" <<'PY'
 import json, sys
 run = json.load(open(sys.argv[1]))
 s, b = run["server"], run["baseline"]
@@ -45,14 +56,12 @@ ratio = lambda a, c: "–" if not a or not c else f"{a / c:.2f}×"
 rss = s["server_rss_bytes"]
 mem = "–" if not rss else f"{rss[0] / 2**20:.1f} → {rss[1] / 2**20:.1f}"
 cpu = "–" if s["server_cpu_percent"] is None else f"{s['server_cpu_percent']:.0f}"
-print(f"| {sys.argv[2]} | {sys.argv[3]} | {sys.argv[4]} | {f(s['round_trip_us']['p50'])} | {f(s['round_trip_us']['p90'])} "
+print(f"| {sys.argv[2]} | {sys.argv[3]} | {sys.argv[4]} | {sys.argv[5]} | {f(s['round_trip_us']['p50'])} | {f(s['round_trip_us']['p90'])} "
       f"| {f(s['round_trip_us']['p99'])} | {f(s['round_trip_us']['max'])} | {s['deadline_misses']} / {s['sent']} "
       f"| {f(b['round_trip_us']['p50'])} | {f(b['round_trip_us']['p99'])} | {ratio(s['round_trip_us']['p50'], b['round_trip_us']['p50'])} "
       f"| {ratio(s['round_trip_us']['p99'], b['round_trip_us']['p99'])} | {cpu} | {mem} |")
 PY
-        done
-    done
-done
+done < <(runs)
 
 {
     echo "# Benchmarks"
@@ -69,10 +78,10 @@ done
     echo
     echo "## Networked round trip"
     echo
-    echo "\`zmpc-agent load --sessions N --rate HZ --duration $seconds --mode MODE --baseline --server-pid PID\`: one process runs N simulated carts on sessions \`load-{i}\` (the paper's cart sampled at HZ with a 2 s horizon: np = 2 s / ts, nc = max(3, 0.1 s / ts)), ticks spread over the period; the server runs as its own process with its embedded router on TCP loopback. A deadline miss is a sample without a command within 0.5·ts. The baseline is the identical traffic (same N, rate, payload sizes) against \`zmpc-agent echo\`, a zenoh peer that answers with a canned Command and no controller. Ratios are server / baseline. CPU is the server process over the run (% of one core); memory its RSS before configuring the sessions → at the end."
+    echo "\`zmpc-agent load --sessions N --rate HZ --duration $seconds --mode MODE --baseline --server-pid PID [--low-latency]\` against \`zmpc-server [--low-latency]\`: one process runs N simulated carts on sessions \`load-{i}\` (the paper's cart sampled at HZ with a 2 s horizon: np = 2 s / ts, nc = max(3, 0.1 s / ts)), ticks spread over the period; the server runs as its own process with its embedded router on TCP loopback. A deadline miss is a sample without a command within 0.5·ts. The baseline is the identical traffic (same N, rate, payload sizes) against \`zmpc-agent echo\`, a zenoh peer that answers with a canned Command and no controller. Ratios are server / baseline. CPU is the server process over the run (% of one core); memory its RSS before configuring the sessions → at the end."
     echo
-    echo "| sessions | rate Hz | mode | p50 µs | p90 µs | p99 µs | max µs | misses / samples | baseline p50 µs | baseline p99 µs | ratio p50 | ratio p99 | server CPU % | server RSS MiB |"
-    echo "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+    echo "| sessions | rate Hz | mode | transport | p50 µs | p90 µs | p99 µs | max µs | misses / samples | baseline p50 µs | baseline p99 µs | ratio p50 | ratio p99 | server CPU % | server RSS MiB |"
+    echo "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
     cat "$rows"
     if [ -f docs/benchmarks-analysis.md ]; then
         echo
