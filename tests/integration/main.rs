@@ -13,3 +13,4 @@ mod fallback;
 mod load;
 mod model_vs_proxy;
 mod persistence;
+mod step_paths;

@@ -1,0 +1,79 @@
+//! The paths a step can take through the server, each closed loop on the paper's
+//! constrained scenario against the in-process controller: the low-latency transport
+//! (both ends asking), an ordinary client of a low-latency server (the link falls back
+//! to the ordinary transport), and a heavy session, whose steps leave zenoh's receive
+//! thread for the blocking pool and, streamed, for its ordered worker.
+
+use zmpc_client::agent::{self, AgentOptions, Mode};
+use zmpc_client::scenario;
+use zmpc_client::simulate::{Source, simulate};
+use zmpc_proto::{Scenario, SessionConfig, SolverSettings};
+use zmpc_server::RunningServer;
+use zmpc_tests::{TempDir, free_port, server_config, within};
+
+/// Runs `scenario` through `mode` and asserts every force equals the offline run's.
+async fn assert_matches_offline(endpoint: &str, scenario: &Scenario, mode: Mode, id: &str, low_latency: bool) {
+    let offline = simulate(scenario).expect("runs");
+    let options = AgentOptions {
+        mode,
+        low_latency,
+        // Generous: on a loaded 2-core CI machine a round trip can take milliseconds.
+        deadline: Some(std::time::Duration::from_millis(500)),
+        ..AgentOptions::new(vec![endpoint.to_string()], id, scenario.clone())
+    };
+    let report = within(60.0, agent::run(&options)).await.expect("agent runs");
+    assert_eq!(report.trajectory.samples.len(), offline.samples.len());
+    for (networked, local) in report.trajectory.samples.iter().zip(&offline.samples) {
+        assert!(
+            matches!(networked.source, Source::Controller(_)),
+            "{id} k={} fell back",
+            networked.k
+        );
+        assert!(
+            (networked.u - local.u).abs() <= 1e-9,
+            "{id} k={}: {} vs {}",
+            networked.k,
+            networked.u,
+            local.u
+        );
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn low_latency_and_ordinary_clients_of_a_low_latency_server_and_a_heavy_session() {
+    let data = TempDir::new("step-paths");
+    let port = free_port();
+    let server = within(
+        20.0,
+        RunningServer::start(&server_config(port, data.path(), &["--low-latency"], None)),
+    )
+    .await
+    .expect("server starts");
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let paper = scenario::builtin("paper-constrained").expect("built-in");
+    for (mode, name) in [(Mode::Query, "query"), (Mode::Stream, "stream")] {
+        assert_matches_offline(&endpoint, &paper, mode, &format!("low-latency-{name}"), true).await;
+        assert_matches_offline(&endpoint, &paper, mode, &format!("ordinary-{name}"), false).await;
+    }
+
+    // nc = 20 with the Δu bounds: 40 QP rows, whose worst case, 500 full Hildreth
+    // sweeps, is heavy.
+    let heavy = Scenario {
+        session: SessionConfig {
+            nc: 20,
+            solver: SolverSettings {
+                max_iterations: 500,
+                ..paper.session.solver
+            },
+            ..paper.session.clone()
+        },
+        ..paper.clone()
+    };
+    for (mode, name) in [(Mode::Query, "query"), (Mode::Stream, "stream")] {
+        let id = format!("heavy-{name}");
+        assert_matches_offline(&endpoint, &heavy, mode, &id, false).await;
+        let session = server.registry().session(&id).expect("configured");
+        assert!(session.is_heavy(), "{id} takes the blocking-pool path");
+    }
+    within(20.0, server.shutdown()).await;
+}
