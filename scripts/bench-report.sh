@@ -46,10 +46,15 @@ while read -r sessions rate mode transport; do
     echo "   $sessions sessions, $rate Hz, $mode, $transport" >&2
     "$agent" load --connect "tcp/127.0.0.1:$zport" --sessions "$sessions" --rate "$rate" --duration "$seconds" \
         --mode "$mode" --baseline --server-pid "$server_pid" "${flag[@]}" --json < /dev/null | grep '^json ' | cut -c6- > "$work/run.json"
+    curl -sf "127.0.0.1:$hport/metrics" > "$work/metrics.txt" || : > "$work/metrics.txt"
     kill -TERM "$server_pid"; wait "$server_pid" || true
-    python3 - "$work/run.json" "$sessions" "$rate" "$mode" "$transport" >> "$rows" <<'PY'
+    python3 - "$work/run.json" "$sessions" "$rate" "$mode" "$transport" "$work/metrics.txt" >> "$rows" <<'PY'
 import json, sys
 run = json.load(open(sys.argv[1]))
+metrics = dict(line.rsplit(" ", 1) for line in open(sys.argv[6]) if line.strip() and not line.startswith("#"))
+def mean_us(name):
+    count = float(metrics.get(name + "_count", 0))
+    return "–" if not count else f"{1e6 * float(metrics[name + '_sum']) / count:.1f}"
 s, b = run["server"], run["baseline"]
 f = lambda v: "–" if v is None else f"{v:.0f}"
 ratio = lambda a, c: "–" if not a or not c else f"{a / c:.2f}×"
@@ -59,7 +64,8 @@ cpu = "–" if s["server_cpu_percent"] is None else f"{s['server_cpu_percent']:.
 print(f"| {sys.argv[2]} | {sys.argv[3]} | {sys.argv[4]} | {sys.argv[5]} | {f(s['round_trip_us']['p50'])} | {f(s['round_trip_us']['p90'])} "
       f"| {f(s['round_trip_us']['p99'])} | {f(s['round_trip_us']['max'])} | {s['deadline_misses']} / {s['sent']} "
       f"| {f(b['round_trip_us']['p50'])} | {f(b['round_trip_us']['p99'])} | {ratio(s['round_trip_us']['p50'], b['round_trip_us']['p50'])} "
-      f"| {ratio(s['round_trip_us']['p99'], b['round_trip_us']['p99'])} | {cpu} | {mem} |")
+      f"| {ratio(s['round_trip_us']['p99'], b['round_trip_us']['p99'])} | {mean_us('zmpc_step_handling_seconds')} "
+      f"| {mean_us('zmpc_solve_seconds')} | {cpu} | {mem} |")
 PY
 done < <(runs)
 
@@ -78,10 +84,10 @@ done < <(runs)
     echo
     echo "## Networked round trip"
     echo
-    echo "\`zmpc-agent load --sessions N --rate HZ --duration $seconds --mode MODE --baseline --server-pid PID [--low-latency]\` against \`zmpc-server [--low-latency]\`: one process runs N simulated carts on sessions \`load-{i}\` (the paper's cart sampled at HZ with a 2 s horizon: np = 2 s / ts, nc = max(3, 0.1 s / ts)), ticks spread over the period; the server runs as its own process with its embedded router on TCP loopback. A deadline miss is a sample without a command within 0.5·ts. The baseline is the identical traffic (same N, rate, payload sizes) against \`zmpc-agent echo\`, a zenoh peer that answers with a canned Command and no controller. Ratios are server / baseline. CPU is the server process over the run (% of one core); memory its RSS before configuring the sessions → at the end."
+    echo "\`zmpc-agent load --sessions N --rate HZ --duration $seconds --mode MODE --baseline --server-pid PID [--low-latency]\` against \`zmpc-server [--low-latency]\`: one process runs N simulated carts on sessions \`load-{i}\` (the paper's cart sampled at HZ with a 2 s horizon: np = 2 s / ts, nc = max(3, 0.1 s / ts)), ticks spread over the period; the server runs as its own process with its embedded router on TCP loopback. A deadline miss is a sample without a command within 0.5·ts. The baseline is the identical traffic (same N, rate, payload sizes) against \`zmpc-agent echo\`, a zenoh peer that answers with a canned Command and no controller. Ratios are server / baseline. Server handling is the server's own time per step, from the message's arrival in its zenoh callback to the reply handed to zenoh (decode, seq rules, solve, encode, send), the mean of \`zmpc_step_handling_seconds\` at \`GET /metrics\` after the run; solve is the mean of \`zmpc_solve_seconds\`. CPU is the server process over the run (% of one core); memory its RSS before configuring the sessions → at the end."
     echo
-    echo "| sessions | rate Hz | mode | transport | p50 µs | p90 µs | p99 µs | max µs | misses / samples | baseline p50 µs | baseline p99 µs | ratio p50 | ratio p99 | server CPU % | server RSS MiB |"
-    echo "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+    echo "| sessions | rate Hz | mode | transport | p50 µs | p90 µs | p99 µs | max µs | misses / samples | baseline p50 µs | baseline p99 µs | ratio p50 | ratio p99 | server handling mean µs | of which solve mean µs | server CPU % | server RSS MiB |"
+    echo "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
     cat "$rows"
     if [ -f docs/benchmarks-analysis.md ]; then
         echo

@@ -13,7 +13,7 @@
 
 use std::collections::{HashMap, VecDeque};
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use tokio::sync::Notify;
 use tokio_util::sync::CancellationToken;
@@ -285,6 +285,7 @@ fn on_step_query(ctx: &Arc<Context>, query: Query) {
     if ctx.stop.is_cancelled() {
         return;
     }
+    let arrived = Instant::now();
     let (id, payload) = session_and_payload(ctx, &query, Channel::Step);
     match ctx.registry.session(&id) {
         Ok(session) if !session.is_heavy() => {
@@ -292,6 +293,7 @@ fn on_step_query(ctx: &Arc<Context>, query: Query) {
                 Ok(bytes) => query.reply(query.key_expr().clone(), bytes).wait(),
                 Err(bytes) => query.reply_err(bytes).wait(),
             };
+            ctx.registry.metrics().record_handling(arrived.elapsed());
             if let Err(error) = reply {
                 tracing::debug!(%error, session = %id, "could not send a step reply");
             }
@@ -304,6 +306,7 @@ fn on_step_query(ctx: &Arc<Context>, query: Query) {
                     Ok(bytes) => query.reply(query.key_expr().clone(), bytes).await,
                     Err(bytes) => query.reply_err(bytes).await,
                 };
+                registry.metrics().record_handling(arrived.elapsed());
                 if let Err(error) = reply {
                     tracing::debug!(%error, session = %id, "could not send a step reply");
                 }
@@ -319,6 +322,7 @@ fn on_measurement(ctx: &Arc<Context>, sample: Sample) {
     if ctx.stop.is_cancelled() {
         return;
     }
+    let arrived = Instant::now();
     let Some(id) = ctx.keys.session_id_of(sample.key_expr().as_str(), Channel::Measurement) else {
         return;
     };
@@ -344,7 +348,7 @@ fn on_measurement(ctx: &Arc<Context>, sample: Sample) {
     };
     let payload = sample.payload().to_bytes();
     if let Some(worker) = &stream.worker {
-        if worker.push(payload.into_owned()).is_err() {
+        if worker.push((arrived, payload.into_owned())).is_err() {
             // Its worker stopped; the next measurement starts a new one.
             ctx.forget_stream(id);
         }
@@ -352,7 +356,9 @@ fn on_measurement(ctx: &Arc<Context>, sample: Sample) {
     }
     let bytes = step_reply(id, ctx.registry.step_payload(&session, &payload, Transport::Stream))
         .unwrap_or_else(|error_bytes| error_bytes);
-    if let Err(error) = stream.publisher.put(bytes).wait() {
+    let sent = stream.publisher.put(bytes).wait();
+    ctx.registry.metrics().record_handling(arrived.elapsed());
+    if let Err(error) = sent {
         tracing::debug!(%error, session = %id, "could not publish a command");
     }
 }
@@ -360,23 +366,28 @@ fn on_measurement(ctx: &Arc<Context>, sample: Sample) {
 /// A heavy session's stream worker: steps its queue in order on the blocking pool.
 async fn stream_worker(ctx: &Context, id: &str, queue: &StreamQueue, publisher: &Publisher<'static>) {
     loop {
-        let payload = tokio::select! {
+        let (arrived, payload) = tokio::select! {
             _ = ctx.stop.cancelled() => break,
-            payload = queue.pop() => match payload { Some(payload) => payload, None => break },
+            item = queue.pop() => match item { Some(item) => item, None => break },
         };
         let outcome = Registry::step_on_pool(&ctx.registry, id, payload, Transport::Stream).await;
         let bytes = step_reply(id, outcome).unwrap_or_else(|error_bytes| error_bytes);
-        if let Err(error) = publisher.put(bytes).await {
+        let sent = publisher.put(bytes).await;
+        ctx.registry.metrics().record_handling(arrived.elapsed());
+        if let Err(error) = sent {
             tracing::debug!(%error, session = %id, "could not publish a command");
         }
     }
 }
 
+/// A streamed measurement's arrival time and payload.
+type Arrival = (Instant, Vec<u8>);
+
 /// A per-session queue of streamed measurements that drops the oldest when full.
 #[derive(Debug, Default)]
 struct StreamQueue {
-    /// Payloads waiting, oldest first; `None` once closed.
-    items: Mutex<Option<VecDeque<Vec<u8>>>>,
+    /// Measurements waiting, with their arrival, oldest first; `None` once closed.
+    items: Mutex<Option<VecDeque<Arrival>>>,
     /// Wakes the worker.
     ready: Notify,
 }
@@ -389,8 +400,8 @@ impl StreamQueue {
         }
     }
 
-    /// Queues a payload; gives it back if the queue is closed.
-    fn push(&self, payload: Vec<u8>) -> Result<(), Vec<u8>> {
+    /// Queues a measurement; gives it back if the queue is closed.
+    fn push(&self, payload: Arrival) -> Result<(), Arrival> {
         let mut guard = self.items.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
         let Some(items) = guard.as_mut() else {
             return Err(payload);
@@ -405,8 +416,8 @@ impl StreamQueue {
         Ok(())
     }
 
-    /// The oldest payload, waiting for one; `None` once closed.
-    async fn pop(&self) -> Option<Vec<u8>> {
+    /// The oldest measurement, waiting for one; `None` once closed.
+    async fn pop(&self) -> Option<Arrival> {
         loop {
             {
                 let mut guard = self.items.lock().unwrap_or_else(std::sync::PoisonError::into_inner);

@@ -32,10 +32,58 @@ impl Transport {
     }
 }
 
-/// Upper bounds of the solve-time histogram buckets, in nanoseconds.
-const SOLVE_BUCKETS_NS: [u64; 10] = [
-    500, 1_000, 2_000, 5_000, 10_000, 20_000, 50_000, 100_000, 1_000_000, 10_000_000,
+/// Upper bounds of the time histograms' buckets, in nanoseconds.
+const BUCKETS_NS: [u64; 13] = [
+    500,
+    1_000,
+    2_000,
+    5_000,
+    10_000,
+    20_000,
+    50_000,
+    100_000,
+    200_000,
+    500_000,
+    1_000_000,
+    10_000_000,
+    100_000_000,
 ];
+
+/// A cumulative histogram of durations, lock-free.
+#[derive(Debug, Default)]
+struct Histogram {
+    /// Count of samples at or below each bound of `BUCKETS_NS`.
+    buckets: [AtomicU64; BUCKETS_NS.len()],
+    /// Sum of the samples, in ns.
+    sum_ns: AtomicU64,
+    /// Number of samples.
+    count: AtomicU64,
+}
+
+impl Histogram {
+    fn record(&self, ns: u64) {
+        self.sum_ns.fetch_add(ns, Ordering::Relaxed);
+        self.count.fetch_add(1, Ordering::Relaxed);
+        for (bucket, bound) in self.buckets.iter().zip(BUCKETS_NS) {
+            if ns <= bound {
+                bucket.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+    }
+
+    /// Appends the histogram `name` (in seconds) in the Prometheus text format.
+    fn render(&self, out: &mut String, name: &str, help: &str) {
+        let load = |counter: &AtomicU64| counter.load(Ordering::Relaxed);
+        let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} histogram");
+        for (bound, bucket) in BUCKETS_NS.iter().zip(&self.buckets) {
+            let _ = writeln!(out, "{name}_bucket{{le=\"{}\"}} {}", *bound as f64 / 1e9, load(bucket));
+        }
+        let count = load(&self.count);
+        let _ = writeln!(out, "{name}_bucket{{le=\"+Inf\"}} {count}");
+        let _ = writeln!(out, "{name}_sum {}", load(&self.sum_ns) as f64 / 1e9);
+        let _ = writeln!(out, "{name}_count {count}");
+    }
+}
 
 /// Lock-free counters shared by every task.
 #[derive(Debug, Default)]
@@ -44,12 +92,11 @@ pub struct Metrics {
     steps: [AtomicU64; 3],
     /// Errors replied, by code (in `ErrorCode::ALL` order).
     errors: [AtomicU64; ErrorCode::ALL.len()],
-    /// Cumulative solve-time histogram: count of solves at or below each bucket bound.
-    solve_buckets: [AtomicU64; SOLVE_BUCKETS_NS.len()],
-    /// Sum of solve times, in ns.
-    solve_sum_ns: AtomicU64,
-    /// Number of solves.
-    solve_count: AtomicU64,
+    /// Controller step times.
+    solve: Histogram,
+    /// Zenoh step handling times: from the message's arrival in the server's callback
+    /// to its reply handed to zenoh (decode, step, encode, send).
+    handling: Histogram,
     /// Sessions currently configured.
     sessions: AtomicU64,
 }
@@ -58,13 +105,13 @@ impl Metrics {
     /// Counts one answered step and its solve time.
     pub fn record_step(&self, transport: Transport, solve_ns: u64) {
         self.steps[transport.index()].fetch_add(1, Ordering::Relaxed);
-        self.solve_sum_ns.fetch_add(solve_ns, Ordering::Relaxed);
-        self.solve_count.fetch_add(1, Ordering::Relaxed);
-        for (bucket, bound) in self.solve_buckets.iter().zip(SOLVE_BUCKETS_NS) {
-            if solve_ns <= bound {
-                bucket.fetch_add(1, Ordering::Relaxed);
-            }
-        }
+        self.solve.record(solve_ns);
+    }
+
+    /// Records how long the server held one zenoh step, arrival to reply sent.
+    pub fn record_handling(&self, handling: std::time::Duration) {
+        self.handling
+            .record(u64::try_from(handling.as_nanos()).unwrap_or(u64::MAX));
     }
 
     /// Counts one error reply.
@@ -102,22 +149,13 @@ impl Metrics {
         for (code, counter) in ErrorCode::ALL.iter().zip(&self.errors) {
             let _ = writeln!(out, "zmpc_errors_total{{code=\"{code}\"}} {}", load(counter));
         }
-        let _ = writeln!(
-            out,
-            "# HELP zmpc_solve_seconds Time of one controller step.\n# TYPE zmpc_solve_seconds histogram"
+        self.solve
+            .render(&mut out, "zmpc_solve_seconds", "Time of one controller step.");
+        self.handling.render(
+            &mut out,
+            "zmpc_step_handling_seconds",
+            "Time the server holds one zenoh step, from its arrival in the callback to its reply handed to zenoh.",
         );
-        for (bound, bucket) in SOLVE_BUCKETS_NS.iter().zip(&self.solve_buckets) {
-            let _ = writeln!(
-                out,
-                "zmpc_solve_seconds_bucket{{le=\"{}\"}} {}",
-                *bound as f64 / 1e9,
-                load(bucket)
-            );
-        }
-        let count = load(&self.solve_count);
-        let _ = writeln!(out, "zmpc_solve_seconds_bucket{{le=\"+Inf\"}} {count}");
-        let _ = writeln!(out, "zmpc_solve_seconds_sum {}", load(&self.solve_sum_ns) as f64 / 1e9);
-        let _ = writeln!(out, "zmpc_solve_seconds_count {count}");
         let _ = writeln!(
             out,
             "# HELP zmpc_sessions Sessions configured.\n# TYPE zmpc_sessions gauge"
@@ -148,5 +186,10 @@ mod tests {
         assert!(text.contains("zmpc_solve_seconds_bucket{le=\"0.00005\"} 2\n"));
         assert!(text.contains("zmpc_solve_seconds_count 2\n"));
         assert!(text.contains("zmpc_sessions 2\n"));
+        metrics.record_handling(std::time::Duration::from_micros(30));
+        let text = metrics.render();
+        assert!(text.contains("zmpc_step_handling_seconds_bucket{le=\"0.00002\"} 0\n"));
+        assert!(text.contains("zmpc_step_handling_seconds_bucket{le=\"0.00005\"} 1\n"));
+        assert!(text.contains("zmpc_step_handling_seconds_sum 0.00003\n"), "{text}");
     }
 }
