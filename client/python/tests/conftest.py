@@ -36,12 +36,12 @@ def binaries():
 
 
 class Server:
-    def __init__(self, binary, data_dir):
+    def __init__(self, binary, data_dir, extra_args=()):
         self.zenoh_port = free_port()
         self.http_port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.zenoh_port}"
         self.process = subprocess.Popen(
-            [str(binary), "--listen", self.endpoint, "--http", f"127.0.0.1:{self.http_port}", "--data-dir", str(data_dir)],
+            [str(binary), "--listen", self.endpoint, "--http", f"127.0.0.1:{self.http_port}", "--data-dir", str(data_dir), *extra_args],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             env={**os.environ, "NO_COLOR": "1", "RUST_LOG": "info,zenoh=warn"},
@@ -73,6 +73,13 @@ class Server:
 @pytest.fixture
 def server(binaries, tmp_path):
     running = Server(binaries["server"], tmp_path / "data")
+    yield running
+    running.stop()
+
+
+@pytest.fixture
+def low_latency_server(binaries, tmp_path):
+    running = Server(binaries["server"], tmp_path / "data", ["--low-latency"])
     yield running
     running.stop()
 

@@ -55,6 +55,18 @@ def test_paper_scenario_matches_the_rust_simulation(server, binaries, agent_modu
     print(agent_module.summary(rows))
 
 
+@pytest.mark.parametrize("low_latency", [True, False])
+def test_low_latency_server_serves_low_latency_and_ordinary_clients(low_latency_server, binaries, agent_module, tmp_path, low_latency):
+    expected = rust_trajectory(binaries, tmp_path)
+    with Client(low_latency_server.endpoint, timeout=2.0, low_latency=low_latency) as client:
+        for mode in ["step", "stream"]:
+            rows = agent_module.run(client, f"py-{mode}-{low_latency}", mode=mode, deadline=2.0)
+            assert len(rows) == len(expected) == 150
+            for row, reference in zip(rows, expected):
+                assert not row["source"].startswith("fallback"), f"{mode} k={row['k']} fell back"
+                assert abs(row["u"] - float(reference["u"])) <= 1e-9, (mode, row["k"], row["u"], reference["u"])
+
+
 def test_stream_delivers_to_a_callback(server):
     received = []
     with Client(server.endpoint) as client:

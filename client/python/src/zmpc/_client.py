@@ -41,18 +41,31 @@ class Client:
         connect: the zenoh endpoint of the server (or a router), or several.
         prefix: the service's key prefix.
         timeout: the default timeout of every call, in seconds.
+        low_latency: zenoh's low-latency transport with QoS off, in effect when the
+            server runs with ``--low-latency`` too (otherwise the link stays ordinary);
+            see docs/benchmarks.md for when it pays.
 
     Use it as a context manager, or call :meth:`close`. Every call raises
     :class:`ZmpcError` when the server refuses it and :class:`ZmpcTimeout` when no reply
     arrives in time.
     """
 
-    def __init__(self, connect: Union[str, Iterable[str]] = "tcp/127.0.0.1:7447", prefix: str = "zmpc", timeout: float = 1.0):
+    def __init__(
+        self,
+        connect: Union[str, Iterable[str]] = "tcp/127.0.0.1:7447",
+        prefix: str = "zmpc",
+        timeout: float = 1.0,
+        low_latency: bool = False,
+    ):
         endpoints: List[str] = [connect] if isinstance(connect, str) else list(connect)
         config = zenoh.Config()
         config.insert_json5("mode", '"client"')
         config.insert_json5("connect/endpoints", json.dumps(endpoints))
         config.insert_json5("scouting/multicast/enabled", "false")
+        if low_latency:
+            # The keys of zmpc_proto::transport::LOW_LATENCY.
+            config.insert_json5("transport/unicast/lowlatency", "true")
+            config.insert_json5("transport/unicast/qos/enabled", "false")
         self.prefix = prefix
         self.timeout = float(timeout)
         self._session = zenoh.open(config)
