@@ -334,6 +334,10 @@ fn echo_command(seq: u64, nc: usize) -> Vec<u8> {
     serde_json::to_vec(&command).unwrap_or_default()
 }
 
+/// Command publishers the echo peer keeps, one per streaming session (the most carts a
+/// `load` runs).
+const ECHO_STREAMS: usize = 100_000;
+
 /// What the echo peer listens on and answers.
 #[derive(Debug, Clone)]
 pub struct EchoOptions {
@@ -400,6 +404,10 @@ pub async fn echo(
                             .declare_publisher(stream_keys.session(id, Channel::Command))
                             .wait();
                         let Ok(publisher) = declared else { return };
+                        // Bounded: ids come from the network.
+                        if publishers.len() >= ECHO_STREAMS {
+                            publishers.clear();
+                        }
                         Arc::clone(publishers.entry(id.to_string()).or_insert(Arc::new(publisher)))
                     }
                 }

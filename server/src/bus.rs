@@ -279,8 +279,8 @@ fn step_reply(id: &str, outcome: Result<Command, (Option<u64>, ServiceError)>) -
     }
 }
 
-/// A step query, on zenoh's receive thread: an ordinary session is answered at once; a
-/// heavy one, and any refusal of the id, in a task.
+/// A step query, on zenoh's receive thread: answered at once, unless the session is
+/// heavy, whose step runs in a task on the blocking pool.
 fn on_step_query(ctx: &Arc<Context>, query: Query) {
     if ctx.stop.is_cancelled() {
         return;
@@ -288,17 +288,7 @@ fn on_step_query(ctx: &Arc<Context>, query: Query) {
     let arrived = Instant::now();
     let (id, payload) = session_and_payload(ctx, &query, Channel::Step);
     match ctx.registry.session(&id) {
-        Ok(session) if !session.is_heavy() => {
-            let reply = match step_reply(&id, ctx.registry.step_payload(&session, &payload, Transport::Query)) {
-                Ok(bytes) => query.reply(query.key_expr().clone(), bytes).wait(),
-                Err(bytes) => query.reply_err(bytes).wait(),
-            };
-            ctx.registry.metrics().record_handling(arrived.elapsed());
-            if let Err(error) = reply {
-                tracing::debug!(%error, session = %id, "could not send a step reply");
-            }
-        }
-        _ => {
+        Ok(session) if session.is_heavy() => {
             let registry = Arc::clone(&ctx.registry);
             let task = async move {
                 let outcome = Registry::step_on_pool(&registry, &id, payload, Transport::Query).await;
@@ -312,6 +302,16 @@ fn on_step_query(ctx: &Arc<Context>, query: Query) {
                 }
             };
             ctx.tasks.spawn_on(task, &ctx.runtime);
+        }
+        found => {
+            let reply = match step_reply(&id, ctx.registry.step_found(found, &payload, Transport::Query)) {
+                Ok(bytes) => query.reply(query.key_expr().clone(), bytes).wait(),
+                Err(bytes) => query.reply_err(bytes).wait(),
+            };
+            ctx.registry.metrics().record_handling(arrived.elapsed());
+            if let Err(error) = reply {
+                tracing::debug!(%error, session = %id, "could not send a step reply");
+            }
         }
     }
 }
@@ -354,7 +354,7 @@ fn on_measurement(ctx: &Arc<Context>, sample: Sample) {
         }
         return;
     }
-    let bytes = step_reply(id, ctx.registry.step_payload(&session, &payload, Transport::Stream))
+    let bytes = step_reply(id, ctx.registry.step_found(Ok(session), &payload, Transport::Stream))
         .unwrap_or_else(|error_bytes| error_bytes);
     let sent = stream.publisher.put(bytes).wait();
     ctx.registry.metrics().record_handling(arrived.elapsed());

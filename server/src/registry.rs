@@ -295,9 +295,23 @@ impl Registry {
         (seq, error)
     }
 
+    /// Decodes a Measurement payload and steps the session a lookup found, here on the
+    /// calling thread, or refuses the lookup's error. For ordinary sessions; see
+    /// [`Registry::step_on_pool`]. On error, returns the seq when it could be read, for
+    /// the error reply.
+    pub fn step_found(
+        &self,
+        found: Result<Arc<Session>, ServiceError>,
+        payload: &[u8],
+        transport: Transport,
+    ) -> Result<Command, (Option<u64>, ServiceError)> {
+        let session = found.map_err(|error| self.refused(None, error))?;
+        self.step_payload(&session, payload, transport)
+    }
+
     /// Decodes a Measurement payload and steps `session`. On error, returns the seq
     /// when it could be read, for the error reply.
-    pub fn step_payload(
+    fn step_payload(
         &self,
         session: &Session,
         payload: &[u8],
