@@ -68,10 +68,13 @@ pub struct LoadReport {
     pub sent: u64,
     /// Commands received within their deadline.
     pub answered: u64,
-    /// Samples without a command within 0.5·ts (each one a fallback).
+    /// Samples without a command within 0.5·ts, error replies aside.
     pub deadline_misses: u64,
     /// Error replies.
     pub errors: u64,
+    /// Samples whose force came from the cart's fallback (a miss or an error reply):
+    /// `answered + fallbacks = sent`.
+    pub fallbacks: u64,
     /// Carts that fell (|θ| > 0.35 rad) and were set upright again.
     pub falls: u64,
     /// Round-trip times of the answered samples, sorted, in ns.
@@ -96,6 +99,7 @@ impl LoadReport {
         self.answered += cart.round_trip_ns.len() as u64;
         self.deadline_misses += cart.misses;
         self.errors += cart.errors;
+        self.fallbacks += cart.misses + cart.errors;
         self.falls += cart.falls;
         self.round_trip_ns.extend(cart.round_trip_ns);
     }
@@ -109,6 +113,7 @@ impl LoadReport {
             "answered": self.answered,
             "deadline_misses": self.deadline_misses,
             "errors": self.errors,
+            "fallbacks": self.fallbacks,
             "falls": self.falls,
             "round_trip_us": {
                 "p50": self.round_trip_us(0.5),
@@ -136,8 +141,8 @@ impl std::fmt::Display for LoadReport {
         )?;
         writeln!(
             formatter,
-            "samples            sent {}, answered {}, deadline misses {}, errors {}, falls {}",
-            self.sent, self.answered, self.deadline_misses, self.errors, self.falls
+            "samples            sent {}, answered {}, deadline misses {}, errors {}, fallbacks {}, falls {}",
+            self.sent, self.answered, self.deadline_misses, self.errors, self.fallbacks, self.falls
         )?;
         if let Some(cpu) = self.server_cpu_percent {
             writeln!(formatter, "server CPU         {cpu:.1} % of one core")?;
@@ -291,8 +296,9 @@ async fn cart(
             other => {
                 if let Ok(Err(ClientError::Server(_))) = other {
                     stats.errors += 1;
+                } else {
+                    stats.misses += 1;
                 }
-                stats.misses += 1;
                 plan.at(seq).unwrap_or_else(|| {
                     law.as_ref().map_or(previous_u, |law| {
                         law.control(&state, previous.as_ref().map(|(x, _)| x.as_slice()), previous_u, 0.0)

@@ -38,7 +38,8 @@ async fn load_runs_carts_against_the_server_and_the_echo_peer() {
             report.answered,
             report.sent
         );
-        assert_eq!(report.answered + report.deadline_misses, report.sent);
+        assert_eq!(report.answered + report.fallbacks, report.sent);
+        assert_eq!(report.fallbacks, report.deadline_misses + report.errors);
         assert_eq!(report.errors, 0);
         assert_eq!(report.falls, 0, "{mode:?}: the carts stay up");
         assert!(report.round_trip_us(0.5).expect("p50") > 0.0);
