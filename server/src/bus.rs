@@ -94,12 +94,12 @@ pub async fn start(session: Session, keys: KeySpace, registry: Arc<Registry>) ->
     let ctx = Arc::clone(&context);
     let steps = session
         .declare_queryable(keys.all_sessions(Channel::Step))
-        .callback(move |query| on_step_query(&ctx, query))
+        .callback(move |query| contained("step query", || on_step_query(&ctx, query)))
         .await?;
     let ctx = Arc::clone(&context);
     let measurements = session
         .declare_subscriber(keys.all_sessions(Channel::Measurement))
-        .callback(move |sample| on_measurement(&ctx, sample))
+        .callback(move |sample| contained("measurement", || on_measurement(&ctx, sample)))
         .await?;
     let token = session
         .liveliness()
@@ -111,6 +111,16 @@ pub async fn start(session: Session, keys: KeySpace, registry: Arc<Registry>) ->
         steps,
         token,
     })
+}
+
+/// Runs a callback's work so that a panic in it, which no input should cause, is logged
+/// and stays there, as it would in a task, instead of unwinding into zenoh's receive
+/// loop and taking the link down with it. (A session whose lock it poisoned then
+/// answers `internal`.)
+fn contained(what: &str, work: impl FnOnce()) {
+    if std::panic::catch_unwind(std::panic::AssertUnwindSafe(work)).is_err() {
+        tracing::error!("a {what} callback panicked; the message is dropped");
+    }
 }
 
 /// Receives the config queries until `stop`, each handled in its own task.
@@ -437,5 +447,18 @@ impl StreamQueue {
     fn close(&self) {
         *self.items.lock().unwrap_or_else(std::sync::PoisonError::into_inner) = None;
         self.ready.notify_one();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_panic_in_callback_work_stays_there() {
+        let mut ran_after = false;
+        contained("test", || panic!("no input should cause this"));
+        contained("test", || ran_after = true);
+        assert!(ran_after);
     }
 }
