@@ -437,8 +437,8 @@ impl Controller {
             }
             Reference::Preview(values) => {
                 multiply(&self.F, &work.x_aug, &mut work.free_response);
-                for i in 0..np {
-                    work.tracking_error[i] = values[i] - work.free_response[i];
+                for ((error, value), free) in work.tracking_error.iter_mut().zip(values).zip(&work.free_response) {
+                    *error = value - free;
                 }
                 multiply(&self.minus_two_phi_t, &work.tracking_error, &mut work.g);
             }
