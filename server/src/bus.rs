@@ -289,6 +289,44 @@ fn step_reply(id: &str, outcome: Result<Command, (Option<u64>, ServiceError)>) -
     }
 }
 
+// In zenoh 1.10 awaiting a reply or a put is `ready(builder.wait())`: it does the same
+// synchronous work as `.wait()`. So one synchronous sender each serves the callbacks
+// and the heavy sessions' tasks.
+
+/// Answers a step query with `outcome` and records how long the server held it.
+fn answer_step_query(
+    registry: &Registry,
+    query: &Query,
+    id: &str,
+    outcome: Result<Command, (Option<u64>, ServiceError)>,
+    arrived: Instant,
+) {
+    let reply = match step_reply(id, outcome) {
+        Ok(bytes) => query.reply(query.key_expr().clone(), bytes).wait(),
+        Err(bytes) => query.reply_err(bytes).wait(),
+    };
+    registry.metrics().record_handling(arrived.elapsed());
+    if let Err(error) = reply {
+        tracing::debug!(%error, session = %id, "could not send a step reply");
+    }
+}
+
+/// Publishes a streamed step's `outcome` and records how long the server held it.
+fn publish_command(
+    registry: &Registry,
+    publisher: &Publisher<'static>,
+    id: &str,
+    outcome: Result<Command, (Option<u64>, ServiceError)>,
+    arrived: Instant,
+) {
+    let bytes = step_reply(id, outcome).unwrap_or_else(|error_bytes| error_bytes);
+    let sent = publisher.put(bytes).wait();
+    registry.metrics().record_handling(arrived.elapsed());
+    if let Err(error) = sent {
+        tracing::debug!(%error, session = %id, "could not publish a command");
+    }
+}
+
 /// A step query, on zenoh's receive thread: answered at once, unless the session is
 /// heavy, whose step runs in a task on the blocking pool.
 fn on_step_query(ctx: &Arc<Context>, query: Query) {
@@ -302,26 +340,13 @@ fn on_step_query(ctx: &Arc<Context>, query: Query) {
             let registry = Arc::clone(&ctx.registry);
             let task = async move {
                 let outcome = Registry::step_on_pool(&registry, &id, payload, Transport::Query).await;
-                let reply = match step_reply(&id, outcome) {
-                    Ok(bytes) => query.reply(query.key_expr().clone(), bytes).await,
-                    Err(bytes) => query.reply_err(bytes).await,
-                };
-                registry.metrics().record_handling(arrived.elapsed());
-                if let Err(error) = reply {
-                    tracing::debug!(%error, session = %id, "could not send a step reply");
-                }
+                answer_step_query(&registry, &query, &id, outcome, arrived);
             };
             ctx.tasks.spawn_on(task, &ctx.runtime);
         }
         found => {
-            let reply = match step_reply(&id, ctx.registry.step_found(found, &payload, Transport::Query)) {
-                Ok(bytes) => query.reply(query.key_expr().clone(), bytes).wait(),
-                Err(bytes) => query.reply_err(bytes).wait(),
-            };
-            ctx.registry.metrics().record_handling(arrived.elapsed());
-            if let Err(error) = reply {
-                tracing::debug!(%error, session = %id, "could not send a step reply");
-            }
+            let outcome = ctx.registry.step_found(found, &payload, Transport::Query);
+            answer_step_query(&ctx.registry, &query, &id, outcome, arrived);
         }
     }
 }
@@ -364,13 +389,8 @@ fn on_measurement(ctx: &Arc<Context>, sample: Sample) {
         }
         return;
     }
-    let bytes = step_reply(id, ctx.registry.step_found(Ok(session), &payload, Transport::Stream))
-        .unwrap_or_else(|error_bytes| error_bytes);
-    let sent = stream.publisher.put(bytes).wait();
-    ctx.registry.metrics().record_handling(arrived.elapsed());
-    if let Err(error) = sent {
-        tracing::debug!(%error, session = %id, "could not publish a command");
-    }
+    let outcome = ctx.registry.step_found(Ok(session), &payload, Transport::Stream);
+    publish_command(&ctx.registry, &stream.publisher, id, outcome, arrived);
 }
 
 /// A heavy session's stream worker: steps its queue in order on the blocking pool.
@@ -381,12 +401,7 @@ async fn stream_worker(ctx: &Context, id: &str, queue: &StreamQueue, publisher: 
             item = queue.pop() => match item { Some(item) => item, None => break },
         };
         let outcome = Registry::step_on_pool(&ctx.registry, id, payload, Transport::Stream).await;
-        let bytes = step_reply(id, outcome).unwrap_or_else(|error_bytes| error_bytes);
-        let sent = publisher.put(bytes).await;
-        ctx.registry.metrics().record_handling(arrived.elapsed());
-        if let Err(error) = sent {
-            tracing::debug!(%error, session = %id, "could not publish a command");
-        }
+        publish_command(&ctx.registry, publisher, id, outcome, arrived);
     }
 }
 

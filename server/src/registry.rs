@@ -333,10 +333,10 @@ impl Registry {
         payload: Vec<u8>,
         transport: Transport,
     ) -> Result<Command, (Option<u64>, ServiceError)> {
-        let session = registry.session(id).map_err(|error| registry.refused(None, error))?;
-        if !session.is_heavy() {
-            return registry.step_payload(&session, &payload, transport);
-        }
+        let session = match registry.session(id) {
+            Ok(session) if session.is_heavy() => session,
+            found => return registry.step_found(found, &payload, transport),
+        };
         let registry = Arc::clone(registry);
         tokio::task::spawn_blocking(move || registry.step_payload(&session, &payload, transport))
             .await
