@@ -1,10 +1,9 @@
 //! The paper's constrained scenario closed loop through the query and the stream paths:
 //! the forces equal those of the in-process controller.
 
-use zmpc_client::agent::{self, AgentOptions, Mode};
+use zmpc_client::agent::{AgentOptions, Mode};
 use zmpc_client::scenario;
-use zmpc_client::simulate::{Source, simulate};
-use zmpc_tests::{TempDir, start_server, within};
+use zmpc_tests::{TempDir, assert_matches_offline, start_server, within};
 
 fn options(endpoint: &str, mode: Mode, session_id: &str) -> AgentOptions {
     AgentOptions {
@@ -23,27 +22,8 @@ fn options(endpoint: &str, mode: Mode, session_id: &str) -> AgentOptions {
 async fn paper_scenario_over_query_and_stream_matches_the_in_process_controller() {
     let data = TempDir::new("closed-loop");
     let server = start_server(data.path(), None).await;
-    let offline = simulate(&scenario::builtin("paper-constrained").expect("built-in")).expect("runs");
     for (mode, id) in [(Mode::Query, "paper-query"), (Mode::Stream, "paper-stream")] {
-        let report = within(60.0, agent::run(&options(&server.endpoint, mode, id)))
-            .await
-            .expect("agent runs");
-        assert_eq!(report.trajectory.samples.len(), offline.samples.len());
-        for (networked, local) in report.trajectory.samples.iter().zip(&offline.samples) {
-            assert!(
-                matches!(networked.source, Source::Controller(_)),
-                "{mode:?} k={} fell back",
-                networked.k
-            );
-            assert!(
-                (networked.u - local.u).abs() <= 1e-9,
-                "{mode:?} k={}: {} vs {}",
-                networked.k,
-                networked.u,
-                local.u
-            );
-            assert_eq!(networked.source, local.source, "{mode:?} k={}", networked.k);
-        }
+        let report = assert_matches_offline(&options(&server.endpoint, mode, id)).await;
         assert_eq!(report.round_trip_ns.len(), 150);
         let status = server.server.registry().status(id).expect("session exists");
         assert_eq!(status.stats.steps, 150);

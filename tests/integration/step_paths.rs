@@ -4,16 +4,15 @@
 //! to the ordinary transport), and a heavy session, whose steps leave zenoh's receive
 //! thread for the blocking pool and, streamed, for its ordered worker.
 
-use zmpc_client::agent::{self, AgentOptions, Mode};
+use zmpc_client::agent::{AgentOptions, Mode};
 use zmpc_client::scenario;
-use zmpc_client::simulate::{Source, simulate};
 use zmpc_proto::{Scenario, SessionConfig, SolverSettings};
 use zmpc_server::RunningServer;
-use zmpc_tests::{TempDir, free_port, server_config, within};
+use zmpc_tests::{TempDir, assert_matches_offline, free_port, server_config, within};
 
-/// Runs `scenario` through `mode` and asserts every force equals the offline run's.
-async fn assert_matches_offline(endpoint: &str, scenario: &Scenario, mode: Mode, id: &str, low_latency: bool) {
-    let offline = simulate(scenario).expect("runs");
+/// Runs `scenario` through `mode` on session `id`; every force must equal the offline
+/// run's.
+async fn run_matching_offline(endpoint: &str, scenario: &Scenario, mode: Mode, id: &str, low_latency: bool) {
     let options = AgentOptions {
         mode,
         low_latency,
@@ -21,22 +20,7 @@ async fn assert_matches_offline(endpoint: &str, scenario: &Scenario, mode: Mode,
         deadline: Some(std::time::Duration::from_millis(500)),
         ..AgentOptions::new(vec![endpoint.to_string()], id, scenario.clone())
     };
-    let report = within(60.0, agent::run(&options)).await.expect("agent runs");
-    assert_eq!(report.trajectory.samples.len(), offline.samples.len());
-    for (networked, local) in report.trajectory.samples.iter().zip(&offline.samples) {
-        assert!(
-            matches!(networked.source, Source::Controller(_)),
-            "{id} k={} fell back",
-            networked.k
-        );
-        assert!(
-            (networked.u - local.u).abs() <= 1e-9,
-            "{id} k={}: {} vs {}",
-            networked.k,
-            networked.u,
-            local.u
-        );
-    }
+    assert_matches_offline(&options).await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -52,8 +36,8 @@ async fn low_latency_and_ordinary_clients_of_a_low_latency_server_and_a_heavy_se
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let paper = scenario::builtin("paper-constrained").expect("built-in");
     for (mode, name) in [(Mode::Query, "query"), (Mode::Stream, "stream")] {
-        assert_matches_offline(&endpoint, &paper, mode, &format!("low-latency-{name}"), true).await;
-        assert_matches_offline(&endpoint, &paper, mode, &format!("ordinary-{name}"), false).await;
+        run_matching_offline(&endpoint, &paper, mode, &format!("low-latency-{name}"), true).await;
+        run_matching_offline(&endpoint, &paper, mode, &format!("ordinary-{name}"), false).await;
     }
 
     // nc = 20 with the Δu bounds: 40 QP rows, whose worst case, 500 full Hildreth
@@ -71,7 +55,7 @@ async fn low_latency_and_ordinary_clients_of_a_low_latency_server_and_a_heavy_se
     };
     for (mode, name) in [(Mode::Query, "query"), (Mode::Stream, "stream")] {
         let id = format!("heavy-{name}");
-        assert_matches_offline(&endpoint, &heavy, mode, &id, false).await;
+        run_matching_offline(&endpoint, &heavy, mode, &id, false).await;
         let session = server.registry().session(&id).expect("configured");
         assert!(session.is_heavy(), "{id} takes the blocking-pool path");
     }

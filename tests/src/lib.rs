@@ -9,7 +9,40 @@ use std::time::Duration;
 
 use clap::Parser;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use zmpc_client::agent::{self, AgentOptions, AgentReport};
+use zmpc_client::simulate::{Source, simulate};
 use zmpc_server::{RunningServer, ServerArgs, ServerConfig};
+
+/// Runs the agent closed loop with `options` and asserts that every sample was a
+/// Command whose force and source equal those of the in-process controller on the same
+/// scenario and controller config (`zmpc-agent simulate`), to 1e-9. Returns the agent's
+/// report.
+pub async fn assert_matches_offline(options: &AgentOptions) -> AgentReport {
+    let mut scenario = options.scenario.clone();
+    if let Some(config) = &options.config {
+        scenario.session = config.clone();
+    }
+    let offline = simulate(&scenario).expect("the offline run runs");
+    let id = &options.session_id;
+    let report = within(60.0, agent::run(options)).await.expect("agent runs");
+    assert_eq!(report.trajectory.samples.len(), offline.samples.len());
+    for (networked, local) in report.trajectory.samples.iter().zip(&offline.samples) {
+        assert!(
+            matches!(networked.source, Source::Controller(_)),
+            "{id} k={} fell back",
+            networked.k
+        );
+        assert!(
+            (networked.u - local.u).abs() <= 1e-9,
+            "{id} k={}: {} vs {}",
+            networked.k,
+            networked.u,
+            local.u
+        );
+        assert_eq!(networked.source, local.source, "{id} k={}", networked.k);
+    }
+    report
+}
 
 /// Awaits `future`, failing the test if it takes longer than `seconds`.
 pub async fn within<T>(seconds: f64, future: impl IntoFuture<Output = T>) -> T {
