@@ -4,6 +4,8 @@
 //! - [`config`]: `SessionConfig`, the JSON that describes one MPC controller (plant,
 //!   horizons, weight, constraints, solver settings), with the paper's defaults.
 //! - [`scenario`]: the offline simulation scenario read by `zmpc-agent simulate`.
+//! - [`bridge`]: the JSON-lines protocol between `zmpc-agent run --plant exec:CMD` and a
+//!   cart's bridge process.
 //! - [`limits`]: documented bounds that stop one message from exhausting memory or CPU.
 //! - [`message`]: Measurement, Command, SessionInfo, ErrorReply and the admin views.
 //! - [`keys`]: the Zenoh key space and session-id rules.

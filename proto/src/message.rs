@@ -36,6 +36,48 @@ pub struct Measurement {
     pub lead: Option<u32>,
 }
 
+impl Measurement {
+    /// The Measurement of sample `seq` with its state and reference; the optional fields
+    /// (`t`, `u_applied`, `lead`) are absent until set with the methods below.
+    ///
+    /// ```
+    /// use zmpc_proto::Measurement;
+    /// let measurement = Measurement::new(7, vec![0.0, 0.0, 0.02, 0.0], 1.0).with_u_applied(3.5);
+    /// assert_eq!(measurement.u_applied, Some(3.5));
+    /// ```
+    pub fn new(seq: u64, state: Vec<f64>, reference: impl Into<ReferenceValue>) -> Self {
+        Self {
+            seq,
+            t: None,
+            state,
+            reference: reference.into(),
+            u_applied: None,
+            lead: None,
+        }
+    }
+
+    /// Sets the force applied over the last period, in N.
+    #[must_use]
+    pub fn with_u_applied(mut self, u_applied: f64) -> Self {
+        self.u_applied = Some(u_applied);
+        self
+    }
+
+    /// Sets the edge's timestamp of the sample, in seconds.
+    #[must_use]
+    pub fn with_t(mut self, t: f64) -> Self {
+        self.t = Some(t);
+        self
+    }
+
+    /// Asks the server to compensate `lead` samples of delay (see [`Measurement::lead`]).
+    #[must_use]
+    pub fn with_lead(mut self, lead: u32) -> Self {
+        self.lead = Some(lead);
+        self
+    }
+}
+
 /// Where a Measurement's seq stands against the last one a controller answered: the
 /// seq rules every transport applies.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -74,6 +116,24 @@ pub enum ReferenceValue {
     SetPoint(f64),
     /// r(k+1..k+np).
     Preview(Vec<f64>),
+}
+
+impl From<f64> for ReferenceValue {
+    fn from(set_point: f64) -> Self {
+        ReferenceValue::SetPoint(set_point)
+    }
+}
+
+impl From<Vec<f64>> for ReferenceValue {
+    fn from(preview: Vec<f64>) -> Self {
+        ReferenceValue::Preview(preview)
+    }
+}
+
+impl From<&[f64]> for ReferenceValue {
+    fn from(preview: &[f64]) -> Self {
+        ReferenceValue::Preview(preview.to_vec())
+    }
 }
 
 /// How the QP solve of one step ended.

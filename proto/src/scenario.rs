@@ -1,4 +1,5 @@
-//! The offline closed-loop scenario read by `zmpc-agent simulate` (and, later, `run`).
+//! The closed-loop scenario read by `zmpc-agent simulate` (offline) and `zmpc-agent run`
+//! (against the service).
 //!
 //! ```json
 //! {"session": {}, "x0": [0, 0, 0, 0], "steps": 150, "substeps": 10,
