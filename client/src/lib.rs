@@ -1,31 +1,38 @@
-//! zmpc-client: the zmpc edge agent and its offline tools.
+//! zmpc-client: the Rust client of the zmpc MPC service over Zenoh, and the IO-free
+//! edge policy that decides what a cart applies when Commands are late or lost.
 //!
 //! # Layout
-//! - [`scenario`]: built-in scenarios, loading scenario files, and the piecewise-constant
-//!   reference schedule.
-//! - [`simulate`]: the offline closed loop: the plant of `zmpc-control` integrated by RK4,
-//!   driven by an in-process `Controller`.
-//! - [`output`]: the trajectory CSV (`k,t,r,x,xdot,theta,thetadot,u,du,cost,status,iterations`)
-//!   and the SVG figures.
-//! - [`client`]: the Rust client of the service over Zenoh (configure, step, stream).
-//! - [`agent`]: the edge agent: a plant closed loop against the server, with fallbacks.
-//! - [`fallback`]: the plan buffer and the local gain law.
-//! - [`plant`]: plant adapters: simulated, or a bridge process (`exec:CMD`).
-//! - [`load`]: `zmpc-agent load` (many carts from one process) and `zmpc-agent echo`
-//!   (the trivial zenoh peer of the baseline).
-//! - [`cli`]: the `zmpc-agent` command line; `src/bin/zmpc-agent.rs` only calls it.
+//! - `client`: [`Client`] (connect, configure, step, stream), its [`ClientBuilder`],
+//!   the per-session [`SessionHandle`] that numbers Measurements, and the lower-level
+//!   [`Stepper`], [`CommandStream`] and [`SessionLink`] for edge loops.
+//! - `policy`: [`EdgePolicy`], the state machine of what the edge applies and when
+//!   ([`Policy`]), and the [`Source`] of each force.
+//! - `fallback`: the [`PlanBuffer`] and the local gain law ([`FallbackLaw`]).
 //!
-//! Invariant: every wire or file format comes from `zmpc-proto`; every number from
-//! `zmpc-control`. This crate orchestrates and does the IO.
+//! Invariants: every wire format comes from `zmpc-proto`, every number from
+//! `zmpc-control`. The policy does no IO and reads no clock; a late command is never
+//! applied, nor a non-finite force. Nothing here parses a command line or draws a plot.
+//!
+//! ```no_run
+//! # async fn example() -> Result<(), zmpc_client::ClientError> {
+//! use zmpc_client::Client;
+//!
+//! let client = Client::connect(["tcp/127.0.0.1:7447"]).await?;
+//! let mut cart = client.session("cart-1")?;
+//! cart.configure(&Default::default()).await?;
+//! let command = cart.step(&[0.0, 0.0, 0.02, 0.0], 1.0).await?;
+//! println!("apply {} N", command.u);
+//! # Ok(()) }
+//! ```
 
-pub mod agent;
-pub mod cli;
-pub mod client;
-pub mod fallback;
-pub mod faults;
-pub mod load;
-pub mod output;
-pub mod plant;
-pub mod policy;
-pub mod scenario;
-pub mod simulate;
+mod client;
+mod fallback;
+mod policy;
+
+pub use client::{
+    CONNECT_TIMEOUT_MS, Client, ClientBuilder, ClientError, CommandStream, DEFAULT_ENDPOINT, DEFAULT_PREFIX,
+    DEFAULT_TIMEOUT, LinkMode, SendRequest, SessionHandle, SessionLink, StepRequest, Stepper, StreamReply,
+    UnknownLinkMode, set_low_latency,
+};
+pub use fallback::{FallbackLaw, PlanBuffer};
+pub use policy::{EdgePolicy, MAX_LEAD, Policy, SampleAction, Source, UnknownPolicy};

@@ -27,12 +27,10 @@
 
 use std::collections::VecDeque;
 
-use zmpc_control::simulation::SimulatedPlant;
-use zmpc_proto::{Command, Measurement, ReferenceValue, SessionInfo};
+use zmpc_control::{ReferenceSchedule, SimulatedPlant};
+use zmpc_proto::{Command, Measurement, ReferenceValue, SessionInfo, SolveStatus};
 
 use crate::fallback::{FallbackLaw, PlanBuffer};
-use crate::scenario::ReferenceSchedule;
-use crate::simulate::Source;
 
 /// How many recent round trips the lead of [`Policy::Compensated`] looks at.
 const ROUND_TRIP_WINDOW: usize = 32;
@@ -43,8 +41,9 @@ pub const MAX_LEAD: u64 = 50;
 /// Added to the round-trip estimate before rounding up to whole samples, in seconds.
 const LEAD_GUARD: f64 = 0.001;
 
-/// The edge's policy for Commands that are late or lost.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, clap::ValueEnum)]
+/// The edge's policy for Commands that are late or lost. Parsed from and shown as its
+/// command-line name (`hold-last`, `two-stage`, `compensated`, `server-compensated`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Policy {
     /// Apply each Command on arrival and hold it (no fallback).
     HoldLast,
@@ -74,6 +73,76 @@ impl Policy {
             Policy::Compensated => "compensated",
             Policy::ServerCompensated => "server-compensated",
         }
+    }
+}
+
+/// A name that is not one of [`Policy::ALL`].
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown policy {0:?}: expected hold-last, two-stage, compensated or server-compensated")]
+pub struct UnknownPolicy(String);
+
+impl std::str::FromStr for Policy {
+    type Err = UnknownPolicy;
+
+    fn from_str(name: &str) -> Result<Self, Self::Err> {
+        Policy::ALL
+            .into_iter()
+            .find(|policy| policy.as_str() == name)
+            .ok_or_else(|| UnknownPolicy(name.to_string()))
+    }
+}
+
+impl std::fmt::Display for Policy {
+    fn fmt(&self, formatter: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        formatter.write_str(self.as_str())
+    }
+}
+
+/// Where the force of one sample came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Source {
+    /// The MPC controller, with the status of its QP solve.
+    Controller(SolveStatus),
+    /// Fallback stage 1: the next element of the last command's `u_plan`.
+    PlanBuffer,
+    /// Fallback stage 2: the local unconstrained gain law.
+    GainLaw,
+    /// No new force this sample: the last one is held (the hold-last policy).
+    Held,
+}
+
+impl Source {
+    /// The CSV `status` column: the solve status, `fallback_plan` or `fallback_law`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Source::Controller(status) => status.as_str(),
+            Source::PlanBuffer => "fallback_plan",
+            Source::GainLaw => "fallback_law",
+            Source::Held => "fallback_hold",
+        }
+    }
+}
+
+impl Source {
+    /// The sources in the order of the reports' columns: controller, plan, gain law, held.
+    pub fn slot(self) -> usize {
+        match self {
+            Source::Controller(_) => 0,
+            Source::PlanBuffer => 1,
+            Source::GainLaw => 2,
+            Source::Held => 3,
+        }
+    }
+
+    /// Whether the force came from a fallback stage (plan or gain law).
+    pub fn is_fallback(self) -> bool {
+        matches!(self, Source::PlanBuffer | Source::GainLaw)
+    }
+}
+
+impl std::fmt::Display for Source {
+    fn fmt(&self, formatter: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        formatter.write_str(self.as_str())
     }
 }
 

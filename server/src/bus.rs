@@ -26,7 +26,7 @@ use zenoh::sample::Sample;
 use zenoh::{Session, Wait};
 use zmpc_proto::{Channel, Command, KeySpace};
 
-use crate::error::ServiceError;
+use crate::error::Refused;
 use crate::metrics::Transport;
 use crate::registry::{self, Registry};
 
@@ -53,7 +53,7 @@ pub struct Bus {
 #[derive(Debug)]
 struct Context {
     /// The zenoh session, for publishing.
-    session: Session,
+    zenoh: Session,
     /// Key expressions under the prefix.
     keys: KeySpace,
     /// The sessions.
@@ -79,9 +79,9 @@ struct SessionStream {
 
 /// Declares the queryables, the subscriber and the liveliness token, and starts
 /// serving them.
-pub async fn start(session: Session, keys: KeySpace, registry: Arc<Registry>) -> zenoh::Result<Bus> {
+pub async fn start(zenoh: Session, keys: KeySpace, registry: Arc<Registry>) -> zenoh::Result<Bus> {
     let context = Arc::new(Context {
-        session: session.clone(),
+        zenoh: zenoh.clone(),
         keys: keys.clone(),
         registry,
         tasks: TaskTracker::new(),
@@ -89,21 +89,21 @@ pub async fn start(session: Session, keys: KeySpace, registry: Arc<Registry>) ->
         stop: CancellationToken::new(),
         streams: Mutex::new(HashMap::new()),
     });
-    let config_queryable = session.declare_queryable(keys.all_sessions(Channel::Config)).await?;
+    let config_queryable = zenoh.declare_queryable(keys.all_sessions(Channel::Config)).await?;
     serve_config(&context, config_queryable);
     let ctx = Arc::clone(&context);
-    let steps = session
+    let steps = zenoh
         .declare_queryable(keys.all_sessions(Channel::Step))
         .callback(move |query| contained("step query", || on_step_query(&ctx, query)))
         .await?;
     let ctx = Arc::clone(&context);
-    let measurements = session
+    let measurements = zenoh
         .declare_subscriber(keys.all_sessions(Channel::Measurement))
         .callback(move |sample| contained("measurement", || on_measurement(&ctx, sample)))
         .await?;
-    let token = session
+    let token = zenoh
         .liveliness()
-        .declare_token(keys.server_token(&session.zid().to_string()))
+        .declare_token(keys.server_token(&zenoh.zid().to_string()))
         .await?;
     Ok(Bus {
         context,
@@ -169,10 +169,10 @@ impl Context {
 
     /// The stream of session `id`, declaring its publisher the first time, and with a
     /// worker if and only if the session is heavy (a reconfiguration may change that).
-    fn stream_of(self: &Arc<Self>, id: &str, session: &registry::Session) -> zenoh::Result<SessionStream> {
+    fn stream_of(self: &Arc<Self>, id: &str, hosted: &registry::Hosted) -> zenoh::Result<SessionStream> {
         let mut streams = self.lock_streams();
         if let Some(stream) = streams.get(id)
-            && stream.worker.is_some() == session.is_heavy()
+            && stream.worker.is_some() == hosted.is_heavy()
         {
             return Ok(stream.clone());
         }
@@ -186,14 +186,14 @@ impl Context {
             // Not `express`: zenoh batches only under back-pressure, so a lone Command
             // still leaves at once, while many carts cost half the CPU (docs/benchmarks.md).
             None => Arc::new(
-                self.session
+                self.zenoh
                     .declare_publisher(self.keys.session(id, Channel::Command))
                     .wait()?,
             ),
         };
         let stream = SessionStream {
             publisher,
-            worker: session.is_heavy().then(|| Arc::new(StreamQueue::new())),
+            worker: hosted.is_heavy().then(|| Arc::new(StreamQueue::new())),
         };
         if let Some(queue) = &stream.worker {
             let (ctx, queue, publisher, id) = (
@@ -269,8 +269,9 @@ async fn handle_config(ctx: &Context, query: Query) {
         Ok(bytes) => query.reply(query.key_expr().clone(), bytes).await,
         Err(error) => {
             ctx.registry.metrics().record_error(error.code());
-            tracing::info!(session = %id, code = %error.code(), %error, "config refused");
-            query.reply_err(encode(&error.reply(None))).await
+            let refused = Refused::from(error);
+            refused.log("zenoh config", id);
+            query.reply_err(encode(&refused.reply())).await
         }
     };
     if let Err(error) = reply {
@@ -278,13 +279,14 @@ async fn handle_config(ctx: &Context, query: Query) {
     }
 }
 
-/// The bytes a step outcome is answered with: the Command, or the coded error.
-fn step_reply(id: &str, outcome: Result<Command, (Option<u64>, ServiceError)>) -> Result<Vec<u8>, Vec<u8>> {
+/// The bytes a step outcome is answered with: the Command, or the coded error (logged
+/// here, where it is answered).
+fn step_reply(interface: &'static str, id: &str, outcome: Result<Command, Refused>) -> Result<Vec<u8>, Vec<u8>> {
     match outcome {
         Ok(command) => Ok(encode(&command)),
-        Err((seq, error)) => {
-            tracing::debug!(session = %id, ?seq, code = %error.code(), %error, "step refused");
-            Err(encode(&error.reply(seq)))
+        Err(refused) => {
+            refused.log(interface, id);
+            Err(encode(&refused.reply()))
         }
     }
 }
@@ -298,10 +300,10 @@ fn answer_step_query(
     registry: &Registry,
     query: &Query,
     id: &str,
-    outcome: Result<Command, (Option<u64>, ServiceError)>,
+    outcome: Result<Command, Refused>,
     arrived: Instant,
 ) {
-    let reply = match step_reply(id, outcome) {
+    let reply = match step_reply("zenoh step", id, outcome) {
         Ok(bytes) => query.reply(query.key_expr().clone(), bytes).wait(),
         Err(bytes) => query.reply_err(bytes).wait(),
     };
@@ -316,10 +318,10 @@ fn publish_command(
     registry: &Registry,
     publisher: &Publisher<'static>,
     id: &str,
-    outcome: Result<Command, (Option<u64>, ServiceError)>,
+    outcome: Result<Command, Refused>,
     arrived: Instant,
 ) {
-    let bytes = step_reply(id, outcome).unwrap_or_else(|error_bytes| error_bytes);
+    let bytes = step_reply("zenoh stream", id, outcome).unwrap_or_else(|error_bytes| error_bytes);
     let sent = publisher.put(bytes).wait();
     registry.metrics().record_handling(arrived.elapsed());
     if let Err(error) = sent {
@@ -335,8 +337,8 @@ fn on_step_query(ctx: &Arc<Context>, query: Query) {
     }
     let arrived = Instant::now();
     let (id, payload) = session_and_payload(ctx, &query, Channel::Step);
-    match ctx.registry.session(&id) {
-        Ok(session) if session.is_heavy() => {
+    match ctx.registry.hosted(&id) {
+        Ok(hosted) if hosted.is_heavy() => {
             let registry = Arc::clone(&ctx.registry);
             let task = async move {
                 let outcome = Registry::step_on_pool(&registry, &id, payload, Transport::Query).await;
@@ -361,20 +363,20 @@ fn on_measurement(ctx: &Arc<Context>, sample: Sample) {
     let Some(id) = ctx.keys.session_id_of(sample.key_expr().as_str(), Channel::Measurement) else {
         return;
     };
-    let session = match ctx.registry.session(id) {
-        Ok(session) => session,
+    let hosted = match ctx.registry.hosted(id) {
+        Ok(hosted) => hosted,
         Err(error) => {
             // Unknown or malformed id: answer at once and forget any stream left over.
             ctx.forget_stream(id);
             ctx.registry.metrics().record_error(error.code());
             let key = ctx.keys.session(id, Channel::Command);
-            if let Err(error) = ctx.session.put(key, encode(&error.reply(None))).wait() {
+            if let Err(error) = ctx.zenoh.put(key, encode(&error.reply(None))).wait() {
                 tracing::debug!(%error, session = %id, "could not publish");
             }
             return;
         }
     };
-    let stream = match ctx.stream_of(id, &session) {
+    let stream = match ctx.stream_of(id, &hosted) {
         Ok(stream) => stream,
         Err(error) => {
             tracing::error!(%error, session = %id, "cannot declare the command publisher");
@@ -389,7 +391,7 @@ fn on_measurement(ctx: &Arc<Context>, sample: Sample) {
         }
         return;
     }
-    let outcome = ctx.registry.step_found(Ok(session), &payload, Transport::Stream);
+    let outcome = ctx.registry.step_found(Ok(hosted), &payload, Transport::Stream);
     publish_command(&ctx.registry, &stream.publisher, id, outcome, arrived);
 }
 

@@ -74,9 +74,11 @@ pub struct ServerArgs {
     pub admin_token_file: Option<PathBuf>,
     /// Run the demo: this server plus an edge agent running the paper's constrained
     /// scenario against it over Zenoh TCP, then stop.
+    #[cfg(feature = "demo")]
     #[arg(long)]
     pub demo: bool,
     /// With --demo: where the trajectory CSV and the figures go.
+    #[cfg(feature = "demo")]
     #[arg(long = "demo-out", default_value = "./zmpc-demo")]
     pub demo_out: PathBuf,
 }

@@ -5,8 +5,7 @@
 
 use std::path::Path;
 
-use zmpc_client::agent::{self, AgentOptions};
-use zmpc_client::{cli, scenario, simulate};
+use zmpc_agent::{AgentOptions, scenario};
 
 use crate::{RunningServer, ServerConfig, config::DEFAULT_LISTEN};
 
@@ -25,11 +24,11 @@ pub async fn run(config: &ServerConfig, out: &Path) -> anyhow::Result<()> {
         prefix: config.keys.prefix().to_string(),
         ..AgentOptions::new(vec![connect.clone()], "demo", scenario.clone())
     };
-    let result = agent::run(&options).await;
+    let result = zmpc_agent::run(&options).await;
     server.shutdown().await;
     let report = result?;
 
-    let offline = simulate::simulate(&scenario)?;
+    let offline = zmpc_agent::simulate(&scenario)?;
     let largest_difference = report
         .trajectory
         .samples
@@ -41,11 +40,12 @@ pub async fn run(config: &ServerConfig, out: &Path) -> anyhow::Result<()> {
     println!("{report}");
     println!("vs offline         largest |u − u_offline| = {largest_difference:.2e} N");
     std::fs::create_dir_all(out)?;
-    cli::write_outputs(
+    let written = zmpc_agent::write_outputs(
         &report.trajectory,
         Some(&out.join("traj.csv")),
         Some(&out.join("figures")),
         "demo",
     )?;
+    zmpc_agent::cli::print_outputs(&written);
     Ok(())
 }

@@ -1,5 +1,10 @@
 //! The service's errors, each with its wire code.
 
+use std::sync::Arc;
+
+use axum::Json;
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
 use zmpc_control::{ConfigError, StepError};
 use zmpc_proto::{DecodeError, ErrorCode, ErrorReply, KeyError};
 
@@ -72,9 +77,78 @@ impl ServiceError {
 
     /// The error reply sent on the wire. Internal details are not included.
     pub fn reply(&self, seq: Option<u64>) -> ErrorReply {
-        if let ServiceError::Internal(details) = self {
-            tracing::error!(%details, "internal error");
-        }
         ErrorReply::new(seq, self.code(), self.to_string())
+    }
+
+    /// The details of an internal error, which are logged and never sent.
+    pub fn internal_details(&self) -> Option<&str> {
+        match self {
+            ServiceError::Internal(details) => Some(details),
+            _ => None,
+        }
+    }
+}
+
+/// A refused request: the error, with the seq of the refused Measurement when it could
+/// be read, as every interface answers it.
+#[derive(Debug, thiserror::Error)]
+#[error("{error}")]
+pub struct Refused {
+    /// The seq of the refused Measurement, when known.
+    pub seq: Option<u64>,
+    /// Why it was refused.
+    pub error: ServiceError,
+}
+
+impl From<ServiceError> for Refused {
+    fn from(error: ServiceError) -> Self {
+        Self { seq: None, error }
+    }
+}
+
+impl Refused {
+    /// The error reply sent on the wire.
+    pub fn reply(&self) -> ErrorReply {
+        self.error.reply(self.seq)
+    }
+
+    /// The HTTP status of the refusal.
+    pub fn status(&self) -> StatusCode {
+        match self.error.code() {
+            ErrorCode::BadRequest | ErrorCode::BadMeasurement | ErrorCode::BadConfig | ErrorCode::BadSessionId => {
+                StatusCode::BAD_REQUEST
+            }
+            ErrorCode::UnknownSession => StatusCode::NOT_FOUND,
+            ErrorCode::StaleMeasurement => StatusCode::CONFLICT,
+            ErrorCode::PayloadTooLarge => StatusCode::PAYLOAD_TOO_LARGE,
+            ErrorCode::Unauthorized => StatusCode::UNAUTHORIZED,
+            ErrorCode::Internal => StatusCode::INTERNAL_SERVER_ERROR,
+        }
+    }
+
+    /// Logs the refusal where it is answered: internal errors with their details, the
+    /// others (a client's mistake, not the server's) at debug level.
+    pub fn log(&self, interface: &'static str, session: &str) {
+        match self.error.internal_details() {
+            Some(details) => tracing::error!(interface, session, details, "internal error"),
+            None => tracing::debug!(
+                interface,
+                session,
+                seq = ?self.seq,
+                code = %self.error.code(),
+                error = %self.error,
+                "request refused"
+            ),
+        }
+    }
+}
+
+/// Answered with its status and the ErrorReply JSON. The refusal itself rides along in
+/// the response's extensions, for the logging middleware.
+impl IntoResponse for Refused {
+    fn into_response(self) -> Response {
+        let mut response = (self.status(), Json(self.reply())).into_response();
+        response.extensions_mut().insert(Arc::new(self));
+        response
     }
 }

@@ -19,8 +19,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use axum::body::Bytes;
-use axum::extract::rejection::BytesRejection;
-use axum::extract::{DefaultBodyLimit, Path, Request, State};
+use axum::extract::{DefaultBodyLimit, FromRequest, Path, Request, State};
 use axum::http::{StatusCode, header};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
@@ -32,8 +31,8 @@ use tower_http::trace::TraceLayer;
 use utoipa::OpenApi;
 use zmpc_proto::{Command, ErrorCode, ErrorReply, SessionInfo, SessionList, SessionStatus, limits::MAX_PAYLOAD_BYTES};
 
-use crate::error::ServiceError;
-use crate::metrics::Transport;
+use crate::error::{Refused, ServiceError};
+use crate::metrics::{self, Transport};
 use crate::registry::Registry;
 
 /// How long one request may take before it is answered 408.
@@ -48,53 +47,37 @@ pub struct AppState {
     pub admin_token: Option<Arc<str>>,
 }
 
-/// An error answered with its status and the ErrorReply JSON.
+/// A request body, read whole; an oversized one is refused as `payload_too_large`. The
+/// one place where axum's body rejection becomes a coded error.
 #[derive(Debug)]
-pub struct AppError {
-    /// The seq of the refused Measurement, when known.
-    seq: Option<u64>,
-    /// What went wrong.
-    error: ServiceError,
-}
+struct Body(Bytes);
 
-impl From<ServiceError> for AppError {
-    fn from(error: ServiceError) -> Self {
-        Self { seq: None, error }
-    }
-}
+impl<S: Send + Sync> FromRequest<S> for Body {
+    type Rejection = Refused;
 
-fn status_of(code: ErrorCode) -> StatusCode {
-    match code {
-        ErrorCode::BadRequest | ErrorCode::BadMeasurement | ErrorCode::BadConfig | ErrorCode::BadSessionId => {
-            StatusCode::BAD_REQUEST
-        }
-        ErrorCode::UnknownSession => StatusCode::NOT_FOUND,
-        ErrorCode::StaleMeasurement => StatusCode::CONFLICT,
-        ErrorCode::PayloadTooLarge => StatusCode::PAYLOAD_TOO_LARGE,
-        ErrorCode::Unauthorized => StatusCode::UNAUTHORIZED,
-        ErrorCode::Internal => StatusCode::INTERNAL_SERVER_ERROR,
-    }
-}
-
-impl IntoResponse for AppError {
-    fn into_response(self) -> Response {
-        let code = self.error.code();
-        (status_of(code), Json(self.error.reply(self.seq))).into_response()
-    }
-}
-
-/// The request body, with an oversized one reported as `payload_too_large`.
-fn body(body: Result<Bytes, BytesRejection>) -> Result<Bytes, ServiceError> {
-    body.map_err(|rejection| {
-        if rejection.status() == StatusCode::PAYLOAD_TOO_LARGE {
-            ServiceError::PayloadTooLarge {
-                size: MAX_PAYLOAD_BYTES + 1,
-                limit: MAX_PAYLOAD_BYTES,
+    async fn from_request(request: Request, state: &S) -> Result<Self, Self::Rejection> {
+        match Bytes::from_request(request, state).await {
+            Ok(bytes) => Ok(Body(bytes)),
+            Err(rejection) if rejection.status() == StatusCode::PAYLOAD_TOO_LARGE => {
+                Err(ServiceError::PayloadTooLarge {
+                    size: MAX_PAYLOAD_BYTES + 1,
+                    limit: MAX_PAYLOAD_BYTES,
+                }
+                .into())
             }
-        } else {
-            ServiceError::Internal(format!("cannot read the request body: {rejection}"))
+            Err(rejection) => Err(ServiceError::Internal(format!("cannot read the request body: {rejection}")).into()),
         }
-    })
+    }
+}
+
+/// Logs every refused request once, from the [`Refused`] its response carries.
+async fn log_refusals(request: Request, next: Next) -> Response {
+    let path = request.uri().path().to_string();
+    let response = next.run(request).await;
+    if let Some(refused) = response.extensions().get::<Arc<Refused>>() {
+        refused.log("http", &path);
+    }
+    response
 }
 
 /// The router. Tests call it with `oneshot` without a socket.
@@ -118,6 +101,7 @@ pub fn router(state: AppState) -> Router {
             StatusCode::REQUEST_TIMEOUT,
             REQUEST_TIMEOUT,
         ))
+        .layer(middleware::from_fn(log_refusals))
         .layer(TraceLayer::new_for_http())
         .with_state(state)
 }
@@ -156,7 +140,7 @@ async fn healthz() -> Json<serde_json::Value> {
 #[utoipa::path(get, path = "/metrics", responses((status = 200, description = "Prometheus text format", content_type = "text/plain")))]
 async fn metrics(State(state): State<AppState>) -> impl IntoResponse {
     (
-        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
+        [(header::CONTENT_TYPE, metrics::CONTENT_TYPE)],
         state.registry.metrics().render(),
     )
 }
@@ -176,9 +160,8 @@ async fn list_sessions(State(state): State<AppState>) -> Json<SessionList> {
 async fn put_session(
     State(state): State<AppState>,
     Path(id): Path<String>,
-    payload: Result<Bytes, BytesRejection>,
-) -> Result<(StatusCode, Json<SessionInfo>), AppError> {
-    let payload = body(payload)?;
+    Body(payload): Body,
+) -> Result<(StatusCode, Json<SessionInfo>), Refused> {
     let (info, created) = state.registry.configure(&id, &payload).await?;
     Ok((if created { StatusCode::CREATED } else { StatusCode::OK }, Json(info)))
 }
@@ -187,7 +170,7 @@ async fn put_session(
     get, path = "/api/v1/sessions/{id}", params(("id" = String, Path)),
     responses((status = 200, body = SessionStatus), (status = 404, body = ErrorReply)), security(("bearer" = []))
 )]
-async fn get_session(State(state): State<AppState>, Path(id): Path<String>) -> Result<Json<SessionStatus>, AppError> {
+async fn get_session(State(state): State<AppState>, Path(id): Path<String>) -> Result<Json<SessionStatus>, Refused> {
     Ok(Json(state.registry.status(&id)?))
 }
 
@@ -195,7 +178,7 @@ async fn get_session(State(state): State<AppState>, Path(id): Path<String>) -> R
     delete, path = "/api/v1/sessions/{id}", params(("id" = String, Path)),
     responses((status = 204, description = "Removed"), (status = 404, body = ErrorReply)), security(("bearer" = []))
 )]
-async fn delete_session(State(state): State<AppState>, Path(id): Path<String>) -> Result<StatusCode, AppError> {
+async fn delete_session(State(state): State<AppState>, Path(id): Path<String>) -> Result<StatusCode, Refused> {
     state.registry.delete(&id).await?;
     Ok(StatusCode::NO_CONTENT)
 }
@@ -209,20 +192,18 @@ async fn delete_session(State(state): State<AppState>, Path(id): Path<String>) -
 async fn step_session(
     State(state): State<AppState>,
     Path(id): Path<String>,
-    payload: Result<Bytes, BytesRejection>,
-) -> Result<Json<Command>, AppError> {
-    let payload = body(payload)?;
+    Body(payload): Body,
+) -> Result<Json<Command>, Refused> {
     Registry::step_on_pool(&state.registry, &id, payload.to_vec(), Transport::Http)
         .await
         .map(Json)
-        .map_err(|(seq, error)| AppError { seq, error })
 }
 
 #[utoipa::path(
     post, path = "/api/v1/sessions/{id}/reset", params(("id" = String, Path)),
     responses((status = 204, description = "Reset"), (status = 404, body = ErrorReply)), security(("bearer" = []))
 )]
-async fn reset_session(State(state): State<AppState>, Path(id): Path<String>) -> Result<StatusCode, AppError> {
+async fn reset_session(State(state): State<AppState>, Path(id): Path<String>) -> Result<StatusCode, Refused> {
     state.registry.reset(&id)?;
     Ok(StatusCode::NO_CONTENT)
 }

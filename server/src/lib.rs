@@ -9,8 +9,10 @@
 //! - [`bus`]: the Zenoh queryables, subscriber and liveliness token.
 //! - [`http`]: the axum admin API.
 //! - [`metrics`]: counters for `GET /metrics`.
-//! - [`error`]: `ServiceError`, each variant with its wire code.
-//! - [`demo`]: the server plus an edge agent, for the README's first command.
+//! - [`error`]: `ServiceError`, each variant with its wire code, and `Refused`, an
+//!   error with the seq it is about, as every interface answers it.
+//! - `demo` (the default feature `demo`): the server plus an edge agent, for the
+//!   README's first command.
 //!
 //! Shutdown follows mini-redis: [`run`] takes a shutdown future; when it resolves the
 //! server stops taking work, finishes in-flight replies, flushes the store and closes
@@ -18,6 +20,7 @@
 
 pub mod bus;
 pub mod config;
+#[cfg(feature = "demo")]
 pub mod demo;
 pub mod error;
 pub mod http;
@@ -65,7 +68,7 @@ pub struct RunningServer {
     /// The sessions.
     registry: Arc<Registry>,
     /// The zenoh session.
-    session: zenoh::Session,
+    zenoh: zenoh::Session,
     /// The zenoh interface.
     bus: bus::Bus,
     /// Stops the HTTP server.
@@ -87,11 +90,11 @@ impl RunningServer {
         let zenoh_config = config
             .zenoh_config()
             .map_err(|error| ServerError::Zenoh(error.to_string()))?;
-        let session = zenoh::open(zenoh_config)
+        let zenoh = zenoh::open(zenoh_config)
             .await
             .map_err(|error| ServerError::Zenoh(error.to_string()))?;
-        let zenoh_id = session.zid().to_string();
-        let bus = bus::start(session.clone(), config.keys.clone(), Arc::clone(&registry))
+        let zenoh_id = zenoh.zid().to_string();
+        let bus = bus::start(zenoh.clone(), config.keys.clone(), Arc::clone(&registry))
             .await
             .map_err(|error| ServerError::Zenoh(error.to_string()))?;
         tracing::info!(zenoh_id = %zenoh_id, listen = ?config.listen, prefix = config.keys.prefix(), "zenoh ready");
@@ -125,7 +128,7 @@ impl RunningServer {
             http_addr,
             zenoh_id,
             registry,
-            session,
+            zenoh,
             bus,
             http_stop,
             http_task,
@@ -162,7 +165,7 @@ impl RunningServer {
             Ok(Err(error)) => tracing::error!(%error, "store checkpoint failed"),
             Err(error) => tracing::error!(%error, "store checkpoint task failed"),
         }
-        if let Err(error) = self.session.close().await {
+        if let Err(error) = self.zenoh.close().await {
             tracing::error!(%error, "closing the zenoh session failed");
         }
         tracing::info!("server stopped");

@@ -12,10 +12,10 @@ async fn main() -> anyhow::Result<()> {
         .init();
     let args = ServerArgs::parse();
     let config = ServerConfig::from_args(&args, std::env::var("ZMPC_ADMIN_TOKEN").ok())?;
+    #[cfg(feature = "demo")]
     if args.demo {
-        zmpc_server::demo::run(&config, &args.demo_out).await?;
-    } else {
-        zmpc_server::run(&config, zmpc_server::shutdown_signal()).await?;
+        return zmpc_server::demo::run(&config, &args.demo_out).await;
     }
+    zmpc_server::run(&config, zmpc_server::shutdown_signal()).await?;
     Ok(())
 }

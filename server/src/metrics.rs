@@ -1,8 +1,16 @@
-//! Service-wide counters, rendered in the Prometheus text format at `GET /metrics`.
+//! Service-wide counters, exposed at `GET /metrics` in the Prometheus text format.
+//!
+//! The counters are plain atomics, since they are touched on zenoh's receive threads at
+//! every step; the exposition is `prometheus-client`'s, through a [`Collector`] that
+//! reads them at each scrape. (Its own `Histogram` locks a mutex per observation.)
 
-use std::fmt::Write;
+use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 
+use prometheus_client::collector::Collector;
+use prometheus_client::encoding::{DescriptorEncoder, NoLabelSet};
+use prometheus_client::metrics::MetricType;
+use prometheus_client::registry::Registry;
 use zmpc_proto::ErrorCode;
 
 /// How a step reached the service.
@@ -49,40 +57,37 @@ const BUCKETS_NS: [u64; 13] = [
     100_000_000,
 ];
 
-/// A cumulative histogram of durations, lock-free.
+/// A histogram of durations, lock-free: one atomic increment per sample.
 #[derive(Debug, Default)]
 struct Histogram {
-    /// Count of samples at or below each bound of `BUCKETS_NS`.
-    buckets: [AtomicU64; BUCKETS_NS.len()],
+    /// Samples in each bucket: above the previous bound of `BUCKETS_NS`, at or below
+    /// this one (the last bucket: above every bound).
+    buckets: [AtomicU64; BUCKETS_NS.len() + 1],
     /// Sum of the samples, in ns.
     sum_ns: AtomicU64,
-    /// Number of samples.
-    count: AtomicU64,
 }
 
 impl Histogram {
     fn record(&self, ns: u64) {
         self.sum_ns.fetch_add(ns, Ordering::Relaxed);
-        self.count.fetch_add(1, Ordering::Relaxed);
-        for (bucket, bound) in self.buckets.iter().zip(BUCKETS_NS) {
-            if ns <= bound {
-                bucket.fetch_add(1, Ordering::Relaxed);
-            }
-        }
+        let bucket = BUCKETS_NS.partition_point(|bound| *bound < ns);
+        self.buckets[bucket].fetch_add(1, Ordering::Relaxed);
     }
 
-    /// Appends the histogram `name` (in seconds) in the Prometheus text format.
-    fn render(&self, out: &mut String, name: &str, help: &str) {
-        let load = |counter: &AtomicU64| counter.load(Ordering::Relaxed);
-        let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} histogram");
-        for (bound, bucket) in BUCKETS_NS.iter().zip(&self.buckets) {
-            let _ = writeln!(out, "{name}_bucket{{le=\"{}\"}} {}", *bound as f64 / 1e9, load(bucket));
-        }
-        let count = load(&self.count);
-        let _ = writeln!(out, "{name}_bucket{{le=\"+Inf\"}} {count}");
-        let _ = writeln!(out, "{name}_sum {}", load(&self.sum_ns) as f64 / 1e9);
-        let _ = writeln!(out, "{name}_count {count}");
+    /// Encodes the histogram `name`, in seconds.
+    fn encode(&self, encoder: &mut DescriptorEncoder, name: &str, help: &str) -> Result<(), std::fmt::Error> {
+        let bounds = BUCKETS_NS.iter().map(|ns| *ns as f64 / 1e9).chain([f64::INFINITY]);
+        let buckets: Vec<(f64, u64)> = bounds.zip(self.buckets.iter().map(load)).collect();
+        let count = buckets.iter().map(|(_, count)| count).sum();
+        let sum = load(&self.sum_ns) as f64 / 1e9;
+        encoder
+            .encode_descriptor(name, help, None, MetricType::Histogram)?
+            .encode_histogram::<NoLabelSet>(sum, count, &buckets, None)
     }
+}
+
+fn load(counter: &AtomicU64) -> u64 {
+    counter.load(Ordering::Relaxed)
 }
 
 /// Lock-free counters shared by every task.
@@ -126,42 +131,47 @@ impl Metrics {
         self.sessions.store(count as u64, Ordering::Relaxed);
     }
 
-    /// The Prometheus text exposition of every metric.
-    pub fn render(&self) -> String {
-        let mut out = String::with_capacity(2048);
-        let load = |counter: &AtomicU64| counter.load(Ordering::Relaxed);
-        let _ = writeln!(
-            out,
-            "# HELP zmpc_steps_total Steps answered, by transport.\n# TYPE zmpc_steps_total counter"
-        );
+    /// The Prometheus text exposition (version 0.0.4) of every metric.
+    pub fn render(self: &Arc<Self>) -> String {
+        let mut registry = Registry::default();
+        registry.register_collector(Box::new(Arc::clone(self)));
+        let mut out = String::with_capacity(4096);
+        // Writing into a String cannot fail.
+        let _ = prometheus_client::encoding::prometheus_text::encode(&mut out, &registry);
+        out
+    }
+}
+
+/// The content type of [`Metrics::render`].
+pub const CONTENT_TYPE: &str = prometheus_client::encoding::prometheus_text::CONTENT_TYPE;
+
+impl Collector for Metrics {
+    fn encode(&self, mut encoder: DescriptorEncoder) -> Result<(), std::fmt::Error> {
+        // Counters are named without `_total`: the encoder appends it.
+        let mut steps =
+            encoder.encode_descriptor("zmpc_steps", "Steps answered, by transport.", None, MetricType::Counter)?;
         for transport in Transport::ALL {
-            let _ = writeln!(
-                out,
-                "zmpc_steps_total{{transport=\"{}\"}} {}",
-                transport.label(),
-                load(&self.steps[transport.index()])
-            );
+            steps
+                .encode_family(&[("transport", transport.label())])?
+                .encode_counter::<NoLabelSet, _, u64>(&load(&self.steps[transport.index()]), None)?;
         }
-        let _ = writeln!(
-            out,
-            "# HELP zmpc_errors_total Error replies, by code.\n# TYPE zmpc_errors_total counter"
-        );
+        let mut errors =
+            encoder.encode_descriptor("zmpc_errors", "Error replies, by code.", None, MetricType::Counter)?;
         for (code, counter) in ErrorCode::ALL.iter().zip(&self.errors) {
-            let _ = writeln!(out, "zmpc_errors_total{{code=\"{code}\"}} {}", load(counter));
+            errors
+                .encode_family(&[("code", code.as_str())])?
+                .encode_counter::<NoLabelSet, _, u64>(&load(counter), None)?;
         }
         self.solve
-            .render(&mut out, "zmpc_solve_seconds", "Time of one controller step.");
-        self.handling.render(
-            &mut out,
+            .encode(&mut encoder, "zmpc_solve_seconds", "Time of one controller step.")?;
+        self.handling.encode(
+            &mut encoder,
             "zmpc_step_handling_seconds",
             "Time the server holds one zenoh step, from its arrival in the callback to its reply handed to zenoh.",
-        );
-        let _ = writeln!(
-            out,
-            "# HELP zmpc_sessions Sessions configured.\n# TYPE zmpc_sessions gauge"
-        );
-        let _ = writeln!(out, "zmpc_sessions {}", load(&self.sessions));
-        out
+        )?;
+        encoder
+            .encode_descriptor("zmpc_sessions", "Sessions configured.", None, MetricType::Gauge)?
+            .encode_gauge(&(load(&self.sessions) as i64))
     }
 }
 
@@ -171,7 +181,7 @@ mod tests {
 
     #[test]
     fn renders_counts_and_a_cumulative_histogram() {
-        let metrics = Metrics::default();
+        let metrics = Arc::new(Metrics::default());
         metrics.record_step(Transport::Query, 800);
         metrics.record_step(Transport::Stream, 30_000);
         metrics.record_error(ErrorCode::StaleMeasurement);
@@ -179,17 +189,14 @@ mod tests {
         let text = metrics.render();
         assert!(text.contains("zmpc_steps_total{transport=\"query\"} 1\n"));
         assert!(text.contains("zmpc_errors_total{code=\"stale_measurement\"} 1\n"));
-        assert!(
-            text.contains("zmpc_solve_seconds_bucket{le=\"0.000001\"} 1\n"),
-            "{text}"
-        );
-        assert!(text.contains("zmpc_solve_seconds_bucket{le=\"0.00005\"} 2\n"));
+        assert!(text.contains("zmpc_solve_seconds_bucket{le=\"1e-06\"} 1\n"), "{text}");
+        assert!(text.contains("zmpc_solve_seconds_bucket{le=\"5e-05\"} 2\n"));
         assert!(text.contains("zmpc_solve_seconds_count 2\n"));
         assert!(text.contains("zmpc_sessions 2\n"));
         metrics.record_handling(std::time::Duration::from_micros(30));
         let text = metrics.render();
-        assert!(text.contains("zmpc_step_handling_seconds_bucket{le=\"0.00002\"} 0\n"));
-        assert!(text.contains("zmpc_step_handling_seconds_bucket{le=\"0.00005\"} 1\n"));
+        assert!(text.contains("zmpc_step_handling_seconds_bucket{le=\"2e-05\"} 0\n"));
+        assert!(text.contains("zmpc_step_handling_seconds_bucket{le=\"5e-05\"} 1\n"));
         assert!(text.contains("zmpc_step_handling_seconds_sum 0.00003\n"), "{text}");
     }
 }

@@ -16,7 +16,9 @@ use zmpc_proto::{
     decode_json, limits::MAX_PAYLOAD_BYTES, validate_session_id,
 };
 
-use crate::error::ServiceError;
+use hdrhistogram::Histogram;
+
+use crate::error::{Refused, ServiceError};
 use crate::metrics::{Metrics, Transport};
 use crate::store::Store;
 
@@ -27,22 +29,23 @@ const SOLVE_TIME_WINDOW: usize = 1024;
 /// instead of an async worker (about 0.1 ms of work).
 const HEAVY_STEP_WORK: usize = 200_000;
 
-/// One configured session.
+/// One MPC session hosted by this server: its controller behind the seq rules, and
+/// what goes with it.
 #[derive(Debug)]
-pub struct Session {
+pub struct Hosted {
     /// Whether one step may take long enough to stall an async worker.
     heavy: bool,
     /// The controller and what goes with it.
-    state: Mutex<SessionState>,
+    state: Mutex<HostedState>,
 }
 
-impl Session {
+impl Hosted {
     /// Whether steps of this session should run on the blocking pool.
     pub fn is_heavy(&self) -> bool {
         self.heavy
     }
 
-    fn lock(&self) -> Result<MutexGuard<'_, SessionState>, ServiceError> {
+    fn lock(&self) -> Result<MutexGuard<'_, HostedState>, ServiceError> {
         self.state
             .lock()
             .map_err(|_| ServiceError::Internal("session lock poisoned".to_string()))
@@ -50,10 +53,10 @@ impl Session {
 }
 
 #[derive(Debug)]
-struct SessionState {
+struct HostedState {
     /// The controller behind the seq rules; its memory is x(k−1), u(k−1), the last
     /// Command (replayed for a repeated seq) and the recent plans (for `lead`).
-    session: SessionController,
+    controller: SessionController,
     /// What `configure` returned.
     info: SessionInfo,
     /// Steps answered.
@@ -66,10 +69,10 @@ struct SessionState {
     solve_ns_next: usize,
 }
 
-impl SessionState {
-    fn new(session: SessionController, info: SessionInfo) -> Self {
+impl HostedState {
+    fn new(controller: SessionController, info: SessionInfo) -> Self {
         Self {
-            session,
+            controller,
             info,
             steps: 0,
             errors: 0,
@@ -88,16 +91,26 @@ impl SessionState {
     }
 
     fn stats(&self) -> SessionStats {
-        let mut sorted = self.solve_ns.clone();
-        sorted.sort_unstable();
-        let percentile =
-            |p: f64| (!sorted.is_empty()).then(|| sorted[((sorted.len() - 1) as f64 * p).round() as usize]);
+        // Three significant digits: the quantiles are within 0.1 % of the solve times.
+        // The histogram grows to the largest time recorded, so `record` cannot fail.
+        let mut recent = Histogram::<u64>::new(3).ok();
+        if let Some(histogram) = recent.as_mut() {
+            for solve_ns in &self.solve_ns {
+                let _ = histogram.record(*solve_ns);
+            }
+        }
+        let quantile = |q: f64| {
+            recent
+                .as_ref()
+                .filter(|histogram| !histogram.is_empty())
+                .map(|histogram| histogram.value_at_quantile(q))
+        };
         SessionStats {
             steps: self.steps,
             errors: self.errors,
-            last_command: self.session.last_command().cloned(),
-            solve_ns_p50: percentile(0.5),
-            solve_ns_p99: percentile(0.99),
+            last_command: self.controller.last_command().cloned(),
+            solve_ns_p50: quantile(0.5),
+            solve_ns_p99: quantile(0.99),
         }
     }
 }
@@ -106,7 +119,7 @@ impl SessionState {
 #[derive(Debug)]
 pub struct Registry {
     /// Sessions by id.
-    sessions: RwLock<BTreeMap<String, Arc<Session>>>,
+    sessions: RwLock<BTreeMap<String, Arc<Hosted>>>,
     /// Where configurations are persisted before any reply.
     store: Arc<Store>,
     /// Service-wide counters.
@@ -119,14 +132,14 @@ pub struct Registry {
 fn build(id: &str, config: &SessionConfig) -> Result<(SessionController, SessionInfo), ServiceError> {
     let controller = Controller::new(config).map_err(ServiceError::BadConfig)?;
     let info = controller.info(id);
-    let session = SessionController::new(controller).map_err(ServiceError::BadConfig)?;
-    Ok((session, info))
+    let controller = SessionController::new(controller).map_err(ServiceError::BadConfig)?;
+    Ok((controller, info))
 }
 
-fn new_session(controller: SessionController, info: SessionInfo) -> Arc<Session> {
-    Arc::new(Session {
+fn new_hosted(controller: SessionController, info: SessionInfo) -> Arc<Hosted> {
+    Arc::new(Hosted {
         heavy: controller.controller().worst_case_work() > HEAVY_STEP_WORK,
-        state: Mutex::new(SessionState::new(controller, info)),
+        state: Mutex::new(HostedState::new(controller, info)),
     })
 }
 
@@ -141,7 +154,7 @@ impl Registry {
                 .and_then(|config| build(&id, &config));
             match restored {
                 Ok((controller, info)) => {
-                    sessions.insert(id, new_session(controller, info));
+                    sessions.insert(id, new_hosted(controller, info));
                 }
                 Err(error) => tracing::error!(session = %id, %error, "stored session could not be restored; skipped"),
             }
@@ -157,20 +170,20 @@ impl Registry {
     }
 
     /// The service-wide counters.
-    pub fn metrics(&self) -> &Metrics {
+    pub fn metrics(&self) -> &Arc<Metrics> {
         &self.metrics
     }
 
-    fn read(&self) -> std::sync::RwLockReadGuard<'_, BTreeMap<String, Arc<Session>>> {
+    fn read(&self) -> std::sync::RwLockReadGuard<'_, BTreeMap<String, Arc<Hosted>>> {
         self.sessions.read().unwrap_or_else(std::sync::PoisonError::into_inner)
     }
 
-    fn write(&self) -> std::sync::RwLockWriteGuard<'_, BTreeMap<String, Arc<Session>>> {
+    fn write(&self) -> std::sync::RwLockWriteGuard<'_, BTreeMap<String, Arc<Hosted>>> {
         self.sessions.write().unwrap_or_else(std::sync::PoisonError::into_inner)
     }
 
-    /// The session `id`, checking the id's form first.
-    pub fn session(&self, id: &str) -> Result<Arc<Session>, ServiceError> {
+    /// The hosted session `id`, checking the id's form first.
+    pub fn hosted(&self, id: &str) -> Result<Arc<Hosted>, ServiceError> {
         validate_session_id(id).map_err(ServiceError::BadSessionId)?;
         self.read()
             .get(id)
@@ -219,7 +232,7 @@ impl Registry {
         let created = {
             let mut sessions = self.write();
             let created = sessions
-                .insert(id.to_string(), new_session(controller, info.clone()))
+                .insert(id.to_string(), new_hosted(controller, info.clone()))
                 .is_none();
             self.metrics.set_sessions(sessions.len());
             created
@@ -230,7 +243,7 @@ impl Registry {
 
     /// Removes session `id`, from the store first.
     pub async fn delete(&self, id: &str) -> Result<(), ServiceError> {
-        self.session(id)?;
+        self.hosted(id)?;
         let _writing = self.config_writes.lock().await;
         let store = Arc::clone(&self.store);
         let owned_id = id.to_string();
@@ -250,13 +263,13 @@ impl Registry {
 
     /// The current config of session `id`, with all defaults filled in.
     pub fn config(&self, id: &str) -> Result<SessionConfig, ServiceError> {
-        Ok(self.session(id)?.lock()?.info.config.clone())
+        Ok(self.hosted(id)?.lock()?.info.config.clone())
     }
 
     /// The SessionInfo of `id` with live statistics.
     pub fn status(&self, id: &str) -> Result<SessionStatus, ServiceError> {
-        let session = self.session(id)?;
-        let state = session.lock()?;
+        let hosted = self.hosted(id)?;
+        let state = hosted.lock()?;
         Ok(SessionStatus {
             info: state.info.clone(),
             stats: state.stats(),
@@ -265,15 +278,15 @@ impl Registry {
 
     /// Every session with its counters, ordered by id.
     pub fn list(&self) -> SessionList {
-        let sessions: Vec<(String, Arc<Session>)> = self
+        let sessions: Vec<(String, Arc<Hosted>)> = self
             .read()
             .iter()
-            .map(|(id, session)| (id.clone(), Arc::clone(session)))
+            .map(|(id, hosted)| (id.clone(), Arc::clone(hosted)))
             .collect();
         let sessions = sessions
             .into_iter()
-            .map(|(id, session)| {
-                let (steps, errors) = session.lock().map_or((0, 0), |state| (state.steps, state.errors));
+            .map(|(id, hosted)| {
+                let (steps, errors) = hosted.lock().map_or((0, 0), |state| (state.steps, state.errors));
                 SessionListEntry { id, steps, errors }
             })
             .collect();
@@ -283,77 +296,74 @@ impl Registry {
     /// Forgets the controller state of `id`: the next step takes Δx = 0, u(k−1) = 0, and
     /// any seq is accepted.
     pub fn reset(&self, id: &str) -> Result<(), ServiceError> {
-        let session = self.session(id)?;
-        let mut state = session.lock()?;
-        state.session.reset();
+        let hosted = self.hosted(id)?;
+        let mut state = hosted.lock()?;
+        state.controller.reset();
         Ok(())
     }
 
     /// Counts a refusal in the metrics and pairs it with the seq, for the error reply.
-    fn refused(&self, seq: Option<u64>, error: ServiceError) -> (Option<u64>, ServiceError) {
+    fn refused(&self, seq: Option<u64>, error: ServiceError) -> Refused {
         self.metrics.record_error(error.code());
-        (seq, error)
+        Refused { seq, error }
     }
 
     /// Decodes a Measurement payload and steps the session a lookup found, here on the
     /// calling thread, or refuses the lookup's error. For ordinary sessions; see
-    /// [`Registry::step_on_pool`]. On error, returns the seq when it could be read, for
-    /// the error reply.
+    /// [`Registry::step_on_pool`].
     pub fn step_found(
         &self,
-        found: Result<Arc<Session>, ServiceError>,
+        found: Result<Arc<Hosted>, ServiceError>,
         payload: &[u8],
         transport: Transport,
-    ) -> Result<Command, (Option<u64>, ServiceError)> {
-        let session = found.map_err(|error| self.refused(None, error))?;
-        self.step_payload(&session, payload, transport)
+    ) -> Result<Command, Refused> {
+        let hosted = found.map_err(|error| self.refused(None, error))?;
+        self.step_payload(&hosted, payload, transport)
     }
 
-    /// Decodes a Measurement payload and steps `session`. On error, returns the seq
-    /// when it could be read, for the error reply.
-    fn step_payload(
-        &self,
-        session: &Session,
-        payload: &[u8],
-        transport: Transport,
-    ) -> Result<Command, (Option<u64>, ServiceError)> {
+    /// Decodes a Measurement payload and steps `hosted`.
+    fn step_payload(&self, hosted: &Hosted, payload: &[u8], transport: Transport) -> Result<Command, Refused> {
         let measurement: Measurement = decode_json(payload, MAX_PAYLOAD_BYTES)
             .map_err(|error| self.refused(None, ServiceError::decode("Measurement", error)))?;
-        self.step_session(session, &measurement, transport)
+        self.step_hosted(hosted, &measurement, transport)
             .map_err(|error| self.refused(Some(measurement.seq), error))
     }
 
     /// Decodes a Measurement payload and steps session `id`, on the right pool: inline
     /// for ordinary sessions, on the blocking pool for sessions whose worst-case step is
-    /// heavy (large QPs), so that no async worker stalls. On error, returns the seq when
-    /// it could be read, for the error reply.
+    /// heavy (large QPs), so that no async worker stalls.
     pub async fn step_on_pool(
         registry: &Arc<Registry>,
         id: &str,
         payload: Vec<u8>,
         transport: Transport,
-    ) -> Result<Command, (Option<u64>, ServiceError)> {
-        let session = match registry.session(id) {
-            Ok(session) if session.is_heavy() => session,
+    ) -> Result<Command, Refused> {
+        let hosted = match registry.hosted(id) {
+            Ok(hosted) if hosted.is_heavy() => hosted,
             found => return registry.step_found(found, &payload, transport),
         };
         let registry = Arc::clone(registry);
-        tokio::task::spawn_blocking(move || registry.step_payload(&session, &payload, transport))
+        tokio::task::spawn_blocking(move || registry.step_payload(&hosted, &payload, transport))
             .await
-            .unwrap_or_else(|error| Err((None, ServiceError::Internal(error.to_string()))))
+            .unwrap_or_else(|error| {
+                Err(Refused {
+                    seq: None,
+                    error: ServiceError::Internal(error.to_string()),
+                })
+            })
     }
 
-    /// Steps `session` with a decoded Measurement, applying the seq rules: a repeat of
+    /// Steps `hosted` with a decoded Measurement, applying the seq rules: a repeat of
     /// the last seq gets the same Command, an older seq is stale, and after a gap in seq
     /// the step takes Δx = 0. A refused Measurement leaves the controller untouched.
-    pub fn step_session(
+    pub fn step_hosted(
         &self,
-        session: &Session,
+        hosted: &Hosted,
         measurement: &Measurement,
         transport: Transport,
     ) -> Result<Command, ServiceError> {
-        let mut state = session.lock()?;
-        let command = match state.session.answer(measurement) {
+        let mut state = hosted.lock()?;
+        let command = match state.controller.answer(measurement) {
             // A repeated seq: the same Command again, nothing solved, nothing counted.
             Ok(answer) if answer.replayed => return Ok(answer.command),
             Ok(answer) => answer.command,

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use zenoh::query::ConsolidationMode;
-use zmpc_client::client::{Client, ClientError, StreamReply, client_config_from};
+use zmpc_client::{Client, ClientBuilder, ClientError, StreamReply};
 use zmpc_proto::{Measurement, ReferenceValue, SessionConfig};
 use zmpc_tests::{TempDir, binary, free_port, server_config, within};
 
@@ -18,7 +18,11 @@ fn deploy(file: &str) -> PathBuf {
 /// The zenoh config of an agent: cart-1's deploy file, with `user`'s credentials from
 /// the example dictionary when another cart.
 fn agent_config(endpoint: &str, user: &str) -> zenoh::Config {
-    let mut config = client_config_from(Some(&deploy("agent-cart-1.json5")), &[endpoint.to_string()]).expect("config");
+    let mut config = ClientBuilder::default()
+        .zenoh_config_file(deploy("agent-cart-1.json5"))
+        .endpoints([endpoint])
+        .zenoh_config()
+        .expect("config");
     let users = std::fs::read_to_string(deploy("zenoh-users.example.txt")).expect("users");
     let password = users
         .lines()
@@ -87,12 +91,22 @@ const LONG: Duration = Duration::from_secs(5);
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_agent_drives_its_own_session_and_no_other() {
     let acl = start_acl_server().await;
-    let cart1 = within(10.0, Client::open(agent_config(&acl.endpoint, "cart-1"), "zmpc"))
-        .await
-        .expect("cart-1 connects");
-    let cart2 = within(10.0, Client::open(agent_config(&acl.endpoint, "cart-2"), "zmpc"))
-        .await
-        .expect("cart-2 connects");
+    let cart1 = within(
+        10.0,
+        Client::builder()
+            .base_config(agent_config(&acl.endpoint, "cart-1"))
+            .connect(),
+    )
+    .await
+    .expect("cart-1 connects");
+    let cart2 = within(
+        10.0,
+        Client::builder()
+            .base_config(agent_config(&acl.endpoint, "cart-2"))
+            .connect(),
+    )
+    .await
+    .expect("cart-2 connects");
 
     // Each drives its own session: configure, read back, step by query, stream.
     let own = SessionConfig {
@@ -100,12 +114,14 @@ async fn an_agent_drives_its_own_session_and_no_other() {
         ..SessionConfig::default()
     };
     for (client, id) in [(&cart1, "cart-1"), (&cart2, "cart-2")] {
-        within(10.0, client.configure(id, &own, LONG))
+        within(10.0, client.with_timeout(LONG).configure(id, &own))
             .await
             .unwrap_or_else(|error| panic!("{id} configures its own session: {error}"));
-        let read = within(10.0, client.get_config(id, LONG)).await.expect("own config");
+        let read = within(10.0, client.with_timeout(LONG).get_config(id))
+            .await
+            .expect("own config");
         assert_eq!(read.rw, 0.5);
-        let command = within(10.0, client.step(id, &measurement(1), LONG))
+        let command = within(10.0, client.with_timeout(LONG).step(id, &measurement(1)))
             .await
             .expect("own step");
         assert_eq!(command.seq, 1);
@@ -118,17 +134,23 @@ async fn an_agent_drives_its_own_session_and_no_other() {
         ..SessionConfig::default()
     };
     refused(
-        within(10.0, cart1.configure("cart-2", &hostile, SHORT)).await,
+        within(10.0, cart1.with_timeout(SHORT).configure("cart-2", &hostile)).await,
         "configure",
     );
-    refused(within(10.0, cart1.get_config("cart-2", SHORT)).await, "read config");
-    refused(within(10.0, cart1.step("cart-2", &measurement(2), SHORT)).await, "step");
+    refused(
+        within(10.0, cart1.with_timeout(SHORT).get_config("cart-2")).await,
+        "read config",
+    );
+    refused(
+        within(10.0, cart1.with_timeout(SHORT).step("cart-2", &measurement(2))).await,
+        "step",
+    );
     // ...nor feed it measurements.
     let steps_before = acl.server.registry().status("cart-2").expect("cart-2").stats.steps;
     for seq in 2..12 {
         within(
             5.0,
-            cart1.session().put(
+            cart1.zenoh().put(
                 "zmpc/session/cart-2/measurement",
                 serde_json::to_vec(&measurement(seq)).expect("json"),
             ),
@@ -141,17 +163,17 @@ async fn an_agent_drives_its_own_session_and_no_other() {
     // step answer for cart-2 (its own queries and puts would reach them in its own
     // session, so they come after those).
     let spy_exact = cart1
-        .session()
+        .zenoh()
         .declare_subscriber("zmpc/session/cart-2/command")
         .await
         .expect("declare (the router drops it)");
     let spy_wild = cart1
-        .session()
+        .zenoh()
         .declare_subscriber("zmpc/**")
         .await
         .expect("declare (the router drops it)");
     let _impostor = cart1
-        .session()
+        .zenoh()
         .declare_queryable("zmpc/session/cart-2/step")
         .callback(|query| {
             let key = query.key_expr().clone();
@@ -169,7 +191,7 @@ async fn an_agent_drives_its_own_session_and_no_other() {
             StreamReply::Error(error) => panic!("cart-2 refused: {error:?}"),
         }
     }
-    let via_query = within(10.0, cart2.step("cart-2", &measurement(22), LONG))
+    let via_query = within(10.0, cart2.with_timeout(LONG).step("cart-2", &measurement(22)))
         .await
         .expect("cart-2 step");
     assert!(
@@ -202,7 +224,10 @@ async fn an_agent_drives_its_own_session_and_no_other() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn clients_without_the_right_credentials_are_refused() {
     let acl = start_acl_server().await;
-    let anonymous = zmpc_client::client::client_config(&[acl.endpoint.clone()]).expect("config");
+    let anonymous = ClientBuilder::default()
+        .endpoints([acl.endpoint.as_str()])
+        .zenoh_config()
+        .expect("config");
     let mut wrong = agent_config(&acl.endpoint, "cart-1");
     wrong
         .insert_json5("transport/auth/usrpwd/password", "\"guess\"")

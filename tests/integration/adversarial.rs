@@ -20,8 +20,8 @@ use zenoh::handlers::FifoChannelHandler;
 use zenoh::pubsub::Subscriber;
 use zenoh::qos::CongestionControl;
 use zenoh::sample::Sample;
-use zmpc_client::agent::{self, AgentOptions, Mode};
-use zmpc_client::scenario;
+use zmpc_agent::{AgentOptions, scenario};
+use zmpc_client::LinkMode as Mode;
 use zmpc_proto::SessionConfig;
 use zmpc_proto::limits::{MAX_LEAD, MAX_NC, MAX_NP, MAX_PAYLOAD_BYTES};
 use zmpc_tests::{ServerProcess, TempDir, error_code, free_port, raw_get, server_process_args, within, zenoh_client};
@@ -207,7 +207,7 @@ fn options(endpoint: &str, mode: Mode) -> AgentOptions {
 
 /// The forces of one clean closed-loop run (configuring the clean session afresh).
 async fn clean_forces(endpoint: &str, mode: Mode) -> Vec<u64> {
-    let report = within(120.0, agent::run(&options(endpoint, mode)))
+    let report = within(120.0, zmpc_agent::run(&options(endpoint, mode)))
         .await
         .expect("clean run");
     report.trajectory.samples.iter().map(|s| s.u.to_bits()).collect()

@@ -1,8 +1,8 @@
 //! The paper's constrained scenario closed loop through the query and the stream paths:
 //! the forces equal those of the in-process controller.
 
-use zmpc_client::agent::{AgentOptions, Mode};
-use zmpc_client::scenario;
+use zmpc_agent::{AgentOptions, scenario};
+use zmpc_client::LinkMode as Mode;
 use zmpc_tests::{TempDir, assert_matches_offline, start_server, within};
 
 fn options(endpoint: &str, mode: Mode, session_id: &str) -> AgentOptions {

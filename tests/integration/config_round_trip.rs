@@ -2,7 +2,7 @@
 
 use std::time::Duration;
 
-use zmpc_client::client::{Client, ClientError};
+use zmpc_client::{Client, ClientError};
 use zmpc_proto::{Bounds, ErrorCode, SessionConfig, SessionInfo, SessionList, SessionStatus};
 use zmpc_tests::{TempDir, http, start_server, within};
 
@@ -10,7 +10,7 @@ use zmpc_tests::{TempDir, http, start_server, within};
 async fn config_round_trips_through_zenoh_and_http() {
     let data = TempDir::new("config");
     let server = start_server(data.path(), None).await;
-    let client = within(10.0, Client::connect(&[server.endpoint.clone()], "zmpc"))
+    let client = within(10.0, Client::connect([server.endpoint.as_str()]))
         .await
         .expect("connects");
     let timeout = Duration::from_secs(5);
@@ -18,7 +18,7 @@ async fn config_round_trips_through_zenoh_and_http() {
     // Written through Zenoh, read through HTTP and Zenoh.
     let mut config = SessionConfig::default();
     config.constraints.u = Some(Bounds { min: -50.0, max: 50.0 });
-    let info = within(10.0, client.configure("cart-1", &config, timeout))
+    let info = within(10.0, client.with_timeout(timeout).configure("cart-1", &config))
         .await
         .expect("configured");
     assert_eq!(info.config, config);
@@ -29,7 +29,7 @@ async fn config_round_trips_through_zenoh_and_http() {
     let status: SessionStatus = serde_json::from_slice(&body).expect("SessionStatus");
     assert_eq!(status.info, info);
     assert_eq!(
-        within(10.0, client.get_config("cart-1", timeout))
+        within(10.0, client.with_timeout(timeout).get_config("cart-1"))
             .await
             .expect("config"),
         config
@@ -48,7 +48,7 @@ async fn config_round_trips_through_zenoh_and_http() {
     let created: SessionInfo = serde_json::from_slice(&body).expect("SessionInfo");
     assert_eq!(created.config.np, 15);
     assert_eq!(
-        within(10.0, client.get_config("cart-2", timeout))
+        within(10.0, client.with_timeout(timeout).get_config("cart-2"))
             .await
             .expect("config"),
         created.config
@@ -63,7 +63,7 @@ async fn config_round_trips_through_zenoh_and_http() {
     .await;
     assert_eq!(code, 200);
     assert_eq!(
-        within(10.0, client.get_config("cart-2", timeout))
+        within(10.0, client.with_timeout(timeout).get_config("cart-2"))
             .await
             .expect("config")
             .np,
@@ -81,7 +81,7 @@ async fn config_round_trips_through_zenoh_and_http() {
     // Deleted through HTTP, gone through Zenoh.
     let (code, _) = http(server.http, "DELETE", "/api/v1/sessions/cart-2", None, None).await;
     assert_eq!(code, 204);
-    match within(10.0, client.get_config("cart-2", timeout)).await {
+    match within(10.0, client.with_timeout(timeout).get_config("cart-2")).await {
         Err(ClientError::Server(reply)) => assert_eq!(reply.error.code, ErrorCode::UnknownSession),
         other => panic!("expected unknown_session, got {other:?}"),
     }
@@ -95,7 +95,7 @@ async fn config_round_trips_through_zenoh_and_http() {
     assert!(spec["components"]["schemas"]["Measurement"].is_object());
 
     // The server holds its liveliness token while it runs.
-    let tokens = within(5.0, client.session().liveliness().get("zmpc/server/*"))
+    let tokens = within(5.0, client.zenoh().liveliness().get("zmpc/server/*"))
         .await
         .expect("liveliness query");
     let token = within(5.0, tokens.recv_async()).await.expect("a token");

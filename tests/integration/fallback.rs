@@ -1,10 +1,8 @@
 //! The server stops answering mid-run; the agent keeps the pendulum up on its
 //! fallbacks: the rest of the last plan, then the local gain law.
 
-use zmpc_client::agent::{self, AgentOptions};
-use zmpc_client::policy::Policy;
-use zmpc_client::scenario;
-use zmpc_client::simulate::Source;
+use zmpc_agent::{AgentOptions, scenario};
+use zmpc_client::{Policy, Source};
 use zmpc_tests::{TempDir, start_server, within, zenoh_client};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -23,7 +21,7 @@ async fn agent_keeps_the_pendulum_up_when_the_server_stops() {
     let commands = within(5.0, watcher.declare_subscriber("zmpc/session/falls-back/command"))
         .await
         .expect("subscriber");
-    let run = tokio::spawn(async move { agent::run(&options).await });
+    let run = tokio::spawn(async move { zmpc_agent::run(&options).await });
     // Stop the server in the middle of the step response (the step is at k = 10).
     for _ in 0..14 {
         within(10.0, commands.recv_async()).await.expect("a command");

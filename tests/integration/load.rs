@@ -1,10 +1,10 @@
-//! `zmpc-agent load` against a real server and against the echo peer of its baseline.
+//! `zmpc-load run` against a real server and against the echo peer of its baseline.
 
 use std::time::Duration;
 
-use zmpc_client::agent::Mode;
-use zmpc_client::load::{self, LoadOptions};
+use zmpc_client::LinkMode as Mode;
 use zmpc_tests::{TempDir, free_port, start_server, within};
+use zmpc_tools::load::{self, LoadOptions};
 
 fn options(endpoint: &str, mode: Mode, echo: bool, low_latency: bool) -> LoadOptions {
     LoadOptions {

@@ -4,12 +4,12 @@
 //! model's seeded runs of the same cell and task. `zmpc-faults validate` runs more
 //! cells and runs; docs/reliability-validation.md has its table.
 
-use zmpc_client::faults::matrix::{self, Cell, Variant};
-use zmpc_client::faults::network::{Conditions, OutageClass};
-use zmpc_client::faults::sim::Task;
-use zmpc_client::faults::validate;
-use zmpc_client::policy::Policy;
+use zmpc_client::Policy;
 use zmpc_tests::{ServerProcess, TempDir, free_port, within};
+use zmpc_tools::faults::matrix::{self, Cell, Variant};
+use zmpc_tools::faults::network::{Conditions, OutageClass};
+use zmpc_tools::faults::sim::Task;
+use zmpc_tools::faults::validate;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_target_cell_through_the_real_proxy_agrees_with_the_model() {

@@ -4,8 +4,8 @@
 //! to the ordinary transport), and a heavy session, whose steps leave zenoh's receive
 //! thread for the blocking pool and, streamed, for its ordered worker.
 
-use zmpc_client::agent::{AgentOptions, Mode};
-use zmpc_client::scenario;
+use zmpc_agent::{AgentOptions, scenario};
+use zmpc_client::LinkMode as Mode;
 use zmpc_proto::{Scenario, SessionConfig, SolverSettings};
 use zmpc_server::RunningServer;
 use zmpc_tests::{TempDir, assert_matches_offline, free_port, server_config, within};
@@ -56,7 +56,7 @@ async fn low_latency_and_ordinary_clients_of_a_low_latency_server_and_a_heavy_se
     for (mode, name) in [(Mode::Query, "query"), (Mode::Stream, "stream")] {
         let id = format!("heavy-{name}");
         run_matching_offline(&endpoint, &heavy, mode, &id, false).await;
-        let session = server.registry().session(&id).expect("configured");
+        let session = server.registry().hosted(&id).expect("configured");
         assert!(session.is_heavy(), "{id} takes the blocking-pool path");
     }
     within(20.0, server.shutdown()).await;

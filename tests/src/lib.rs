@@ -1,5 +1,5 @@
 //! Shared helpers of the integration tests: a real server on fresh loopback ports with
-//! its own data dir, a minimal HTTP/1.1 client, and a timeout for every await.
+//! its own data dir, an HTTP client (ureq), and a timeout for every await.
 
 use std::future::IntoFuture;
 use std::net::SocketAddr;
@@ -8,9 +8,8 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Duration;
 
 use clap::Parser;
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
-use zmpc_client::agent::{self, AgentOptions, AgentReport};
-use zmpc_client::simulate::{Source, simulate};
+use zmpc_agent::{AgentOptions, AgentReport, simulate};
+use zmpc_client::Source;
 use zmpc_server::{RunningServer, ServerArgs, ServerConfig};
 
 /// Runs the agent closed loop with `options` and asserts that every sample was a
@@ -24,7 +23,7 @@ pub async fn assert_matches_offline(options: &AgentOptions) -> AgentReport {
     }
     let offline = simulate(&scenario).expect("the offline run runs");
     let id = &options.session_id;
-    let report = within(60.0, agent::run(options)).await.expect("agent runs");
+    let report = within(60.0, zmpc_agent::run(options)).await.expect("agent runs");
     assert_eq!(report.trajectory.samples.len(), offline.samples.len());
     for (networked, local) in report.trajectory.samples.iter().zip(&offline.samples) {
         assert!(
@@ -146,7 +145,8 @@ pub fn binary(name: &str) -> PathBuf {
     path
 }
 
-/// One HTTP/1.1 request; returns the status and the body.
+/// One HTTP request (ureq, on the blocking pool, within 10 s); returns the status and
+/// the body.
 pub async fn http(
     address: SocketAddr,
     method: &str,
@@ -154,51 +154,26 @@ pub async fn http(
     body: Option<&[u8]>,
     token: Option<&str>,
 ) -> (u16, Vec<u8>) {
-    let mut stream = within(5.0, tokio::net::TcpStream::connect(address))
-        .await
-        .expect("connect");
-    let body = body.unwrap_or_default();
-    let mut request = format!(
-        "{method} {path} HTTP/1.1\r\nHost: {address}\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n",
-        body.len()
-    );
+    let mut request = ureq::http::Request::builder()
+        .method(method)
+        .uri(format!("http://{address}{path}"))
+        .header("Content-Type", "application/json");
     if let Some(token) = token {
-        request.push_str(&format!("Authorization: Bearer {token}\r\n"));
+        request = request.header("Authorization", format!("Bearer {token}"));
     }
-    request.push_str("\r\n");
-    within(5.0, async {
-        stream.write_all(request.as_bytes()).await?;
-        stream.write_all(body).await
-    })
-    .await
-    .expect("send");
-    let mut response = Vec::new();
-    within(10.0, stream.read_to_end(&mut response)).await.expect("read");
-    let split = response.windows(4).position(|w| w == b"\r\n\r\n").expect("headers end");
-    let head = String::from_utf8_lossy(&response[..split]).to_string();
-    let status = head
-        .split_whitespace()
-        .nth(1)
-        .and_then(|code| code.parse().ok())
-        .expect("status");
-    let mut body = response[split + 4..].to_vec();
-    if head.to_ascii_lowercase().contains("transfer-encoding: chunked") {
-        body = dechunk(&body);
-    }
-    (status, body)
-}
-
-fn dechunk(mut data: &[u8]) -> Vec<u8> {
-    let mut out = Vec::new();
-    while let Some(line_end) = data.windows(2).position(|w| w == b"\r\n") {
-        let size = usize::from_str_radix(String::from_utf8_lossy(&data[..line_end]).trim(), 16).unwrap_or(0);
-        if size == 0 {
-            break;
-        }
-        out.extend_from_slice(&data[line_end + 2..line_end + 2 + size]);
-        data = &data[line_end + 2 + size + 2..];
-    }
-    out
+    let request = request.body(body.unwrap_or_default().to_vec()).expect("request");
+    let exchange = tokio::task::spawn_blocking(move || {
+        let agent: ureq::Agent = ureq::Agent::config_builder()
+            .http_status_as_error(false)
+            .timeout_global(Some(Duration::from_secs(10)))
+            .build()
+            .into();
+        let mut response = agent.run(request)?;
+        let status = response.status().as_u16();
+        let body = response.body_mut().with_config().limit(64 << 20).read_to_vec()?;
+        Ok::<_, ureq::Error>((status, body))
+    });
+    within(12.0, exchange).await.expect("http task").expect("http exchange")
 }
 
 /// A raw zenoh query: `Ok(bytes)` for a reply, `Err(bytes)` for an error reply.
@@ -220,7 +195,10 @@ pub async fn raw_get(session: &zenoh::Session, key: &str, payload: Option<Vec<u8
 
 /// Opens a zenoh client session to `endpoint`.
 pub async fn zenoh_client(endpoint: &str) -> zenoh::Session {
-    let config = zmpc_client::client::client_config(&[endpoint.to_string()]).expect("config");
+    let config = zmpc_client::ClientBuilder::default()
+        .endpoints([endpoint])
+        .zenoh_config()
+        .expect("config");
     within(10.0, zenoh::open(config)).await.expect("zenoh opens")
 }
 

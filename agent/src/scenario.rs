@@ -1,9 +1,9 @@
-//! Scenarios: the built-in paper experiments, scenario files, and the reference schedule.
+//! Scenarios: the built-in paper experiments and scenario files.
 
 use std::path::Path;
 
 use zmpc_proto::{
-    Constraints, Scenario, SessionConfig, SetPointChange, decode_json,
+    Constraints, Scenario, SessionConfig, decode_json,
     limits::{MAX_SCENARIO_STEPS, MAX_SUBSTEPS},
 };
 
@@ -116,38 +116,10 @@ pub fn validate(scenario: &Scenario) -> Result<(), ScenarioError> {
     Ok(())
 }
 
-/// The piecewise-constant reference of a scenario.
-#[derive(Debug, Clone)]
-pub struct ReferenceSchedule {
-    /// The changes, in increasing `t_from`.
-    changes: Vec<SetPointChange>,
-    /// Tolerance on comparing a sample time k·ts with a `t_from`, so that a change at
-    /// t = 1.0 takes effect at k = 10 with ts = 0.1 despite rounding of k·ts.
-    time_tolerance: f64,
-}
-
-impl ReferenceSchedule {
-    /// The schedule of `changes` sampled with period `ts`.
-    pub fn new(changes: &[SetPointChange], ts: f64) -> Self {
-        Self {
-            changes: changes.to_vec(),
-            time_tolerance: 1e-9 * ts,
-        }
-    }
-
-    /// r(t): the value of the last change with t_from ≤ t, or 0 before the first.
-    pub fn value_at(&self, t: f64) -> f64 {
-        self.changes
-            .iter()
-            .take_while(|change| change.t_from <= t + self.time_tolerance)
-            .last()
-            .map_or(0.0, |change| change.value)
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use zmpc_proto::SetPointChange;
 
     #[test]
     fn builtins_load_by_name_and_validate() {
@@ -160,27 +132,6 @@ mod tests {
             builtin("paper-constrained").expect("exists").session.constraints,
             Constraints::paper()
         );
-    }
-
-    #[test]
-    fn schedule_switches_exactly_at_the_sample() {
-        let schedule = ReferenceSchedule::new(
-            &[
-                SetPointChange {
-                    t_from: 1.0,
-                    value: 1.0,
-                },
-                SetPointChange {
-                    t_from: 8.0,
-                    value: 0.0,
-                },
-            ],
-            0.1,
-        );
-        assert_eq!(schedule.value_at(0.0), 0.0);
-        assert_eq!(schedule.value_at(9.0 * 0.1), 0.0);
-        assert_eq!(schedule.value_at(10.0 * 0.1), 1.0);
-        assert_eq!(schedule.value_at(80.0 * 0.1), 0.0);
     }
 
     #[test]

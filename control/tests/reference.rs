@@ -8,7 +8,7 @@ use zmpc_control::{Controller, Reference, SolveStatus};
 use zmpc_proto::{Constraints, SessionConfig, decode_json};
 
 fn reference() -> Value {
-    serde_json::from_str(include_str!("../../../tests/reference/paper_reference.json")).expect("reference JSON")
+    serde_json::from_str(include_str!("../../tests/reference/paper_reference.json")).expect("reference JSON")
 }
 
 fn numbers(value: &Value) -> Vec<f64> {

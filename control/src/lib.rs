@@ -13,7 +13,8 @@
 //! - [`controller`]: the receding-horizon controller built from a validated
 //!   `SessionConfig`: constraints (eq. 18–25), cost (eq. 16), `Controller::step`.
 //! - [`analysis`]: unconstrained gains K_y, K_mpc and the closed-loop spectral radius.
-//! - [`simulation`]: the plant integrated by RK4 for offline closed-loop runs.
+//! - [`simulation`]: the plant integrated by RK4 for offline closed-loop runs and the
+//!   edge, the reference schedule of a run, and the fall angle.
 //! - [`lead`]: delay compensation at the server: a state predicted over `lead` samples.
 //! - [`session`]: a controller behind the protocol's seq rules and `lead`, as every
 //!   transport answers a Measurement.
@@ -44,3 +45,4 @@ pub use error::{ConfigError, StepError};
 pub use hildreth::Hildreth;
 pub use qp::{DualQp, QpSolution, QpSolver, SolveStatus};
 pub use session::{Answer, Refusal, SessionController};
+pub use simulation::{FALL_ANGLE, ReferenceSchedule, SimulatedPlant};

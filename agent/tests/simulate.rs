@@ -3,10 +3,8 @@
 use std::process::Command;
 
 use serde_json::Value;
-use zmpc_client::{
-    scenario,
-    simulate::{Source, simulate},
-};
+use zmpc_agent::{scenario, simulate};
+use zmpc_client::Source;
 use zmpc_control::SolveStatus;
 
 fn reference() -> Value {

@@ -1,30 +1,31 @@
-//! `zmpc-agent load`: many simulated carts from one process, each on its own session,
-//! closed loop at a fixed rate, with round-trip statistics; and `zmpc-agent echo`, the
+//! `zmpc-load run`: many simulated carts from one process, each on its own session,
+//! closed loop at a fixed rate, with round-trip statistics; and `zmpc-load echo`, the
 //! trivial zenoh peer that answers the same traffic for a baseline.
 //!
 //! Each cart configures `load-{i}` for the paper's cart sampled at the given rate with a
 //! 2 s prediction horizon (np = 2 s / ts, nc = max(3, 0.1 s / ts): the paper's Np = 20,
 //! Nc = 3 at 10 Hz; at 100 Hz np = 200, nc = 10, whose unconstrained loop is stable),
-//! then at every tick measures its plant, sends the Measurement, and waits for the
-//! Command up to 0.5·ts. A miss is counted, and the cart applies its fallback. The
-//! carts' ticks are spread evenly over the period.
+//! then at every tick measures its plant, sends the Measurement its two-stage
+//! [`EdgePolicy`] makes, and waits for the Command up to 0.5·ts. A miss is counted, and
+//! the cart applies what the policy falls back on, as an agent would. The carts' ticks
+//! are spread evenly over the period.
+
+pub mod cli;
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex, PoisonError};
 use std::time::Duration;
 
+use hdrhistogram::Histogram;
 use tokio::time::{Instant, MissedTickBehavior};
 use zenoh::Wait;
 use zenoh::pubsub::Publisher;
-use zmpc_control::simulation::SimulatedPlant;
+use zmpc_agent::round_trip_histogram;
+use zmpc_client::{Client, ClientError, EdgePolicy, LinkMode, Policy, SessionLink, set_low_latency};
+use zmpc_control::{Controller, FALL_ANGLE, ReferenceSchedule, SimulatedPlant};
 use zmpc_proto::{
-    Channel, Command, Constraints, KeySpace, Measurement, ReferenceValue, SessionConfig, SolveStatus, decode_json,
-    limits::MAX_PAYLOAD_BYTES,
+    Channel, Command, Constraints, KeySpace, SessionConfig, SolveStatus, decode_json, limits::MAX_PAYLOAD_BYTES,
 };
-
-use crate::agent::Mode;
-use crate::client::{Client, ClientError, SessionLink, client_config, set_low_latency};
-use crate::fallback::{FallbackLaw, PlanBuffer};
 
 /// What one load run does.
 #[derive(Debug, Clone)]
@@ -40,7 +41,7 @@ pub struct LoadOptions {
     /// How long the carts run.
     pub duration: Duration,
     /// Stream or query.
-    pub mode: Mode,
+    pub mode: LinkMode,
     /// Against the echo peer: no configuration, no controller.
     pub echo: bool,
     /// The server's pid, to read its CPU time and memory from /proc.
@@ -62,7 +63,7 @@ pub fn load_config(rate_hz: f64) -> SessionConfig {
 }
 
 /// The outcome of a run.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct LoadReport {
     /// Measurements sent.
     pub sent: u64,
@@ -75,10 +76,10 @@ pub struct LoadReport {
     /// Samples whose force came from the cart's fallback (a miss or an error reply):
     /// `answered + fallbacks = sent`.
     pub fallbacks: u64,
-    /// Carts that fell (|θ| > 0.35 rad) and were set upright again.
+    /// Carts that fell (|θ| > `FALL_ANGLE`) and were set upright again.
     pub falls: u64,
-    /// Round-trip times of the answered samples, sorted, in ns.
-    pub round_trip_ns: Vec<u64>,
+    /// Round-trip times of the answered samples, in ns.
+    pub round_trip_ns: Histogram<u64>,
     /// Server CPU over the run, in % of one core.
     pub server_cpu_percent: Option<f64>,
     /// Server resident memory before configuring and at the end, in bytes.
@@ -88,10 +89,24 @@ pub struct LoadReport {
 }
 
 impl LoadReport {
-    /// A round-trip percentile p ∈ [0, 1], in µs.
-    pub fn round_trip_us(&self, p: f64) -> Option<f64> {
-        let sorted = &self.round_trip_ns;
-        (!sorted.is_empty()).then(|| sorted[((sorted.len() - 1) as f64 * p).round() as usize] as f64 / 1e3)
+    fn new() -> Self {
+        Self {
+            sent: 0,
+            answered: 0,
+            deadline_misses: 0,
+            errors: 0,
+            fallbacks: 0,
+            falls: 0,
+            round_trip_ns: round_trip_histogram(),
+            server_cpu_percent: None,
+            server_rss_bytes: None,
+            elapsed: Duration::ZERO,
+        }
+    }
+
+    /// A round-trip quantile q ∈ [0, 1], in µs.
+    pub fn round_trip_us(&self, q: f64) -> Option<f64> {
+        (!self.round_trip_ns.is_empty()).then(|| self.round_trip_ns.value_at_quantile(q) as f64 / 1e3)
     }
 
     fn merge(&mut self, cart: CartStats) {
@@ -101,7 +116,10 @@ impl LoadReport {
         self.errors += cart.errors;
         self.fallbacks += cart.misses + cart.errors;
         self.falls += cart.falls;
-        self.round_trip_ns.extend(cart.round_trip_ns);
+        for round_trip in cart.round_trip_ns {
+            // The histogram grows to any value, so recording cannot fail.
+            let _ = self.round_trip_ns.record(round_trip);
+        }
     }
 }
 
@@ -175,6 +193,8 @@ pub fn process_rss_bytes(pid: u32) -> Option<u64> {
     Some(line.split_whitespace().nth(1)?.parse::<u64>().ok()? * 1024)
 }
 
+/// One cart's counts. Its round trips stay a plain list (a histogram per cart would
+/// cost each of a thousand carts its own buckets) until they are merged into the report.
 #[derive(Debug, Default)]
 struct CartStats {
     sent: u64,
@@ -189,32 +209,37 @@ pub async fn run(options: &LoadOptions) -> Result<LoadReport, ClientError> {
     let config = load_config(options.rate_hz);
     let ts = config.ts;
     let deadline = Duration::from_secs_f64(0.5 * ts);
-    let mut zenoh_config = client_config(&options.connect)?;
-    if options.low_latency {
-        set_low_latency(&mut zenoh_config)?;
-    }
-    let client = Arc::new(Client::open(zenoh_config, &options.prefix).await?);
+    let client = Client::builder()
+        .endpoints(options.connect.iter().cloned())
+        .prefix(options.prefix.as_str())
+        .timeout(CONFIGURE_TIMEOUT)
+        .low_latency(options.low_latency)
+        .connect()
+        .await?;
     let rss_before = options.server_pid.and_then(process_rss_bytes);
 
-    // Configure every session first (at most 16 at a time), then start together.
-    let mut laws = Vec::with_capacity(options.sessions);
+    // Configure every session first (at most 16 at a time), then start together. The
+    // echo peer configures nothing: its carts' policies take the gains computed here.
+    let local_info = |id: &str| {
+        Controller::new(&config)
+            .map(|controller| controller.info(id))
+            .map_err(config_error)
+    };
+    let mut infos = Vec::with_capacity(options.sessions);
     for chunk in (0..options.sessions).collect::<Vec<_>>().chunks(16) {
         let mut pending = Vec::new();
         for &i in chunk {
-            let (client, config, echo) = (Arc::clone(&client), config.clone(), options.echo);
+            let (client, config, id) = (client.clone(), config.clone(), format!("load-{i}"));
+            let echo = options.echo.then(|| local_info(&id));
             pending.push(tokio::spawn(async move {
-                if echo {
-                    return Ok(None);
+                match echo {
+                    Some(info) => info,
+                    None => client.configure(&id, &config).await,
                 }
-                client
-                    .configure(&format!("load-{i}"), &config, Duration::from_secs(10))
-                    .await
-                    .map(Some)
             }));
         }
         for task in pending {
-            let info = task.await.map_err(|error| ClientError::Zenoh(error.to_string()))??;
-            laws.push(info.map(|info| FallbackLaw::from_session_info(&info)));
+            infos.push(task.await.map_err(|error| ClientError::Zenoh(error.to_string()))??);
         }
     }
 
@@ -222,22 +247,25 @@ pub async fn run(options: &LoadOptions) -> Result<LoadReport, ClientError> {
     let started = Instant::now();
     let end = started + options.duration;
     let mut carts = Vec::with_capacity(options.sessions);
-    for (i, law) in laws.into_iter().enumerate() {
-        let id = format!("load-{i}");
-        let link = match options.mode {
-            Mode::Query => SessionLink::Query(client.stepper(&id, deadline).await?),
-            Mode::Stream => SessionLink::Stream(client.stream(&id).await?),
-        };
+    let stepping = client.with_timeout(deadline);
+    for (i, info) in infos.iter().enumerate() {
+        let link = stepping.link(&format!("load-{i}"), options.mode).await?;
         let phase = Duration::from_secs_f64(ts * i as f64 / options.sessions.max(1) as f64);
-        let plant = SimulatedPlant::new(&config.plant).map_err(|error| ClientError::Zenoh(error.to_string()))?;
-        carts.push(tokio::spawn(cart(link, plant, law, ts, deadline, started + phase, end)));
+        let cart = Cart {
+            link,
+            policy: EdgePolicy::new(Policy::TwoStage, info, Some(deadline.as_secs_f64()), false, 1)
+                .map_err(config_error)?,
+            plant: SimulatedPlant::new(&config.plant).map_err(config_error)?,
+            ts,
+            counts_falls: !options.echo,
+        };
+        carts.push(tokio::spawn(cart.run(started + phase, end)));
     }
-    let mut report = LoadReport::default();
+    let mut report = LoadReport::new();
     for cart in carts {
         report.merge(cart.await.map_err(|error| ClientError::Zenoh(error.to_string()))?);
     }
     report.elapsed = started.elapsed();
-    report.round_trip_ns.sort_unstable();
     if let (Some(pid), Some(before)) = (options.server_pid, cpu_before) {
         report.server_cpu_percent =
             process_cpu_seconds(pid).map(|after| 100.0 * (after - before) / report.elapsed.as_secs_f64());
@@ -245,76 +273,81 @@ pub async fn run(options: &LoadOptions) -> Result<LoadReport, ClientError> {
     if let (Some(before), Some(after)) = (rss_before, options.server_pid.and_then(process_rss_bytes)) {
         report.server_rss_bytes = Some((before, after));
     }
-    if let Ok(client) = Arc::try_unwrap(client) {
-        client.close().await;
-    }
+    client.close().await;
     Ok(report)
 }
 
-/// One cart: a tilted pendulum held upright, at the rate, until `end`.
-async fn cart(
+/// How long configuring one cart's session may take.
+const CONFIGURE_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// The load configuration as a client error (it is built here, so this does not happen).
+fn config_error(error: zmpc_control::ConfigError) -> ClientError {
+    ClientError::Zenoh(format!("load configuration: {error}"))
+}
+
+/// One cart: a tilted pendulum held upright by the server through a two-stage edge.
+#[derive(Debug)]
+struct Cart {
+    /// The session's path to the server.
     link: SessionLink,
+    /// What the cart applies, and when.
+    policy: EdgePolicy,
+    /// The simulated pendulum.
     plant: SimulatedPlant,
-    law: Option<FallbackLaw>,
+    /// The sampling period, in seconds.
     ts: f64,
-    deadline: Duration,
-    first_tick: Instant,
-    end: Instant,
-) -> CartStats {
-    let mut stats = CartStats::default();
-    let upright = [0.0, 0.0, 0.05, 0.0];
-    let mut state = upright.to_vec();
-    let mut previous: Option<(Vec<f64>, f64)> = None;
-    let mut plan = PlanBuffer::default();
-    let mut ticks = tokio::time::interval_at(first_tick, Duration::from_secs_f64(ts));
-    ticks.set_missed_tick_behavior(MissedTickBehavior::Skip);
-    let mut seq = 0;
-    loop {
-        let tick = ticks.tick().await;
-        if tick >= end {
-            break;
-        }
-        seq += 1;
-        let measurement = Measurement {
-            seq,
-            t: None,
-            state: state.clone(),
-            reference: ReferenceValue::SetPoint(0.0),
-            u_applied: previous.as_ref().map(|(_, u)| *u),
-            lead: None,
-        };
-        let sent = Instant::now();
-        stats.sent += 1;
-        let reply = tokio::time::timeout(deadline, link.exchange(&measurement, sent + deadline)).await;
-        let previous_u = previous.as_ref().map_or(0.0, |(_, u)| *u);
-        let u = match reply {
-            Ok(Ok(command)) if command.u.is_finite() => {
-                stats.round_trip_ns.push(sent.elapsed().as_nanos() as u64);
-                plan.refill(seq, &command.u_plan);
-                command.u
+    /// Whether a fall means anything: not against the echo peer's canned forces.
+    counts_falls: bool,
+}
+
+impl Cart {
+    /// The state the cart starts from, and is set back to after a fall.
+    const TILTED: [f64; 4] = [0.0, 0.0, 0.05, 0.0];
+
+    /// Runs at the rate from `first_tick` until `end`.
+    async fn run(mut self, first_tick: Instant, end: Instant) -> CartStats {
+        let mut stats = CartStats::default();
+        let ts = self.ts;
+        let schedule = ReferenceSchedule::new(&[], ts);
+        let mut state = Self::TILTED.to_vec();
+        let mut ticks = tokio::time::interval_at(first_tick, Duration::from_secs_f64(ts));
+        ticks.set_missed_tick_behavior(MissedTickBehavior::Skip);
+        // The policy's clock, in seconds since the first tick.
+        let clock = |at: Instant| at.saturating_duration_since(first_tick).as_secs_f64();
+        let mut k = 0;
+        loop {
+            let tick = ticks.tick().await;
+            if tick >= end {
+                break;
             }
-            other => {
-                if let Ok(Err(ClientError::Server(_))) = other {
-                    stats.errors += 1;
-                } else {
-                    stats.misses += 1;
+            let sent = Instant::now();
+            let action = self.policy.on_sample(k, clock(sent), &state, &schedule);
+            stats.sent += 1;
+            let deadline = action
+                .deadline
+                .map_or(sent, |at| first_tick + Duration::from_secs_f64(at));
+            match self.link.exchange(&action.measurement, deadline).await {
+                Ok(command) if self.policy.on_command(clock(Instant::now()), &command).is_some() => {
+                    stats.round_trip_ns.push(sent.elapsed().as_nanos() as u64);
                 }
-                plan.at(seq).unwrap_or_else(|| {
-                    law.as_ref().map_or(previous_u, |law| {
-                        law.control(&state, previous.as_ref().map(|(x, _)| x.as_slice()), previous_u, 0.0)
-                    })
-                })
+                reply => {
+                    if let Err(ClientError::Server(_)) = reply {
+                        stats.errors += 1;
+                    } else {
+                        stats.misses += 1;
+                    }
+                    self.policy.on_deadline(clock(Instant::now()), &state, &schedule);
+                }
             }
-        };
-        previous = Some((state.clone(), u));
-        plant.advance(&mut state, u, ts, 4);
-        if !(state.iter().all(|value| value.is_finite()) && state[2].abs() < 0.35) {
-            // Against the echo peer (no law, canned forces) a fall means nothing.
-            stats.falls += u64::from(law.is_some());
-            state = upright.to_vec();
+            self.plant.advance(&mut state, self.policy.force(), ts, 4);
+            if !(state.iter().all(|value| value.is_finite()) && state[2].abs() < FALL_ANGLE) {
+                stats.falls += u64::from(self.counts_falls);
+                state = Self::TILTED.to_vec();
+            }
+            k += 1;
         }
+        stats
     }
-    stats
 }
 
 /// Only the seq of a Measurement: all the echo peer reads.

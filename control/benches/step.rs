@@ -19,6 +19,7 @@ use std::time::{Duration, Instant};
 
 use common::ClarabelQp;
 use criterion::{Criterion, Throughput};
+use hdrhistogram::Histogram;
 use nalgebra::DMatrix;
 use zmpc_control::{Controller, Reference, simulation::SimulatedPlant};
 use zmpc_proto::{Constraints, SessionConfig, SolverKind, StateBound};
@@ -110,30 +111,32 @@ fn criterion_benches(criterion: &mut Criterion, cases: &[Case]) {
     group.finish();
 }
 
-fn percentile(sorted: &[Duration], p: f64) -> Duration {
-    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+/// An empty histogram of durations in ns (three significant digits, growing to the
+/// largest value recorded, so `record` cannot fail).
+fn histogram() -> Histogram<u64> {
+    Histogram::new(3).expect("3 significant digits are within hdrhistogram's range")
 }
 
-fn micros(duration: Duration) -> f64 {
-    duration.as_secs_f64() * 1e6
+fn record_time(histogram: &mut Histogram<u64>, elapsed: Duration) {
+    let _ = histogram.record(u64::try_from(elapsed.as_nanos()).unwrap_or(u64::MAX));
+}
+
+/// The quantile q of a histogram, in µs.
+fn micros(histogram: &Histogram<u64>, q: f64) -> f64 {
+    histogram.value_at_quantile(q) as f64 / 1e3
 }
 
 fn percentile_report(cases: &[Case]) {
     let timer = {
-        let mut samples: Vec<Duration> = (0..100_000)
-            .map(|_| {
-                let start = Instant::now();
-                black_box(());
-                start.elapsed()
-            })
-            .collect();
-        samples.sort();
-        percentile(&samples, 0.5)
+        let mut samples = histogram();
+        for _ in 0..100_000 {
+            let start = Instant::now();
+            black_box(());
+            record_time(&mut samples, start.elapsed());
+        }
+        micros(&samples, 0.5)
     };
-    println!(
-        "\nPer-step times (timer overhead {:.3} µs per sample, included):",
-        micros(timer)
-    );
+    println!("\nPer-step times (timer overhead {timer:.3} µs per sample, included):");
     println!(
         "| scenario | QP rows | steps with active constraints | zmpc step p50 µs | p99 µs | Clarabel p50 µs | p99 µs | Clarabel p50 / zmpc p50, all steps | same, constrained steps only |"
     );
@@ -141,8 +144,8 @@ fn percentile_report(cases: &[Case]) {
     for case in cases {
         let mut controller = Controller::new(&case.config).expect("valid");
         let rows = controller.qp().n_constraints();
-        let mut all = Vec::new();
-        let mut constrained = Vec::new();
+        let mut all = histogram();
+        let mut constrained = histogram();
         let mut qps = Vec::new();
         for pass in 0..400 {
             controller.reset();
@@ -153,9 +156,9 @@ fn percentile_report(cases: &[Case]) {
                     .expect("step");
                 let elapsed = start.elapsed();
                 let active = output.status != zmpc_control::SolveStatus::Unconstrained;
-                all.push(elapsed);
+                record_time(&mut all, elapsed);
                 if active {
-                    constrained.push(elapsed);
+                    record_time(&mut constrained, elapsed);
                 }
                 if pass == 0 && rows > 0 {
                     let (g, b) = controller.last_qp_data();
@@ -163,38 +166,33 @@ fn percentile_report(cases: &[Case]) {
                 }
             }
         }
-        all.sort();
-        constrained.sort();
         let clarabel = (rows > 0).then(|| {
             let (_, phi) = controller.prediction_matrices();
             let nc = phi.ncols();
             let E = (phi.transpose() * phi + DMatrix::identity(nc, nc) * case.config.rw) * 2.0;
             let M = controller.qp().constraint_matrix().clone();
             let mut solver = ClarabelQp::new(&E, &M, &qps[0].0, &qps[0].1, false);
-            let mut times: Vec<Duration> = (0..20)
-                .flat_map(|_| qps.iter())
-                .map(|(g, b)| {
-                    let start = Instant::now();
-                    black_box(solver.solve(g, b));
-                    start.elapsed()
-                })
-                .collect();
-            times.sort();
+            let mut times = histogram();
+            for (g, b) in (0..20).flat_map(|_| qps.iter()) {
+                let start = Instant::now();
+                black_box(solver.solve(g, b));
+                record_time(&mut times, start.elapsed());
+            }
             times
         });
-        let ratio = |clarabel: Duration, zmpc: &[Duration]| {
+        let ratio = |clarabel: f64, zmpc: &Histogram<u64>| {
             if zmpc.is_empty() {
                 "–".to_string()
             } else {
-                format!("{:.0}×", clarabel.as_secs_f64() / percentile(zmpc, 0.5).as_secs_f64())
+                format!("{:.0}×", clarabel / micros(zmpc, 0.5))
             }
         };
         let (clarabel_p50, clarabel_p99, ratio_all, ratio_constrained) = match &clarabel {
             Some(times) => {
-                let p50 = percentile(times, 0.5);
+                let p50 = micros(times, 0.5);
                 (
-                    format!("{:.2}", micros(p50)),
-                    format!("{:.2}", micros(percentile(times, 0.99))),
+                    format!("{p50:.2}"),
+                    format!("{:.2}", micros(times, 0.99)),
                     ratio(p50, &all),
                     ratio(p50, &constrained),
                 )
@@ -207,8 +205,8 @@ fn percentile_report(cases: &[Case]) {
             rows,
             constrained.len() / 400,
             case.inputs.len(),
-            micros(percentile(&all, 0.5)),
-            micros(percentile(&all, 0.99)),
+            micros(&all, 0.5),
+            micros(&all, 0.99),
             clarabel_p50,
             clarabel_p99,
             ratio_all,
@@ -217,8 +215,8 @@ fn percentile_report(cases: &[Case]) {
         if !constrained.is_empty() {
             println!(
                 "|   constrained steps only | | | {:.3} | {:.3} | | | | |",
-                micros(percentile(&constrained, 0.5)),
-                micros(percentile(&constrained, 0.99))
+                micros(&constrained, 0.5),
+                micros(&constrained, 0.99)
             );
         }
     }

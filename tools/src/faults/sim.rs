@@ -6,18 +6,13 @@
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;
 
-use zmpc_control::simulation::SimulatedPlant;
-use zmpc_control::{ConfigError, Controller, SessionController};
+use zmpc_client::{EdgePolicy, Policy, Source};
+use zmpc_control::{ConfigError, Controller, FALL_ANGLE, ReferenceSchedule, SessionController, SimulatedPlant};
 use zmpc_proto::{Command, Measurement, SessionInfo, SetPointChange};
 
 use super::network::{Conditions, NetworkModel};
 use super::rng::{Draws, Stream};
-use crate::policy::{EdgePolicy, Policy};
-use crate::scenario::ReferenceSchedule;
-use crate::simulate::Source;
 
-/// A run is fallen at |θ| above this, in rad.
-pub const FALL_ANGLE: f64 = 0.35;
 /// A run is fallen when the cart leaves ±this, in m.
 pub const TRACK_HALF_LENGTH: f64 = 1.5;
 

@@ -68,7 +68,8 @@ pub struct StepOutput<'a> {
     pub cost: f64,
     /// How the QP solve ended.
     pub status: SolveStatus,
-    /// Hildreth sweeps performed.
+    /// Iterations of the QP solver: Hildreth sweeps, or active-set changes (0 when the
+    /// unconstrained optimum was feasible).
     pub iterations: usize,
     /// Indices of the active constraint rows (ordered as in the module docs).
     pub active: &'a [usize],

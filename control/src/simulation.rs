@@ -5,9 +5,12 @@
 //! fourth-order Runge–Kutta method with `substeps` equal steps per sample. The force is
 //! held constant over each sample (zero-order hold). A continuous state-space plant is
 //! integrated the same way; a discrete one is iterated once per sample.
+//!
+//! A run's reference is a [`ReferenceSchedule`]: piecewise constant in time, from a
+//! scenario's set-point changes.
 
 use nalgebra::{DMatrix, DVector};
-use zmpc_proto::Plant;
+use zmpc_proto::{Plant, SetPointChange};
 
 use crate::error::ConfigError;
 use crate::plant::{CartPendulum, linear_model};
@@ -93,6 +96,39 @@ impl SimulatedPlant {
     }
 }
 
+/// The angle past which a simulated pendulum counts as fallen, in rad (about 20°): the
+/// fault study, the load carts and the tests judge a fall by it.
+pub const FALL_ANGLE: f64 = 0.35;
+
+/// The piecewise-constant reference of a scenario.
+#[derive(Debug, Clone)]
+pub struct ReferenceSchedule {
+    /// The changes, in increasing `t_from`.
+    changes: Vec<SetPointChange>,
+    /// Tolerance on comparing a sample time k·ts with a `t_from`, so that a change at
+    /// t = 1.0 takes effect at k = 10 with ts = 0.1 despite rounding of k·ts.
+    time_tolerance: f64,
+}
+
+impl ReferenceSchedule {
+    /// The schedule of `changes` sampled with period `ts`.
+    pub fn new(changes: &[SetPointChange], ts: f64) -> Self {
+        Self {
+            changes: changes.to_vec(),
+            time_tolerance: 1e-9 * ts,
+        }
+    }
+
+    /// r(t): the value of the last change with t_from ≤ t, or 0 before the first.
+    pub fn value_at(&self, t: f64) -> f64 {
+        self.changes
+            .iter()
+            .take_while(|change| change.t_from <= t + self.time_tolerance)
+            .last()
+            .map_or(0.0, |change| change.value)
+    }
+}
+
 /// One classic RK4 step of length `dt` for a 4-state system.
 fn rk4(x: &[f64; 4], dt: f64, derivative: impl Fn(&[f64; 4]) -> [f64; 4]) -> [f64; 4] {
     let shifted = |base: &[f64; 4], slope: &[f64; 4], scale: f64| std::array::from_fn(|i| base[i] + slope[i] * scale);
@@ -107,6 +143,27 @@ fn rk4(x: &[f64; 4], dt: f64, derivative: impl Fn(&[f64; 4]) -> [f64; 4]) -> [f6
 mod tests {
     use super::*;
     use zmpc_proto::{CartPendulumParams, StateSpace};
+
+    #[test]
+    fn schedule_switches_exactly_at_the_sample() {
+        let schedule = ReferenceSchedule::new(
+            &[
+                SetPointChange {
+                    t_from: 1.0,
+                    value: 1.0,
+                },
+                SetPointChange {
+                    t_from: 8.0,
+                    value: 0.0,
+                },
+            ],
+            0.1,
+        );
+        assert_eq!(schedule.value_at(0.0), 0.0);
+        assert_eq!(schedule.value_at(9.0 * 0.1), 0.0);
+        assert_eq!(schedule.value_at(10.0 * 0.1), 1.0);
+        assert_eq!(schedule.value_at(80.0 * 0.1), 0.0);
+    }
 
     #[test]
     fn rk4_is_fourth_order_on_the_nonlinear_pendulum() {

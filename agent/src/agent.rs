@@ -1,7 +1,7 @@
 //! The edge agent: runs a plant closed loop against the controller on the server.
 //!
 //! Each sample it measures the plant, sends the Measurement (by query or on the stream)
-//! and applies what its [`Policy`] decides (`crate::policy`). The default, two-stage,
+//! and applies what its [`Policy`] decides (`zmpc_client::EdgePolicy`). The default, two-stage,
 //! waits for the Command up to a deadline (default 0.5·ts); on a timeout or an error it
 //! falls back in two stages: the next element of the last command's `u_plan`, then,
 //! once that is used up, the local gain law from the SessionInfo. A command that
@@ -15,30 +15,21 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
+use hdrhistogram::Histogram;
 use tokio::sync::{Notify, mpsc};
 use tokio::time::Instant;
-use zmpc_control::simulation::SimulatedPlant;
+use zmpc_client::{Client, ClientError, EdgePolicy, LinkMode, MAX_LEAD, Policy, SessionLink, StreamReply};
+use zmpc_control::{ReferenceSchedule, SimulatedPlant};
 use zmpc_proto::{Command, Measurement, Scenario, SessionConfig, SessionInfo};
 
-use crate::client::{Client, ClientError, SessionLink, StreamReply, client_config_from, set_low_latency};
 use crate::plant::{ExecBridge, Plant, PlantError};
-use crate::policy::{EdgePolicy, MAX_LEAD, Policy};
-use crate::scenario::{self, ReferenceSchedule, ScenarioError};
+use crate::scenario::{self, ScenarioError};
 use crate::simulate::{Sample, Trajectory, state_names};
 
 /// Commands queued between the link and the loop.
 const REPLY_QUEUE: usize = 256;
 /// Sent Measurements remembered to time their Commands.
 const SENT_WINDOW: usize = 64;
-
-/// How Measurements reach the server.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum Mode {
-    /// Publish on `measurement`, receive on `command`.
-    Stream,
-    /// One `step` query per sample.
-    Query,
-}
 
 /// Which plant the agent drives.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -69,7 +60,7 @@ pub struct AgentOptions {
     /// A controller config that replaces the scenario's.
     pub config: Option<SessionConfig>,
     /// Stream or query.
-    pub mode: Mode,
+    pub mode: LinkMode,
     /// Pace samples by the wall clock.
     pub realtime: bool,
     /// Wait at most this long for each Command (default 0.5·ts).
@@ -95,7 +86,7 @@ impl AgentOptions {
             session_id: session_id.into(),
             scenario,
             config: None,
-            mode: Mode::Stream,
+            mode: LinkMode::Stream,
             realtime: false,
             deadline: None,
             plant: PlantSpec::Simulated,
@@ -128,17 +119,15 @@ pub struct AgentReport {
     /// Every sample, as in `simulate`.
     pub trajectory: Trajectory,
     /// Round-trip times of the Commands that arrived in time, in ns.
-    pub round_trip_ns: Vec<u64>,
+    pub round_trip_ns: Histogram<u64>,
     /// The SessionInfo the server returned.
     pub info: SessionInfo,
 }
 
 impl AgentReport {
-    /// Round-trip percentile p ∈ [0, 1], in µs.
-    pub fn round_trip_us(&self, p: f64) -> Option<f64> {
-        let mut sorted = self.round_trip_ns.clone();
-        sorted.sort_unstable();
-        (!sorted.is_empty()).then(|| sorted[((sorted.len() - 1) as f64 * p).round() as usize] as f64 / 1e3)
+    /// Round-trip quantile q ∈ [0, 1], in µs.
+    pub fn round_trip_us(&self, q: f64) -> Option<f64> {
+        (!self.round_trip_ns.is_empty()).then(|| self.round_trip_ns.value_at_quantile(q) as f64 / 1e3)
     }
 }
 
@@ -156,6 +145,13 @@ impl std::fmt::Display for AgentReport {
     }
 }
 
+/// An empty histogram of round-trip times in ns: three significant digits, growing to
+/// the largest time recorded (so `record` cannot fail on a duration in ns; note that
+/// `saturating_record` would not grow it).
+pub fn round_trip_histogram() -> Histogram<u64> {
+    Histogram::new(3).expect("3 significant digits are within hdrhistogram's range")
+}
+
 /// Attempts at configuring the session before giving up, and the wait for each.
 const CONFIGURE_ATTEMPTS: u32 = 5;
 const CONFIGURE_TIMEOUT: Duration = Duration::from_secs(2);
@@ -166,7 +162,7 @@ const CONFIGURE_RETRY_PAUSE: Duration = Duration::from_millis(200);
 async fn configure(client: &Client, id: &str, config: &SessionConfig) -> Result<SessionInfo, ClientError> {
     let mut attempt = 1;
     loop {
-        match client.configure(id, config, CONFIGURE_TIMEOUT).await {
+        match client.configure(id, config).await {
             Err(ClientError::Timeout(_) | ClientError::NoReply) if attempt < CONFIGURE_ATTEMPTS => {
                 tracing::warn!(session = %id, attempt, "no answer to configure; trying again");
                 attempt += 1;
@@ -254,11 +250,15 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
     let ts = scenario.session.ts;
     let deadline = options.deadline.unwrap_or_else(|| Duration::from_secs_f64(0.5 * ts));
 
-    let mut zenoh_config = client_config_from(options.zenoh_config.as_deref(), &options.connect)?;
-    if options.low_latency {
-        set_low_latency(&mut zenoh_config)?;
+    let mut builder = Client::builder()
+        .endpoints(options.connect.iter().cloned())
+        .prefix(options.prefix.as_str())
+        .timeout(CONFIGURE_TIMEOUT)
+        .low_latency(options.low_latency);
+    if let Some(file) = &options.zenoh_config {
+        builder = builder.zenoh_config_file(file);
     }
-    let client = Client::open(zenoh_config, &options.prefix).await?;
+    let client = builder.connect().await?;
     let info = configure(&client, &options.session_id, &scenario.session).await?;
     for warning in &info.warnings {
         tracing::warn!(session = %options.session_id, %warning, "configuration warning");
@@ -275,10 +275,12 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
         Policy::TwoStage => deadline,
         _ => Duration::from_secs_f64(ts * MAX_LEAD as f64).max(deadline),
     };
-    let link = Arc::new(match options.mode {
-        Mode::Query => SessionLink::Query(client.stepper(&options.session_id, query_timeout).await?),
-        Mode::Stream => SessionLink::Stream(client.stream(&options.session_id).await?),
-    });
+    let link = Arc::new(
+        client
+            .with_timeout(query_timeout)
+            .link(&options.session_id, options.mode)
+            .await?,
+    );
     let (reply_sender, mut replies) = mpsc::channel(REPLY_QUEUE);
     start_replies(&link, reply_sender.clone());
     let simulated = SimulatedPlant::new(&scenario.session.plant)?;
@@ -295,7 +297,7 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
 
     let schedule = ReferenceSchedule::new(&scenario.reference, ts);
     let mut samples = Vec::with_capacity(scenario.steps);
-    let mut round_trip_ns = Vec::with_capacity(scenario.steps);
+    let mut round_trip_ns = round_trip_histogram();
     let mut sent_at: VecDeque<(u64, Instant)> = VecDeque::with_capacity(SENT_WINDOW);
     if let Some(loop_started) = &options.loop_started {
         loop_started.notify_one();
@@ -343,7 +345,7 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
                         catch_up(&mut plant, policy.force(), &mut held_since, now, ts);
                     }
                     if let Some(&(_, sent)) = sent_at.iter().find(|(s, _)| *s == command.seq) {
-                        round_trip_ns.push(now.duration_since(sent).as_nanos() as u64);
+                        let _ = round_trip_ns.record(now.duration_since(sent).as_nanos() as u64);
                     }
                     policy.on_command(clock(now), &command);
                     if !options.realtime && command.seq == seq {

@@ -22,8 +22,7 @@ use super::network::{NetworkModel, OutageClass};
 use super::proxy::{self, FaultClock, FaultSpec, ProxyCounts};
 use super::rng::Draws;
 use super::sim::{RunOutcome, Task, has_fallen};
-use crate::agent::{self, AgentError, AgentOptions};
-use crate::simulate::Trajectory;
+use zmpc_agent::{AgentError, AgentOptions, Trajectory};
 
 /// How long after the first sample the proxy's faults begin. Zenoh sends the
 /// declarations of a session (key expressions, subscribers) once, over the same
@@ -163,7 +162,7 @@ pub async fn real_run(
         loop_started: Some(loop_started),
         ..AgentOptions::new(vec![format!("udp/{listen}")], session, scenario(cell, variant, task))
     };
-    let report = agent::run(&options).await;
+    let report = zmpc_agent::run(&options).await;
     let _ = stop.send(true);
     let counts = proxy.await.map_err(|join| std::io::Error::other(join.to_string()))??;
     let report = report?;

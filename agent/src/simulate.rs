@@ -4,10 +4,11 @@
 //! over [t, t + ts), and that step's cost, status and iterations. The plant is then
 //! advanced by one sample with `substeps` RK4 steps.
 
-use zmpc_control::{ConfigError, Controller, Reference, SolveStatus, StepError, simulation::SimulatedPlant};
+use zmpc_client::Source;
+use zmpc_control::{ConfigError, Controller, Reference, ReferenceSchedule, SimulatedPlant, SolveStatus, StepError};
 use zmpc_proto::{Plant, Scenario};
 
-use crate::scenario::{self, ReferenceSchedule, ScenarioError};
+use crate::scenario::{self, ScenarioError};
 
 /// One sample of a closed-loop run.
 #[derive(Debug, Clone, PartialEq)]
@@ -28,58 +29,11 @@ pub struct Sample {
     pub cost: Option<f64>,
     /// Where the force came from: the controller (with its solve status) or a fallback.
     pub source: Source,
-    /// Hildreth sweeps (0 for a fallback).
+    /// Iterations of the QP solver: Hildreth sweeps or active-set changes (0 for a
+    /// fallback).
     pub iterations: usize,
     /// Largest constraint violation of the solution.
     pub violation: f64,
-}
-
-/// Where the force of one sample came from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Source {
-    /// The MPC controller, with the status of its QP solve.
-    Controller(SolveStatus),
-    /// Fallback stage 1: the next element of the last command's `u_plan`.
-    PlanBuffer,
-    /// Fallback stage 2: the local unconstrained gain law.
-    GainLaw,
-    /// No new force this sample: the last one is held (the hold-last policy).
-    Held,
-}
-
-impl Source {
-    /// The CSV `status` column: the solve status, `fallback_plan` or `fallback_law`.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Source::Controller(status) => status.as_str(),
-            Source::PlanBuffer => "fallback_plan",
-            Source::GainLaw => "fallback_law",
-            Source::Held => "fallback_hold",
-        }
-    }
-}
-
-impl Source {
-    /// The sources in the order of the reports' columns: controller, plan, gain law, held.
-    pub fn slot(self) -> usize {
-        match self {
-            Source::Controller(_) => 0,
-            Source::PlanBuffer => 1,
-            Source::GainLaw => 2,
-            Source::Held => 3,
-        }
-    }
-
-    /// Whether the force came from a fallback stage (plan or gain law).
-    pub fn is_fallback(self) -> bool {
-        matches!(self, Source::PlanBuffer | Source::GainLaw)
-    }
-}
-
-impl std::fmt::Display for Source {
-    fn fmt(&self, formatter: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        formatter.write_str(self.as_str())
-    }
 }
 
 /// A whole closed-loop run.

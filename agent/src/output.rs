@@ -33,6 +33,55 @@ pub fn write_csv(trajectory: &Trajectory, mut out: impl Write) -> io::Result<()>
     out.flush()
 }
 
+/// Why the outputs of a run could not be written.
+#[derive(Debug, thiserror::Error)]
+pub enum OutputError {
+    /// The CSV file could not be created or written.
+    #[error("cannot write {path}: {source}")]
+    Csv {
+        /// The CSV file.
+        path: PathBuf,
+        /// The IO error.
+        source: io::Error,
+    },
+    /// A figure could not be drawn.
+    #[error(transparent)]
+    Plot(#[from] PlotError),
+}
+
+/// What [`write_outputs`] wrote.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct WrittenOutputs {
+    /// The CSV file, if one was asked for.
+    pub csv: Option<PathBuf>,
+    /// The SVG figures.
+    pub figures: Vec<PathBuf>,
+}
+
+/// Writes the trajectory CSV to `csv` and the figures into `figures_dir`, each when
+/// asked for.
+pub fn write_outputs(
+    trajectory: &Trajectory,
+    csv: Option<&Path>,
+    figures_dir: Option<&Path>,
+    title: &str,
+) -> Result<WrittenOutputs, OutputError> {
+    let mut written = WrittenOutputs::default();
+    if let Some(path) = csv {
+        let csv_error = |source| OutputError::Csv {
+            path: path.to_path_buf(),
+            source,
+        };
+        let file = std::fs::File::create(path).map_err(csv_error)?;
+        write_csv(trajectory, io::BufWriter::new(file)).map_err(csv_error)?;
+        written.csv = Some(path.to_path_buf());
+    }
+    if let Some(dir) = figures_dir {
+        written.figures = write_figures(trajectory, dir, title)?;
+    }
+    Ok(written)
+}
+
 /// Why the figures could not be drawn.
 #[derive(Debug, thiserror::Error)]
 #[error("cannot draw {path}: {reason}")]

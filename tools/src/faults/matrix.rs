@@ -10,7 +10,7 @@ use zmpc_proto::SessionConfig;
 use super::network::{Conditions, OutageClass};
 use super::sim::{self, RunOutcome, Task};
 use crate::load::load_config;
-use crate::policy::Policy;
+use zmpc_client::Policy;
 
 /// Outages per run in the link-outage cells.
 pub const LINK_OUTAGES_PER_RUN: usize = 3;
@@ -272,7 +272,7 @@ pub fn markdown_tables(results: &[CellResult]) -> String {
         "max |θ| is the largest of any run (a fallen run stops just past {} rad); RMS is the mean \
          tracking RMS of the runs that stood; the last four columns are the share of samples whose \
          force came from the server's Command, the buffered plan, the local gain law, or was held.\n",
-        sim::FALL_ANGLE
+        zmpc_control::FALL_ANGLE
     );
     let _ = writeln!(
         out,

@@ -1,0 +1,194 @@
+//! The `zmpc-agent` command line.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use zmpc_client::{DEFAULT_ENDPOINT, LinkMode, Policy};
+
+use crate::agent::{self, AgentOptions, PlantSpec};
+use crate::{output, scenario, simulate};
+
+/// The zmpc edge agent.
+#[derive(Debug, Parser)]
+#[command(name = "zmpc-agent", version, about)]
+pub struct Cli {
+    /// What to do.
+    #[command(subcommand)]
+    pub command: AgentCommand,
+}
+
+/// The subcommands.
+#[derive(Debug, Subcommand)]
+pub enum AgentCommand {
+    /// Runs a scenario closed loop offline: the nonlinear plant (5)–(6) by RK4, the
+    /// controller in process.
+    Simulate(SimulateArgs),
+    /// Runs the edge agent: a plant closed loop against the controller on a zmpc server.
+    Run(RunArgs),
+}
+
+/// Arguments of `zmpc-agent run`.
+#[derive(Debug, clap::Args)]
+pub struct RunArgs {
+    /// Zenoh endpoint of the server or a router (repeatable). Default:
+    /// tcp/127.0.0.1:7447, unless a --zenoh-config file sets connect endpoints.
+    #[arg(long)]
+    pub connect: Vec<String>,
+    /// A zenoh configuration file (JSON5): credentials, TLS (see
+    /// deploy/agent-cart-1.json5). The agent always runs in client mode.
+    #[arg(long = "zenoh-config", value_name = "FILE")]
+    pub zenoh_config: Option<PathBuf>,
+    /// Opt-in low-latency mode: zenoh's low-latency transport with QoS off, in effect
+    /// when the server runs with --low-latency too (docs/benchmarks.md).
+    #[arg(long = "low-latency")]
+    pub low_latency: bool,
+    /// The session id to configure and drive, [A-Za-z0-9_-]{1,64}.
+    #[arg(long)]
+    pub session: String,
+    /// A controller configuration JSON file; replaces the scenario's `session`.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// A built-in scenario or a scenario JSON file.
+    #[arg(long, default_value = "paper-constrained")]
+    pub scenario: String,
+    /// How measurements reach the server.
+    #[arg(long, default_value = "stream")]
+    pub mode: LinkMode,
+    /// Pace samples by the wall clock (otherwise as fast as replies come).
+    #[arg(long)]
+    pub realtime: bool,
+    /// Deadline for each command, in ms (default 0.5·ts).
+    #[arg(long = "deadline-ms")]
+    pub deadline_ms: Option<f64>,
+    /// The plant: `sim` (the scenario's, simulated) or `exec:CMD` (a bridge process
+    /// speaking JSON lines; see docs/protocol.md).
+    #[arg(long, default_value = "sim")]
+    pub plant: String,
+    /// Key prefix of the service.
+    #[arg(long, default_value = "zmpc")]
+    pub prefix: String,
+    /// What to do with late and lost Commands (see docs/reliability.md).
+    #[arg(long, default_value = "two-stage")]
+    pub policy: Policy,
+    /// Where to write the trajectory CSV.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// A directory to write SVG figures into.
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+}
+
+impl RunArgs {
+    /// Validates the raw arguments into the agent's options.
+    pub fn options(&self) -> anyhow::Result<AgentOptions> {
+        let scenario = scenario::load(&self.scenario)?;
+        let config = match &self.config {
+            Some(path) => {
+                let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+                Some(
+                    zmpc_proto::decode_json(&bytes, usize::MAX)
+                        .with_context(|| format!("config {}", path.display()))?,
+                )
+            }
+            None => None,
+        };
+        let plant = match self.plant.as_str() {
+            "sim" => PlantSpec::Simulated,
+            other => match other.strip_prefix("exec:") {
+                Some(command) if !command.trim().is_empty() => PlantSpec::Exec(command.to_string()),
+                _ => anyhow::bail!("--plant must be `sim` or `exec:CMD`, got {other:?}"),
+            },
+        };
+        let deadline = match self.deadline_ms {
+            Some(ms) if ms.is_finite() && ms > 0.0 => Some(std::time::Duration::from_secs_f64(ms / 1e3)),
+            Some(ms) => anyhow::bail!("--deadline-ms must be positive, got {ms}"),
+            None => None,
+        };
+        zmpc_proto::validate_session_id(&self.session)?;
+        Ok(AgentOptions {
+            connect: if self.connect.is_empty() && self.zenoh_config.is_none() {
+                vec![DEFAULT_ENDPOINT.to_string()]
+            } else {
+                self.connect.clone()
+            },
+            zenoh_config: self.zenoh_config.clone(),
+            low_latency: self.low_latency,
+            prefix: self.prefix.clone(),
+            session_id: self.session.clone(),
+            scenario,
+            config,
+            mode: self.mode,
+            realtime: self.realtime,
+            deadline,
+            plant,
+            policy: self.policy,
+            loop_started: None,
+        })
+    }
+}
+
+/// Arguments of `zmpc-agent simulate`.
+#[derive(Debug, clap::Args)]
+pub struct SimulateArgs {
+    /// A built-in scenario (paper-unconstrained, paper-constrained, paper-bounded) or
+    /// the path of a scenario JSON file.
+    #[arg(long)]
+    pub scenario: String,
+    /// Where to write the trajectory CSV.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// A directory to write SVG figures into (position, angle, force, cost).
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+}
+
+/// Parses the process arguments and runs the command.
+pub fn main() -> anyhow::Result<()> {
+    match Cli::parse().command {
+        AgentCommand::Simulate(args) => run_simulate(&args),
+        AgentCommand::Run(args) => {
+            let options = args.options()?;
+            let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+            let report = runtime.block_on(agent::run(&options))?;
+            println!("session            {} ({} mode)", options.session_id, options.mode);
+            println!("{report}");
+            print_outputs(&output::write_outputs(
+                &report.trajectory,
+                args.out.as_deref(),
+                args.plot.as_deref(),
+                &options.session_id,
+            )?);
+            Ok(())
+        }
+    }
+}
+
+/// Says where the outputs of a run went.
+pub fn print_outputs(written: &output::WrittenOutputs) {
+    if let Some(csv) = &written.csv {
+        println!("trajectory         {}", csv.display());
+    }
+    for figure in &written.figures {
+        println!("figure             {}", figure.display());
+    }
+}
+
+/// `zmpc-agent simulate`: writes the CSV and figures and prints a summary.
+pub fn run_simulate(args: &SimulateArgs) -> anyhow::Result<()> {
+    let scenario = scenario::load(&args.scenario)?;
+    let trajectory = simulate::simulate(&scenario)?;
+    let title = scenario_title(&args.scenario);
+    let written = output::write_outputs(&trajectory, Some(&args.out), args.plot.as_deref(), &title)
+        .with_context(|| format!("scenario {}", args.scenario))?;
+    println!("scenario           {}", args.scenario);
+    println!("{}", simulate::Summary::of(&trajectory));
+    print_outputs(&written);
+    Ok(())
+}
+
+fn scenario_title(name_or_path: &str) -> String {
+    Path::new(name_or_path)
+        .file_stem()
+        .map_or_else(|| name_or_path.to_string(), |stem| stem.to_string_lossy().into_owned())
+}

@@ -1,0 +1,28 @@
+//! zmpc-agent: the edge agent of zmpc and its offline tools.
+//!
+//! # Layout
+//! - `agent`: [`run`], a plant closed loop against the service, deciding what to apply
+//!   through `zmpc_client::EdgePolicy`; [`AgentOptions`] and [`AgentReport`].
+//! - `plant`: the simulated cart, or a bridge process (`exec:CMD`, JSON lines).
+//! - [`scenario`]: the built-in paper experiments and scenario files.
+//! - `simulate`: the offline closed loop ([`simulate()`]), a run's [`Trajectory`] of
+//!   [`Sample`]s, and its [`Summary`].
+//! - `output`: the trajectory CSV
+//!   (`k,t,r,x,xdot,theta,thetadot,u,du,cost,status,iterations`) and the SVG figures.
+//! - [`cli`]: the `zmpc-agent` command line; `src/main.rs` only calls it.
+//!
+//! Invariant: every wire or file format comes from `zmpc-proto`, every number from
+//! `zmpc-control`, every decision about a late Command from `zmpc-client`. This crate
+//! orchestrates and does the IO.
+
+mod agent;
+pub mod cli;
+mod output;
+mod plant;
+pub mod scenario;
+mod simulate;
+
+pub use agent::{AgentError, AgentOptions, AgentReport, PlantSpec, round_trip_histogram, run};
+pub use output::{OutputError, PlotError, WrittenOutputs, write_csv, write_figures, write_outputs};
+pub use plant::PlantError;
+pub use simulate::{Sample, SimulateError, Summary, Trajectory, simulate, state_names};

@@ -1,0 +1,5 @@
+//! `zmpc-load`: see `zmpc_tools::load::cli`.
+
+fn main() -> anyhow::Result<()> {
+    zmpc_tools::load::cli::main()
+}
