@@ -265,6 +265,8 @@ impl EdgePolicy {
     /// Sample `k` at time `now`: `state` is the measured x(k).
     pub fn on_sample(&mut self, k: u64, now: f64, state: &[f64], schedule: &ReferenceSchedule) -> SampleAction {
         self.sample = k;
+        // The force held over the last period, before any fallback replaces it now.
+        let held = self.u;
         let r = schedule.value_at(k as f64 * self.ts);
         let mut force = None;
         let target = match self.policy {
@@ -311,9 +313,10 @@ impl EdgePolicy {
             }
             // The server predicts: x(k), the force applied from k on, and the lead.
             Policy::ServerCompensated => (state.to_vec(), Some(self.u), u32::try_from(target - k).ok()),
-            // The force held over the last period (none before the first sample).
+            // The force held over the last period (none before the first sample): the
+            // server's u(k−1), also when a fallback takes over at this instant.
             Policy::HoldLast | Policy::TwoStage => {
-                (state.to_vec(), self.previous_state.is_some().then_some(self.u), None)
+                (state.to_vec(), self.previous_state.is_some().then_some(held), None)
             }
         };
         self.previous_state = Some(state.to_vec());
@@ -445,5 +448,157 @@ impl EdgePolicy {
         }
         let finite = self.predicted.iter().all(|x| x.is_finite());
         (if finite { self.predicted.clone() } else { state.to_vec() }, u)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use zmpc_control::Controller;
+    use zmpc_proto::SessionConfig;
+
+    /// The paper's session: ts = 0.1 s, so the two-stage deadline is at 0.05 s.
+    fn info() -> SessionInfo {
+        Controller::new(&SessionConfig::default()).expect("valid").info("t")
+    }
+
+    fn policy(kind: Policy) -> EdgePolicy {
+        EdgePolicy::new(kind, &info(), None, false, 4).expect("valid plant")
+    }
+
+    fn command(seq: u64, u: f64, u_plan: &[f64]) -> Command {
+        Command {
+            seq,
+            u,
+            du: 0.0,
+            u_plan: u_plan.to_vec(),
+            cost: 0.0,
+            status: SolveStatus::Unconstrained,
+            iterations: 0,
+            active: Vec::new(),
+            violation: 0.0,
+            solve_ns: 0,
+        }
+    }
+
+    fn at_rest() -> (Vec<f64>, ReferenceSchedule) {
+        (vec![0.0, 0.0, 0.01, 0.0], ReferenceSchedule::new(&[], 0.1))
+    }
+
+    #[test]
+    fn a_late_command_is_never_applied() {
+        let (state, schedule) = at_rest();
+        let mut edge = policy(Policy::TwoStage);
+        let action = edge.on_sample(0, 0.0, &state, &schedule);
+        assert_eq!(action.measurement.seq, 1);
+        assert_eq!(action.deadline, Some(0.05));
+        assert_eq!(edge.on_command(0.06, &command(1, 7.0, &[7.0, 8.0, 9.0])), None);
+        let fallback = edge.on_deadline(0.06, &state, &schedule).expect("a fallback force");
+        assert_eq!(edge.source(), Source::GainLaw);
+        assert_ne!(fallback, 7.0);
+        assert_eq!(edge.force(), fallback);
+        // Nor is it applied as the next sample's: its seq names sample 0.
+        edge.on_sample(1, 0.1, &state, &schedule);
+        assert_eq!(edge.on_command(0.11, &command(1, 7.0, &[7.0, 8.0, 9.0])), None);
+        assert!(edge.applied_command().is_none());
+    }
+
+    #[test]
+    fn a_command_in_time_is_applied_at_once() {
+        let (state, schedule) = at_rest();
+        let mut edge = policy(Policy::TwoStage);
+        edge.on_sample(0, 0.0, &state, &schedule);
+        assert_eq!(edge.on_command(0.01, &command(1, 3.0, &[3.0, 4.0, 5.0])), Some(3.0));
+        assert_eq!(edge.source(), Source::Controller(SolveStatus::Unconstrained));
+        assert_eq!(edge.applied_command().map(|applied| applied.seq), Some(1));
+        // The deadline then passes without effect.
+        assert_eq!(edge.on_deadline(0.05, &state, &schedule), None);
+        assert_eq!(edge.force(), 3.0);
+    }
+
+    #[test]
+    fn the_plan_is_used_before_the_gain_law() {
+        let (state, schedule) = at_rest();
+        let mut edge = policy(Policy::TwoStage);
+        edge.on_sample(0, 0.0, &state, &schedule);
+        edge.on_command(0.01, &command(1, 3.0, &[3.0, 4.0, 5.0]));
+        // Samples 1 and 2 get no Command: the rest of the plan, each at the deadline.
+        edge.on_sample(1, 0.1, &state, &schedule);
+        assert_eq!(edge.on_deadline(0.15, &state, &schedule), Some(4.0));
+        assert_eq!(edge.source(), Source::PlanBuffer);
+        // Already on a fallback: the next one is applied at the sample instant.
+        let action = edge.on_sample(2, 0.2, &state, &schedule);
+        assert_eq!(action.force, Some(5.0));
+        assert_eq!(edge.source(), Source::PlanBuffer);
+        assert_eq!(edge.on_deadline(0.25, &state, &schedule), None);
+        // The plan is used up: the gain law.
+        let action = edge.on_sample(3, 0.3, &state, &schedule);
+        assert_eq!(edge.source(), Source::GainLaw);
+        assert!(action.force.is_some_and(f64::is_finite));
+        // Every Measurement reports the force really applied over the last period.
+        assert_eq!(action.measurement.u_applied, Some(5.0));
+    }
+
+    #[test]
+    fn a_duplicate_or_older_seq_is_ignored() {
+        let (state, schedule) = at_rest();
+        let mut hold = policy(Policy::HoldLast);
+        hold.on_sample(0, 0.0, &state, &schedule);
+        hold.on_sample(1, 0.1, &state, &schedule);
+        assert_eq!(hold.on_command(0.11, &command(2, 2.0, &[2.0])), Some(2.0));
+        assert_eq!(hold.on_command(0.12, &command(2, 9.0, &[9.0])), None, "duplicate");
+        assert_eq!(hold.on_command(0.13, &command(1, 8.0, &[8.0])), None, "older");
+        assert_eq!(hold.force(), 2.0);
+
+        let mut two_stage = policy(Policy::TwoStage);
+        two_stage.on_sample(0, 0.0, &state, &schedule);
+        assert_eq!(two_stage.on_command(0.01, &command(1, 1.0, &[1.0, 1.5])), Some(1.0));
+        assert_eq!(two_stage.on_command(0.02, &command(1, 6.0, &[6.0])), None, "duplicate");
+        two_stage.on_sample(1, 0.1, &state, &schedule);
+        assert_eq!(two_stage.on_command(0.11, &command(1, 6.0, &[6.0])), None, "older");
+        assert_eq!(two_stage.force(), 1.0);
+    }
+
+    #[test]
+    fn a_non_finite_command_is_ignored() {
+        let (state, schedule) = at_rest();
+        let mut edge = policy(Policy::TwoStage);
+        edge.on_sample(0, 0.0, &state, &schedule);
+        assert_eq!(edge.on_command(0.01, &command(1, f64::NAN, &[0.0])), None);
+        assert_eq!(edge.on_command(0.01, &command(1, 1.0, &[f64::INFINITY])), None);
+        assert!(edge.on_deadline(0.05, &state, &schedule).is_some_and(f64::is_finite));
+    }
+
+    #[test]
+    fn the_lead_follows_the_round_trip() {
+        let (state, schedule) = at_rest();
+        let mut edge = policy(Policy::ServerCompensated);
+        let first = edge.on_sample(0, 0.0, &state, &schedule);
+        // Without a measured round trip, a lead of one sample.
+        assert_eq!((first.measurement.seq, first.measurement.lead), (2, Some(1)));
+        assert_eq!(edge.lead(), 1);
+        // Its Command comes back after 0.15 s: the lead becomes ⌈(0.15 + 0.001)/0.1⌉ = 2.
+        assert_eq!(edge.on_command(0.15, &command(2, 4.0, &[4.0, 5.0])), None);
+        assert_eq!(edge.lead(), 2);
+        // Sample 1 applies that Command, held for it, and asks for sample 3.
+        let second = edge.on_sample(1, 0.1, &state, &schedule);
+        assert_eq!(second.force, Some(4.0));
+        assert_eq!(edge.source(), Source::Controller(SolveStatus::Unconstrained));
+        assert_eq!((second.measurement.seq, second.measurement.lead), (4, Some(2)));
+        assert_eq!(second.measurement.u_applied, Some(4.0));
+        // A Command for a sample already past is not applied; its plan is kept.
+        edge.on_sample(2, 0.2, &state, &schedule);
+        assert_eq!(edge.on_command(0.35, &command(3, 9.0, &[9.0, 6.0])), None);
+        let third = edge.on_sample(3, 0.3, &state, &schedule);
+        assert_eq!(third.force, Some(6.0));
+        assert_eq!(edge.source(), Source::PlanBuffer);
+    }
+
+    #[test]
+    fn policies_parse_from_their_names() {
+        for policy in Policy::ALL {
+            assert_eq!(policy.as_str().parse::<Policy>(), Ok(policy));
+        }
+        assert!("two_stage".parse::<Policy>().is_err());
     }
 }
