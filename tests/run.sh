@@ -9,6 +9,9 @@ cd "$(dirname "$0")/.."
 echo "== formatting"
 cargo fmt --all -- --check
 
+echo "== clippy (every target, warnings are errors)"
+cargo clippy --workspace --all-targets --release --locked -- -D warnings
+
 echo "== Python environment: the reference derivation (numpy, scipy) and the zmpc package"
 if [ ! -x .venv/bin/python ]; then
     python3 -m venv .venv

@@ -98,10 +98,10 @@ pub fn validate(scenario: &Scenario) -> Result<(), ScenarioError> {
         );
     }
     let n_states = scenario.session.plant.n_states();
-    if let Some(x0) = &scenario.x0 {
-        if x0.len() != n_states || x0.iter().any(|value| !value.is_finite()) {
-            return field("x0", format!("must hold {n_states} finite numbers, got {x0:?}"));
-        }
+    if let Some(x0) = &scenario.x0
+        && (x0.len() != n_states || x0.iter().any(|value| !value.is_finite()))
+    {
+        return field("x0", format!("must hold {n_states} finite numbers, got {x0:?}"));
     }
     let mut last_t = f64::NEG_INFINITY;
     for (i, change) in scenario.reference.iter().enumerate() {

@@ -411,13 +411,13 @@ impl Controller {
         // Δx = x(k) − Am⁻¹(x(k) − Bm·u(k−1)).
         match (&self.am_inverse, continuous, samples_missed) {
             (_, true, _) => {
-                for i in 0..n {
-                    work.x_aug[i] = state[i] - self.memory.previous_state[i];
+                for ((delta, x), previous) in work.x_aug.iter_mut().zip(state).zip(&self.memory.previous_state) {
+                    *delta = x - previous;
                 }
             }
             (Some(am_inverse), false, true) => {
-                for i in 0..n {
-                    work.scratch_state[i] = state[i] - self.bm[i] * previous_u;
+                for ((scratch, x), b) in work.scratch_state.iter_mut().zip(state).zip(self.bm.iter()) {
+                    *scratch = x - b * previous_u;
                 }
                 for i in 0..n {
                     let previous: f64 = (0..n).map(|j| am_inverse[(i, j)] * work.scratch_state[j]).sum();

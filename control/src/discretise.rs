@@ -24,7 +24,8 @@ pub fn zero_order_hold(a: &DMatrix<f64>, b: &DVector<f64>, ts: f64) -> Option<(D
         .column_iter()
         .map(|column| column.iter().map(|value| value.abs()).sum::<f64>())
         .fold(0.0, f64::max);
-    if !(norm <= MAX_EXPONENT_NORM) {
+    // A NaN norm is refused too.
+    if norm.is_nan() || norm > MAX_EXPONENT_NORM {
         return None;
     }
     let exponential = block.exp();

@@ -49,8 +49,8 @@ pub fn prediction_matrices(model: &AugmentedModel, np: usize, nc: usize) -> (DMa
     // C·A^i, starting from C = [0 … 0 1].
     let mut c_power = RowDVector::zeros(n_aug);
     c_power[n_aug - 1] = 1.0;
-    for i in 0..np {
-        markov[i] = (&c_power * &model.b)[0];
+    for (i, h) in markov.iter_mut().enumerate() {
+        *h = (&c_power * &model.b)[0];
         c_power = &c_power * &model.a;
         F.set_row(i, &c_power);
     }

@@ -123,8 +123,10 @@ fn bad_configs_name_their_field() {
 
 #[test]
 fn non_finite_values_built_in_rust_are_refused() {
-    let mut config = SessionConfig::default();
-    config.rw = f64::NAN;
+    let config = SessionConfig {
+        rw: f64::NAN,
+        ..SessionConfig::default()
+    };
     assert!(matches!(Controller::new(&config), Err(ConfigError::Field { field, .. }) if field == "rw"));
     let mut config = SessionConfig::default();
     config.constraints.du = Some([f64::NEG_INFINITY, 1.0].into());
