@@ -220,21 +220,20 @@ pub async fn run(options: &LoadOptions) -> Result<LoadReport, ClientError> {
 
     // Configure every session first (at most 16 at a time), then start together. The
     // echo peer configures nothing: its carts' policies take the gains computed here.
-    let local_info = |id: &str| {
-        Controller::new(&config)
-            .map(|controller| controller.info(id))
-            .map_err(config_error)
+    let local_info = if options.echo {
+        Some(Controller::new(&config).map_err(config_error)?.info("load"))
+    } else {
+        None
     };
     let mut infos = Vec::with_capacity(options.sessions);
     for chunk in (0..options.sessions).collect::<Vec<_>>().chunks(16) {
         let mut pending = Vec::new();
         for &i in chunk {
-            let (client, config, id) = (client.clone(), config.clone(), format!("load-{i}"));
-            let echo = options.echo.then(|| local_info(&id));
+            let (client, config, local_info) = (client.clone(), config.clone(), local_info.clone());
             pending.push(tokio::spawn(async move {
-                match echo {
-                    Some(info) => info,
-                    None => client.configure(&id, &config).await,
+                match local_info {
+                    Some(info) => Ok(info),
+                    None => client.configure(&format!("load-{i}"), &config).await,
                 }
             }));
         }
