@@ -157,7 +157,10 @@ class Stream:
         self._replies: Deque[Union[Command, ZmpcError]] = collections.deque(maxlen=self._QUEUE_LIMIT)
         self._ready = threading.Condition()
         session = client._session
-        self._publisher = session.declare_publisher(client._key(session_id, "measurement"), express=True)
+        # Not express, as in the Rust client and for the server's Commands: zenoh batches
+        # only under back-pressure, so a lone Measurement still leaves at once
+        # (docs/benchmarks.md).
+        self._publisher = session.declare_publisher(client._key(session_id, "measurement"))
         self._subscriber = session.declare_subscriber(client._key(session_id, "command"), self._on_sample)
 
     def __enter__(self) -> "Stream":
