@@ -472,8 +472,9 @@ impl SessionHandle {
     }
 
     /// The Command answering the last Measurement sent on the stream, waiting at most
-    /// the client's timeout. Replies about older seqs are discarded, so a late command
-    /// is never returned; an error reply is [`ClientError::Server`].
+    /// the client's timeout. Replies about other seqs are discarded, so a late command
+    /// is never returned; an error reply is [`ClientError::Server`]. Before anything was
+    /// sent on the stream there is nothing to wait for: [`ClientError::Timeout`] at once.
     pub async fn recv(&mut self) -> Result<Command, ClientError> {
         let timeout = self.client.timeout;
         let (Some(stream), Some(seq)) = (&self.stream, self.last_seq) else {

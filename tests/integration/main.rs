@@ -13,4 +13,5 @@ mod fallback;
 mod load;
 mod model_vs_proxy;
 mod persistence;
+mod session_handle;
 mod step_paths;
