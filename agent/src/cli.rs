@@ -52,7 +52,7 @@ pub struct RunArgs {
     /// A built-in scenario or a scenario JSON file.
     #[arg(long, default_value = "paper-constrained")]
     pub scenario: String,
-    /// How measurements reach the server.
+    /// How measurements reach the server: `stream` or `query`.
     #[arg(long, default_value = "stream")]
     pub mode: LinkMode,
     /// Pace samples by the wall clock (otherwise as fast as replies come).
@@ -68,7 +68,8 @@ pub struct RunArgs {
     /// Key prefix of the service.
     #[arg(long, default_value = "zmpc")]
     pub prefix: String,
-    /// What to do with late and lost Commands (see docs/reliability.md).
+    /// What to do with late and lost Commands: `hold-last`, `two-stage`, `compensated`
+    /// or `server-compensated` (see docs/reliability.md).
     #[arg(long, default_value = "two-stage")]
     pub policy: Policy,
     /// Where to write the trajectory CSV.

@@ -60,7 +60,7 @@ pub struct LoadArgs {
     /// Duration of the run in seconds.
     #[arg(long, default_value_t = 10.0)]
     pub duration: f64,
-    /// How measurements reach the server.
+    /// How measurements reach the server: `stream` or `query`.
     #[arg(long, default_value = "stream")]
     pub mode: LinkMode,
     /// Also run the identical traffic against a `zmpc-load echo` peer started for it.
