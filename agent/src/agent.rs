@@ -127,7 +127,7 @@ pub struct AgentReport {
 impl AgentReport {
     /// Round-trip quantile q ∈ [0, 1], in µs.
     pub fn round_trip_us(&self, q: f64) -> Option<f64> {
-        (!self.round_trip_ns.is_empty()).then(|| self.round_trip_ns.value_at_quantile(q) as f64 / 1e3)
+        quantile_us(&self.round_trip_ns, q)
     }
 }
 
@@ -150,6 +150,11 @@ impl std::fmt::Display for AgentReport {
 /// `saturating_record` would not grow it).
 pub fn round_trip_histogram() -> Histogram<u64> {
     Histogram::new(3).expect("3 significant digits are within hdrhistogram's range")
+}
+
+/// The quantile q ∈ [0, 1] of a histogram of times in ns, in µs; `None` when empty.
+pub fn quantile_us(histogram: &Histogram<u64>, q: f64) -> Option<f64> {
+    (!histogram.is_empty()).then(|| histogram.value_at_quantile(q) as f64 / 1e3)
 }
 
 /// Attempts at configuring the session before giving up, and the wait for each.

@@ -22,7 +22,7 @@ mod plant;
 pub mod scenario;
 mod simulate;
 
-pub use agent::{AgentError, AgentOptions, AgentReport, PlantSpec, round_trip_histogram, run};
+pub use agent::{AgentError, AgentOptions, AgentReport, PlantSpec, quantile_us, round_trip_histogram, run};
 pub use output::{OutputError, PlotError, WrittenOutputs, write_csv, write_figures, write_outputs};
 pub use plant::PlantError;
 pub use simulate::{Sample, SimulateError, Summary, Trajectory, simulate, state_names};

@@ -20,7 +20,7 @@ use hdrhistogram::Histogram;
 use tokio::time::{Instant, MissedTickBehavior};
 use zenoh::Wait;
 use zenoh::pubsub::Publisher;
-use zmpc_agent::round_trip_histogram;
+use zmpc_agent::{quantile_us, round_trip_histogram};
 use zmpc_client::{Client, ClientError, EdgePolicy, LinkMode, Policy, SessionLink, set_low_latency};
 use zmpc_control::{Controller, FALL_ANGLE, ReferenceSchedule, SimulatedPlant};
 use zmpc_proto::{
@@ -106,7 +106,7 @@ impl LoadReport {
 
     /// A round-trip quantile q ∈ [0, 1], in µs.
     pub fn round_trip_us(&self, q: f64) -> Option<f64> {
-        (!self.round_trip_ns.is_empty()).then(|| self.round_trip_ns.value_at_quantile(q) as f64 / 1e3)
+        quantile_us(&self.round_trip_ns, q)
     }
 
     fn merge(&mut self, cart: CartStats) {
