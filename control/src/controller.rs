@@ -190,6 +190,9 @@ struct Workspace {
     scratch_state: Vec<f64>,
 }
 
+/// What a controller holds besides its arrays: the configuration, warnings and gains.
+const CONTROLLER_OVERHEAD_BYTES: usize = 256;
+
 /// An MPC controller for one plant: built once from a validated configuration, then
 /// stepped once per sample.
 #[derive(Debug, Clone)]
@@ -568,6 +571,25 @@ impl Controller {
         let n_aug = self.n_states + 1;
         let predictions = self.config.np * n_aug * (1 + self.state_predictions.len());
         predictions + 2 * rows * self.config.nc + rows * rows * self.config.solver.max_iterations
+    }
+
+    /// An estimate of the heap bytes this controller holds, from its dimensions: every
+    /// matrix and buffer it keeps, of which the dual Hessian (rows × rows) dominates large
+    /// sessions. It lets a host budget memory per session before accepting one; a test
+    /// checks it against the bytes actually allocated.
+    pub fn footprint_bytes(&self) -> usize {
+        let (n, nc, np) = (self.n_states, self.config.nc, self.config.np);
+        let (aug, rows) = (n + 1, self.qp.n_constraints());
+        let plant = 3 * n * n + 3 * n + aug * aug + aug;
+        let predictions = (1 + self.state_predictions.len()) * np * aug + 2 * np * nc;
+        let set_point = nc * aug + aug * aug + nc * nc + 2 * nc + aug;
+        let dual = rows * rows + 2 * rows * nc + nc * nc;
+        // The solver's buffers: Hildreth's four row vectors, or the active set's row
+        // vectors, its (nc+1)² factor and its working sets.
+        let solver = 5 * rows + (nc + 1) * (nc + 1) + 7 * (nc + 1);
+        let workspace = 2 * aug + 3 * np + 3 * nc + rows + 2 * n;
+        let words = plant + predictions + set_point + dual + solver + workspace;
+        words * std::mem::size_of::<f64>() + CONTROLLER_OVERHEAD_BYTES
     }
 
     /// Forgets x(k−1) and u(k−1): the next step takes Δx = 0 and u(k−1) = 0.

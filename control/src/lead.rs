@@ -31,6 +31,8 @@ pub struct LeadPredictor {
     /// Ring of (seq, u_plan): slot seq % capacity; `None` when empty.
     seqs: Vec<Option<u64>>,
     plans: Vec<Vec<f64>>,
+    /// The length of a plan.
+    nc: usize,
     /// The predicted state.
     predicted: Vec<f64>,
 }
@@ -46,7 +48,16 @@ impl LeadPredictor {
             ts,
             seqs: vec![None; capacity],
             plans: vec![Vec::with_capacity(nc); capacity],
+            nc,
         })
+    }
+
+    /// An estimate of the heap bytes the predictor holds once its history is full: a
+    /// slot per remembered plan (its seq and a plan of nc forces) and the model's state.
+    pub fn footprint_bytes(&self) -> usize {
+        let word = std::mem::size_of::<f64>();
+        let slot = std::mem::size_of::<(Option<u64>, Vec<f64>)>() + self.nc * word;
+        self.plans.len() * slot + 2 * self.predicted.len() * word
     }
 
     /// Remembers the plan of the Command answering `seq`.

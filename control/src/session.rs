@@ -65,6 +65,14 @@ impl SessionController {
         &self.controller
     }
 
+    /// An estimate of the heap bytes this session controller holds: the controller's
+    /// (see [`Controller::footprint_bytes`]), the history of plans kept for `lead` and
+    /// the plan of the last Command.
+    pub fn footprint_bytes(&self) -> usize {
+        let last_plan = self.controller.config().nc * std::mem::size_of::<f64>();
+        self.controller.footprint_bytes() + self.lead.footprint_bytes() + last_plan
+    }
+
     /// The last Command answered, if any.
     pub fn last_command(&self) -> Option<&Command> {
         self.last_command.as_ref()
