@@ -95,7 +95,9 @@ def main() -> None:
     endpoint = f"tcp/127.0.0.1:{zenoh_port}"
     with tempfile.TemporaryDirectory() as data:
         server = subprocess.Popen(
-            [str(SERVER), "--listen", endpoint, "--http", f"127.0.0.1:{http_port}", "--data-dir", data],
+            # Back to back is far above a session's step rate: the limit is lifted.
+            [str(SERVER), "--listen", endpoint, "--http", f"127.0.0.1:{http_port}", "--data-dir", data,
+             "--step-rate-factor", "0"],
             stdin=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
         )

@@ -260,11 +260,17 @@ pub enum ErrorCode {
     Internal,
     /// HTTP only: the admin API needs `Authorization: Bearer <token>`.
     Unauthorized,
+    /// A new or larger session would exceed the server's session quota (`--max-sessions`)
+    /// or its session memory budget (`--session-memory-mib`); nothing was changed.
+    QuotaExceeded,
+    /// The session is stepped faster than its limit (`--step-rate-factor` / ts, with
+    /// `--step-burst`); the step was not solved.
+    RateLimited,
 }
 
 impl ErrorCode {
     /// Every code, in a fixed order.
-    pub const ALL: [ErrorCode; 9] = [
+    pub const ALL: [ErrorCode; 11] = [
         ErrorCode::BadRequest,
         ErrorCode::BadMeasurement,
         ErrorCode::BadConfig,
@@ -274,6 +280,8 @@ impl ErrorCode {
         ErrorCode::PayloadTooLarge,
         ErrorCode::Internal,
         ErrorCode::Unauthorized,
+        ErrorCode::QuotaExceeded,
+        ErrorCode::RateLimited,
     ];
 
     /// The code as written on the wire.
@@ -288,6 +296,8 @@ impl ErrorCode {
             ErrorCode::PayloadTooLarge => "payload_too_large",
             ErrorCode::Internal => "internal",
             ErrorCode::Unauthorized => "unauthorized",
+            ErrorCode::QuotaExceeded => "quota_exceeded",
+            ErrorCode::RateLimited => "rate_limited",
         }
     }
 }

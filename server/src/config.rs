@@ -6,6 +6,10 @@ use std::path::PathBuf;
 
 use zmpc_proto::KeySpace;
 
+use crate::limits::{
+    DEFAULT_MAX_SESSIONS, DEFAULT_SESSION_MEMORY_MIB, DEFAULT_STEP_BURST, DEFAULT_STEP_RATE_FACTOR, Limits,
+};
+
 /// The zenoh mode of the server's session.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum ZenohMode {
@@ -72,6 +76,23 @@ pub struct ServerArgs {
     /// File holding the admin token for the HTTP API (else $ZMPC_ADMIN_TOKEN).
     #[arg(long = "admin-token-file", value_name = "FILE")]
     pub admin_token_file: Option<PathBuf>,
+    /// Most sessions this server hosts; a config for one more is refused with
+    /// `quota_exceeded`.
+    #[arg(long = "max-sessions", value_name = "N", default_value_t = DEFAULT_MAX_SESSIONS)]
+    pub max_sessions: usize,
+    /// Memory, in MiB, that all sessions together may hold by their estimate (the QP
+    /// matrices dominate: about 10 MiB for the largest session accepted); a config that
+    /// would exceed it is refused with `quota_exceeded`.
+    #[arg(long = "session-memory-mib", value_name = "MIB", default_value_t = DEFAULT_SESSION_MEMORY_MIB)]
+    pub session_memory_mib: usize,
+    /// A session may step at most F/ts times per second on average (ts its sample
+    /// period); faster steps are refused with `rate_limited`. 0 lifts the limit, for
+    /// runs that step faster than real time on purpose.
+    #[arg(long = "step-rate-factor", value_name = "F", default_value_t = DEFAULT_STEP_RATE_FACTOR)]
+    pub step_rate_factor: f64,
+    /// Steps a session may take back to back beyond its average rate.
+    #[arg(long = "step-burst", value_name = "N", default_value_t = DEFAULT_STEP_BURST)]
+    pub step_burst: u32,
     /// Run the demo: this server plus an edge agent running the paper's constrained
     /// scenario against it over Zenoh TCP, then stop.
     #[cfg(feature = "demo")]
@@ -119,6 +140,8 @@ pub struct ServerConfig {
     pub data_dir: PathBuf,
     /// The admin token, if any. Never logged.
     pub admin_token: Option<String>,
+    /// What the sessions may use.
+    pub limits: Limits,
 }
 
 /// The default zenoh listen endpoint of the embedded router.
@@ -171,6 +194,7 @@ impl ServerConfig {
                 }),
             })
             .collect::<Result<Vec<_>, _>>()?;
+        let limits = limits_of(args)?;
         let listen = if args.listen.is_empty() && args.zenoh_config.is_none() {
             vec![DEFAULT_LISTEN.to_string()]
         } else {
@@ -187,6 +211,7 @@ impl ServerConfig {
             http,
             data_dir: args.data_dir.clone(),
             admin_token,
+            limits,
         })
     }
 
@@ -223,6 +248,37 @@ impl ServerConfig {
     }
 }
 
+/// The limits the flags set.
+fn limits_of(args: &ServerArgs) -> Result<Limits, ConfigError> {
+    if args.max_sessions == 0 {
+        return Err(ConfigError::Flag {
+            flag: "max-sessions",
+            reason: "must be at least 1".to_string(),
+        });
+    }
+    let session_memory_bytes = args
+        .session_memory_mib
+        .checked_mul(1 << 20)
+        .filter(|bytes| *bytes > 0)
+        .ok_or_else(|| ConfigError::Flag {
+            flag: "session-memory-mib",
+            reason: format!("{} MiB is not a usable budget", args.session_memory_mib),
+        })?;
+    let factor = args.step_rate_factor;
+    if !factor.is_finite() || factor < 0.0 {
+        return Err(ConfigError::Flag {
+            flag: "step-rate-factor",
+            reason: format!("{factor} is not a finite factor ≥ 0 (0 lifts the limit)"),
+        });
+    }
+    Ok(Limits {
+        max_sessions: args.max_sessions,
+        session_memory_bytes,
+        step_rate_factor: (factor > 0.0).then_some(factor),
+        step_burst: args.step_burst,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -239,6 +295,7 @@ mod tests {
         assert_eq!(config.http.to_string(), "127.0.0.1:8080");
         assert_eq!(config.keys.prefix(), "zmpc");
         assert!(config.admin_token.is_none());
+        assert_eq!(config.limits, Limits::default());
         let zenoh = config.zenoh_config().expect("zenoh config");
         let text = format!("{zenoh}");
         assert!(text.contains("router"));
@@ -294,11 +351,39 @@ mod tests {
     }
 
     #[test]
+    fn limit_flags_set_the_limits() {
+        let flags = [
+            "--max-sessions",
+            "3",
+            "--session-memory-mib",
+            "64",
+            "--step-rate-factor",
+            "2.5",
+            "--step-burst",
+            "7",
+        ];
+        let config = ServerConfig::from_args(&args(&flags), None).expect("valid");
+        let expected = Limits {
+            max_sessions: 3,
+            session_memory_bytes: 64 << 20,
+            step_rate_factor: Some(2.5),
+            step_burst: 7,
+        };
+        assert_eq!(config.limits, expected);
+        let lifted = ServerConfig::from_args(&args(&["--step-rate-factor", "0"]), None).expect("valid");
+        assert_eq!(lifted.limits.step_rate_factor, None);
+    }
+
+    #[test]
     fn bad_flags_are_named() {
         for (flags, flag) in [
             (&["--prefix", "a/*"][..], "--prefix"),
             (&["--http", "localhost"][..], "--http"),
             (&["--zenoh-cfg", "no-colon"][..], "--zenoh-cfg"),
+            (&["--max-sessions", "0"][..], "--max-sessions"),
+            (&["--session-memory-mib", "0"][..], "--session-memory-mib"),
+            (&["--step-rate-factor=-1"][..], "--step-rate-factor"),
+            (&["--step-rate-factor", "inf"][..], "--step-rate-factor"),
         ] {
             let error = ServerConfig::from_args(&args(flags), None).expect_err("refused");
             assert!(error.to_string().starts_with(flag), "{error}");

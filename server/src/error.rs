@@ -47,6 +47,23 @@ pub enum ServiceError {
         /// The last answered seq.
         last: u64,
     },
+    /// Accepting the config would exceed a quota of the server; nothing was changed.
+    #[error("{0}")]
+    QuotaExceeded(String),
+    /// The session is stepped faster than its limit; the step was not solved.
+    #[error(
+        "session steps at most {per_second:.1} times per second with {burst} more back to back; \
+         retry in {} ms",
+        retry_after.as_millis().max(1)
+    )]
+    RateLimited {
+        /// The average rate admitted.
+        per_second: f64,
+        /// The steps admitted back to back above it.
+        burst: u32,
+        /// How long until a step is admitted again.
+        retry_after: std::time::Duration,
+    },
     /// The service itself failed; the details are logged, not sent.
     #[error("internal error")]
     Internal(String),
@@ -63,6 +80,8 @@ impl ServiceError {
             ServiceError::BadSessionId(_) => ErrorCode::BadSessionId,
             ServiceError::UnknownSession(_) => ErrorCode::UnknownSession,
             ServiceError::StaleMeasurement { .. } => ErrorCode::StaleMeasurement,
+            ServiceError::QuotaExceeded(_) => ErrorCode::QuotaExceeded,
+            ServiceError::RateLimited { .. } => ErrorCode::RateLimited,
             ServiceError::Internal(_) => ErrorCode::Internal,
         }
     }
@@ -122,6 +141,8 @@ impl Refused {
             ErrorCode::StaleMeasurement => StatusCode::CONFLICT,
             ErrorCode::PayloadTooLarge => StatusCode::PAYLOAD_TOO_LARGE,
             ErrorCode::Unauthorized => StatusCode::UNAUTHORIZED,
+            ErrorCode::QuotaExceeded => StatusCode::FORBIDDEN,
+            ErrorCode::RateLimited => StatusCode::TOO_MANY_REQUESTS,
             ErrorCode::Internal => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }

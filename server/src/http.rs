@@ -6,10 +6,10 @@
 //! | `GET /healthz` | liveness |
 //! | `GET /metrics` | Prometheus text |
 //! | `GET /api/v1/sessions` | lists sessions |
-//! | `PUT /api/v1/sessions/{id}` | config body; 201 created, 200 replaced |
+//! | `PUT /api/v1/sessions/{id}` | config body; 201 created, 200 replaced, 403 over a quota |
 //! | `GET /api/v1/sessions/{id}` | SessionInfo plus live stats |
 //! | `DELETE /api/v1/sessions/{id}` | removes the session, from the store too |
-//! | `POST /api/v1/sessions/{id}/step` | Measurement → Command |
+//! | `POST /api/v1/sessions/{id}/step` | Measurement → Command; 429 over the step rate |
 //! | `POST /api/v1/sessions/{id}/reset` | resets the controller state |
 //! | `GET /api/v1/openapi.json` | the OpenAPI spec, generated from the types |
 //!
@@ -154,7 +154,8 @@ async fn list_sessions(State(state): State<AppState>) -> Json<SessionList> {
     put, path = "/api/v1/sessions/{id}", request_body = zmpc_proto::SessionConfig,
     params(("id" = String, Path, description = "Session id, [A-Za-z0-9_-]{1,64}")),
     responses((status = 201, body = SessionInfo, description = "Created"), (status = 200, body = SessionInfo, description = "Replaced"),
-               (status = 400, body = ErrorReply), (status = 413, body = ErrorReply)),
+               (status = 400, body = ErrorReply), (status = 403, body = ErrorReply, description = "quota_exceeded"),
+               (status = 413, body = ErrorReply)),
     security(("bearer" = []))
 )]
 async fn put_session(
@@ -186,7 +187,8 @@ async fn delete_session(State(state): State<AppState>, Path(id): Path<String>) -
 #[utoipa::path(
     post, path = "/api/v1/sessions/{id}/step", request_body = zmpc_proto::Measurement, params(("id" = String, Path)),
     responses((status = 200, body = Command), (status = 400, body = ErrorReply), (status = 404, body = ErrorReply),
-               (status = 409, body = ErrorReply, description = "stale_measurement"), (status = 413, body = ErrorReply)),
+               (status = 409, body = ErrorReply, description = "stale_measurement"), (status = 413, body = ErrorReply),
+               (status = 429, body = ErrorReply, description = "rate_limited")),
     security(("bearer" = []))
 )]
 async fn step_session(
@@ -245,12 +247,14 @@ mod tests {
     use http_body_util::BodyExt;
     use tower::ServiceExt;
 
+    use crate::limits::Limits;
     use crate::metrics::Metrics;
     use crate::store::Store;
 
     fn app(dir: &std::path::Path, token: Option<&str>) -> Router {
         let store = Arc::new(Store::open(dir).expect("store"));
-        let registry = Arc::new(Registry::restore(store, Arc::new(Metrics::default())).expect("registry"));
+        let registry =
+            Arc::new(Registry::restore(store, Arc::new(Metrics::default()), Limits::default()).expect("registry"));
         router(AppState {
             registry,
             admin_token: token.map(Arc::from),

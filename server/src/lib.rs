@@ -8,6 +8,7 @@
 //! - [`store`]: the SQLite store of configurations, written before any reply.
 //! - [`bus`]: the Zenoh queryables, subscriber and liveliness token.
 //! - [`http`]: the axum admin API.
+//! - [`limits`]: the session quota, the memory budget and the per-session step rate.
 //! - [`metrics`]: counters for `GET /metrics`.
 //! - [`error`]: `ServiceError`, each variant with its wire code, and `Refused`, an
 //!   error with the seq it is about, as every interface answers it.
@@ -24,6 +25,7 @@ pub mod config;
 pub mod demo;
 pub mod error;
 pub mod http;
+pub mod limits;
 pub mod metrics;
 pub mod registry;
 pub mod store;
@@ -85,7 +87,11 @@ impl RunningServer {
     pub async fn start(config: &ServerConfig) -> Result<Self, ServerError> {
         let store = Arc::new(Store::open(&config.data_dir)?);
         tracing::info!(path = %store.path().display(), "store opened");
-        let registry = Arc::new(Registry::restore(Arc::clone(&store), Arc::new(Metrics::default()))?);
+        let registry = Arc::new(Registry::restore(
+            Arc::clone(&store),
+            Arc::new(Metrics::default()),
+            config.limits.clone(),
+        )?);
 
         let zenoh_config = config
             .zenoh_config()

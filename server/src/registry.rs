@@ -5,7 +5,13 @@
 //! each session's controller is behind its own std `Mutex`, held only for one step (a
 //! few microseconds). Neither is ever held across an `.await`, and no session's lock
 //! delays another's. Configuration writes are serialised by an async mutex so that the
-//! store and the map always agree on the last write.
+//! store and the map always agree on the last write, and so that the quota checks see
+//! every earlier write.
+//!
+//! Limits (`crate::limits`): a config is checked against `--max-sessions` before it is
+//! built and against the memory budget after (the estimate needs the built controller),
+//! and before anything is persisted; each step against its session's rate before the
+//! seq rules, so that a refused step leaves the session as it was.
 
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex, MutexGuard, RwLock};
@@ -19,6 +25,7 @@ use zmpc_proto::{
 use hdrhistogram::Histogram;
 
 use crate::error::{Refused, ServiceError};
+use crate::limits::{Limits, RateClock, StepRate};
 use crate::metrics::{Metrics, Transport};
 use crate::store::Store;
 
@@ -29,12 +36,20 @@ const SOLVE_TIME_WINDOW: usize = 1024;
 /// instead of an async worker (about 0.1 ms of work).
 const HEAVY_STEP_WORK: usize = 200_000;
 
+/// What the server keeps for a session besides its controller: the ring of solve
+/// times, the SessionInfo, the map entry and the locks.
+const HOSTED_OVERHEAD_BYTES: usize = SOLVE_TIME_WINDOW * std::mem::size_of::<u64>() + 4096;
+
 /// One MPC session hosted by this server: its controller behind the seq rules, and
 /// what goes with it.
 #[derive(Debug)]
 pub struct Hosted {
     /// Whether one step may take long enough to stall an async worker.
     heavy: bool,
+    /// The bytes the session holds, by estimate, as the memory budget counts them.
+    footprint_bytes: usize,
+    /// How fast the session may step.
+    step_rate: StepRate,
     /// The controller and what goes with it.
     state: Mutex<HostedState>,
 }
@@ -126,6 +141,10 @@ pub struct Registry {
     metrics: Arc<Metrics>,
     /// Serialises configuration writes (create, replace, delete).
     config_writes: tokio::sync::Mutex<()>,
+    /// What the sessions may use together and each.
+    limits: Limits,
+    /// The clock of the step rates.
+    clock: RateClock,
 }
 
 /// Builds the controller and its SessionInfo from a config.
@@ -136,17 +155,26 @@ fn build(id: &str, config: &SessionConfig) -> Result<(SessionController, Session
     Ok((controller, info))
 }
 
-fn new_hosted(controller: SessionController, info: SessionInfo) -> Arc<Hosted> {
+fn new_hosted(controller: SessionController, info: SessionInfo, step_rate: StepRate) -> Arc<Hosted> {
     Arc::new(Hosted {
         heavy: controller.controller().worst_case_work() > HEAVY_STEP_WORK,
+        footprint_bytes: controller.footprint_bytes() + HOSTED_OVERHEAD_BYTES,
+        step_rate,
         state: Mutex::new(HostedState::new(controller, info)),
     })
 }
 
+/// Mebibytes, for messages.
+fn mib(bytes: usize) -> f64 {
+    bytes as f64 / f64::from(1 << 20)
+}
+
 impl Registry {
     /// Opens the registry over `store`, restoring every stored session. A stored config
-    /// that no longer validates is logged and skipped, never fatal.
-    pub fn restore(store: Arc<Store>, metrics: Arc<Metrics>) -> Result<Self, crate::store::StoreError> {
+    /// that no longer validates is logged and skipped, never fatal. Stored sessions are
+    /// restored even beyond `limits` (a lowered quota drops no acknowledged config);
+    /// the quota then refuses new sessions until enough are deleted.
+    pub fn restore(store: Arc<Store>, metrics: Arc<Metrics>, limits: Limits) -> Result<Self, crate::store::StoreError> {
         let mut sessions = BTreeMap::new();
         for (id, json) in store.load_all()? {
             let restored = decode_json::<SessionConfig>(json.as_bytes(), usize::MAX)
@@ -154,19 +182,69 @@ impl Registry {
                 .and_then(|config| build(&id, &config));
             match restored {
                 Ok((controller, info)) => {
-                    sessions.insert(id, new_hosted(controller, info));
+                    let step_rate = limits.step_rate(info.config.ts);
+                    sessions.insert(id, new_hosted(controller, info, step_rate));
                 }
                 Err(error) => tracing::error!(session = %id, %error, "stored session could not be restored; skipped"),
             }
         }
-        tracing::info!(sessions = sessions.len(), "sessions restored");
+        let footprint: usize = sessions.values().map(|hosted| hosted.footprint_bytes).sum();
+        tracing::info!(
+            sessions = sessions.len(),
+            memory_mib = mib(footprint),
+            "sessions restored"
+        );
+        if sessions.len() > limits.max_sessions || footprint > limits.session_memory_bytes {
+            tracing::warn!(
+                sessions = sessions.len(),
+                memory_mib = mib(footprint),
+                "the stored sessions exceed the quota; new sessions are refused until some are deleted"
+            );
+        }
         metrics.set_sessions(sessions.len());
         Ok(Self {
             sessions: RwLock::new(sessions),
             store,
             metrics,
             config_writes: tokio::sync::Mutex::new(()),
+            limits,
+            clock: RateClock::default(),
         })
+    }
+
+    /// Refuses a new session `id` when the server already hosts `--max-sessions`.
+    fn check_session_count(&self, id: &str) -> Result<(), ServiceError> {
+        let sessions = self.read();
+        if sessions.contains_key(id) || sessions.len() < self.limits.max_sessions {
+            return Ok(());
+        }
+        Err(ServiceError::QuotaExceeded(format!(
+            "the server hosts {} sessions, its limit (--max-sessions {}); delete one first",
+            sessions.len(),
+            self.limits.max_sessions
+        )))
+    }
+
+    /// Refuses `hosted` as session `id` when the sessions would then hold more than the
+    /// memory budget (a replaced session's own bytes are freed by the swap).
+    fn check_footprint(&self, id: &str, hosted: &Hosted) -> Result<(), ServiceError> {
+        let sessions = self.read();
+        let others: usize = sessions
+            .iter()
+            .filter(|(other, _)| other.as_str() != id)
+            .map(|(_, other)| other.footprint_bytes)
+            .sum();
+        let budget = self.limits.session_memory_bytes;
+        if others.saturating_add(hosted.footprint_bytes) <= budget {
+            return Ok(());
+        }
+        Err(ServiceError::QuotaExceeded(format!(
+            "this session needs {:.2} MiB, and {:.2} MiB of the server's {:.0} MiB session memory \
+             (--session-memory-mib) are left; use a shorter horizon or fewer constraints",
+            mib(hosted.footprint_bytes),
+            mib(budget.saturating_sub(others)),
+            mib(budget)
+        )))
     }
 
     /// The service-wide counters.
@@ -206,34 +284,44 @@ impl Registry {
         self.read().is_empty()
     }
 
-    /// Creates or replaces session `id` from a config payload. The config is validated,
-    /// then persisted, then swapped in (resetting the controller state). Returns the
-    /// SessionInfo and whether the session was created.
-    pub async fn configure(&self, id: &str, payload: &[u8]) -> Result<(SessionInfo, bool), ServiceError> {
+    /// Creates or replaces session `id` from a config payload. The config is validated
+    /// and checked against the quotas, then persisted, then swapped in (resetting the
+    /// controller state, but not the step rate). Returns the SessionInfo and whether
+    /// the session was created.
+    pub async fn configure(self: &Arc<Self>, id: &str, payload: &[u8]) -> Result<(SessionInfo, bool), ServiceError> {
         validate_session_id(id).map_err(ServiceError::BadSessionId)?;
         let config: SessionConfig =
             decode_json(payload, MAX_PAYLOAD_BYTES).map_err(|error| ServiceError::decode("config", error))?;
         let _writing = self.config_writes.lock().await;
-        let store = Arc::clone(&self.store);
+        self.check_session_count(id)?;
+        let registry = Arc::clone(self);
         let owned_id = id.to_string();
         // Building a controller for a large horizon and persisting both take
-        // milliseconds: keep them off the async workers.
-        let (controller, info) = tokio::task::spawn_blocking(move || {
+        // milliseconds: keep them off the async workers. Writes are serialised, so at
+        // most one session over the budget is ever built, and then dropped.
+        let hosted = tokio::task::spawn_blocking(move || {
             let (controller, info) = build(&owned_id, &config)?;
-            let json =
-                serde_json::to_string(&info.config).map_err(|error| ServiceError::Internal(error.to_string()))?;
-            store
+            let step_rate = registry.limits.step_rate(info.config.ts);
+            let step_rate = match registry.read().get(&owned_id) {
+                Some(previous) => step_rate.carrying(&previous.step_rate),
+                None => step_rate,
+            };
+            let hosted = new_hosted(controller, info, step_rate);
+            registry.check_footprint(&owned_id, &hosted)?;
+            let json = serde_json::to_string(&hosted.lock()?.info.config)
+                .map_err(|error| ServiceError::Internal(error.to_string()))?;
+            registry
+                .store
                 .put(&owned_id, &json)
                 .map_err(|error| ServiceError::Internal(error.to_string()))?;
-            Ok::<_, ServiceError>((controller, info))
+            Ok::<_, ServiceError>(hosted)
         })
         .await
         .map_err(|error| ServiceError::Internal(error.to_string()))??;
+        let info = hosted.lock()?.info.clone();
         let created = {
             let mut sessions = self.write();
-            let created = sessions
-                .insert(id.to_string(), new_hosted(controller, info.clone()))
-                .is_none();
+            let created = sessions.insert(id.to_string(), hosted).is_none();
             self.metrics.set_sessions(sessions.len());
             created
         };
@@ -362,6 +450,14 @@ impl Registry {
         measurement: &Measurement,
         transport: Transport,
     ) -> Result<Command, ServiceError> {
+        if let Err(over) = hosted.step_rate.admit(self.clock.now_ns()) {
+            hosted.lock()?.errors += 1;
+            return Err(ServiceError::RateLimited {
+                per_second: hosted.step_rate.per_second().unwrap_or(f64::INFINITY),
+                burst: self.limits.step_burst,
+                retry_after: over.retry_after,
+            });
+        }
         let mut state = hosted.lock()?;
         let command = match state.controller.answer(measurement) {
             // A repeated seq: the same Command again, nothing solved, nothing counted.

@@ -9,6 +9,16 @@
 //!   session, and the server keeps running.
 //! - Every clean run's forces are bit for bit those of the same run before the attack.
 //! - The server's resident memory is reported before and after, and stays bounded.
+//!
+//! Then tenants that flood: one steps its session by query back to back, one streams
+//! measurements as fast as zenoh takes them, one puts configs of the largest session
+//! and one configs without end, while a clean cart runs within its rate.
+//!
+//! - The step floods are answered `rate_limited` beyond 10/ts steps per second after a
+//!   burst; the configs beyond the memory budget and the session quota get
+//!   `quota_exceeded`.
+//! - The clean cart's forces are the offline run's, bit for bit, and the server's memory
+//!   stays within its budget.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -23,8 +33,10 @@ use zenoh::sample::Sample;
 use zmpc_agent::{AgentOptions, scenario};
 use zmpc_client::LinkMode as Mode;
 use zmpc_proto::SessionConfig;
-use zmpc_proto::limits::{MAX_LEAD, MAX_NC, MAX_NP, MAX_PAYLOAD_BYTES};
-use zmpc_tests::{ServerProcess, TempDir, error_code, free_port, raw_get, server_process_args, within, zenoh_client};
+use zmpc_proto::limits::{MAX_CONSTRAINT_ROWS, MAX_LEAD, MAX_NC, MAX_NP, MAX_PAYLOAD_BYTES};
+use zmpc_tests::{
+    ServerProcess, TempDir, error_code, free_port, http, raw_get, server_process_args, within, zenoh_client,
+};
 
 /// Payloads in the attack.
 const PAYLOADS: usize = 10_000;
@@ -255,7 +267,11 @@ impl StreamedTo {
 async fn ten_thousand_hostile_payloads_leave_a_clean_session_untouched() {
     let data = TempDir::new("adversarial");
     let zenoh_port = free_port();
-    let server = ServerProcess::start(&server_process_args(zenoh_port, free_port(), data.path())).await;
+    // The clean session runs back to back, far faster than real time, again and again:
+    // the step-rate limit is lifted here (the next test measures it).
+    let mut args = server_process_args(zenoh_port, free_port(), data.path());
+    args.extend(["--step-rate-factor".to_string(), "0".to_string()]);
+    let server = ServerProcess::start(&args).await;
     let pid = server.child.id().expect("pid");
     let endpoint = format!("tcp/127.0.0.1:{zenoh_port}");
     let zenoh = zenoh_client(&endpoint).await;
@@ -424,6 +440,230 @@ async fn ten_thousand_hostile_payloads_leave_a_clean_session_untouched() {
     assert!(
         rss_after < rss_before + 64 * 1024,
         "RSS grew from {rss_before} KiB to {rss_after} KiB"
+    );
+    within(10.0, zenoh.close()).await.expect("close");
+    server.kill_9().await;
+}
+
+/// The largest session the limits accept: 4·nc input rows and 2·np angle rows fill
+/// every constraint row (about 10 MiB, mostly Hildreth's dual matrix).
+fn largest_config() -> Value {
+    let nc = MAX_NC;
+    let np = (MAX_CONSTRAINT_ROWS - 4 * nc) / 2;
+    json!({
+        "np": np, "nc": nc, "ts": 0.01, "rw": 1.0,
+        "constraints": {"u": [-40, 40], "du": [-10, 10], "states": [{"index": 2, "min": -0.2, "max": 0.2}]},
+    })
+}
+
+/// What one flooding task got back: codes and counts.
+type Codes = BTreeMap<String, usize>;
+
+/// Steps session `id` by query, back to back with increasing seq, until `done`.
+async fn flood_by_query(endpoint: String, id: &'static str, done: Arc<AtomicBool>) -> Codes {
+    let zenoh = zenoh_client(&endpoint).await;
+    let key = format!("zmpc/session/{id}/step");
+    let mut codes = Codes::new();
+    let mut seq = 1;
+    while !done.load(Ordering::Acquire) {
+        let payload = measurement_value(seq).to_string().into_bytes();
+        let code = match raw_get(&zenoh, &key, Some(payload)).await {
+            Ok(_) => "ok".to_string(),
+            Err(error) => error_code(&error),
+        };
+        *codes.entry(code).or_default() += 1;
+        seq += 1;
+    }
+    within(10.0, zenoh.close()).await.expect("close");
+    codes
+}
+
+/// Publishes measurements of session `id` as fast as zenoh takes them until `done`,
+/// and counts the replies on its command key.
+async fn flood_by_stream(endpoint: String, id: &'static str, done: Arc<AtomicBool>) -> (usize, Codes) {
+    let zenoh = zenoh_client(&endpoint).await;
+    let commands = within(10.0, zenoh.declare_subscriber(format!("zmpc/session/{id}/command")))
+        .await
+        .expect("subscriber");
+    let publisher = within(10.0, zenoh.declare_publisher(format!("zmpc/session/{id}/measurement")))
+        .await
+        .expect("publisher");
+    let mut sent = 0;
+    let mut codes = Codes::new();
+    while !done.load(Ordering::Acquire) {
+        sent += 1;
+        let payload = measurement_value(sent as u64).to_string().into_bytes();
+        within(5.0, publisher.put(payload)).await.expect("put");
+        while let Ok(Some(sample)) = commands.try_recv() {
+            let bytes = sample.payload().to_bytes();
+            let code = match serde_json::from_slice::<zmpc_proto::Command>(&bytes) {
+                Ok(_) => "ok".to_string(),
+                Err(_) => error_code(&bytes),
+            };
+            *codes.entry(code).or_default() += 1;
+        }
+        if sent % 64 == 0 {
+            tokio::task::yield_now().await;
+        }
+    }
+    within(10.0, zenoh.close()).await.expect("close");
+    (sent, codes)
+}
+
+/// Config puts of `count` sessions `{prefix}-{i}`, in order; the codes they got.
+async fn config_flood(zenoh: &zenoh::Session, prefix: &str, count: usize, config: &Value) -> Codes {
+    let mut codes = Codes::new();
+    for i in 0..count {
+        let key = format!("zmpc/session/{prefix}-{i}/config");
+        let code = match raw_get(zenoh, &key, Some(config.to_string().into_bytes())).await {
+            Ok(_) => "ok".to_string(),
+            Err(error) => error_code(&error),
+        };
+        *codes.entry(code).or_default() += 1;
+    }
+    codes
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn flooding_tenants_are_refused_and_a_clean_cart_keeps_its_forces() {
+    const MAX_SESSIONS: usize = 40;
+    const MEMORY_MIB: usize = 128;
+    let data = TempDir::new("adversarial-tenants");
+    let zenoh_port = free_port();
+    let http_port = free_port();
+    let mut args = server_process_args(zenoh_port, http_port, data.path());
+    args.extend(
+        [
+            "--max-sessions",
+            &MAX_SESSIONS.to_string(),
+            "--session-memory-mib",
+            &MEMORY_MIB.to_string(),
+        ]
+        .map(String::from),
+    );
+    let server = ServerProcess::start(&args).await;
+    let pid = server.child.id().expect("pid");
+    let endpoint = format!("tcp/127.0.0.1:{zenoh_port}");
+    let zenoh = zenoh_client(&endpoint).await;
+    let paper = serde_json::to_value(SessionConfig::default()).expect("json");
+    for id in ["flood-query", "flood-stream"] {
+        raw_get(
+            &zenoh,
+            &format!("zmpc/session/{id}/config"),
+            Some(paper.to_string().into_bytes()),
+        )
+        .await
+        .expect("flooder configured");
+    }
+    let rss_before = resident_kib(pid);
+    // Before the attack: the clean cart's round trip alone, for the comparison.
+    let alone = within(60.0, zmpc_agent::run(&options(&endpoint, Mode::Stream)))
+        .await
+        .expect("clean run alone");
+
+    // The clean cart: three runs of the paper's constrained scenario, a second apart,
+    // while the others attack: with the run alone, 4 × 150 steps, within its burst of
+    // 1000 and its rate.
+    let clean = {
+        let endpoint = endpoint.clone();
+        tokio::spawn(async move {
+            let mut reports = Vec::new();
+            for _ in 0..3 {
+                let options = options(&endpoint, Mode::Stream);
+                reports.push(within(60.0, zmpc_agent::run(&options)).await.expect("clean run"));
+                tokio::time::sleep(Duration::from_secs(1)).await;
+            }
+            reports
+        })
+    };
+
+    let done = Arc::new(AtomicBool::new(false));
+    let started = std::time::Instant::now();
+    let by_query = tokio::spawn(flood_by_query(endpoint.clone(), "flood-query", Arc::clone(&done)));
+    let by_stream = tokio::spawn(flood_by_stream(endpoint.clone(), "flood-stream", Arc::clone(&done)));
+    let hogs = config_flood(&zenoh, "hog", 30, &largest_config()).await;
+    let many = config_flood(&zenoh, "many", 2 * MAX_SESSIONS, &paper).await;
+
+    let reports = within(200.0, clean).await.expect("joins");
+    done.store(true, Ordering::Release);
+    let query_codes = within(20.0, by_query).await.expect("joins");
+    let (stream_sent, stream_codes) = within(20.0, by_stream).await.expect("joins");
+    let flood_seconds = started.elapsed().as_secs_f64();
+    let rss_after = resident_kib(pid);
+
+    // The clean cart got every Command in time: its forces are the offline run's, bit
+    // for bit, in every run.
+    let offline = zmpc_agent::simulate(&scenario::builtin("paper-constrained").expect("built-in")).expect("offline");
+    let forces = |trajectory: &zmpc_agent::Trajectory| -> Vec<u64> {
+        trajectory.samples.iter().map(|s| s.u.to_bits()).collect()
+    };
+    for (run, report) in reports.iter().enumerate() {
+        assert_eq!(
+            forces(&report.trajectory),
+            forces(&offline),
+            "clean run {run}: the forces moved under attack"
+        );
+    }
+
+    // The step floods were limited to 10/ts = 100 steps/s after a burst of 1000.
+    let admitted_at_most = 1001.0 + 100.0 * flood_seconds;
+    let query_ok = query_codes.get("ok").copied().unwrap_or(0);
+    let stream_ok = stream_codes.get("ok").copied().unwrap_or(0);
+    println!(
+        "over {flood_seconds:.1} s: query flood {query_codes:?}; stream flood sent {stream_sent}, answered {stream_codes:?}"
+    );
+    for (name, ok, codes) in [("query", query_ok, &query_codes), ("stream", stream_ok, &stream_codes)] {
+        assert!(ok as f64 <= admitted_at_most, "{name} flood: {ok} steps admitted");
+        assert!(
+            codes.keys().all(|code| code == "ok" || code == "rate_limited"),
+            "{name}: {codes:?}"
+        );
+    }
+    assert!(
+        query_codes.get("rate_limited").copied().unwrap_or(0) > 0,
+        "the query flood was not limited"
+    );
+    assert!(
+        stream_codes.get("rate_limited").copied().unwrap_or(0) > 0,
+        "the stream flood was not limited"
+    );
+
+    // The memory budget took about 12 of the 10 MiB sessions; the count quota held at 40.
+    println!("largest-session configs: {hogs:?}; paper-size configs: {many:?}");
+    let hogs_ok = hogs.get("ok").copied().unwrap_or(0);
+    assert!((8..=12).contains(&hogs_ok), "{hogs:?}");
+    assert_eq!(hogs.get("quota_exceeded"), Some(&(30 - hogs_ok)), "{hogs:?}");
+    let hosted = 3 + hogs_ok + many.get("ok").copied().unwrap_or(0);
+    assert_eq!(hosted, MAX_SESSIONS, "{many:?}");
+    assert_eq!(many.len(), 2, "{many:?}");
+    let (status, body) = http(
+        format!("127.0.0.1:{http_port}").parse().expect("address"),
+        "PUT",
+        "/api/v1/sessions/one-more",
+        Some(paper.to_string().as_bytes()),
+        None,
+    )
+    .await;
+    assert_eq!((status, error_code(&body).as_str()), (403, "quota_exceeded"));
+
+    for report in &reports {
+        println!(
+            "clean cart: {} steps bit-equal to offline, round trip p50 {:.0} µs, p99 {:.0} µs",
+            report.trajectory.samples.len(),
+            report.round_trip_us(0.5).unwrap_or(f64::NAN),
+            report.round_trip_us(0.99).unwrap_or(f64::NAN),
+        );
+    }
+    println!(
+        "clean cart alone: round trip p50 {:.0} µs, p99 {:.0} µs",
+        alone.round_trip_us(0.5).unwrap_or(f64::NAN),
+        alone.round_trip_us(0.99).unwrap_or(f64::NAN),
+    );
+    println!("server RSS {rss_before} KiB before, {rss_after} KiB after");
+    let budget_kib = (MEMORY_MIB * 1024) as u64;
+    assert!(
+        rss_after < rss_before + budget_kib + 32 * 1024,
+        "RSS grew from {rss_before} KiB to {rss_after} KiB, past the {MEMORY_MIB} MiB budget"
     );
     within(10.0, zenoh.close()).await.expect("close");
     server.kill_9().await;

@@ -10,6 +10,7 @@ mod closed_loop;
 mod config_round_trip;
 mod crash_restart;
 mod fallback;
+mod limits;
 mod load;
 mod model_vs_proxy;
 mod persistence;

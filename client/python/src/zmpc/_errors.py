@@ -11,7 +11,8 @@ class ZmpcError(Exception):
 
     Attributes:
         code: the server's error code, e.g. ``"bad_measurement"``, ``"unknown_session"``,
-            ``"stale_measurement"``, ``"bad_config"`` (see docs/protocol.md).
+            ``"stale_measurement"``, ``"bad_config"``, ``"quota_exceeded"``,
+            ``"rate_limited"`` (see docs/protocol.md).
         message: the server's explanation, e.g. "state must hold 4 finite numbers, got 3".
         seq: the seq of the refused Measurement, when the server could read it.
     """
