@@ -3,27 +3,22 @@
 //! `deploy/agent-cart-1.json5` (cart-1) and the same with cart-2's credentials. Each can
 //! drive its own session, and cannot configure, step, read or feed the other's.
 
-use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use zenoh::query::ConsolidationMode;
 use zmpc_client::{Client, ClientBuilder, ClientError, StreamReply};
 use zmpc_proto::{Measurement, ReferenceValue, SessionConfig};
-use zmpc_tests::{TempDir, binary, free_port, server_config, within};
-
-fn deploy(file: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy").join(file)
-}
+use zmpc_tests::{TempDir, binary, deploy_file, free_port, server_config, within};
 
 /// The zenoh config of an agent: cart-1's deploy file, with `user`'s credentials from
 /// the example dictionary when another cart.
 fn agent_config(endpoint: &str, user: &str) -> zenoh::Config {
     let mut config = ClientBuilder::default()
-        .zenoh_config_file(deploy("agent-cart-1.json5"))
+        .zenoh_config_file(deploy_file("agent-cart-1.json5"))
         .endpoints([endpoint])
         .zenoh_config()
         .expect("config");
-    let users = std::fs::read_to_string(deploy("zenoh-users.example.txt")).expect("users");
+    let users = std::fs::read_to_string(deploy_file("zenoh-users.example.txt")).expect("users");
     let password = users
         .lines()
         .find_map(|line| line.strip_prefix(&format!("{user}:")))
@@ -64,10 +59,10 @@ struct AclServer {
 async fn start_acl_server() -> AclServer {
     let data = TempDir::new("acl");
     let port = free_port();
-    let acl = deploy("zenoh-acl.json5").display().to_string();
+    let acl = deploy_file("zenoh-acl.json5").display().to_string();
     let dictionary = format!(
         "transport/auth/usrpwd/dictionary_file:\"{}\"",
-        deploy("zenoh-users.example.txt").display()
+        deploy_file("zenoh-users.example.txt").display()
     );
     let config = server_config(
         port,
@@ -259,7 +254,7 @@ async fn clients_without_the_right_credentials_are_refused() {
 async fn the_agent_process_runs_its_cart_with_its_credentials_and_not_another() {
     let acl = start_acl_server().await;
     let agent = binary("zmpc-agent");
-    let config = deploy("agent-cart-1.json5");
+    let config = deploy_file("agent-cart-1.json5");
     let run = |session: &'static str| {
         let mut command = tokio::process::Command::new(&agent);
         command

@@ -16,3 +16,4 @@ mod model_vs_proxy;
 mod persistence;
 mod session_handle;
 mod step_paths;
+mod tls;

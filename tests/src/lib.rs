@@ -132,6 +132,11 @@ pub async fn start_server(data_dir: &Path, token: Option<&str>) -> TestServer {
     }
 }
 
+/// A file of `deploy/`, which the tests run on as users would.
+pub fn deploy_file(file: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy").join(file)
+}
+
 /// The path of a binary built next to the test executable (`target/<profile>/NAME`).
 pub fn binary(name: &str) -> PathBuf {
     let exe = std::env::current_exe().expect("test executable");
