@@ -110,17 +110,46 @@ async fn opens(mut config: zenoh::Config) -> bool {
     }
 }
 
+/// Two CAs (the lab's and another), and a server on `router_config` with the lab's
+/// certificates.
+struct Setup {
+    lab: TempDir,
+    other: TempDir,
+    data: TempDir,
+    port: u16,
+    server: RunningServer,
+}
+
+impl Setup {
+    async fn start(router_config: &str) -> Self {
+        let (lab, other, data) = (
+            TempDir::new("tls-lab"),
+            TempDir::new("tls-other"),
+            TempDir::new("tls-data"),
+        );
+        make_certs(lab.path()).await;
+        make_certs(other.path()).await;
+        let port = free_port();
+        let server = tls_server(port, data.path(), router_config, lab.path()).await;
+        Self {
+            lab,
+            other,
+            data,
+            port,
+            server,
+        }
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn mutual_tls_admits_only_the_lab_ca_s_clients() {
-    let (lab, other, data) = (
-        TempDir::new("tls-lab"),
-        TempDir::new("tls-other"),
-        TempDir::new("tls-data"),
-    );
-    make_certs(lab.path()).await;
-    make_certs(other.path()).await;
-    let port = free_port();
-    let server = tls_server(port, data.path(), "zenoh-router-mtls.json5", lab.path()).await;
+    let Setup {
+        lab,
+        other,
+        data,
+        port,
+        server,
+    } = Setup::start("zenoh-router-mtls.json5").await;
     let endpoint = format!("tls/127.0.0.1:{port}");
 
     // The lab's cart runs the paper's scenario over mutual TLS, through the agent's own
@@ -168,15 +197,14 @@ async fn mutual_tls_admits_only_the_lab_ca_s_clients() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn server_side_tls_is_checked_by_the_client() {
-    let (lab, other, data) = (
-        TempDir::new("tls-lab"),
-        TempDir::new("tls-other"),
-        TempDir::new("tls-data"),
-    );
-    make_certs(lab.path()).await;
-    make_certs(other.path()).await;
-    let port = free_port();
-    let server = tls_server(port, data.path(), "zenoh-router-tls.json5", lab.path()).await;
+    // The data directory lives as long as the server.
+    let Setup {
+        lab,
+        other,
+        data: _data,
+        port,
+        server,
+    } = Setup::start("zenoh-router-tls.json5").await;
     let endpoint = format!("tls/127.0.0.1:{port}");
 
     let client = within(
