@@ -36,10 +36,10 @@ def binaries():
 
 
 class Server:
-    def __init__(self, binary, data_dir, extra_args=()):
+    def __init__(self, binary, data_dir, extra_args=(), transport="tcp"):
         self.zenoh_port = free_port()
         self.http_port = free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.zenoh_port}"
+        self.endpoint = f"{transport}/127.0.0.1:{self.zenoh_port}"
         self.process = subprocess.Popen(
             [str(binary), "--listen", self.endpoint, "--http", f"127.0.0.1:{self.http_port}", "--data-dir", str(data_dir), *extra_args],
             stdout=subprocess.DEVNULL,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import collections
 import json
+import os
 import threading
 import time
 from typing import Any, Callable, Deque, Dict, Iterable, List, Optional, Sequence, Union
@@ -38,29 +39,44 @@ class Client:
     """A connection to a zmpc server over Zenoh, in client mode with multicast scouting off.
 
     Args:
-        connect: the zenoh endpoint of the server (or a router), or several.
+        connect: the zenoh endpoint of the server (or a router), or several; by default
+            ``tcp/127.0.0.1:7447``, or the endpoints of ``zenoh_config``.
         prefix: the service's key prefix.
         timeout: the default timeout of every call, in seconds.
         low_latency: zenoh's low-latency transport with QoS off, in effect when the
             server runs with ``--low-latency`` too (otherwise the link stays ordinary);
             see docs/benchmarks.md for when it pays.
+        zenoh_config: a zenoh configuration to start from: a JSON5 file's path or a
+            ``zenoh.Config``, for TLS (``transport/link/tls/*``) or credentials, as
+            ``zmpc-agent --zenoh-config`` takes (deploy/agent-cart-1-mtls.json5).
 
     Use it as a context manager, or call :meth:`close`. Every call raises
     :class:`ZmpcError` when the server refuses it and :class:`ZmpcTimeout` when no reply
     arrives in time.
     """
 
+    DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
     def __init__(
         self,
-        connect: Union[str, Iterable[str]] = "tcp/127.0.0.1:7447",
+        connect: Union[None, str, Iterable[str]] = None,
         prefix: str = "zmpc",
         timeout: float = 1.0,
         low_latency: bool = False,
+        zenoh_config: Union[None, str, "os.PathLike[str]", zenoh.Config] = None,
     ):
-        endpoints: List[str] = [connect] if isinstance(connect, str) else list(connect)
-        config = zenoh.Config()
+        if zenoh_config is None:
+            config = zenoh.Config()
+        elif isinstance(zenoh_config, zenoh.Config):
+            config = zenoh_config
+        else:
+            config = zenoh.Config.from_file(os.fspath(zenoh_config))
+        if connect is None and zenoh_config is None:
+            connect = self.DEFAULT_ENDPOINT
         config.insert_json5("mode", '"client"')
-        config.insert_json5("connect/endpoints", json.dumps(endpoints))
+        if connect is not None:
+            endpoints: List[str] = [connect] if isinstance(connect, str) else list(connect)
+            config.insert_json5("connect/endpoints", json.dumps(endpoints))
         config.insert_json5("scouting/multicast/enabled", "false")
         if low_latency:
             # The keys of zmpc_proto::transport::LOW_LATENCY.
