@@ -169,7 +169,43 @@ impl Refused {
 impl IntoResponse for Refused {
     fn into_response(self) -> Response {
         let mut response = (self.status(), Json(self.reply())).into_response();
+        if let ServiceError::RateLimited { retry_after, .. } = &self.error {
+            // Whole seconds, as HTTP has them; the message has the milliseconds.
+            let seconds = retry_after.as_secs() + u64::from(retry_after.subsec_nanos() > 0);
+            response
+                .headers_mut()
+                .insert(axum::http::header::RETRY_AFTER, axum::http::HeaderValue::from(seconds));
+        }
         response.extensions_mut().insert(Arc::new(self));
         response
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::time::Duration;
+
+    use super::*;
+
+    #[test]
+    fn rate_limited_answers_429_with_retry_after_in_whole_seconds() {
+        for (retry_after, seconds) in [(Duration::from_millis(10), "1"), (Duration::from_millis(2500), "3")] {
+            let refused = Refused {
+                seq: Some(4),
+                error: ServiceError::RateLimited {
+                    per_second: 100.0,
+                    burst: 1000,
+                    retry_after,
+                },
+            };
+            assert_eq!(refused.reply().error.code, ErrorCode::RateLimited);
+            assert!(refused.error.to_string().contains("100.0 times per second"));
+            let response = refused.into_response();
+            assert_eq!(response.status(), StatusCode::TOO_MANY_REQUESTS);
+            assert_eq!(response.headers()[axum::http::header::RETRY_AFTER], seconds);
+        }
+        let quota = Refused::from(ServiceError::QuotaExceeded("full".to_string())).into_response();
+        assert_eq!(quota.status(), StatusCode::FORBIDDEN);
+        assert!(quota.headers().get(axum::http::header::RETRY_AFTER).is_none());
     }
 }

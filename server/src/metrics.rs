@@ -104,6 +104,8 @@ pub struct Metrics {
     handling: Histogram,
     /// Sessions currently configured.
     sessions: AtomicU64,
+    /// The bytes they hold by estimate, as the memory budget counts them.
+    session_memory_bytes: AtomicU64,
 }
 
 impl Metrics {
@@ -126,9 +128,10 @@ impl Metrics {
         }
     }
 
-    /// Sets the number of configured sessions.
-    pub fn set_sessions(&self, count: usize) {
+    /// Sets the number of configured sessions and the bytes they hold.
+    pub fn set_sessions(&self, count: usize, memory_bytes: usize) {
         self.sessions.store(count as u64, Ordering::Relaxed);
+        self.session_memory_bytes.store(memory_bytes as u64, Ordering::Relaxed);
     }
 
     /// The Prometheus text exposition (version 0.0.4) of every metric.
@@ -171,7 +174,15 @@ impl Collector for Metrics {
         )?;
         encoder
             .encode_descriptor("zmpc_sessions", "Sessions configured.", None, MetricType::Gauge)?
-            .encode_gauge(&(load(&self.sessions) as i64))
+            .encode_gauge(&(load(&self.sessions) as i64))?;
+        encoder
+            .encode_descriptor(
+                "zmpc_session_memory_bytes",
+                "Bytes the sessions hold by estimate, as --session-memory-mib counts them.",
+                None,
+                MetricType::Gauge,
+            )?
+            .encode_gauge(&(load(&self.session_memory_bytes) as i64))
     }
 }
 
@@ -185,7 +196,7 @@ mod tests {
         metrics.record_step(Transport::Query, 800);
         metrics.record_step(Transport::Stream, 30_000);
         metrics.record_error(ErrorCode::StaleMeasurement);
-        metrics.set_sessions(2);
+        metrics.set_sessions(2, 40_000);
         let text = metrics.render();
         assert!(text.contains("zmpc_steps_total{transport=\"query\"} 1\n"));
         assert!(text.contains("zmpc_errors_total{code=\"stale_measurement\"} 1\n"));
@@ -193,6 +204,7 @@ mod tests {
         assert!(text.contains("zmpc_solve_seconds_bucket{le=\"5e-05\"} 2\n"));
         assert!(text.contains("zmpc_solve_seconds_count 2\n"));
         assert!(text.contains("zmpc_sessions 2\n"));
+        assert!(text.contains("zmpc_session_memory_bytes 40000\n"), "{text}");
         metrics.record_handling(std::time::Duration::from_micros(30));
         let text = metrics.render();
         assert!(text.contains("zmpc_step_handling_seconds_bucket{le=\"2e-05\"} 0\n"));

@@ -201,7 +201,7 @@ impl Registry {
                 "the stored sessions exceed the quota; new sessions are refused until some are deleted"
             );
         }
-        metrics.set_sessions(sessions.len());
+        metrics.set_sessions(sessions.len(), footprint);
         Ok(Self {
             sessions: RwLock::new(sessions),
             store,
@@ -210,6 +210,12 @@ impl Registry {
             limits,
             clock: RateClock::default(),
         })
+    }
+
+    /// Publishes how many sessions there are and the bytes they hold.
+    fn publish_population(&self, sessions: &BTreeMap<String, Arc<Hosted>>) {
+        let footprint = sessions.values().map(|hosted| hosted.footprint_bytes).sum();
+        self.metrics.set_sessions(sessions.len(), footprint);
     }
 
     /// Refuses a new session `id` when the server already hosts `--max-sessions`.
@@ -322,7 +328,7 @@ impl Registry {
         let created = {
             let mut sessions = self.write();
             let created = sessions.insert(id.to_string(), hosted).is_none();
-            self.metrics.set_sessions(sessions.len());
+            self.publish_population(&sessions);
             created
         };
         tracing::info!(session = %id, created, "session configured");
@@ -341,7 +347,7 @@ impl Registry {
             .map_err(|error| ServiceError::Internal(error.to_string()))?;
         let mut sessions = self.write();
         let removed = sessions.remove(id).is_some();
-        self.metrics.set_sessions(sessions.len());
+        self.publish_population(&sessions);
         if removed {
             Ok(())
         } else {

@@ -120,6 +120,13 @@ async fn quotas_and_step_rates_are_refused_with_their_codes() {
             "{code} missing from the metrics"
         );
     }
+    // The budget's use is exported: "a" and "c", each of which holds at least 20 KB.
+    let memory = metrics
+        .lines()
+        .find_map(|line| line.strip_prefix("zmpc_session_memory_bytes "))
+        .and_then(|value| value.parse::<u64>().ok())
+        .expect("zmpc_session_memory_bytes");
+    assert!((40_000..8 << 20).contains(&memory), "{memory} bytes");
     within(10.0, zenoh.close()).await.expect("close");
     within(20.0, server.shutdown()).await;
 }
