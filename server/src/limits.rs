@@ -45,16 +45,6 @@ impl Default for Limits {
 }
 
 impl Limits {
-    /// No limit on anything: for runs that step faster than real time on purpose.
-    pub fn unlimited() -> Self {
-        Self {
-            max_sessions: usize::MAX,
-            session_memory_bytes: usize::MAX,
-            step_rate_factor: None,
-            step_burst: DEFAULT_STEP_BURST,
-        }
-    }
-
     /// The step-rate limit of a session with sample period `ts` (in s).
     pub fn step_rate(&self, ts: f64) -> StepRate {
         let interval_ns = self
@@ -204,7 +194,11 @@ mod tests {
 
     #[test]
     fn without_a_factor_nothing_is_refused() {
-        let rate = Limits::unlimited().step_rate(0.1);
+        let lifted = Limits {
+            step_rate_factor: None,
+            ..Limits::default()
+        };
+        let rate = lifted.step_rate(0.1);
         assert_eq!(rate.per_second(), None);
         assert!((0..100_000).all(|_| rate.admit(0).is_ok()));
     }
