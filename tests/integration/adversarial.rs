@@ -459,6 +459,12 @@ fn largest_config() -> Value {
 /// What one flooding task got back: codes and counts.
 type Codes = BTreeMap<String, usize>;
 
+/// Counts one reply under "ok", or under its error code.
+fn count_reply(codes: &mut Codes, reply: Result<(), Vec<u8>>) {
+    let code = reply.map_or_else(|error| error_code(&error), |()| "ok".to_string());
+    *codes.entry(code).or_default() += 1;
+}
+
 /// Steps session `id` by query, back to back with increasing seq, until `done`.
 async fn flood_by_query(endpoint: String, id: &'static str, done: Arc<AtomicBool>) -> Codes {
     let zenoh = zenoh_client(&endpoint).await;
@@ -467,11 +473,7 @@ async fn flood_by_query(endpoint: String, id: &'static str, done: Arc<AtomicBool
     let mut seq = 1;
     while !done.load(Ordering::Acquire) {
         let payload = measurement_value(seq).to_string().into_bytes();
-        let code = match raw_get(&zenoh, &key, Some(payload)).await {
-            Ok(_) => "ok".to_string(),
-            Err(error) => error_code(&error),
-        };
-        *codes.entry(code).or_default() += 1;
+        count_reply(&mut codes, raw_get(&zenoh, &key, Some(payload)).await.map(drop));
         seq += 1;
     }
     within(10.0, zenoh.close()).await.expect("close");
@@ -496,11 +498,8 @@ async fn flood_by_stream(endpoint: String, id: &'static str, done: Arc<AtomicBoo
         within(5.0, publisher.put(payload)).await.expect("put");
         while let Ok(Some(sample)) = commands.try_recv() {
             let bytes = sample.payload().to_bytes();
-            let code = match serde_json::from_slice::<zmpc_proto::Command>(&bytes) {
-                Ok(_) => "ok".to_string(),
-                Err(_) => error_code(&bytes),
-            };
-            *codes.entry(code).or_default() += 1;
+            let command = serde_json::from_slice::<zmpc_proto::Command>(&bytes);
+            count_reply(&mut codes, command.map(drop).map_err(|_| bytes.into_owned()));
         }
         if sent % 64 == 0 {
             tokio::task::yield_now().await;
@@ -515,11 +514,12 @@ async fn config_flood(zenoh: &zenoh::Session, prefix: &str, count: usize, config
     let mut codes = Codes::new();
     for i in 0..count {
         let key = format!("zmpc/session/{prefix}-{i}/config");
-        let code = match raw_get(zenoh, &key, Some(config.to_string().into_bytes())).await {
-            Ok(_) => "ok".to_string(),
-            Err(error) => error_code(&error),
-        };
-        *codes.entry(code).or_default() += 1;
+        count_reply(
+            &mut codes,
+            raw_get(zenoh, &key, Some(config.to_string().into_bytes()))
+                .await
+                .map(drop),
+        );
     }
     codes
 }
