@@ -9,12 +9,17 @@
 
 use serde::{Deserialize, Serialize};
 
-/// Agent → bridge: `{"u": F}`, the force in N to hold over the next period.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+/// Agent → bridge: `{"u": F}`, the force in N to hold over the next period; with
+/// several inputs `{"u": [u_0, …]}`, one value per input.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ForceLine {
-    /// The force, in N. Always finite.
-    pub u: f64,
+    /// The inputs (the force in N for the cart). Always finite.
+    #[serde(
+        serialize_with = "crate::shape::serialize_values",
+        deserialize_with = "crate::shape::deserialize_values"
+    )]
+    pub u: Vec<f64>,
 }
 
 /// Bridge → agent: `{"state": [x, xdot, theta, thetadot]}`, the measured state.
@@ -35,6 +40,8 @@ mod tests {
         assert_eq!(serde_json::to_string(&force).expect("encodes"), r#"{"u":-3.5}"#);
         let state: StateLine = serde_json::from_str(r#"{"state": [0, 0.1, 0.02, 0]}"#).expect("decodes");
         assert_eq!(state.state.len(), 4);
+        let forces: ForceLine = serde_json::from_str(r#"{"u": [1, -2]}"#).expect("decodes");
+        assert_eq!(serde_json::to_string(&forces).expect("encodes"), r#"{"u":[1.0,-2.0]}"#);
         assert!(serde_json::from_str::<StateLine>(r#"{"state": [0], "x": 1}"#).is_err());
     }
 }

@@ -12,6 +12,10 @@
 //!                  "states": [{"index": 0, "min": -0.8, "max": 0.8}]},
 //!  "solver": {"max_iterations": 38, "tolerance": 1e-7}}
 //! ```
+//!
+//! A plant has m ≥ 1 inputs and p ≥ 1 outputs (`docs/protocol.md` has an example of
+//! each shape). [`SessionTune`] is the part of a config that can change on a live
+//! session.
 
 use serde::{Deserialize, Serialize};
 
@@ -32,11 +36,16 @@ pub struct SessionConfig {
     /// Control horizon Nc in samples, 1 ≤ nc ≤ np. Default 3.
     #[serde(default = "default_nc")]
     pub nc: usize,
-    /// Weight rw of R = rw·I on ΔU (eq. 16). Default 0.001: the paper gives no value,
+    /// Weight rw of R̄ = rw·I on ΔU (eq. 16). Default 0.001 unless `weights.du` is
+    /// given, which replaces it (giving both is an error): the paper gives no value,
     /// and with Np=20, Nc=3, Ts=0.1 the unconstrained loop is stable only for rw below
-    /// about 0.04 (see `docs/control.md`).
-    #[serde(default = "default_rw")]
-    pub rw: f64,
+    /// about 0.04 (see `docs/control.md`). A controller's config has it filled in.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rw: Option<f64>,
+    /// A weight per output and per input move: Q = diag(outputs), R̄ = I_Nc ⊗ diag(du).
+    /// Absent: Q = I and R̄ = rw·I.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weights: Option<Weights>,
     /// Constraints over the horizon. A missing field means the paper's −10 ≤ Δu ≤ 10;
     /// an explicit `{}` means unconstrained.
     #[serde(default = "Constraints::paper")]
@@ -53,7 +62,8 @@ impl Default for SessionConfig {
             ts: default_ts(),
             np: default_np(),
             nc: default_nc(),
-            rw: default_rw(),
+            rw: None,
+            weights: None,
             constraints: Constraints::paper(),
             solver: SolverSettings::default(),
         }
@@ -69,8 +79,95 @@ fn default_np() -> usize {
 fn default_nc() -> usize {
     3
 }
-fn default_rw() -> f64 {
-    0.001
+
+impl SessionConfig {
+    /// The weight rw when neither `rw` nor `weights.du` is given.
+    pub const DEFAULT_RW: f64 = 0.001;
+
+    /// The weight on every input move when `weights.du` is absent: `rw`, else
+    /// [`SessionConfig::DEFAULT_RW`].
+    pub fn rw_or_default(&self) -> f64 {
+        self.rw.unwrap_or(Self::DEFAULT_RW)
+    }
+
+    /// Applies a tune: every field the tune gives replaces the config's.
+    #[must_use]
+    pub fn tuned(&self, tune: &SessionTune) -> SessionConfig {
+        let mut config = self.clone();
+        if let Some(rw) = tune.rw {
+            config.rw = Some(rw);
+        }
+        if let Some(weights) = &tune.weights {
+            let merged = config.weights.get_or_insert_with(Weights::default);
+            if let Some(outputs) = &weights.outputs {
+                merged.outputs = Some(outputs.clone());
+            }
+            if let Some(du) = &weights.du {
+                merged.du = Some(du.clone());
+                // Per-input weights replace rw unless the tune gives rw too.
+                if tune.rw.is_none() {
+                    config.rw = None;
+                }
+            }
+        }
+        if let Some(constraints) = &tune.constraints {
+            config.constraints = constraints.clone();
+        }
+        if let Some(solver) = tune.solver {
+            config.solver = solver;
+        }
+        config
+    }
+}
+
+/// A weight per output and per input move (J of `docs/control.md`).
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Weights {
+    /// q_1 … q_p ≥ 0, one per output: Q = diag(q). Absent: all 1.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub outputs: Option<Vec<f64>>,
+    /// r_1 … r_m ≥ 0, one per input: R̄ = I_Nc ⊗ diag(r). Absent: rw for every input.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub du: Option<Vec<f64>>,
+}
+
+/// A retune of a live session: the fields of a [`SessionConfig`] that change neither
+/// the model's dimensions nor its discretisation. Each given field replaces the
+/// session's; the controller keeps its memory (`docs/protocol.md`, "Retuning").
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SessionTune {
+    /// Replaces `rw`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rw: Option<f64>,
+    /// Replaces the weights it gives (`outputs`, `du`), keeping the others. Giving
+    /// `weights.du` drops the session's `rw`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weights: Option<Weights>,
+    /// Replaces `constraints` as a whole.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub constraints: Option<Constraints>,
+    /// Replaces `solver`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub solver: Option<SolverSettings>,
+}
+
+impl SessionTune {
+    /// The fields a tune may not change: they fix the model's dimensions and its
+    /// discretisation.
+    pub const FIXED_FIELDS: [&'static str; 4] = ["plant", "ts", "np", "nc"];
+
+    /// The fixed field a tune payload gave, if that is why it did not decode, so that
+    /// the refusal can name it as a config error rather than an unknown field.
+    pub fn fixed_field(error: &crate::DecodeError) -> Option<&'static str> {
+        match error {
+            crate::DecodeError::Invalid { path, .. } => Self::FIXED_FIELDS.into_iter().find(|field| path == field),
+            crate::DecodeError::TooLarge { .. } => None,
+        }
+    }
 }
 
 /// The plant model, externally tagged: `{"cart_pendulum": {...}}` or `{"state_space": {...}}`.
@@ -80,7 +177,7 @@ fn default_rw() -> f64 {
 pub enum Plant {
     /// The paper's cart with an inverted pendulum, equations (5)–(7).
     CartPendulum(CartPendulumParams),
-    /// A generic single-input linear plant.
+    /// A generic linear plant with m inputs and p outputs.
     StateSpace(StateSpace),
 }
 
@@ -98,11 +195,28 @@ impl Plant {
             Plant::StateSpace(model) => model.a.len(),
         }
     }
+
+    /// Number of inputs m: the columns of `b` (1 for the cart-pendulum).
+    pub fn n_inputs(&self) -> usize {
+        match self {
+            Plant::CartPendulum(_) => 1,
+            Plant::StateSpace(model) => model.b.first().map_or(0, Vec::len),
+        }
+    }
+
+    /// Number of outputs p: the rows of `c`, or the cart-pendulum's `outputs`.
+    pub fn n_outputs(&self) -> usize {
+        match self {
+            Plant::CartPendulum(params) => params.outputs.len(),
+            Plant::StateSpace(model) => model.c.len(),
+        }
+    }
 }
 
 /// Physical parameters of the cart-pendulum, Table I of the paper. State order is
 /// [x, ẋ, θ, θ̇]: cart position (m), cart velocity (m/s), angle from upright (rad),
-/// angular velocity (rad/s). The input is the force on the cart (N).
+/// angular velocity (rad/s). The input is the force on the cart (N); the outputs are
+/// the states listed in `outputs`.
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -121,6 +235,102 @@ pub struct CartPendulumParams {
     pub pendulum_friction: f64,
     /// Gravitational acceleration g in m/s². Default 9.81.
     pub gravity: f64,
+    /// The states that are outputs, in order. Default `[0]`, the cart position, as in
+    /// the paper; `[0, 2]` tracks the position and regulates the angle.
+    #[serde(skip_serializing_if = "CartOutputs::is_paper")]
+    pub outputs: CartOutputs,
+}
+
+/// The states of the cart-pendulum that are its outputs: 1 to 4 distinct indices
+/// below 4, in order. A fixed-size value, so that the parameters stay `Copy`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(try_from = "Vec<usize>", into = "Vec<usize>")]
+pub struct CartOutputs {
+    len: u8,
+    indices: [u8; 4],
+}
+
+impl CartOutputs {
+    /// The paper's output, the cart position: `[0]`.
+    pub const PAPER: CartOutputs = CartOutputs {
+        len: 1,
+        indices: [0; 4],
+    };
+
+    /// Whether this is the paper's `[0]`.
+    pub fn is_paper(&self) -> bool {
+        *self == Self::PAPER
+    }
+
+    /// Number of outputs p.
+    #[allow(clippy::len_without_is_empty)]
+    pub fn len(&self) -> usize {
+        usize::from(self.len)
+    }
+
+    /// The state index of each output, in order.
+    pub fn indices(&self) -> impl Iterator<Item = usize> + '_ {
+        self.indices[..self.len()].iter().map(|&index| usize::from(index))
+    }
+}
+
+impl Default for CartOutputs {
+    fn default() -> Self {
+        Self::PAPER
+    }
+}
+
+#[cfg(feature = "openapi")]
+impl utoipa::PartialSchema for CartOutputs {
+    fn schema() -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
+        use utoipa::openapi::schema::{ArrayBuilder, ObjectBuilder, Type};
+        ArrayBuilder::new()
+            .items(
+                ObjectBuilder::new()
+                    .schema_type(Type::Integer)
+                    .minimum(Some(0))
+                    .maximum(Some(3)),
+            )
+            .min_items(Some(1))
+            .max_items(Some(4))
+            .description(Some("state indices of the outputs, distinct, in order"))
+            .into()
+    }
+}
+
+#[cfg(feature = "openapi")]
+impl utoipa::ToSchema for CartOutputs {}
+
+impl TryFrom<Vec<usize>> for CartOutputs {
+    type Error = String;
+
+    fn try_from(indices: Vec<usize>) -> Result<Self, Self::Error> {
+        if indices.is_empty() || indices.len() > 4 {
+            return Err(format!("must list 1 to 4 states, got {}", indices.len()));
+        }
+        let mut outputs = CartOutputs {
+            len: indices.len() as u8,
+            indices: [0; 4],
+        };
+        for (slot, &index) in indices.iter().enumerate() {
+            if index >= 4 {
+                return Err(format!(
+                    "state index {index} is not below 4 ([x, xdot, theta, thetadot])"
+                ));
+            }
+            if indices[..slot].contains(&index) {
+                return Err(format!("state index {index} is listed twice"));
+            }
+            outputs.indices[slot] = index as u8;
+        }
+        Ok(outputs)
+    }
+}
+
+impl From<CartOutputs> for Vec<usize> {
+    fn from(outputs: CartOutputs) -> Self {
+        outputs.indices().collect()
+    }
 }
 
 impl Default for CartPendulumParams {
@@ -133,21 +343,22 @@ impl Default for CartPendulumParams {
             cart_friction: 6.5,
             pendulum_friction: 0.00652,
             gravity: 9.81,
+            outputs: CartOutputs::PAPER,
         }
     }
 }
 
 /// A linear plant x' = A x + B u (continuous) or x(k+1) = A x(k) + B u(k) (discrete),
-/// y = C x. Matrices are lists of rows. The first row of C is the tracked output.
+/// y = C x, with m inputs and p outputs. Matrices are lists of rows.
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StateSpace {
     /// State matrix, n × n.
     pub a: Vec<Vec<f64>>,
-    /// Input matrix, n × 1 (one input).
+    /// Input matrix, n × m with 1 ≤ m ≤ `limits::MAX_INPUTS`.
     pub b: Vec<Vec<f64>>,
-    /// Output matrix, p × n with p ≥ 1.
+    /// Output matrix, p × n with 1 ≤ p ≤ `limits::MAX_OUTPUTS`.
     pub c: Vec<Vec<f64>>,
     /// Whether A and B are already discrete with period `ts`. Default false: they are
     /// discretised by zero-order hold.
@@ -160,13 +371,14 @@ pub struct StateSpace {
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Constraints {
-    /// Input amplitude, [min, max] in N, over the control horizon (eq. 18–20).
+    /// Input amplitude over the control horizon (eq. 18–20): `[min, max]` for every
+    /// input, or one pair per input.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub u: Option<Bounds>,
-    /// Input rate Δu per sample, [min, max] in N, over the control horizon (eq. 21–22).
+    pub u: Option<InputBounds>,
+    /// Input rate Δu per sample over the control horizon (eq. 21–22), as `u`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub du: Option<Bounds>,
-    /// Bounds on plant states over the whole prediction horizon (eq. 23 applied to states).
+    pub du: Option<InputBounds>,
+    /// Bounds on plant states or outputs over the whole prediction horizon (eq. 23).
     #[serde(default)]
     pub states: Vec<StateBound>,
 }
@@ -176,7 +388,7 @@ impl Constraints {
     pub fn paper() -> Self {
         Self {
             u: None,
-            du: Some(Bounds { min: -10.0, max: 10.0 }),
+            du: Some(InputBounds::All(Bounds { min: -10.0, max: 10.0 })),
             states: Vec::new(),
         }
     }
@@ -186,19 +398,8 @@ impl Constraints {
     /// scenario, and the hard case of the solver benchmarks).
     pub fn paper_bounded() -> Self {
         Self {
-            u: Some(Bounds { min: -40.0, max: 40.0 }),
-            states: vec![
-                StateBound {
-                    index: 0,
-                    min: -0.3,
-                    max: 1.2,
-                },
-                StateBound {
-                    index: 2,
-                    min: -0.1,
-                    max: 0.1,
-                },
-            ],
+            u: Some(InputBounds::All(Bounds { min: -40.0, max: 40.0 })),
+            states: vec![StateBound::state(0, -0.3, 1.2), StateBound::state(2, -0.1, 0.1)],
             ..Self::paper()
         }
     }
@@ -242,17 +443,125 @@ impl From<Bounds> for [f64; 2] {
     }
 }
 
-/// A bound min ≤ x[index] ≤ max on one plant state over the prediction horizon.
+/// Bounds on a session's inputs: one pair for every input, or one per input.
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum InputBounds {
+    /// `[min, max]`, the same for every input.
+    All(Bounds),
+    /// `[[min, max], …]`, one pair per input, in input order.
+    PerInput(Vec<Bounds>),
+}
+
+impl InputBounds {
+    /// The bounds of input `input`, if this gives them.
+    pub fn of_input(&self, input: usize) -> Option<Bounds> {
+        match self {
+            InputBounds::All(bounds) => Some(*bounds),
+            InputBounds::PerInput(per_input) => per_input.get(input).copied(),
+        }
+    }
+}
+
+impl From<[f64; 2]> for InputBounds {
+    fn from(pair: [f64; 2]) -> Self {
+        InputBounds::All(pair.into())
+    }
+}
+
+impl From<Bounds> for InputBounds {
+    fn from(bounds: Bounds) -> Self {
+        InputBounds::All(bounds)
+    }
+}
+
+/// A bound min ≤ v ≤ max over the prediction horizon, on a plant state
+/// (`{"index": i, …}`) or on an output (`{"output": j, …}`).
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(try_from = "StateBoundFields", into = "StateBoundFields")]
 pub struct StateBound {
-    /// Index into the plant state vector (0 = x, 2 = θ for the cart-pendulum).
-    pub index: usize,
-    /// Lower bound, in the state's unit.
+    /// What is bounded.
+    pub target: BoundTarget,
+    /// Lower bound, in the bounded value's unit.
     pub min: f64,
-    /// Upper bound, in the state's unit.
+    /// Upper bound, in the bounded value's unit.
     pub max: f64,
+}
+
+impl StateBound {
+    /// min ≤ x[index] ≤ max.
+    pub fn state(index: usize, min: f64, max: f64) -> Self {
+        Self {
+            target: BoundTarget::State(index),
+            min,
+            max,
+        }
+    }
+
+    /// min ≤ y[output] ≤ max.
+    pub fn output(output: usize, min: f64, max: f64) -> Self {
+        Self {
+            target: BoundTarget::Output(output),
+            min,
+            max,
+        }
+    }
+}
+
+/// What a [`StateBound`] bounds.
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BoundTarget {
+    /// Plant state `index` (0 = x, 2 = θ for the cart-pendulum).
+    State(usize),
+    /// Output `output`, y_j = C_j·x.
+    Output(usize),
+}
+
+/// The wire form of a [`StateBound`]: exactly one of `index` and `output`.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct StateBoundFields {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    index: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    output: Option<usize>,
+    min: f64,
+    max: f64,
+}
+
+impl TryFrom<StateBoundFields> for StateBound {
+    type Error = &'static str;
+
+    fn try_from(fields: StateBoundFields) -> Result<Self, Self::Error> {
+        let target = match (fields.index, fields.output) {
+            (Some(index), None) => BoundTarget::State(index),
+            (None, Some(output)) => BoundTarget::Output(output),
+            _ => return Err("a bound names exactly one of `index` (a state) and `output`"),
+        };
+        Ok(Self {
+            target,
+            min: fields.min,
+            max: fields.max,
+        })
+    }
+}
+
+impl From<StateBound> for StateBoundFields {
+    fn from(bound: StateBound) -> Self {
+        let (index, output) = match bound.target {
+            BoundTarget::State(index) => (Some(index), None),
+            BoundTarget::Output(output) => (None, Some(output)),
+        };
+        Self {
+            index,
+            output,
+            min: bound.min,
+            max: bound.max,
+        }
+    }
 }
 
 /// Which QP solver runs each step.
@@ -307,7 +616,10 @@ mod tests {
     fn empty_object_is_the_paper_configuration() {
         let config = decode("{}").expect("decodes");
         assert_eq!(config, SessionConfig::default());
-        assert_eq!(config.constraints.du, Some(Bounds { min: -10.0, max: 10.0 }));
+        assert_eq!(
+            config.constraints.du,
+            Some(InputBounds::All(Bounds { min: -10.0, max: 10.0 }))
+        );
         assert_eq!(config.np, 20);
         assert_eq!(config.nc, 3);
     }
@@ -327,8 +639,11 @@ mod tests {
  "constraints": {"du": [-10, 10], "u": [-50, 50], "states": [{"index": 0, "min": -0.8, "max": 0.8}]},
  "solver": {"max_iterations": 38, "tolerance": 1e-7}}"#;
         let config = decode(text).expect("decodes");
-        assert_eq!(config.constraints.u, Some(Bounds { min: -50.0, max: 50.0 }));
-        assert_eq!(config.constraints.states[0].index, 0);
+        assert_eq!(
+            config.constraints.u,
+            Some(InputBounds::All(Bounds { min: -50.0, max: 50.0 }))
+        );
+        assert_eq!(config.constraints.states[0].target, BoundTarget::State(0));
         let encoded = serde_json::to_string(&config).expect("encodes");
         assert_eq!(decode(&encoded).expect("decodes again"), config);
     }

@@ -3,6 +3,7 @@
 //! | key | kind |
 //! |---|---|
 //! | `P/session/{id}/config` | queryable: get (no payload) or set (config JSON) |
+//! | `P/session/{id}/tune` | queryable: SessionTune → SessionInfo, keeping the controller's memory |
 //! | `P/session/{id}/step` | queryable: Measurement → Command |
 //! | `P/session/{id}/measurement` | subscriber: Measurement; the server publishes on `command` |
 //! | `P/session/{id}/command` | publication: Command or ErrorReply |
@@ -40,6 +41,8 @@ pub fn validate_session_id(id: &str) -> Result<(), KeyError> {
 pub enum Channel {
     /// `config`
     Config,
+    /// `tune`
+    Tune,
     /// `step`
     Step,
     /// `measurement`
@@ -53,6 +56,7 @@ impl Channel {
     pub fn as_str(self) -> &'static str {
         match self {
             Channel::Config => "config",
+            Channel::Tune => "tune",
             Channel::Step => "step",
             Channel::Measurement => "measurement",
             Channel::Command => "command",
@@ -123,6 +127,7 @@ mod tests {
     fn keys_follow_the_documented_space() {
         let keys = KeySpace::new("zmpc").expect("valid");
         assert_eq!(keys.session("cart-1", Channel::Step), "zmpc/session/cart-1/step");
+        assert_eq!(keys.session("cart-1", Channel::Tune), "zmpc/session/cart-1/tune");
         assert_eq!(keys.all_sessions(Channel::Measurement), "zmpc/session/*/measurement");
         assert_eq!(keys.server_token("abc"), "zmpc/server/abc");
         assert_eq!(

@@ -23,16 +23,18 @@ pub mod keys;
 pub mod limits;
 pub mod message;
 pub mod scenario;
+mod shape;
 pub mod transport;
 
 pub use config::{
-    Bounds, CartPendulumParams, Constraints, Plant, SessionConfig, SolverKind, SolverSettings, StateBound, StateSpace,
+    BoundTarget, Bounds, CartOutputs, CartPendulumParams, Constraints, InputBounds, Plant, SessionConfig, SessionTune,
+    SolverKind, SolverSettings, StateBound, StateSpace, Weights,
 };
 pub use decode::{DecodeError, decode_json};
 pub use keys::{Channel, KeyError, KeySpace, validate_session_id};
 pub use message::{
-    Command, ErrorBody, ErrorCode, ErrorReply, Gains, Measurement, ReferenceValue, SeqOrder, SessionInfo, SessionList,
-    SessionListEntry, SessionStats, SessionStatus, SolveStatus,
+    Command, ErrorBody, ErrorCode, ErrorReply, Gains, IntoInputValues, Measurement, ReferenceValue, SeqOrder,
+    SessionInfo, SessionList, SessionListEntry, SessionStats, SessionStatus, SolveStatus,
 };
 pub use scenario::{Scenario, SetPointChange};
 

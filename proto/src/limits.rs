@@ -6,12 +6,21 @@
 
 /// Largest accepted prediction horizon `np`.
 pub const MAX_NP: usize = 1000;
-/// Largest accepted control horizon `nc` (the QP has `nc` unknowns).
+/// Largest accepted control horizon `nc`.
 pub const MAX_NC: usize = 100;
 /// Largest accepted number of plant states for a state-space plant.
 pub const MAX_STATES: usize = 32;
-/// Largest accepted number of QP constraint rows: 2·nc for `u`, 2·nc for `du`, and
-/// 2·np for every state bound. Hildreth's dual matrix is rows × rows.
+/// Largest accepted number of inputs m of a plant (columns of `b`).
+pub const MAX_INPUTS: usize = 8;
+/// Largest accepted number of outputs p of a plant (rows of `c`, or `outputs` of the
+/// cart-pendulum).
+pub const MAX_OUTPUTS: usize = 8;
+/// Largest accepted number of QP unknowns nc·m (the moves ΔU).
+pub const MAX_MOVES: usize = 100;
+/// Largest accepted number of predicted outputs np·p (the rows of F and Φ).
+pub const MAX_PREDICTIONS: usize = 1000;
+/// Largest accepted number of QP constraint rows: 2·nc·m for `u`, 2·nc·m for `du`, and
+/// 2·np for every state or output bound. Hildreth's dual matrix is rows × rows.
 pub const MAX_CONSTRAINT_ROWS: usize = 1000;
 /// Largest accepted `solver.max_iterations` (Hildreth sweeps per step).
 pub const MAX_ITERATIONS: usize = 10_000;

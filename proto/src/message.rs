@@ -5,9 +5,12 @@
 use serde::{Deserialize, Serialize};
 
 use crate::config::SessionConfig;
+use crate::shape::{self, Rows};
 
 /// One sample from a cart: `{"seq": 42, "t": 4.2, "state": [x, xdot, theta, thetadot],
-/// "reference": 1.0 | [np values], "u_applied": 3.1}`.
+/// "reference": 1.0 | [np values], "u_applied": 3.1}`. With several inputs,
+/// `u_applied` is a list of m numbers; with several outputs, `reference` is a list of p
+/// numbers or np lists of p (see [`ReferenceValue`]).
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -22,10 +25,18 @@ pub struct Measurement {
     pub state: Vec<f64>,
     /// The set-point r(k), or a preview r(k+1..k+np).
     pub reference: ReferenceValue,
-    /// The force actually applied over the last period, in N, when it differs from the
-    /// last command (clipped at the edge, or a fallback). Replaces the controller's u(k−1).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub u_applied: Option<f64>,
+    /// The inputs actually applied over the last period (the force in N for the cart),
+    /// when they differ from the last command (clipped at the edge, or a fallback):
+    /// one number per input, a plain number for a single input. Replaces the
+    /// controller's u(k−1).
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        serialize_with = "shape::serialize_optional_values",
+        deserialize_with = "shape::deserialize_optional_values"
+    )]
+    #[cfg_attr(feature = "openapi", schema(schema_with = shape::number_or_list_schema))]
+    pub u_applied: Option<Vec<f64>>,
     /// Delay compensation at the server: `state` is x(k), measured `lead` samples before
     /// the sample this seq is for (k = seq − 1 − lead), and `u_applied` is the force the
     /// edge applies from sample k on. The server predicts x(seq − 1) from x(k) with the
@@ -43,7 +54,7 @@ impl Measurement {
     /// ```
     /// use zmpc_proto::Measurement;
     /// let measurement = Measurement::new(7, vec![0.0, 0.0, 0.02, 0.0], 1.0).with_u_applied(3.5);
-    /// assert_eq!(measurement.u_applied, Some(3.5));
+    /// assert_eq!(measurement.u_applied, Some(vec![3.5]));
     /// ```
     pub fn new(seq: u64, state: Vec<f64>, reference: impl Into<ReferenceValue>) -> Self {
         Self {
@@ -56,10 +67,11 @@ impl Measurement {
         }
     }
 
-    /// Sets the force applied over the last period, in N.
+    /// Sets the inputs applied over the last period: a number for a single input, or
+    /// one per input.
     #[must_use]
-    pub fn with_u_applied(mut self, u_applied: f64) -> Self {
-        self.u_applied = Some(u_applied);
+    pub fn with_u_applied(mut self, u_applied: impl IntoInputValues) -> Self {
+        self.u_applied = Some(u_applied.into_input_values());
         self
     }
 
@@ -75,6 +87,36 @@ impl Measurement {
     pub fn with_lead(mut self, lead: u32) -> Self {
         self.lead = Some(lead);
         self
+    }
+}
+
+/// Input values, one per input: a plain number for a single input.
+pub trait IntoInputValues {
+    /// The values, in input order.
+    fn into_input_values(self) -> Vec<f64>;
+}
+
+impl IntoInputValues for f64 {
+    fn into_input_values(self) -> Vec<f64> {
+        vec![self]
+    }
+}
+
+impl IntoInputValues for Vec<f64> {
+    fn into_input_values(self) -> Vec<f64> {
+        self
+    }
+}
+
+impl IntoInputValues for &[f64] {
+    fn into_input_values(self) -> Vec<f64> {
+        self.to_vec()
+    }
+}
+
+impl<const M: usize> IntoInputValues for [f64; M] {
+    fn into_input_values(self) -> Vec<f64> {
+        self.to_vec()
     }
 }
 
@@ -107,15 +149,24 @@ impl SeqOrder {
     }
 }
 
-/// A set-point held over the window, or a preview of np future set-points.
+/// A set-point held over the window, or a preview of np future set-points. Its meaning
+/// follows the session's number of outputs p:
+///
+/// | shape | p = 1 | p > 1 |
+/// |---|---|---|
+/// | a number | r(k), held | refused |
+/// | a list | r(k+1..k+np), np numbers | r(k), p numbers, held |
+/// | a list of lists | r(k+1..k+np), np lists of 1 | r(k+1..k+np), np lists of p |
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(untagged)]
 pub enum ReferenceValue {
-    /// r(k), held constant over the prediction window.
+    /// r(k) of the single output, held constant over the prediction window.
     SetPoint(f64),
-    /// r(k+1..k+np).
-    Preview(Vec<f64>),
+    /// p = 1: the preview r(k+1..k+np); p > 1: r(k), one set-point per output, held.
+    List(Vec<f64>),
+    /// The preview r(k+1..k+np): np lists of p, one per sample.
+    Rows(Vec<Vec<f64>>),
 }
 
 impl From<f64> for ReferenceValue {
@@ -125,14 +176,20 @@ impl From<f64> for ReferenceValue {
 }
 
 impl From<Vec<f64>> for ReferenceValue {
-    fn from(preview: Vec<f64>) -> Self {
-        ReferenceValue::Preview(preview)
+    fn from(values: Vec<f64>) -> Self {
+        ReferenceValue::List(values)
     }
 }
 
 impl From<&[f64]> for ReferenceValue {
-    fn from(preview: &[f64]) -> Self {
-        ReferenceValue::Preview(preview.to_vec())
+    fn from(values: &[f64]) -> Self {
+        ReferenceValue::List(values.to_vec())
+    }
+}
+
+impl From<Vec<Vec<f64>>> for ReferenceValue {
+    fn from(rows: Vec<Vec<f64>>) -> Self {
+        ReferenceValue::Rows(rows)
     }
 }
 
@@ -179,19 +236,27 @@ impl std::fmt::Display for SolveStatus {
     }
 }
 
-/// The controller's answer to one Measurement.
+/// The controller's answer to one Measurement. With a single input, `u` and `du` are
+/// numbers and `u_plan` a list of nc numbers; with m inputs, `u` and `du` are lists of
+/// m and `u_plan` nc lists of m. In Rust every input field is a vector: `u[j]` is
+/// input j, and `u_plan` is flat, time-major, inputs inner (see [`Command::plan_at`]).
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(try_from = "CommandFields")]
 pub struct Command {
     /// The seq of the Measurement answered.
     pub seq: u64,
-    /// The force to apply over the next period, in N. Always finite.
-    pub u: f64,
-    /// The move Δu(k) = u(k) − u(k−1), in N.
-    pub du: f64,
-    /// The planned forces u(k..k+nc−1): when a command is lost, the edge applies the
-    /// next element (packetized predictive control).
+    /// The inputs to apply over the next period (the force in N for the cart), one per
+    /// input. Always finite.
+    #[cfg_attr(feature = "openapi", schema(schema_with = shape::number_or_list_schema))]
+    pub u: Vec<f64>,
+    /// The move Δu(k) = u(k) − u(k−1), one per input.
+    #[cfg_attr(feature = "openapi", schema(schema_with = shape::number_or_list_schema))]
+    pub du: Vec<f64>,
+    /// The planned inputs u(k..k+nc−1), flat: sample i's input j at i·m + j. When a
+    /// command is lost, the edge applies the next sample's (packetized predictive
+    /// control).
+    #[cfg_attr(feature = "openapi", schema(schema_with = shape::list_or_rows_schema))]
     pub u_plan: Vec<f64>,
     /// The cost J of eq. (16) at the optimum.
     pub cost: f64,
@@ -199,7 +264,7 @@ pub struct Command {
     pub status: SolveStatus,
     /// Hildreth sweeps performed.
     pub iterations: u32,
-    /// Indices of the active constraint rows (u, then Δu, then state bounds).
+    /// Indices of the active constraint rows (u, then Δu, then state and output bounds).
     pub active: Vec<u32>,
     /// Largest constraint violation of the solution (0 when feasible).
     pub violation: f64,
@@ -207,16 +272,201 @@ pub struct Command {
     pub solve_ns: u64,
 }
 
-/// The unconstrained receding-horizon gains: Δu(k) = ky·r(k) − kmpc·x_aug(k), with
-/// x_aug = [Δx(k); y(k)]. An edge agent can run this law locally as a fallback.
-#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+impl Command {
+    /// Number of inputs m.
+    pub fn n_inputs(&self) -> usize {
+        self.u.len()
+    }
+
+    /// Number of planned samples (nc).
+    pub fn plan_len(&self) -> usize {
+        self.u_plan.len() / self.n_inputs().max(1)
+    }
+
+    /// The planned inputs of sample k + `offset`, if the plan reaches it.
+    pub fn plan_at(&self, offset: usize) -> Option<&[f64]> {
+        let m = self.n_inputs().max(1);
+        self.u_plan.get(offset * m..(offset + 1) * m)
+    }
+}
+
+/// A list of numbers written as one number when it holds one.
+struct Values<'a>(&'a [f64]);
+
+impl Serialize for Values<'_> {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        shape::serialize_values(self.0, serializer)
+    }
+}
+
+impl Serialize for Command {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        #[derive(Serialize)]
+        struct Wire<'a> {
+            seq: u64,
+            u: Values<'a>,
+            du: Values<'a>,
+            u_plan: Rows<'a>,
+            cost: f64,
+            status: SolveStatus,
+            iterations: u32,
+            active: &'a [u32],
+            violation: f64,
+            solve_ns: u64,
+        }
+        Wire {
+            seq: self.seq,
+            u: Values(&self.u),
+            du: Values(&self.du),
+            u_plan: Rows {
+                values: &self.u_plan,
+                width: self.u.len(),
+            },
+            cost: self.cost,
+            status: self.status,
+            iterations: self.iterations,
+            active: &self.active,
+            violation: self.violation,
+            solve_ns: self.solve_ns,
+        }
+        .serialize(serializer)
+    }
+}
+
+/// The wire form of a [`Command`], before its shapes are checked against each other.
+#[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
+struct CommandFields {
+    seq: u64,
+    #[serde(deserialize_with = "shape::deserialize_values")]
+    u: Vec<f64>,
+    #[serde(deserialize_with = "shape::deserialize_values")]
+    du: Vec<f64>,
+    #[serde(deserialize_with = "shape::deserialize_rows")]
+    u_plan: (Vec<f64>, usize),
+    cost: f64,
+    status: SolveStatus,
+    iterations: u32,
+    active: Vec<u32>,
+    violation: f64,
+    solve_ns: u64,
+}
+
+impl TryFrom<CommandFields> for Command {
+    type Error = String;
+
+    fn try_from(fields: CommandFields) -> Result<Self, Self::Error> {
+        let m = fields.u.len();
+        let (u_plan, width) = fields.u_plan;
+        if m == 0 || fields.du.len() != m || (width != m && !(width == 1 && u_plan.is_empty())) {
+            return Err(format!(
+                "u, du and each sample of u_plan must have one value per input: u has {m}, du {}, u_plan's rows {width}",
+                fields.du.len()
+            ));
+        }
+        Ok(Command {
+            seq: fields.seq,
+            u: fields.u,
+            du: fields.du,
+            u_plan,
+            cost: fields.cost,
+            status: fields.status,
+            iterations: fields.iterations,
+            active: fields.active,
+            violation: fields.violation,
+            solve_ns: fields.solve_ns,
+        })
+    }
+}
+
+/// The unconstrained receding-horizon gains: Δu(k) = K_y·r(k) − K_mpc·x_aug(k), with
+/// x_aug = [Δx(k); y(k)]. An edge agent can run this law locally as a fallback. On the
+/// wire a single-input, single-output session has `ky` a number and `kmpc` a list of
+/// n + 1; otherwise `ky` is m lists of p and `kmpc` m lists of n + p.
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(try_from = "GainsFields")]
 pub struct Gains {
-    /// K_y, the set-point gain.
-    pub ky: f64,
-    /// K_mpc, the gain on x_aug (n + 1 entries).
-    pub kmpc: Vec<f64>,
+    /// K_y (m × p), the set-point gain, by rows.
+    #[cfg_attr(feature = "openapi", schema(schema_with = shape::number_or_rows_schema))]
+    pub ky: Vec<Vec<f64>>,
+    /// K_mpc (m × (n + p)), the gain on x_aug, by rows.
+    #[cfg_attr(feature = "openapi", schema(schema_with = shape::list_or_rows_schema))]
+    pub kmpc: Vec<Vec<f64>>,
+}
+
+impl Gains {
+    /// Whether the session has one input and one output (the wire's scalar form).
+    fn is_siso(&self) -> bool {
+        self.ky.len() == 1 && self.ky[0].len() == 1 && self.kmpc.len() == 1
+    }
+}
+
+impl Serialize for Gains {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        #[derive(Serialize)]
+        struct Siso<'a> {
+            ky: f64,
+            kmpc: &'a [f64],
+        }
+        #[derive(Serialize)]
+        struct Mimo<'a> {
+            ky: &'a [Vec<f64>],
+            kmpc: &'a [Vec<f64>],
+        }
+        if self.is_siso() {
+            Siso {
+                ky: self.ky[0][0],
+                kmpc: &self.kmpc[0],
+            }
+            .serialize(serializer)
+        } else {
+            Mimo {
+                ky: &self.ky,
+                kmpc: &self.kmpc,
+            }
+            .serialize(serializer)
+        }
+    }
+}
+
+/// A number, a list (one row) or a list of rows, as read from the wire.
+#[derive(Deserialize)]
+#[serde(untagged)]
+enum Matrix {
+    Number(f64),
+    Row(Vec<f64>),
+    Rows(Vec<Vec<f64>>),
+}
+
+impl From<Matrix> for Vec<Vec<f64>> {
+    fn from(matrix: Matrix) -> Self {
+        match matrix {
+            Matrix::Number(value) => vec![vec![value]],
+            Matrix::Row(row) => vec![row],
+            Matrix::Rows(rows) => rows,
+        }
+    }
+}
+
+/// The wire form of [`Gains`].
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct GainsFields {
+    ky: Matrix,
+    kmpc: Matrix,
+}
+
+impl TryFrom<GainsFields> for Gains {
+    type Error = &'static str;
+
+    fn try_from(fields: GainsFields) -> Result<Self, Self::Error> {
+        let (ky, kmpc): (Vec<Vec<f64>>, Vec<Vec<f64>>) = (fields.ky.into(), fields.kmpc.into());
+        if ky.is_empty() || ky.len() != kmpc.len() {
+            return Err("ky and kmpc must have one row per input");
+        }
+        Ok(Gains { ky, kmpc })
+    }
 }
 
 /// What the service knows of a configured session.
@@ -410,10 +660,40 @@ mod tests {
         let m: Measurement =
             round_trip(r#"{"seq": 42, "t": 4.2, "state": [0.1, 0, 0.02, 0], "reference": 1.0, "u_applied": 3.1}"#);
         assert_eq!(m.reference, ReferenceValue::SetPoint(1.0));
-        assert_eq!(m.u_applied, Some(3.1));
+        assert_eq!(m.u_applied, Some(vec![3.1]));
         let m: Measurement = round_trip(r#"{"seq": 1, "state": [0, 0, 0, 0], "reference": [1, 1, 1]}"#);
-        assert_eq!(m.reference, ReferenceValue::Preview(vec![1.0; 3]));
+        assert_eq!(m.reference, ReferenceValue::List(vec![1.0; 3]));
         assert_eq!(m.t, None);
+    }
+
+    #[test]
+    fn a_single_input_measurement_is_written_as_before() {
+        let m = Measurement::new(3, vec![0.0, 1.5], 2.0).with_u_applied(0.5);
+        assert_eq!(
+            serde_json::to_string(&m).expect("encodes"),
+            r#"{"seq":3,"state":[0.0,1.5],"reference":2.0,"u_applied":0.5}"#
+        );
+    }
+
+    #[test]
+    fn several_inputs_and_outputs_take_lists() {
+        let m: Measurement =
+            round_trip(r#"{"seq": 2, "state": [0, 0], "reference": [[1, 0], [1, 0.5]], "u_applied": [0.5, -1]}"#);
+        assert_eq!(m.reference, ReferenceValue::Rows(vec![vec![1.0, 0.0], vec![1.0, 0.5]]));
+        assert_eq!(m.u_applied, Some(vec![0.5, -1.0]));
+        let c: Command = round_trip(
+            r#"{"seq": 2, "u": [1, 2], "du": [0.5, 0], "u_plan": [[1, 2], [1.5, 2], [2, 2]], "cost": 1.0,
+                "status": "unconstrained", "iterations": 0, "active": [], "violation": 0.0, "solve_ns": 1}"#,
+        );
+        assert_eq!(c.plan_at(1), Some(&[1.5, 2.0][..]));
+        assert_eq!(c.plan_len(), 3);
+        let encoded = serde_json::to_value(&c).expect("encodes");
+        assert_eq!(encoded["u_plan"][2][0], 2.0);
+        let mismatched = r#"{"seq": 2, "u": [1, 2], "du": [0.5, 0], "u_plan": [[1], [1.5]], "cost": 1.0,
+                "status": "unconstrained", "iterations": 0, "active": [], "violation": 0.0, "solve_ns": 1}"#;
+        assert!(decode_json::<Command>(mismatched.as_bytes(), MAX_PAYLOAD_BYTES).is_err());
+        let gains: Gains = round_trip(r#"{"ky": [[1, 0], [0, 2]], "kmpc": [[1, 2, 3], [4, 5, 6]]}"#);
+        assert_eq!(gains.ky[1], vec![0.0, 2.0]);
     }
 
     #[test]
@@ -423,6 +703,11 @@ mod tests {
                 "iterations": 4, "active": [0, 3], "violation": 0.0, "solve_ns": 800}"#,
         );
         assert_eq!(c.status, SolveStatus::Optimal);
+        assert_eq!(c.u, vec![3.4]);
+        assert_eq!(
+            serde_json::to_string(&c).expect("encodes"),
+            r#"{"seq":42,"u":3.4,"du":0.3,"u_plan":[3.4,3.9,4.1],"cost":1.23,"status":"optimal","iterations":4,"active":[0,3],"violation":0.0,"solve_ns":800}"#
+        );
         assert_eq!(
             serde_json::to_value(SolveStatus::IterationLimit).expect("encodes"),
             "iteration_limit"
@@ -436,6 +721,9 @@ mod tests {
                 "spectral_radius": 0.82, "warnings": []}"#,
         );
         assert_eq!(info.config, SessionConfig::default());
+        assert_eq!(info.gains.ky, vec![vec![-14.1]]);
+        let encoded = serde_json::to_string(&info.gains).expect("encodes");
+        assert_eq!(encoded, r#"{"ky":-14.1,"kmpc":[1.0,2.0,3.0,4.0,-14.1]}"#);
     }
 
     #[test]
@@ -456,8 +744,8 @@ mod tests {
                 id: "a".into(),
                 config: SessionConfig::default(),
                 gains: Gains {
-                    ky: 1.0,
-                    kmpc: vec![1.0],
+                    ky: vec![vec![1.0]],
+                    kmpc: vec![vec![1.0, 2.0]],
                 },
                 spectral_radius: None,
                 warnings: vec![],

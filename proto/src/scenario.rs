@@ -9,6 +9,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::config::SessionConfig;
+use crate::shape;
 
 /// One closed-loop experiment: a controller configuration, an initial state and a
 /// piecewise-constant reference for the tracked output.
@@ -38,25 +39,50 @@ pub struct Scenario {
     pub preview: bool,
 }
 
-/// A reference change `[t_from, value]`: from time `t_from` (s) the reference is `value`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(from = "[f64; 2]", into = "[f64; 2]")]
+/// A reference change `[t_from, r]`: from time `t_from` (s) the reference is r, a
+/// number for a single output or a list of p numbers, in the outputs' units.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(from = "SetPointChangeFields")]
 pub struct SetPointChange {
     /// Time in seconds from which `value` holds.
     pub t_from: f64,
-    /// The reference value, in the tracked output's unit.
-    pub value: f64,
+    /// The reference of each output.
+    pub value: Vec<f64>,
 }
 
-impl From<[f64; 2]> for SetPointChange {
-    fn from([t_from, value]: [f64; 2]) -> Self {
+impl SetPointChange {
+    /// A change of a single output's reference.
+    pub fn scalar(t_from: f64, value: f64) -> Self {
+        Self {
+            t_from,
+            value: vec![value],
+        }
+    }
+}
+
+/// The wire form `[t_from, r]` of a [`SetPointChange`].
+#[derive(Deserialize)]
+struct SetPointChangeFields(f64, #[serde(deserialize_with = "shape::deserialize_values")] Vec<f64>);
+
+impl From<SetPointChangeFields> for SetPointChange {
+    fn from(SetPointChangeFields(t_from, value): SetPointChangeFields) -> Self {
         Self { t_from, value }
     }
 }
 
-impl From<SetPointChange> for [f64; 2] {
-    fn from(change: SetPointChange) -> Self {
-        [change.t_from, change.value]
+impl Serialize for SetPointChange {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeTuple;
+        struct Value<'a>(&'a [f64]);
+        impl Serialize for Value<'_> {
+            fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+                shape::serialize_values(self.0, serializer)
+            }
+        }
+        let mut tuple = serializer.serialize_tuple(2)?;
+        tuple.serialize_element(&self.t_from)?;
+        tuple.serialize_element(&Value(&self.value))?;
+        tuple.end()
     }
 }
 
@@ -67,16 +93,7 @@ fn default_substeps() -> usize {
     10
 }
 fn default_reference() -> Vec<SetPointChange> {
-    vec![
-        SetPointChange {
-            t_from: 0.0,
-            value: 0.0,
-        },
-        SetPointChange {
-            t_from: 1.0,
-            value: 1.0,
-        },
-    ]
+    vec![SetPointChange::scalar(0.0, 0.0), SetPointChange::scalar(1.0, 1.0)]
 }
 
 impl Default for Scenario {
@@ -103,16 +120,19 @@ mod tests {
                        "reference": [[0.0, 0.0], [1.0, 1.0], [8.0, 0.0]]}"#;
         let scenario: Scenario = decode_json(text.as_bytes(), usize::MAX).expect("decodes");
         assert_eq!(scenario.reference.len(), 3);
-        assert_eq!(
-            scenario.reference[2],
-            SetPointChange {
-                t_from: 8.0,
-                value: 0.0
-            }
-        );
+        assert_eq!(scenario.reference[2], SetPointChange::scalar(8.0, 0.0));
         let encoded = serde_json::to_vec(&scenario).expect("encodes");
         let again: Scenario = decode_json(&encoded, usize::MAX).expect("decodes again");
         assert_eq!(again, scenario);
+    }
+
+    #[test]
+    fn a_change_of_several_outputs_is_a_list() {
+        let text = br#"{"reference": [[0, 1.5], [2, [1.0, 0.0]]]}"#;
+        let scenario: Scenario = decode_json(text, usize::MAX).expect("decodes");
+        assert_eq!(scenario.reference[1].value, vec![1.0, 0.0]);
+        let encoded = serde_json::to_string(&scenario.reference).expect("encodes");
+        assert_eq!(encoded, "[[0.0,1.5],[2.0,[1.0,0.0]]]");
     }
 
     #[test]
