@@ -155,6 +155,12 @@ impl ActiveSet {
         std::mem::swap(&mut self.warm, &mut self.warm_before);
     }
 
+    /// Takes over the working set another solver of a QP with the same rows ended its
+    /// last solve with, as the next solve's warm start.
+    pub(crate) fn warm_start_from(&mut self, other: &ActiveSet) {
+        self.warm.clone_from(&other.warm);
+    }
+
     fn warm_start(&mut self) {
         let rows = self.dual.n_constraints();
         self.working.clear();

@@ -1,32 +1,50 @@
 //! Analysis of the unconstrained receding-horizon law.
 //!
-//! Without constraints, only the first move of ΔU = (ΦᵀΦ + R)⁻¹·Φᵀ·(R̄s·r(k) − F·x(k))
-//! (eq. 17) is applied, so Δu(k) = K_y·r(k) − K_mpc·x_aug(k) with
+//! Without constraints, ΔU = (ΦᵀQ̄Φ + R̄)⁻¹·ΦᵀQ̄·(Rs − F·x_aug(k)) (eq. 17, weighted) and
+//! only the first move, the first m entries, is applied: Δu(k) = K_y·r(k) −
+//! K_mpc·x_aug(k) with
 //!
 //! ```text
-//! K_y   = first row of (ΦᵀΦ + R)⁻¹·Φᵀ·R̄s,     R̄s = [1 … 1]ᵀ (np)
-//! K_mpc = first row of (ΦᵀΦ + R)⁻¹·Φᵀ·F
+//! K   = first m rows of (ΦᵀQ̄Φ + R̄)⁻¹·ΦᵀQ̄           (m × np·p)
+//! K_y = K·(1_np ⊗ I_p)                             (m × p: K's columns summed by output)
+//! K_mpc = K·F                                      (m × (n+p))
 //! ```
 //!
 //! and the closed loop of the augmented model is x_aug(k+1) = (A − B·K_mpc)·x_aug(k) +
 //! B·K_y·r(k). It is stable when the spectral radius of A − B·K_mpc is below 1.
 #![allow(non_snake_case)]
 
-use nalgebra::{DMatrix, DVector, RowDVector};
+use nalgebra::DMatrix;
 pub use zmpc_proto::Gains;
 
-/// Computes K_y and K_mpc from (ΦᵀΦ + R)⁻¹, Φ and F.
-pub fn unconstrained_gains(hessian_inverse: &DMatrix<f64>, phi: &DMatrix<f64>, F: &DMatrix<f64>) -> Gains {
-    // First row of (ΦᵀΦ + R)⁻¹·Φᵀ.
-    let first_row: RowDVector<f64> = hessian_inverse.row(0) * phi.transpose();
-    let ky = first_row.sum();
-    let kmpc = (&first_row * F).iter().copied().collect();
+/// Computes K_y and K_mpc from (ΦᵀQ̄Φ + R̄)⁻¹, (Q̄Φ)ᵀ and F, for m inputs and p outputs.
+pub fn unconstrained_gains(
+    hessian_inverse: &DMatrix<f64>,
+    qphi_t: &DMatrix<f64>,
+    F: &DMatrix<f64>,
+    inputs: usize,
+    outputs: usize,
+) -> Gains {
+    let np = qphi_t.ncols() / outputs;
+    let mut ky = Vec::with_capacity(inputs);
+    let mut kmpc = Vec::with_capacity(inputs);
+    for input in 0..inputs {
+        // Row `input` of (ΦᵀQ̄Φ + R̄)⁻¹·ΦᵀQ̄.
+        let row = hessian_inverse.row(input) * qphi_t;
+        ky.push(
+            (0..outputs)
+                .map(|output| (0..np).fold(0.0, |sum, i| sum + row[i * outputs + output]))
+                .collect(),
+        );
+        kmpc.push((&row * F).iter().copied().collect());
+    }
     Gains { ky, kmpc }
 }
 
 /// The closed-loop matrix A − B·K_mpc of the augmented model.
-pub fn closed_loop(a: &DMatrix<f64>, b: &DVector<f64>, kmpc: &[f64]) -> DMatrix<f64> {
-    a - b * RowDVector::from_row_slice(kmpc)
+pub fn closed_loop(a: &DMatrix<f64>, b: &DMatrix<f64>, kmpc: &[Vec<f64>]) -> DMatrix<f64> {
+    let gain = DMatrix::from_fn(kmpc.len(), a.ncols(), |input, j| kmpc[input][j]);
+    a - b * gain
 }
 
 /// The spectral radius max |λ_i(a)|, or `None` if the eigenvalue iteration did not
@@ -41,6 +59,7 @@ pub fn spectral_radius(a: &DMatrix<f64>) -> Option<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::DVector;
 
     #[test]
     fn spectral_radius_of_a_rotation_and_a_scaling() {

@@ -1,31 +1,36 @@
-//! The receding-horizon controller (paper Sections III–IV; Wang 2009, Chapters 1–2).
+//! The receding-horizon controller (paper Sections III–IV; Wang 2009, Chapters 1–2),
+//! for m inputs and p outputs.
 //!
-//! At sample k, with x_aug(k) = [Δx(k); y(k)] and the set-point vector Rs (np values),
-//! the cost (eq. 16)
+//! At sample k, with x_aug(k) = [Δx(k); y(k)] and the reference Rs (np·p values, by
+//! sample with the outputs inner), the cost (eq. 16, weighted)
 //!
 //! ```text
-//! J = (Rs − Y)ᵀ(Rs − Y) + ΔUᵀ·R·ΔU,    Y = F·x_aug(k) + Φ·ΔU,    R = rw·I (nc × nc)
+//! J = (Rs − Y)ᵀ·Q̄·(Rs − Y) + ΔUᵀ·R̄·ΔU,    Y = F·x_aug(k) + Φ·ΔU,
+//! Q̄ = I_np ⊗ diag(q),    R̄ = I_nc ⊗ diag(r)
 //! ```
 //!
-//! is minimised as the QP of eq. (24) written in the form of eq. (26):
-//! E = 2(ΦᵀΦ + R), g = −2Φᵀ(Rs − F·x_aug(k)), subject to M·ΔU ≤ b (eq. 25) with the
-//! rows, in this order:
+//! (q = 1 and r = rw for the paper) is minimised as the QP of eq. (24) written in the
+//! form of eq. (26): E = 2(ΦᵀQ̄Φ + R̄), g = −2ΦᵀQ̄(Rs − F·x_aug(k)), subject to M·ΔU ≤ b
+//! (eq. 25) with the rows, in this order:
 //!
 //! 1. input amplitude (eq. 18–20): −C2·ΔU ≤ −u_min + u(k−1), then C2·ΔU ≤ u_max − u(k−1),
-//!    with C2 the nc × nc lower-triangular matrix of ones;
+//!    with C2 = L ⊗ I_m and L the nc × nc lower-triangular matrix of ones;
 //! 2. input rate (eq. 21–22): −ΔU ≤ −Δu_min, then ΔU ≤ Δu_max;
-//! 3. for every state bound s in configuration order (eq. 23, applied to states):
-//!    −Φ_s·ΔU ≤ −x_min + F_s·[Δx(k); x_s(k)], then Φ_s·ΔU ≤ x_max − F_s·[Δx(k); x_s(k)],
-//!    where (F_s, Φ_s) predict x_s(k+1..k+np) through the augmented model of row e_sᵀ.
+//! 3. for every state or output bound s in configuration order (eq. 23):
+//!    −Φ_s·ΔU ≤ −v_min + F_s·[Δx(k); v_s(k)], then Φ_s·ΔU ≤ v_max − F_s·[Δx(k); v_s(k)],
+//!    where v_s = c_s·x (c_s = e_sᵀ for a state, row j of C for an output) and (F_s, Φ_s)
+//!    predict v_s(k+1..k+np) through the augmented model of the row c_s.
 //!
-//! Each block runs over its horizon in time order, so a truncated Hildreth result is
-//! reproducible. Only the first move is applied: u(k) = u(k−1) + Δu(k).
+//! Blocks 1 and 2 run over the control horizon time-major with the inputs inner (row
+//! i·m + j is input j at sample k+i), block 3 over the prediction horizon in time
+//! order, so a truncated Hildreth result is reproducible. Only the first move is
+//! applied: u(k) = u(k−1) + Δu(k).
 #![allow(non_snake_case)]
 
-use nalgebra::{DMatrix, DVector, RowDVector};
+use nalgebra::{DMatrix, RowDVector};
 use zmpc_proto::{
-    Bounds, SessionConfig, SolverKind,
-    limits::{MAX_CONSTRAINT_ROWS, MAX_ITERATIONS, MAX_NC, MAX_NP},
+    BoundTarget, Bounds, InputBounds, SessionConfig, SolverKind,
+    limits::{MAX_CONSTRAINT_ROWS, MAX_ITERATIONS, MAX_MOVES, MAX_NC, MAX_NP, MAX_PREDICTIONS},
 };
 
 use crate::active_set::ActiveSet;
@@ -40,17 +45,27 @@ use crate::qp::{DualQp, QpSetupError, QpSolver, SolveStatus, multiply};
 /// The reference the controller tracks at one step.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Reference<'a> {
-    /// r(k), held constant over the prediction window (Rs = R̄s·r(k)), as in the paper.
+    /// r(k) of a single output, held constant over the prediction window
+    /// (Rs = R̄s·r(k)), as in the paper.
     SetPoint(f64),
-    /// r(k+1..k+np): a pre-calculated trajectory over the window (np values).
+    /// r(k), one value per output, held constant over the prediction window.
+    SetPoints(&'a [f64]),
+    /// r(k+1..k+np): a pre-calculated trajectory over the window, np·p values by
+    /// sample with the outputs inner.
     Preview(&'a [f64]),
+    /// r(k+1..k+np) as np rows of p values.
+    PreviewRows(&'a [Vec<f64>]),
 }
 
-impl<'a> From<&'a zmpc_proto::ReferenceValue> for Reference<'a> {
-    fn from(value: &'a zmpc_proto::ReferenceValue) -> Self {
+impl<'a> Reference<'a> {
+    /// The reference a wire value gives a session with `outputs` outputs: a list is a
+    /// preview for one output, and the set-points of the outputs for several.
+    pub fn from_wire(value: &'a zmpc_proto::ReferenceValue, outputs: usize) -> Self {
         match value {
             zmpc_proto::ReferenceValue::SetPoint(r) => Reference::SetPoint(*r),
-            zmpc_proto::ReferenceValue::Preview(values) => Reference::Preview(values),
+            zmpc_proto::ReferenceValue::List(values) if outputs == 1 => Reference::Preview(values),
+            zmpc_proto::ReferenceValue::List(values) => Reference::SetPoints(values),
+            zmpc_proto::ReferenceValue::Rows(rows) => Reference::PreviewRows(rows),
         }
     }
 }
@@ -58,11 +73,12 @@ impl<'a> From<&'a zmpc_proto::ReferenceValue> for Reference<'a> {
 /// The outcome of one [`Controller::step`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct StepOutput<'a> {
-    /// The force u(k) = u(k−1) + Δu(k) to apply over the next period.
-    pub u: f64,
-    /// The applied move Δu(k).
-    pub delta_u: f64,
-    /// The planned inputs u(k..k+nc−1) = u(k−1) + cumulative sums of ΔU.
+    /// The inputs u(k) = u(k−1) + Δu(k) to apply over the next period (m).
+    pub u: &'a [f64],
+    /// The applied move Δu(k) (m).
+    pub delta_u: &'a [f64],
+    /// The planned inputs u(k..k+nc−1) = u(k−1) + cumulative sums of ΔU, time-major
+    /// with the inputs inner (nc·m).
     pub u_plan: &'a [f64],
     /// The cost J of eq. (16) at the returned ΔU.
     pub cost: f64,
@@ -83,8 +99,8 @@ impl StepOutput<'_> {
     pub fn command(&self, seq: u64, solve_ns: u64) -> zmpc_proto::Command {
         zmpc_proto::Command {
             seq,
-            u: self.u,
-            du: self.delta_u,
+            u: self.u.to_vec(),
+            du: self.delta_u.to_vec(),
             u_plan: self.u_plan.to_vec(),
             cost: self.cost,
             status: self.status,
@@ -96,46 +112,66 @@ impl StepOutput<'_> {
     }
 }
 
-/// Prediction of one constrained plant state over the horizon.
+/// Prediction of one bounded state or output over the horizon.
 #[derive(Debug, Clone)]
-struct StatePrediction {
-    /// Index of the state in the plant state vector.
-    index: usize,
-    /// F_s (np × (n+1)), acting on [Δx(k); x_s(k)].
+struct BoundPrediction {
+    /// What is bounded: a state index, or an output's row of C.
+    target: BoundTarget,
+    /// F_s (np × (n+1)), acting on [Δx(k); v_s(k)].
     F: DMatrix<f64>,
-    /// The bounds on x_s.
+    /// The bounds on v_s.
     bounds: Bounds,
 }
 
-/// The set-point path, precomputed. For a reference held over the horizon, Rs = r·1,
-/// the QP's linear term and the cost need no product with F or Φ at all:
-/// g = −2Φᵀ(r·1 − F·x_aug) = r·g_r + G_x·x_aug, and
-/// ‖Rs − F·x_aug‖² = np·r² − 2r·(1ᵀF)·x_aug + x_augᵀ(FᵀF)x_aug,
-/// which costs O(nc·n + n²) per step instead of O(np·(n + nc)).
+/// The set-point path, precomputed. For a reference held over the horizon,
+/// Rs = 1_np ⊗ r, the QP's linear term and the cost need no product with F or Φ:
+/// g = −2ΦᵀQ̄(Rs − F·x_aug) = Σ_j r_j·g_r,j + G_x·x_aug, and
+/// ‖Rs − F·x_aug‖²_Q̄ = Σ_j (np·q_j·r_j² − 2r_j·(1_jᵀQ̄F)·x_aug) + x_augᵀ(FᵀQ̄F)x_aug,
+/// which costs O(nc·m·(n+p) + (n+p)²) per step instead of O(np·p·(n + p + nc·m)).
 #[derive(Debug, Clone)]
 #[allow(non_snake_case)]
 struct SetPointTerms {
-    /// g_r = −2Φᵀ·1 (nc).
-    g_r: Vec<f64>,
-    /// G_x = 2ΦᵀF (nc × (n+1)).
+    /// g_r,j = −2·Σ_i (Q̄Φ)ᵀ[:, i·p + j] (nc·m), one column per output j.
+    g_r: DMatrix<f64>,
+    /// G_x = 2ΦᵀQ̄F (nc·m × (n+p)).
     G_x: DMatrix<f64>,
-    /// 1ᵀF (n+1).
-    ones_F: Vec<f64>,
-    /// FᵀF ((n+1) × (n+1)).
-    FtF: DMatrix<f64>,
-    /// ΦᵀΦ + rw·I (nc × nc), so that J = ‖e‖² + gᵀΔU + ΔUᵀ(ΦᵀΦ + rw·I)ΔU.
+    /// Column j: (1_jᵀQ̄F)ᵀ = q_j·Σ_i F[i·p + j, :]ᵀ ((n+p) × p).
+    ones_QF: DMatrix<f64>,
+    /// np·q_j (p).
+    np_q: Vec<f64>,
+    /// FᵀQ̄F ((n+p) × (n+p)).
+    FtQF: DMatrix<f64>,
+    /// ΦᵀQ̄Φ + R̄ (nc·m × nc·m), so that J = ‖e‖²_Q̄ + gᵀΔU + ΔUᵀ(ΦᵀQ̄Φ + R̄)ΔU.
     hessian: DMatrix<f64>,
 }
 
 impl SetPointTerms {
     #[allow(non_snake_case)]
-    fn new(F: &DMatrix<f64>, phi: &DMatrix<f64>, hessian: &DMatrix<f64>) -> Self {
-        let phi_t = phi.transpose();
+    fn new(F: &DMatrix<f64>, qphi_t: &DMatrix<f64>, hessian: &DMatrix<f64>, output_weights: &[f64]) -> Self {
+        let p = output_weights.len();
+        let np = F.nrows() / p;
+        let moves = qphi_t.nrows();
+        let mut g_r = DMatrix::<f64>::zeros(moves, p);
+        let mut ones_QF = DMatrix::zeros(F.ncols(), p);
+        let mut QF = F.clone();
+        for i in 0..np {
+            for (j, q) in output_weights.iter().enumerate() {
+                let row = i * p + j;
+                for move_ in 0..moves {
+                    g_r[(move_, j)] += qphi_t[(move_, row)];
+                }
+                for column in 0..F.ncols() {
+                    QF[(row, column)] *= q;
+                    ones_QF[(column, j)] += QF[(row, column)];
+                }
+            }
+        }
         Self {
-            g_r: phi_t.column_sum().iter().map(|sum| -2.0 * sum).collect(),
-            G_x: &phi_t * F * 2.0,
-            ones_F: F.row_sum().iter().copied().collect(),
-            FtF: F.transpose() * F,
+            g_r: g_r.map(|sum| -2.0 * sum),
+            G_x: qphi_t * F * 2.0,
+            ones_QF,
+            np_q: output_weights.iter().map(|q| np as f64 * q).collect(),
+            FtQF: F.transpose() * QF,
             hessian: hessian.clone(),
         }
     }
@@ -154,15 +190,15 @@ fn quadratic_form(m: &DMatrix<f64>, v: &[f64]) -> f64 {
         .sum()
 }
 
-/// What the controller remembers between samples.
-#[derive(Debug, Clone)]
-struct Memory {
+/// What the controller remembers between samples: what a retune carries over.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Memory {
     /// x(k−1), valid when `has_previous`.
     previous_state: Vec<f64>,
     /// False after creation or reset: the next step takes Δx = 0.
     has_previous: bool,
-    /// u(k−1), the input applied over the last period (0 initially).
-    previous_u: f64,
+    /// u(k−1), the inputs applied over the last period (0 initially).
+    previous_u: Vec<f64>,
 }
 
 /// Buffers reused by every step so that `step` allocates nothing.
@@ -170,19 +206,23 @@ struct Memory {
 struct Workspace {
     /// x_aug = [Δx(k); y(k)].
     x_aug: Vec<f64>,
-    /// [Δx(k); x_s(k)] for one constrained state.
-    x_aug_state: Vec<f64>,
-    /// Rs − F·x_aug (np), then the residual Rs − Y.
+    /// [Δx(k); v_s(k)] for one bounded state or output.
+    x_aug_bound: Vec<f64>,
+    /// The set-points r(k) (p).
+    set_points: Vec<f64>,
+    /// u(k−1) of this step (m).
+    previous_u: Vec<f64>,
+    /// Rs − F·x_aug (np·p), then the residual Rs − Y.
     tracking_error: Vec<f64>,
-    /// F·x_aug or F_s·x_aug_state (np).
+    /// F·x_aug or F_s·x_aug_bound (np·p).
     free_response: Vec<f64>,
-    /// Φ·ΔU (np).
+    /// Φ·ΔU (np·p).
     forced_response: Vec<f64>,
-    /// The linear term g of the QP (nc).
+    /// The linear term g of the QP (nc·m).
     g: Vec<f64>,
-    /// The optimal ΔU (nc).
+    /// The optimal ΔU (nc·m).
     delta_u: Vec<f64>,
-    /// u(k..k+nc−1) (nc).
+    /// u(k..k+nc−1) (nc·m).
     u_plan: Vec<f64>,
     /// The right-hand side b of the constraints (rows).
     b: Vec<f64>,
@@ -201,28 +241,39 @@ pub struct Controller {
     config: SessionConfig,
     /// Number of plant states n.
     n_states: usize,
+    /// Number of inputs m.
+    n_inputs: usize,
+    /// Number of outputs p.
+    n_outputs: usize,
     /// The discrete plant matrix Am.
     am: DMatrix<f64>,
-    /// The discrete plant input vector Bm.
-    bm: DVector<f64>,
+    /// The discrete plant input matrix Bm (n × m).
+    bm: DMatrix<f64>,
     /// Am⁻¹, to estimate x(k−1) after a gap (None if Am is singular).
     am_inverse: Option<DMatrix<f64>>,
-    /// The tracked output row (first row of C).
-    c: RowDVector<f64>,
-    /// The augmented model of the tracked output (eq. 10).
+    /// The output matrix C (p × n).
+    c: DMatrix<f64>,
+    /// The augmented model of the outputs (eq. 10).
     augmented: AugmentedModel,
-    /// F (np × (n+1)) of eq. 15.
+    /// F (np·p × (n+p)) of eq. 15.
     F: DMatrix<f64>,
-    /// Φ (np × nc) of eq. 15.
+    /// Φ (np·p × nc·m) of eq. 15.
     phi: DMatrix<f64>,
-    /// −2·Φᵀ (nc × np): g = −2Φᵀ(Rs − F·x_aug), for a previewed reference.
-    minus_two_phi_t: DMatrix<f64>,
+    /// q (p): Q̄ = I_np ⊗ diag(q).
+    output_weights: Vec<f64>,
+    /// r (m): R̄ = I_nc ⊗ diag(r).
+    move_weights: Vec<f64>,
+    /// −2·(Q̄Φ)ᵀ (nc·m × np·p): g = −2ΦᵀQ̄(Rs − F·x_aug), for a previewed reference.
+    minus_two_qphi_t: DMatrix<f64>,
     /// The same for a set point, precomputed.
     set_point: SetPointTerms,
-    /// The QP (E = 2(ΦᵀΦ + R) and the constraint matrix M).
+    /// The input bounds per input, if any: amplitude and rate.
+    u_bounds: Option<Vec<Bounds>>,
+    du_bounds: Option<Vec<Bounds>>,
+    /// The QP (E = 2(ΦᵀQ̄Φ + R̄) and the constraint matrix M).
     qp: QpSolver,
-    /// Predictions of the constrained states, in configuration order.
-    state_predictions: Vec<StatePrediction>,
+    /// Predictions of the bounded states and outputs, in configuration order.
+    bound_predictions: Vec<BoundPrediction>,
     /// The unconstrained gains K_y and K_mpc.
     gains: Gains,
     /// Spectral radius of the unconstrained closed loop, if it could be computed.
@@ -240,8 +291,10 @@ impl Controller {
     pub fn new(config: &SessionConfig) -> Result<Self, ConfigError> {
         validate_scalars(config)?;
         let model = linear_model(&config.plant)?;
-        let n_states = model.n_states();
-        let (np, nc, rw) = (config.np, config.nc, config.rw);
+        let (n, m, p) = (model.n_states(), model.n_inputs(), model.n_outputs());
+        let (np, nc) = (config.np, config.nc);
+        validate_dimensions(np, nc, m, p)?;
+        let (output_weights, move_weights) = weights(config, m, p)?;
 
         let discretised = if model.discrete {
             Some((model.a.clone(), model.b.clone()))
@@ -255,66 +308,82 @@ impl Controller {
                 "the discretised model is not finite; ts is too large for this plant",
             ));
         };
-        let c = model.c.row(0).into_owned();
+        let c = model.c.clone();
         let augmented = augment(&am, &bm, &c);
         let (F, phi) = prediction_matrices(&augmented, np, nc);
 
         let constraints = &config.constraints;
-        for (field, bounds) in [("constraints.u", constraints.u), ("constraints.du", constraints.du)] {
-            if let Some(bounds) = bounds {
-                validate_bounds(field, bounds)?;
-            }
-        }
-        let mut state_predictions = Vec::with_capacity(constraints.states.len());
-        let mut state_blocks = Vec::with_capacity(constraints.states.len());
+        let u_bounds = input_bounds("constraints.u", constraints.u.as_ref(), m)?;
+        let du_bounds = input_bounds("constraints.du", constraints.du.as_ref(), m)?;
+        let mut bound_predictions = Vec::with_capacity(constraints.states.len());
+        let mut bound_blocks = Vec::with_capacity(constraints.states.len());
         for (bound_idx, bound) in constraints.states.iter().enumerate() {
-            if bound.index >= n_states {
-                return Err(ConfigError::field(
-                    format!("constraints.states[{bound_idx}].index"),
-                    format!(
-                        "must be below the number of plant states {n_states}, got {}",
-                        bound.index
-                    ),
-                ));
-            }
+            let row = match bound.target {
+                BoundTarget::State(index) if index < n => {
+                    RowDVector::from_fn(n, |_, j| if j == index { 1.0 } else { 0.0 })
+                }
+                BoundTarget::State(index) => {
+                    return Err(ConfigError::field(
+                        format!("constraints.states[{bound_idx}].index"),
+                        format!("must be below the number of plant states {n}, got {index}"),
+                    ));
+                }
+                BoundTarget::Output(output) if output < p => c.row(output).into_owned(),
+                BoundTarget::Output(output) => {
+                    return Err(ConfigError::field(
+                        format!("constraints.states[{bound_idx}].output"),
+                        format!("must be below the number of outputs {p}, got {output}"),
+                    ));
+                }
+            };
             let bounds = Bounds {
                 min: bound.min,
                 max: bound.max,
             };
             validate_bounds(&format!("constraints.states[{bound_idx}]"), bounds)?;
-            let unit_row = RowDVector::from_fn(n_states, |_, j| if j == bound.index { 1.0 } else { 0.0 });
-            let (F_s, phi_s) = prediction_matrices(&augment(&am, &bm, &unit_row), np, nc);
-            state_predictions.push(StatePrediction {
-                index: bound.index,
+            let (F_s, phi_s) = prediction_matrices(
+                &augment(&am, &bm, &DMatrix::from_row_slice(1, n, row.as_slice())),
+                np,
+                nc,
+            );
+            bound_predictions.push(BoundPrediction {
+                target: bound.target,
                 F: F_s,
                 bounds,
             });
-            state_blocks.push(phi_s);
+            bound_blocks.push(phi_s);
         }
-        let rows = 2 * nc * (usize::from(constraints.u.is_some()) + usize::from(constraints.du.is_some()))
+        let moves = nc * m;
+        let rows = 2 * moves * (usize::from(u_bounds.is_some()) + usize::from(du_bounds.is_some()))
             + 2 * np * constraints.states.len();
         if rows > MAX_CONSTRAINT_ROWS {
             return Err(ConfigError::field(
                 "constraints",
                 format!(
-                    "make {rows} QP rows (2·nc per input bound, 2·np per state bound), above the limit of {MAX_CONSTRAINT_ROWS}"
+                    "make {rows} QP rows (2·nc·m per input bound, 2·np per state or output bound), above the limit of {MAX_CONSTRAINT_ROWS}"
                 ),
             ));
         }
-        let M = constraint_matrix(
-            nc,
-            constraints.u.is_some(),
-            constraints.du.is_some(),
-            &state_blocks,
-            rows,
-        );
+        let M = constraint_matrix(nc, m, u_bounds.is_some(), du_bounds.is_some(), &bound_blocks, rows);
 
-        let hessian = phi.transpose() * &phi + DMatrix::identity(nc, nc) * rw;
+        // Q̄Φ: Φ's rows scaled by their output's weight (exactly Φ when q = 1).
+        let mut qphi = phi.clone();
+        for (row, mut values) in qphi.row_iter_mut().enumerate() {
+            values *= output_weights[row % p];
+        }
+        let qphi_t = qphi.transpose();
+        let r_bar = DMatrix::from_fn(moves, moves, |i, j| if i == j { move_weights[i % m] } else { 0.0 });
+        let hessian = phi.transpose() * &qphi + r_bar;
         let E = &hessian * 2.0;
         let dual = DualQp::new(&E, &M).map_err(|error| match error {
-            QpSetupError::HessianNotPositiveDefinite => {
-                ConfigError::field("rw", "the Hessian ΦᵀΦ + rw·I is not positive definite; increase rw")
-            }
+            QpSetupError::HessianNotPositiveDefinite => ConfigError::field(
+                if config.weights.as_ref().is_some_and(|weights| weights.du.is_some()) {
+                    "weights.du"
+                } else {
+                    "rw"
+                },
+                "the Hessian ΦᵀQ̄Φ + R̄ is not positive definite; increase the move weights",
+            ),
             QpSetupError::DimensionMismatch => ConfigError::field("constraints", "inconsistent constraint dimensions"),
         })?;
         let solver = config.solver;
@@ -324,9 +393,9 @@ impl Controller {
             }
             SolverKind::ActiveSet => QpSolver::ActiveSet(ActiveSet::from_dual(dual, solver.max_iterations)),
         };
-        // (ΦᵀΦ + R)⁻¹ = 2·E⁻¹.
+        // (ΦᵀQ̄Φ + R̄)⁻¹ = 2·E⁻¹.
         let hessian_inverse = qp.hessian_inverse() * 2.0;
-        let gains = analysis::unconstrained_gains(&hessian_inverse, &phi, &F);
+        let gains = analysis::unconstrained_gains(&hessian_inverse, &qphi_t, &F, m, p);
         let closed_loop = analysis::closed_loop(&augmented.a, &augmented.b, &gains.kmpc);
         let spectral_radius = analysis::spectral_radius(&closed_loop);
         let mut warnings = Vec::new();
@@ -338,12 +407,18 @@ impl Controller {
             None => warnings.push("the spectral radius of A − B·K_mpc could not be computed".to_string()),
         }
 
-        let n_aug = n_states + 1;
+        let mut config = config.clone();
+        if config.weights.as_ref().is_none_or(|weights| weights.du.is_none()) {
+            config.rw = Some(config.rw_or_default());
+        }
+        let n_aug = n + p;
         Ok(Self {
-            config: config.clone(),
-            n_states,
-            minus_two_phi_t: phi.transpose() * -2.0,
-            set_point: SetPointTerms::new(&F, &phi, &hessian),
+            config,
+            n_states: n,
+            n_inputs: m,
+            n_outputs: p,
+            minus_two_qphi_t: &qphi_t * -2.0,
+            set_point: SetPointTerms::new(&F, &qphi_t, &hessian, &output_weights),
             am_inverse: am.clone().try_inverse(),
             am,
             bm,
@@ -351,41 +426,47 @@ impl Controller {
             augmented,
             F,
             phi,
+            output_weights,
+            move_weights,
+            u_bounds,
+            du_bounds,
             qp,
-            state_predictions,
+            bound_predictions,
             gains,
             spectral_radius,
             warnings,
             memory: Memory {
-                previous_state: vec![0.0; n_states],
+                previous_state: vec![0.0; n],
                 has_previous: false,
-                previous_u: 0.0,
+                previous_u: vec![0.0; m],
             },
             work: Workspace {
-                scratch_state: vec![0.0; n_states],
+                scratch_state: vec![0.0; n],
                 x_aug: vec![0.0; n_aug],
-                x_aug_state: vec![0.0; n_aug],
-                tracking_error: vec![0.0; np],
-                free_response: vec![0.0; np],
-                forced_response: vec![0.0; np],
-                g: vec![0.0; nc],
-                delta_u: vec![0.0; nc],
-                u_plan: vec![0.0; nc],
+                x_aug_bound: vec![0.0; n + 1],
+                set_points: vec![0.0; p],
+                previous_u: vec![0.0; m],
+                tracking_error: vec![0.0; np * p],
+                free_response: vec![0.0; np * p],
+                forced_response: vec![0.0; np * p],
+                g: vec![0.0; moves],
+                delta_u: vec![0.0; moves],
+                u_plan: vec![0.0; moves],
                 b: vec![0.0; rows],
             },
         })
     }
 
     /// Computes u(k) from the measured `state` x(k) and the `reference`. `u_applied`,
-    /// when given, is the input actually applied over the last period and replaces the
-    /// controller's own u(k−1). Allocates nothing.
+    /// when given, is the input actually applied over the last period (m values) and
+    /// replaces the controller's own u(k−1). Allocates nothing.
     ///
     /// A rejected input leaves the controller untouched.
     pub fn step(
         &mut self,
         state: &[f64],
         reference: Reference<'_>,
-        u_applied: Option<f64>,
+        u_applied: Option<&[f64]>,
     ) -> Result<StepOutput<'_>, StepError> {
         self.step_after_gap(state, reference, u_applied, false)
     }
@@ -400,15 +481,16 @@ impl Controller {
         &mut self,
         state: &[f64],
         reference: Reference<'_>,
-        u_applied: Option<f64>,
+        u_applied: Option<&[f64]>,
         samples_missed: bool,
     ) -> Result<StepOutput<'_>, StepError> {
         self.check_inputs(state, reference, u_applied)?;
-        let n = self.n_states;
+        let (n, m, p) = (self.n_states, self.n_inputs, self.n_outputs);
         let np = self.config.np;
-        let previous_u = u_applied.unwrap_or(self.memory.previous_u);
         let continuous = self.memory.has_previous && !samples_missed;
         let work = &mut self.work;
+        work.previous_u
+            .copy_from_slice(u_applied.unwrap_or(&self.memory.previous_u));
 
         // x_aug(k) = [Δx(k); y(k)], with Δx = 0 on the first step, and after a gap
         // Δx = x(k) − Am⁻¹(x(k) − Bm·u(k−1)).
@@ -419,8 +501,11 @@ impl Controller {
                 }
             }
             (Some(am_inverse), false, true) => {
-                for ((scratch, x), b) in work.scratch_state.iter_mut().zip(state).zip(self.bm.iter()) {
-                    *scratch = x - b * previous_u;
+                for (i, (scratch, x)) in work.scratch_state.iter_mut().zip(state).enumerate() {
+                    let forced = (1..m).fold(self.bm[(i, 0)] * work.previous_u[0], |sum, input| {
+                        sum + self.bm[(i, input)] * work.previous_u[input]
+                    });
+                    *scratch = x - forced;
                 }
                 for i in 0..n {
                     let previous: f64 = (0..n).map(|j| am_inverse[(i, j)] * work.scratch_state[j]).sum();
@@ -429,91 +514,131 @@ impl Controller {
             }
             _ => work.x_aug[..n].fill(0.0),
         }
-        work.x_aug[n] = self.c.iter().zip(state).map(|(c, x)| c * x).sum();
+        for (output, y) in work.x_aug[n..].iter_mut().enumerate() {
+            *y = self.c.row(output).iter().zip(state).map(|(c, x)| c * x).sum();
+        }
 
-        // g = −2Φᵀ(Rs − F·x_aug).
-        match reference {
+        // The reference: the set-points r(k), or Rs − F·x_aug for a preview.
+        let preview = match reference {
             Reference::SetPoint(r) => {
-                multiply(&self.set_point.G_x, &work.x_aug, &mut work.g);
-                for (g, g_r) in work.g.iter_mut().zip(&self.set_point.g_r) {
-                    *g += r * g_r;
-                }
+                work.set_points[0] = r;
+                false
+            }
+            Reference::SetPoints(values) => {
+                work.set_points.copy_from_slice(values);
+                false
             }
             Reference::Preview(values) => {
-                multiply(&self.F, &work.x_aug, &mut work.free_response);
-                for ((error, value), free) in work.tracking_error.iter_mut().zip(values).zip(&work.free_response) {
-                    *error = value - free;
+                work.tracking_error.copy_from_slice(values);
+                true
+            }
+            Reference::PreviewRows(rows) => {
+                for (sample, row) in work.tracking_error.chunks_exact_mut(p).zip(rows) {
+                    sample.copy_from_slice(row);
                 }
-                multiply(&self.minus_two_phi_t, &work.tracking_error, &mut work.g);
+                true
+            }
+        };
+
+        // g = −2ΦᵀQ̄(Rs − F·x_aug).
+        if preview {
+            multiply(&self.F, &work.x_aug, &mut work.free_response);
+            for (error, free) in work.tracking_error.iter_mut().zip(&work.free_response) {
+                *error -= free;
+            }
+            multiply(&self.minus_two_qphi_t, &work.tracking_error, &mut work.g);
+        } else {
+            multiply(&self.set_point.G_x, &work.x_aug, &mut work.g);
+            for (output, r) in work.set_points.iter().enumerate() {
+                for (g, g_r) in work.g.iter_mut().zip(self.set_point.g_r.column(output).iter()) {
+                    *g += r * g_r;
+                }
             }
         }
 
         // Right-hand side b, in the row order of M.
-        let nc = self.config.nc;
+        let moves = self.config.nc * m;
         let mut row = 0;
-        if let Some(bounds) = self.config.constraints.u {
-            work.b[row..row + nc].fill(-bounds.min + previous_u);
-            work.b[row + nc..row + 2 * nc].fill(bounds.max - previous_u);
-            row += 2 * nc;
+        if let Some(bounds) = &self.u_bounds {
+            for i in 0..moves {
+                let (bound, previous) = (bounds[i % m], work.previous_u[i % m]);
+                work.b[row + i] = -bound.min + previous;
+                work.b[row + moves + i] = bound.max - previous;
+            }
+            row += 2 * moves;
         }
-        if let Some(bounds) = self.config.constraints.du {
-            work.b[row..row + nc].fill(-bounds.min);
-            work.b[row + nc..row + 2 * nc].fill(bounds.max);
-            row += 2 * nc;
+        if let Some(bounds) = &self.du_bounds {
+            for i in 0..moves {
+                work.b[row + i] = -bounds[i % m].min;
+                work.b[row + moves + i] = bounds[i % m].max;
+            }
+            row += 2 * moves;
         }
-        for prediction in &self.state_predictions {
-            work.x_aug_state[..n].copy_from_slice(&work.x_aug[..n]);
-            work.x_aug_state[n] = state[prediction.index];
-            multiply(&prediction.F, &work.x_aug_state, &mut work.free_response);
+        for prediction in &self.bound_predictions {
+            work.x_aug_bound[..n].copy_from_slice(&work.x_aug[..n]);
+            work.x_aug_bound[n] = match prediction.target {
+                BoundTarget::State(index) => state[index],
+                BoundTarget::Output(output) => work.x_aug[n + output],
+            };
+            let free = &mut work.free_response[..np];
+            multiply(&prediction.F, &work.x_aug_bound, free);
             for i in 0..np {
-                work.b[row + i] = -prediction.bounds.min + work.free_response[i];
-                work.b[row + np + i] = prediction.bounds.max - work.free_response[i];
+                work.b[row + i] = -prediction.bounds.min + free[i];
+                work.b[row + np + i] = prediction.bounds.max - free[i];
             }
             row += 2 * np;
         }
 
         let solution = self.qp.solve(&work.g, &work.b, &mut work.delta_u);
 
-        // J of eq. (16) at the returned ΔU: ‖Rs − F·x_aug − Φ·ΔU‖² + rw·‖ΔU‖².
-        let cost = match reference {
-            Reference::SetPoint(r) => {
-                // Expanded: ‖e‖² + gᵀΔU + ΔUᵀ(ΦᵀΦ + rw·I)ΔU with e = Rs − F·x_aug. J is a
-                // sum of squares; the clamp only removes rounding below zero.
-                let terms = &self.set_point;
-                let error_squared = np as f64 * r * r - 2.0 * r * dot(&terms.ones_F, &work.x_aug)
-                    + quadratic_form(&terms.FtF, &work.x_aug);
-                (error_squared + dot(&work.g, &work.delta_u) + quadratic_form(&terms.hessian, &work.delta_u)).max(0.0)
-            }
-            Reference::Preview(_) => {
-                multiply(&self.phi, &work.delta_u, &mut work.forced_response);
-                let tracking: f64 = work
-                    .tracking_error
-                    .iter()
-                    .zip(&work.forced_response)
-                    .map(|(error, forced)| (error - forced) * (error - forced))
-                    .sum();
-                let effort: f64 = work.delta_u.iter().map(|move_| move_ * move_).sum();
-                tracking + self.config.rw * effort
-            }
+        // J of eq. (16) at the returned ΔU: ‖Rs − F·x_aug − Φ·ΔU‖²_Q̄ + ‖ΔU‖²_R̄.
+        let cost = if preview {
+            multiply(&self.phi, &work.delta_u, &mut work.forced_response);
+            let tracking: f64 = work
+                .tracking_error
+                .iter()
+                .zip(&work.forced_response)
+                .enumerate()
+                .map(|(i, (error, forced))| self.output_weights[i % p] * (error - forced) * (error - forced))
+                .sum();
+            let effort: f64 = (0..m)
+                .map(|input| {
+                    let moves_squared: f64 = work.delta_u[input..].iter().step_by(m).map(|move_| move_ * move_).sum();
+                    self.move_weights[input] * moves_squared
+                })
+                .sum();
+            tracking + effort
+        } else {
+            // Expanded: ‖e‖²_Q̄ + gᵀΔU + ΔUᵀ(ΦᵀQ̄Φ + R̄)ΔU with e = Rs − F·x_aug. J is a
+            // sum of squares; the clamp only removes rounding below zero.
+            let terms = &self.set_point;
+            let set_point_terms = (1..p).fold(
+                set_point_error(terms, &work.set_points, &work.x_aug, 0),
+                |sum, output| sum + set_point_error(terms, &work.set_points, &work.x_aug, output),
+            );
+            let error_squared = set_point_terms + quadratic_form(&terms.FtQF, &work.x_aug);
+            (error_squared + dot(&work.g, &work.delta_u) + quadratic_form(&terms.hessian, &work.delta_u)).max(0.0)
         };
 
-        let mut planned = previous_u;
-        for (plan, move_) in work.u_plan.iter_mut().zip(&work.delta_u) {
-            planned += move_;
-            *plan = planned;
+        for input in 0..m {
+            let mut planned = work.previous_u[input];
+            let plan = work.u_plan[input..].iter_mut().step_by(m);
+            for (plan, move_) in plan.zip(work.delta_u[input..].iter().step_by(m)) {
+                planned += move_;
+                *plan = planned;
+            }
         }
-        let u = work.u_plan[0];
-        if !(u.is_finite() && cost.is_finite() && work.u_plan.iter().all(|value| value.is_finite())) {
+        if !(cost.is_finite() && work.u_plan.iter().all(|value| value.is_finite())) {
             self.qp.discard_last_solve();
             return Err(StepError::NonFiniteResult);
         }
 
         self.memory.previous_state.copy_from_slice(state);
         self.memory.has_previous = true;
-        self.memory.previous_u = u;
+        self.memory.previous_u.copy_from_slice(&work.u_plan[..m]);
         Ok(StepOutput {
-            u,
-            delta_u: work.delta_u[0],
+            u: &work.u_plan[..m],
+            delta_u: &work.delta_u[..m],
             u_plan: &work.u_plan,
             cost,
             status: solution.status,
@@ -523,44 +648,59 @@ impl Controller {
         })
     }
 
-    fn check_inputs(&self, state: &[f64], reference: Reference<'_>, u_applied: Option<f64>) -> Result<(), StepError> {
-        if state.len() != self.n_states {
+    fn check_inputs(
+        &self,
+        state: &[f64],
+        reference: Reference<'_>,
+        u_applied: Option<&[f64]>,
+    ) -> Result<(), StepError> {
+        let n = self.n_states;
+        if state.len() != n {
             return Err(StepError::BadState {
-                expected: self.n_states,
+                expected: n,
                 got: state.len().to_string(),
             });
         }
         if let Some(index) = state.iter().position(|value| !value.is_finite()) {
             return Err(StepError::BadState {
-                expected: self.n_states,
+                expected: n,
                 got: format!("a non-finite value at index {index}"),
             });
         }
-        let np = self.config.np;
+        let (np, p) = (self.config.np, self.n_outputs);
+        let bad_reference = |got: String| {
+            let expected = if p == 1 {
+                format!("one finite number or {np} finite numbers (r(k+1..k+np))")
+            } else {
+                format!("{p} finite numbers (one per output) or {np} lists of {p} (r(k+1..k+np))")
+            };
+            Err(StepError::BadReference { expected, got })
+        };
+        let non_finite = |values: &[f64]| values.iter().any(|value| !value.is_finite());
         match reference {
-            Reference::SetPoint(value) if !value.is_finite() => {
-                return Err(StepError::BadReference {
-                    np,
-                    got: "a non-finite value".to_string(),
-                });
+            Reference::SetPoint(_) if p != 1 => return bad_reference("one number".to_string()),
+            Reference::SetPoint(value) if !value.is_finite() => return bad_reference("a non-finite value".to_string()),
+            Reference::SetPoints(values) if values.len() != p => {
+                return bad_reference(format!("{} values", values.len()));
             }
-            Reference::Preview(values) if values.len() != np => {
-                return Err(StepError::BadReference {
-                    np,
-                    got: format!("{} values", values.len()),
-                });
+            Reference::Preview(values) if values.len() != np * p => {
+                return bad_reference(format!("{} values", values.len()));
             }
-            Reference::Preview(values) if values.iter().any(|value| !value.is_finite()) => {
-                return Err(StepError::BadReference {
-                    np,
-                    got: "a non-finite value".to_string(),
-                });
+            Reference::SetPoints(values) | Reference::Preview(values) if non_finite(values) => {
+                return bad_reference("a non-finite value".to_string());
+            }
+            Reference::PreviewRows(rows) if rows.len() != np || rows.iter().any(|row| row.len() != p) => {
+                let lengths = rows.iter().map(Vec::len).max().unwrap_or(0);
+                return bad_reference(format!("{} lists of up to {lengths}", rows.len()));
+            }
+            Reference::PreviewRows(rows) if rows.iter().any(|row| non_finite(row)) => {
+                return bad_reference("a non-finite value".to_string());
             }
             _ => {}
         }
         match u_applied {
-            Some(value) if !value.is_finite() => Err(StepError::BadAppliedInput(value)),
-            _ => Ok(()),
+            Some(values) => check_applied_input(values, self.n_inputs),
+            None => Ok(()),
         }
     }
 
@@ -568,9 +708,10 @@ impl Controller {
     /// `max_iterations` full Hildreth sweeps. Lets a caller decide where to run a step.
     pub fn worst_case_work(&self) -> usize {
         let rows = self.qp.n_constraints();
-        let n_aug = self.n_states + 1;
-        let predictions = self.config.np * n_aug * (1 + self.state_predictions.len());
-        predictions + 2 * rows * self.config.nc + rows * rows * self.config.solver.max_iterations
+        let (n, p) = (self.n_states, self.n_outputs);
+        let moves = self.config.nc * self.n_inputs;
+        let predictions = self.config.np * (p * (n + p) + (n + 1) * self.bound_predictions.len());
+        predictions + 2 * rows * moves + rows * rows * self.config.solver.max_iterations
     }
 
     /// An estimate of the heap bytes this controller holds, from its dimensions: every
@@ -578,16 +719,22 @@ impl Controller {
     /// sessions. It lets a host budget memory per session before accepting one; a test
     /// checks it against the bytes actually allocated.
     pub fn footprint_bytes(&self) -> usize {
-        let (n, nc, np) = (self.n_states, self.config.nc, self.config.np);
-        let (aug, rows) = (n + 1, self.qp.n_constraints());
-        let plant = 3 * n * n + 3 * n + aug * aug + aug;
-        let predictions = (1 + self.state_predictions.len()) * np * aug + 2 * np * nc;
-        let set_point = nc * aug + aug * aug + nc * nc + 2 * nc + aug;
-        let dual = rows * rows + 2 * rows * nc + nc * nc;
+        let (n, m, p) = (self.n_states, self.n_inputs, self.n_outputs);
+        let (moves, predicted) = (self.config.nc * m, self.config.np * p);
+        let (aug, rows) = (n + p, self.qp.n_constraints());
+        let plant = 2 * n * n + 2 * n * m + p * n + aug * aug + aug * m;
+        let predictions = predicted * aug
+            + self.bound_predictions.len() * self.config.np * (n + 1)
+            + 2 * predicted * moves
+            + p
+            + m
+            + 4 * m;
+        let set_point = moves * p + moves * aug + aug * p + p + aug * aug + moves * moves;
+        let dual = rows * rows + 2 * rows * moves + moves * moves;
         // The solver's buffers: Hildreth's four row vectors, or the active set's row
-        // vectors, its (nc+1)² factor and its working sets.
-        let solver = 5 * rows + (nc + 1) * (nc + 1) + 7 * (nc + 1);
-        let workspace = 2 * aug + 3 * np + 3 * nc + rows + 2 * n;
+        // vectors, its (moves+1)² factor and its working sets.
+        let solver = 5 * rows + (moves + 1) * (moves + 1) + 7 * (moves + 1);
+        let workspace = aug + n + 1 + p + m + 3 * predicted + 3 * moves + rows + 2 * n;
         let words = plant + predictions + set_point + dual + solver + workspace;
         words * std::mem::size_of::<f64>() + CONTROLLER_OVERHEAD_BYTES
     }
@@ -595,7 +742,7 @@ impl Controller {
     /// Forgets x(k−1) and u(k−1): the next step takes Δx = 0 and u(k−1) = 0.
     pub fn reset(&mut self) {
         self.forget_previous_state();
-        self.memory.previous_u = 0.0;
+        self.memory.previous_u.fill(0.0);
     }
 
     /// Forgets x(k−1) only: the next step takes Δx = 0, as after creation. Used when
@@ -603,6 +750,28 @@ impl Controller {
     /// augmented model needs.
     pub fn forget_previous_state(&mut self) {
         self.memory.has_previous = false;
+    }
+
+    /// x(k−1) and u(k−1), which a retune carries over ([`Controller::carry_over`]).
+    pub fn memory(&self) -> &Memory {
+        &self.memory
+    }
+
+    /// Takes over another controller's memory, x(k−1), u(k−1) and the active-set warm
+    /// start, for a retune between two steps. The other controller must model the same
+    /// plant with the same period and horizons; the warm start is kept only when the
+    /// QPs have the same rows. Returns false, changing nothing, on other dimensions.
+    pub fn carry_over(&mut self, from: &Controller) -> bool {
+        let same_model = self.n_states == from.n_states
+            && self.n_inputs == from.n_inputs
+            && self.config.np == from.config.np
+            && self.config.nc == from.config.nc;
+        if !same_model {
+            return false;
+        }
+        self.memory.clone_from(&from.memory);
+        self.qp.warm_start_from(&from.qp);
+        true
     }
 
     /// What a session with this controller reports: config, gains, spectral radius and
@@ -627,17 +796,32 @@ impl Controller {
         self.n_states
     }
 
-    /// u(k−1): the last computed (or reported applied) input.
-    pub fn previous_u(&self) -> f64 {
-        self.memory.previous_u
+    /// Number of inputs m.
+    pub fn n_inputs(&self) -> usize {
+        self.n_inputs
+    }
+
+    /// Number of outputs p.
+    pub fn n_outputs(&self) -> usize {
+        self.n_outputs
+    }
+
+    /// u(k−1): the last computed (or reported applied) inputs.
+    pub fn previous_u(&self) -> &[f64] {
+        &self.memory.previous_u
     }
 
     /// The discrete plant (Am, Bm).
-    pub fn discrete_model(&self) -> (&DMatrix<f64>, &DVector<f64>) {
+    pub fn discrete_model(&self) -> (&DMatrix<f64>, &DMatrix<f64>) {
         (&self.am, &self.bm)
     }
 
-    /// The augmented model (eq. 10) of the tracked output.
+    /// The output matrix C (p × n).
+    pub fn output_matrix(&self) -> &DMatrix<f64> {
+        &self.c
+    }
+
+    /// The augmented model (eq. 10) of the outputs.
     pub fn augmented_model(&self) -> &AugmentedModel {
         &self.augmented
     }
@@ -673,6 +857,101 @@ impl Controller {
     }
 }
 
+/// Checks `u_applied` against the session's `inputs`.
+pub(crate) fn check_applied_input(values: &[f64], inputs: usize) -> Result<(), StepError> {
+    if values.len() != inputs {
+        return Err(StepError::bad_applied_input(inputs, format!("{} values", values.len())));
+    }
+    match values.iter().find(|value| !value.is_finite()) {
+        Some(value) => Err(StepError::bad_applied_input(inputs, value.to_string())),
+        None => Ok(()),
+    }
+}
+
+/// Output j's share of ‖Rs − F·x_aug‖²_Q̄ for a set point, without the quadratic term
+/// in x_aug: np·q_j·r_j² − 2r_j·(1_jᵀQ̄F)·x_aug.
+fn set_point_error(terms: &SetPointTerms, set_points: &[f64], x_aug: &[f64], output: usize) -> f64 {
+    let r = set_points[output];
+    terms.np_q[output] * r * r - 2.0 * r * dot(terms.ones_QF.column(output).as_slice(), x_aug)
+}
+
+fn validate_dimensions(np: usize, nc: usize, m: usize, p: usize) -> Result<(), ConfigError> {
+    if nc * m > MAX_MOVES {
+        return Err(ConfigError::field(
+            "nc",
+            format!("nc·m = {nc}·{m} QP unknowns is above the limit of {MAX_MOVES}"),
+        ));
+    }
+    if np * p > MAX_PREDICTIONS {
+        return Err(ConfigError::field(
+            "np",
+            format!("np·p = {np}·{p} predicted outputs is above the limit of {MAX_PREDICTIONS}"),
+        ));
+    }
+    Ok(())
+}
+
+/// q (p) and r (m) of Q̄ = I_np ⊗ diag(q) and R̄ = I_nc ⊗ diag(r).
+fn weights(config: &SessionConfig, m: usize, p: usize) -> Result<(Vec<f64>, Vec<f64>), ConfigError> {
+    let given = config.weights.clone().unwrap_or_default();
+    if given.du.is_some() && config.rw.is_some() {
+        return Err(ConfigError::field(
+            "rw",
+            "give either rw (the same weight on every move) or weights.du (one per input), not both",
+        ));
+    }
+    let check = |field: &str, values: &[f64], expected: usize, what: &str| {
+        if values.len() != expected {
+            return Err(ConfigError::field(
+                field,
+                format!("must have {expected} entries (one per {what}), got {}", values.len()),
+            ));
+        }
+        match values.iter().position(|value| !(value.is_finite() && *value >= 0.0)) {
+            Some(index) => Err(ConfigError::field(
+                format!("{field}[{index}]"),
+                format!("must be a finite number ≥ 0, got {}", values[index]),
+            )),
+            None => Ok(values.to_vec()),
+        }
+    };
+    let outputs = match &given.outputs {
+        Some(values) => check("weights.outputs", values, p, "output")?,
+        None => vec![1.0; p],
+    };
+    let moves = match &given.du {
+        Some(values) => check("weights.du", values, m, "input")?,
+        None => vec![config.rw_or_default(); m],
+    };
+    Ok((outputs, moves))
+}
+
+/// The bounds of every input, from one pair or one pair per input.
+fn input_bounds(field: &str, bounds: Option<&InputBounds>, m: usize) -> Result<Option<Vec<Bounds>>, ConfigError> {
+    let Some(bounds) = bounds else { return Ok(None) };
+    let per_input: Vec<Bounds> = match bounds {
+        InputBounds::All(pair) => vec![*pair; m],
+        InputBounds::PerInput(pairs) if pairs.len() == m => pairs.clone(),
+        InputBounds::PerInput(pairs) => {
+            return Err(ConfigError::field(
+                field,
+                format!(
+                    "must be one [min, max] pair for every input or {m} pairs (one per input), got {} pairs",
+                    pairs.len()
+                ),
+            ));
+        }
+    };
+    for (input, pair) in per_input.iter().enumerate() {
+        let name = match bounds {
+            InputBounds::All(_) => field.to_string(),
+            InputBounds::PerInput(_) => format!("{field}[{input}]"),
+        };
+        validate_bounds(&name, *pair)?;
+    }
+    Ok(Some(per_input))
+}
+
 fn validate_scalars(config: &SessionConfig) -> Result<(), ConfigError> {
     if !(config.ts.is_finite() && config.ts > 0.0) {
         return Err(ConfigError::field(
@@ -696,10 +975,12 @@ fn validate_scalars(config: &SessionConfig) -> Result<(), ConfigError> {
             ),
         ));
     }
-    if !(config.rw.is_finite() && config.rw >= 0.0) {
+    if let Some(rw) = config.rw
+        && !(rw.is_finite() && rw >= 0.0)
+    {
         return Err(ConfigError::field(
             "rw",
-            format!("must be a finite number ≥ 0, got {}", config.rw),
+            format!("must be a finite number ≥ 0, got {rw}"),
         ));
     }
     let solver = config.solver;
@@ -731,23 +1012,34 @@ fn validate_bounds(field: &str, bounds: Bounds) -> Result<(), ConfigError> {
     Ok(())
 }
 
-/// M of eq. (25): [−C2; C2] for u, [−I; I] for Δu, [−Φ_s; Φ_s] for each state bound.
-fn constraint_matrix(nc: usize, has_u: bool, has_du: bool, state_blocks: &[DMatrix<f64>], rows: usize) -> DMatrix<f64> {
-    let mut M = DMatrix::zeros(rows, nc);
+/// M of eq. (25): [−C2; C2] for u (C2 = L ⊗ I_m), [−I; I] for Δu, [−Φ_s; Φ_s] for each
+/// state or output bound.
+fn constraint_matrix(
+    nc: usize,
+    m: usize,
+    has_u: bool,
+    has_du: bool,
+    bound_blocks: &[DMatrix<f64>],
+    rows: usize,
+) -> DMatrix<f64> {
+    let moves = nc * m;
+    let mut M = DMatrix::zeros(rows, moves);
     let mut row = 0;
     let mut push_pair = |block: &DMatrix<f64>| {
         let height = block.nrows();
-        M.view_mut((row, 0), (height, nc)).copy_from(&(-block));
-        M.view_mut((row + height, 0), (height, nc)).copy_from(block);
+        M.view_mut((row, 0), (height, moves)).copy_from(&(-block));
+        M.view_mut((row + height, 0), (height, moves)).copy_from(block);
         row += 2 * height;
     };
     if has_u {
-        push_pair(&DMatrix::from_fn(nc, nc, |i, j| if i >= j { 1.0 } else { 0.0 }));
+        push_pair(&DMatrix::from_fn(moves, moves, |i, j| {
+            if i / m >= j / m && i % m == j % m { 1.0 } else { 0.0 }
+        }));
     }
     if has_du {
-        push_pair(&DMatrix::identity(nc, nc));
+        push_pair(&DMatrix::identity(moves, moves));
     }
-    for block in state_blocks {
+    for block in bound_blocks {
         push_pair(block);
     }
     M

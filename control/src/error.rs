@@ -35,17 +35,22 @@ pub enum StepError {
         /// A description of what was received, e.g. "3" or "a non-finite value at index 2".
         got: String,
     },
-    /// The reference is non-finite, or a preview of the wrong length.
-    #[error("reference must be one finite number or {np} finite numbers (r(k+1..k+np)), got {got}")]
+    /// The reference is non-finite, or of the wrong shape for the session's outputs.
+    #[error("reference must be {expected}, got {got}")]
     BadReference {
-        /// The prediction horizon.
-        np: usize,
+        /// The shapes accepted, in words.
+        expected: String,
         /// A description of what was received.
         got: String,
     },
-    /// `u_applied` is not finite.
-    #[error("u_applied must be finite, got {0}")]
-    BadAppliedInput(f64),
+    /// `u_applied` is not finite, or does not have one value per input.
+    #[error("u_applied must be {expected}, got {got}")]
+    BadAppliedInput {
+        /// What is accepted, in words.
+        expected: String,
+        /// What was received.
+        got: String,
+    },
     /// `lead` is beyond the largest accepted prediction lead.
     #[error("lead must be at most {max} samples, got {got}")]
     BadLead {
@@ -58,4 +63,16 @@ pub enum StepError {
     /// prediction overflows. Nothing is returned, so that no NaN reaches a cart.
     #[error("the solution is not finite (inputs too large for the model)")]
     NonFiniteResult,
+}
+
+impl StepError {
+    /// `u_applied` of the wrong length or with a non-finite value, for `inputs` inputs.
+    pub(crate) fn bad_applied_input(inputs: usize, got: String) -> Self {
+        let expected = if inputs == 1 {
+            "finite".to_string()
+        } else {
+            format!("{inputs} finite numbers (one per input)")
+        };
+        StepError::BadAppliedInput { expected, got }
+    }
 }

@@ -40,7 +40,7 @@ pub mod simulation;
 
 pub use active_set::ActiveSet;
 pub use analysis::Gains;
-pub use controller::{Controller, Reference, StepOutput};
+pub use controller::{Controller, Memory, Reference, StepOutput};
 pub use error::{ConfigError, StepError};
 pub use hildreth::Hildreth;
 pub use qp::{DualQp, QpSolution, QpSolver, SolveStatus};

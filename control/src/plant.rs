@@ -18,11 +18,15 @@
 //!     └ 0  a42  a43  a44 ┘       └ b4 ┘     b2  = I/R,      b4  = −m·l/R
 //! ```
 //!
-//! The tracked output is the cart position: C = [1 0 0 0].
+//! The outputs are the states listed in `outputs`: by default the cart position,
+//! C = [1 0 0 0], as in the paper; `[0, 2]` gives C = [e_0ᵀ; e_2ᵀ].
 #![allow(non_snake_case)]
 
-use nalgebra::{DMatrix, DVector};
-use zmpc_proto::{CartPendulumParams, Plant, StateSpace, limits::MAX_STATES};
+use nalgebra::DMatrix;
+use zmpc_proto::{
+    CartPendulumParams, Plant, StateSpace,
+    limits::{MAX_INPUTS, MAX_OUTPUTS, MAX_STATES},
+};
 
 use crate::error::ConfigError;
 
@@ -85,6 +89,7 @@ impl CartPendulum {
             cart_friction: f,
             pendulum_friction: C,
             gravity: g,
+            outputs,
         } = self.params;
         let M0 = M + m;
         let ml = m * l;
@@ -96,8 +101,11 @@ impl CartPendulum {
             0.0, 0.0,             0.0,              1.0,
             0.0, ml * f / R,      M0 * ml * g / R,  -M0 * C / R,
         ]);
-        let b = DVector::from_column_slice(&[0.0, I / R, 0.0, -ml / R]);
-        let c = DMatrix::from_row_slice(1, 4, &[1.0, 0.0, 0.0, 0.0]);
+        let b = DMatrix::from_column_slice(4, 1, &[0.0, I / R, 0.0, -ml / R]);
+        let mut c = DMatrix::zeros(outputs.len(), 4);
+        for (row, state) in outputs.indices().enumerate() {
+            c[(row, state)] = 1.0;
+        }
         LinearModel {
             a,
             b,
@@ -117,6 +125,7 @@ impl CartPendulum {
             cart_friction: f,
             pendulum_friction: C,
             gravity: g,
+            ..
         } = self.params;
         let [_, x_dot, theta, theta_dot] = *state;
         let M0 = M + m;
@@ -133,14 +142,15 @@ impl CartPendulum {
     }
 }
 
-/// A single-input linear model x' = A x + B u (or its discrete counterpart), y = C x.
+/// A linear model x' = A x + B u (or its discrete counterpart), y = C x, with m inputs
+/// and p outputs.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LinearModel {
     /// State matrix, n × n.
     pub a: DMatrix<f64>,
-    /// Input vector, n.
-    pub b: DVector<f64>,
-    /// Output matrix, p × n; row 0 is the tracked output.
+    /// Input matrix, n × m.
+    pub b: DMatrix<f64>,
+    /// Output matrix, p × n.
     pub c: DMatrix<f64>,
     /// Whether `a` and `b` are already discrete.
     pub discrete: bool,
@@ -150,6 +160,16 @@ impl LinearModel {
     /// Number of states n.
     pub fn n_states(&self) -> usize {
         self.a.nrows()
+    }
+
+    /// Number of inputs m.
+    pub fn n_inputs(&self) -> usize {
+        self.b.ncols()
+    }
+
+    /// Number of outputs p.
+    pub fn n_outputs(&self) -> usize {
+        self.c.nrows()
     }
 }
 
@@ -177,17 +197,27 @@ fn state_space_model(model: &StateSpace) -> Result<LinearModel, ConfigError> {
             format!("must have {n} rows (one per state), got {}", model.b.len()),
         ));
     }
-    let b = matrix("plant.state_space.b", &model.b, 1)?;
-    if model.c.is_empty() || model.c.len() > MAX_STATES {
+    let m = model.b[0].len();
+    if m == 0 || m > MAX_INPUTS {
+        return Err(ConfigError::field(
+            "plant.state_space.b[0]",
+            format!("must have between 1 and {MAX_INPUTS} columns (one per input), got {m}"),
+        ));
+    }
+    let b = matrix("plant.state_space.b", &model.b, m)?;
+    if model.c.is_empty() || model.c.len() > MAX_OUTPUTS {
         return Err(ConfigError::field(
             "plant.state_space.c",
-            format!("must have between 1 and {MAX_STATES} rows, got {}", model.c.len()),
+            format!(
+                "must have between 1 and {MAX_OUTPUTS} rows (one per output), got {}",
+                model.c.len()
+            ),
         ));
     }
     let c = matrix("plant.state_space.c", &model.c, n)?;
     Ok(LinearModel {
         a,
-        b: b.column(0).into_owned(),
+        b,
         c,
         discrete: model.discrete,
     })
@@ -237,7 +267,7 @@ mod tests {
         let dp = plant.derivative(&[0.0; 4], h);
         let dm = plant.derivative(&[0.0; 4], -h);
         for i in 0..4 {
-            assert!(((dp[i] - dm[i]) / (2.0 * h) - model.b[i]).abs() < 1e-6, "B[{i}]");
+            assert!(((dp[i] - dm[i]) / (2.0 * h) - model.b[(i, 0)]).abs() < 1e-6, "B[{i}]");
         }
     }
 
@@ -247,6 +277,19 @@ mod tests {
         assert_eq!(plant.derivative(&[0.3, 0.0, 0.0, 0.0], 0.0), [0.0; 4]);
         // A small tilt accelerates the tilt further.
         assert!(plant.derivative(&[0.0, 0.0, 0.01, 0.0], 0.0)[3] > 0.0);
+    }
+
+    #[test]
+    fn the_outputs_select_rows_of_c() {
+        let params = CartPendulumParams {
+            outputs: vec![0, 2].try_into().expect("valid"),
+            ..CartPendulumParams::default()
+        };
+        let model = CartPendulum::new(params).expect("valid").linearised();
+        assert_eq!(
+            model.c,
+            DMatrix::from_row_slice(2, 4, &[1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0])
+        );
     }
 
     #[test]

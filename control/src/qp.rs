@@ -121,6 +121,19 @@ impl QpSolver {
         }
     }
 
+    /// Takes over the warm start of `other` (the active set's last working set) when
+    /// both QPs have the same rows and unknowns, for a retune between two steps.
+    /// Hildreth starts every solve from λ = 0, so there is nothing to take.
+    pub fn warm_start_from(&mut self, other: &QpSolver) {
+        let same_shape =
+            self.n_constraints() == other.n_constraints() && self.dual().n_variables() == other.dual().n_variables();
+        if let (QpSolver::ActiveSet(solver), QpSolver::ActiveSet(previous)) = (self, other)
+            && same_shape
+        {
+            solver.warm_start_from(previous);
+        }
+    }
+
     /// The precomputed matrices.
     pub fn dual(&self) -> &DualQp {
         match self {

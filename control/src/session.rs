@@ -10,7 +10,7 @@ use std::time::Instant;
 
 use zmpc_proto::{Command, Measurement, SeqOrder};
 
-use crate::controller::Controller;
+use crate::controller::{Controller, Reference};
 use crate::error::{ConfigError, StepError};
 use crate::lead::LeadPredictor;
 
@@ -69,13 +69,27 @@ impl SessionController {
     /// (see [`Controller::footprint_bytes`]), the history of plans kept for `lead` and
     /// the plan of the last Command.
     pub fn footprint_bytes(&self) -> usize {
-        let last_plan = self.controller.config().nc * std::mem::size_of::<f64>();
+        let last_plan = self.controller.config().nc * self.controller.n_inputs() * std::mem::size_of::<f64>();
         self.controller.footprint_bytes() + self.lead.footprint_bytes() + last_plan
     }
 
     /// The last Command answered, if any.
     pub fn last_command(&self) -> Option<&Command> {
         self.last_command.as_ref()
+    }
+
+    /// Replaces the controller by `tuned`, a controller of the same plant, period and
+    /// horizons with other weights, bounds or solver settings, keeping everything the
+    /// session remembers: x(k−1), u(k−1), the seq and last Command, the active-set warm
+    /// start (when the QPs have the same rows) and the plans kept for `lead`. Between
+    /// two steps, the next step answers as the tuned controller would have with that
+    /// memory. Returns `tuned` back, changing nothing, if its dimensions differ.
+    pub fn retune(&mut self, mut tuned: Controller) -> Result<(), Controller> {
+        if !tuned.carry_over(&self.controller) {
+            return Err(tuned);
+        }
+        self.controller = tuned;
+        Ok(())
     }
 
     /// Forgets everything but the configuration: as after creation, or after a restart.
@@ -107,21 +121,16 @@ impl SessionController {
         let started = Instant::now();
         let (state, u_applied) = match measurement.lead {
             Some(lead) => {
-                let u_known = measurement.u_applied.unwrap_or(self.controller.previous_u());
-                if !u_known.is_finite() {
-                    return Err(StepError::BadAppliedInput(u_known).into());
-                }
+                let u_known = measurement.u_applied.as_deref().unwrap_or(self.controller.previous_u());
                 let (state, u_before) = self.lead.predict(&measurement.state, u_known, measurement.seq, lead)?;
                 (state, Some(u_before))
             }
-            None => (measurement.state.as_slice(), measurement.u_applied),
+            None => (measurement.state.as_slice(), measurement.u_applied.as_deref()),
         };
-        let output = self.controller.step_after_gap(
-            state,
-            (&measurement.reference).into(),
-            u_applied,
-            order == SeqOrder::AfterGap,
-        )?;
+        let reference = Reference::from_wire(&measurement.reference, self.controller.n_outputs());
+        let output = self
+            .controller
+            .step_after_gap(state, reference, u_applied, order == SeqOrder::AfterGap)?;
         let command = output.command(measurement.seq, started.elapsed().as_nanos() as u64);
         self.lead.record(command.seq, &command.u_plan);
         self.last_command = Some(command.clone());

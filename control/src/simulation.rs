@@ -24,15 +24,15 @@ pub enum SimulatedPlant {
     Continuous {
         /// A (n × n).
         a: DMatrix<f64>,
-        /// B (n).
-        b: DVector<f64>,
+        /// B (n × m).
+        b: DMatrix<f64>,
     },
     /// x(k+1) = A x(k) + B u(k).
     Discrete {
         /// A (n × n).
         a: DMatrix<f64>,
-        /// B (n).
-        b: DVector<f64>,
+        /// B (n × m).
+        b: DMatrix<f64>,
     },
 }
 
@@ -60,16 +60,27 @@ impl SimulatedPlant {
         }
     }
 
-    /// Advances `state` by one sample of `ts` seconds with the force `force` held, using
-    /// `substeps` RK4 steps for continuous plants.
+    /// Number of inputs m.
+    pub fn n_inputs(&self) -> usize {
+        match self {
+            SimulatedPlant::CartPendulum(_) => 1,
+            SimulatedPlant::Continuous { b, .. } | SimulatedPlant::Discrete { b, .. } => b.ncols(),
+        }
+    }
+
+    /// Advances `state` by one sample of `ts` seconds with the inputs `inputs` held (the
+    /// force on the cart), using `substeps` RK4 steps for continuous plants.
     ///
     /// # Panics
-    /// If `state` does not have [`Self::n_states`] entries.
-    pub fn advance(&self, state: &mut [f64], force: f64, ts: f64, substeps: usize) {
+    /// If `state` does not have [`Self::n_states`] entries or `inputs`
+    /// [`Self::n_inputs`].
+    pub fn advance(&self, state: &mut [f64], inputs: &[f64], ts: f64, substeps: usize) {
         assert_eq!(state.len(), self.n_states(), "state dimension");
+        assert_eq!(inputs.len(), self.n_inputs(), "input dimension");
         let dt = ts / substeps as f64;
         match self {
             SimulatedPlant::CartPendulum(plant) => {
+                let force = inputs[0];
                 let mut x = [state[0], state[1], state[2], state[3]];
                 for _ in 0..substeps {
                     x = rk4(&x, dt, |s| plant.derivative(s, force));
@@ -78,7 +89,8 @@ impl SimulatedPlant {
             }
             SimulatedPlant::Continuous { a, b } => {
                 let mut x = DVector::from_column_slice(state);
-                let derivative = |s: &DVector<f64>| a * s + b * force;
+                let forced = b * DVector::from_column_slice(inputs);
+                let derivative = |s: &DVector<f64>| a * s + &forced;
                 for _ in 0..substeps {
                     let k1 = derivative(&x);
                     let k2 = derivative(&(&x + &k1 * (dt / 2.0)));
@@ -89,7 +101,7 @@ impl SimulatedPlant {
                 state.copy_from_slice(x.as_slice());
             }
             SimulatedPlant::Discrete { a, b } => {
-                let x = a * DVector::from_column_slice(state) + b * force;
+                let x = a * DVector::from_column_slice(state) + b * DVector::from_column_slice(inputs);
                 state.copy_from_slice(x.as_slice());
             }
         }
@@ -100,32 +112,36 @@ impl SimulatedPlant {
 /// fault study, the load carts and the tests judge a fall by it.
 pub const FALL_ANGLE: f64 = 0.35;
 
-/// The piecewise-constant reference of a scenario.
+/// The piecewise-constant reference of a scenario, of one value per output.
 #[derive(Debug, Clone)]
 pub struct ReferenceSchedule {
     /// The changes, in increasing `t_from`.
     changes: Vec<SetPointChange>,
+    /// The reference before the first change: zeros.
+    before: Vec<f64>,
     /// Tolerance on comparing a sample time k·ts with a `t_from`, so that a change at
     /// t = 1.0 takes effect at k = 10 with ts = 0.1 despite rounding of k·ts.
     time_tolerance: f64,
 }
 
 impl ReferenceSchedule {
-    /// The schedule of `changes` sampled with period `ts`.
-    pub fn new(changes: &[SetPointChange], ts: f64) -> Self {
+    /// The schedule of `changes` sampled with period `ts`, for `outputs` outputs (every
+    /// change must hold that many values; see `scenario` validation).
+    pub fn new(changes: &[SetPointChange], ts: f64, outputs: usize) -> Self {
         Self {
             changes: changes.to_vec(),
+            before: vec![0.0; outputs],
             time_tolerance: 1e-9 * ts,
         }
     }
 
-    /// r(t): the value of the last change with t_from ≤ t, or 0 before the first.
-    pub fn value_at(&self, t: f64) -> f64 {
+    /// r(t): the values of the last change with t_from ≤ t, or zeros before the first.
+    pub fn value_at(&self, t: f64) -> &[f64] {
         self.changes
             .iter()
             .take_while(|change| change.t_from <= t + self.time_tolerance)
             .last()
-            .map_or(0.0, |change| change.value)
+            .map_or(&self.before, |change| &change.value)
     }
 }
 
@@ -147,22 +163,14 @@ mod tests {
     #[test]
     fn schedule_switches_exactly_at_the_sample() {
         let schedule = ReferenceSchedule::new(
-            &[
-                SetPointChange {
-                    t_from: 1.0,
-                    value: 1.0,
-                },
-                SetPointChange {
-                    t_from: 8.0,
-                    value: 0.0,
-                },
-            ],
+            &[SetPointChange::scalar(1.0, 1.0), SetPointChange::scalar(8.0, 0.0)],
             0.1,
+            1,
         );
-        assert_eq!(schedule.value_at(0.0), 0.0);
-        assert_eq!(schedule.value_at(9.0 * 0.1), 0.0);
-        assert_eq!(schedule.value_at(10.0 * 0.1), 1.0);
-        assert_eq!(schedule.value_at(80.0 * 0.1), 0.0);
+        assert_eq!(schedule.value_at(0.0), [0.0]);
+        assert_eq!(schedule.value_at(9.0 * 0.1), [0.0]);
+        assert_eq!(schedule.value_at(10.0 * 0.1), [1.0]);
+        assert_eq!(schedule.value_at(80.0 * 0.1), [0.0]);
     }
 
     #[test]
@@ -171,7 +179,7 @@ mod tests {
         let plant = SimulatedPlant::new(&Plant::CartPendulum(CartPendulumParams::default())).expect("valid");
         let run = |substeps| {
             let mut state = [0.0, 0.0, 0.3, 0.0];
-            plant.advance(&mut state, 2.0, 0.4, substeps);
+            plant.advance(&mut state, &[2.0], 0.4, substeps);
             state
         };
         let reference = run(2048);
@@ -191,7 +199,7 @@ mod tests {
         }))
         .expect("valid");
         let mut state = [1.0];
-        plant.advance(&mut state, 0.0, 0.5, 50);
+        plant.advance(&mut state, &[0.0], 0.5, 50);
         assert!((state[0] - (-0.5f64).exp()).abs() < 1e-10);
     }
 }

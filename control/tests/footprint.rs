@@ -75,16 +75,12 @@ fn config(np: usize, nc: usize, angle_bound: bool, kind: SolverKind) -> SessionC
         // Over a long horizon the pendulum's unstable mode grows too large to predict at
         // the paper's ts: a shorter sample keeps ΦᵀΦ + rw·I finite and well-conditioned.
         ts: if np > 20 { 0.01 } else { SessionConfig::default().ts },
-        rw: if nc > 3 { 1.0 } else { SessionConfig::default().rw },
+        rw: Some(if nc > 3 { 1.0 } else { SessionConfig::DEFAULT_RW }),
         constraints: Constraints {
-            u: Some(Bounds { min: -40.0, max: 40.0 }),
-            du: Some(Bounds { min: -10.0, max: 10.0 }),
+            u: Some(Bounds { min: -40.0, max: 40.0 }.into()),
+            du: Some(Bounds { min: -10.0, max: 10.0 }.into()),
             states: if angle_bound {
-                vec![StateBound {
-                    index: 2,
-                    min: -0.2,
-                    max: 0.2,
-                }]
+                vec![StateBound::state(2, -0.2, 0.2)]
             } else {
                 Vec::new()
             },

@@ -27,7 +27,7 @@ fn plant() -> impl Strategy<Value = Plant> {
         1 => (1usize..5).prop_flat_map(|n| {
             (
                 prop::collection::vec(prop::collection::vec(number(), n..=n), n..=n),
-                prop::collection::vec(prop::collection::vec(number(), 1..=1), 0..=n + 1),
+                prop::collection::vec(prop::collection::vec(number(), 1..=2), 0..=n + 1),
                 prop::collection::vec(prop::collection::vec(number(), n..=n), 0..3),
                 any::<bool>(),
             )
@@ -46,7 +46,7 @@ fn config() -> impl Strategy<Value = SessionConfig> {
         (
             bounds(),
             bounds(),
-            prop::collection::vec((0usize..5, -2.0..0.0f64, 0.0..2.0f64), 0..3),
+            prop::collection::vec((0usize..5, -2.0..0.0f64, 0.0..2.0f64, any::<bool>()), 0..3),
         ),
         (
             any::<bool>(),
@@ -61,13 +61,19 @@ fn config() -> impl Strategy<Value = SessionConfig> {
                     ts,
                     np,
                     nc,
-                    rw,
+                    rw: Some(rw),
                     constraints: Constraints {
-                        u,
-                        du,
+                        u: u.map(Into::into),
+                        du: du.map(Into::into),
                         states: states
                             .into_iter()
-                            .map(|(index, min, max)| StateBound { index, min, max })
+                            .map(|(index, min, max, output)| {
+                                if output {
+                                    StateBound::output(index, min, max)
+                                } else {
+                                    StateBound::state(index, min, max)
+                                }
+                            })
                             .collect(),
                     },
                     ..SessionConfig::default()
@@ -106,7 +112,7 @@ fn validation_never_panics() {
                     accepted.set(accepted.get() + 1);
                     let state = vec![0.01; controller.n_states()];
                     if let Ok(output) = controller.step(&state, Reference::SetPoint(1.0), None) {
-                        prop_assert!(output.u.is_finite());
+                        prop_assert!(output.u.iter().all(|u| u.is_finite()));
                     }
                 }
                 Err(ConfigError::Field { field, reason }) => {

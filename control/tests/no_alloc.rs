@@ -66,13 +66,17 @@ fn step_does_not_allocate() {
             let output = if k % 2 == 0 {
                 controller.step(&state, Reference::SetPoint(if k >= 10 { 1.0 } else { 0.0 }), None)
             } else {
-                controller.step(&state, Reference::Preview(&preview), Some(0.0).filter(|_| k % 3 == 0))
+                controller.step(
+                    &state,
+                    Reference::Preview(&preview),
+                    Some(&[0.0][..]).filter(|_| k % 3 == 0),
+                )
             }
             .expect("step");
-            let (u, status) = (output.u, output.status);
+            let (u, status) = (output.u[0], output.status);
             assert_eq!(allocations() - before, 0, "step {k} allocated ({status})");
             statuses.insert(status);
-            plant.advance(&mut state, u, config.ts, 10);
+            plant.advance(&mut state, &[u], config.ts, 10);
         }
         assert!(!statuses.is_empty());
     }

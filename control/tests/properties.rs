@@ -47,8 +47,10 @@ fn cases(default: u32) -> u32 {
 }
 
 fn all_finite(command: &Command) -> bool {
-    [command.u, command.du, command.cost, command.violation]
+    [command.cost, command.violation]
         .iter()
+        .chain(&command.u)
+        .chain(&command.du)
         .chain(&command.u_plan)
         .all(|value| value.is_finite())
 }
@@ -61,9 +63,9 @@ fn measurements() -> impl Strategy<Value = Vec<Measurement>> {
         prop::collection::vec(any_number(), 3..=5),
         prop_oneof![
             any_number().prop_map(ReferenceValue::SetPoint),
-            prop::collection::vec(any_number(), 19..=21).prop_map(ReferenceValue::Preview),
+            prop::collection::vec(any_number(), 19..=21).prop_map(ReferenceValue::List),
         ],
-        prop::option::of(any_number()),
+        prop::option::of(prop::collection::vec(any_number(), 1..=2)),
         prop::option::of(prop_oneof![4 => 0u32..=4, 1 => 5u32..=60]),
     );
     prop::collection::vec(one, 1..12).prop_map(|steps| {
@@ -111,8 +113,8 @@ proptest! {
                             lead: Some(1),
                         };
                         let (mut refused, mut untouched) = (session.clone(), before);
-                        let a = refused.answer(&probe).map(|answer| answer.command.u.to_bits());
-                        let b = untouched.answer(&probe).map(|answer| answer.command.u.to_bits());
+                        let a = refused.answer(&probe).map(|answer| answer.command.u[0].to_bits());
+                        let b = untouched.answer(&probe).map(|answer| answer.command.u[0].to_bits());
                         prop_assert_eq!(a, b);
                     }
                 }
@@ -131,14 +133,15 @@ proptest! {
             for (i, state) in states.iter().enumerate() {
                 let preview = vec![references[i]; preview_len];
                 let reference = if i % 2 == 0 { Reference::SetPoint(references[i]) } else { Reference::Preview(&preview) };
-                let before_u = controller.previous_u();
-                match controller.step(state, reference, applied[i]) {
+                let before_u = controller.previous_u()[0];
+                let applied_input = applied[i].map(|u| [u]);
+                match controller.step(state, reference, applied_input.as_ref().map(|u| &u[..])) {
                     Ok(output) => {
-                        prop_assert!(output.u.is_finite() && output.cost.is_finite());
+                        prop_assert!(output.u.iter().all(|u| u.is_finite()) && output.cost.is_finite());
                         prop_assert!(output.u_plan.iter().all(|u| u.is_finite()));
-                        prop_assert!(output.delta_u.is_finite() && output.violation.is_finite());
+                        prop_assert!(output.delta_u.iter().all(|du| du.is_finite()) && output.violation.is_finite());
                     }
-                    Err(_) => prop_assert_eq!(controller.previous_u().to_bits(), before_u.to_bits()),
+                    Err(_) => prop_assert_eq!(controller.previous_u()[0].to_bits(), before_u.to_bits()),
                 }
             }
         }

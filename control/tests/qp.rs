@@ -32,7 +32,7 @@ fn assert_kkt(E: &DMatrix<f64>, M: &DMatrix<f64>, g: &[f64], b: &[f64], x: &[f64
 fn hessian_of(controller: &Controller) -> DMatrix<f64> {
     let (_, phi) = controller.prediction_matrices();
     let nc = phi.ncols();
-    (phi.transpose() * phi + DMatrix::identity(nc, nc) * controller.config().rw) * 2.0
+    (phi.transpose() * phi + DMatrix::identity(nc, nc) * controller.config().rw_or_default()) * 2.0
 }
 
 /// ΔU agrees with Clarabel's to 1e-3 N: on the controller's ill-conditioned Hessian
@@ -56,7 +56,7 @@ fn assert_solves_like_clarabel(case: usize, E: &DMatrix<f64>, M: &DMatrix<f64>, 
 
 /// ΔU from a step's plan: u(k+j) − u(k+j−1), with u(k−1) = u(k) − Δu(k).
 fn delta_u_of(output: &StepOutput<'_>) -> Vec<f64> {
-    let mut last = output.u - output.delta_u;
+    let mut last = output.u[0] - output.delta_u[0];
     output
         .u_plan
         .iter()
@@ -114,7 +114,7 @@ fn controller_qps_agree_with_clarabel() {
     for k in 0..80 {
         let r = if k >= 10 { 1.0 } else { 0.0 };
         let output = controller.step(&state, Reference::SetPoint(r), None).expect("step");
-        let (u, status) = (output.u, output.status);
+        let (u, status) = (output.u.to_vec(), output.status);
         let delta_u = delta_u_of(&output);
         if status == SolveStatus::Optimal {
             let (g, b) = controller.last_qp_data();
@@ -138,7 +138,7 @@ fn controller_qps_agree_with_clarabel() {
             assert_near_clarabel(k, &delta_u, &x_reference);
             compared += 1;
         }
-        plant.advance(&mut state, u, config.ts, 10);
+        plant.advance(&mut state, &u, config.ts, 10);
     }
     assert!(compared >= 5, "constrained steps compared: {compared}");
 }
@@ -211,7 +211,7 @@ fn active_set_controller_solves_the_hard_bounded_qps_exactly() {
     for k in 0..150 {
         let r = if k >= 10 { 1.0 } else { 0.0 };
         let output = controller.step(&state, Reference::SetPoint(r), None).expect("step");
-        let (u, status, violation) = (output.u, output.status, output.violation);
+        let (u, status, violation) = (output.u.to_vec(), output.status, output.violation);
         assert!(
             matches!(status, SolveStatus::Optimal | SolveStatus::Unconstrained),
             "k={k}: {status}"
@@ -235,7 +235,7 @@ fn active_set_controller_solves_the_hard_bounded_qps_exactly() {
             assert_near_clarabel(k, &delta_u, &x_reference);
             compared += 1;
         }
-        plant.advance(&mut state, u, config.ts, 10);
+        plant.advance(&mut state, &u, config.ts, 10);
     }
     assert!(compared >= 10, "constrained steps: {compared}");
 }
@@ -248,7 +248,7 @@ fn bounds_near_the_largest_float_end_in_a_status_not_a_panic() {
         np: 32,
         nc: 26,
         constraints: Constraints {
-            u: Some(zmpc_proto::Bounds { min: 1e308, max: 1e308 }),
+            u: Some(zmpc_proto::Bounds { min: 1e308, max: 1e308 }.into()),
             du: None,
             states: Vec::new(),
         },
@@ -259,7 +259,7 @@ fn bounds_near_the_largest_float_end_in_a_status_not_a_panic() {
         let mut controller = Controller::new(&config).expect("valid");
         for state in [[0.01, 0.0, 0.01, 0.0], [0.5, -1.0, 0.1, 0.3]] {
             match controller.step(&state, Reference::SetPoint(1.0), None) {
-                Ok(output) => assert!(output.u.is_finite(), "{kind:?}: {}", output.u),
+                Ok(output) => assert!(output.u[0].is_finite(), "{kind:?}: {:?}", output.u),
                 Err(error) => assert_eq!(error, zmpc_control::StepError::NonFiniteResult, "{kind:?}"),
             }
         }

@@ -69,10 +69,10 @@ fn gains_and_spectral_radius_match() {
     let expected = reference();
     let controller = Controller::new(&SessionConfig::default()).expect("valid");
     let gains = controller.gains();
-    assert_close("ky", &[gains.ky], &[expected["ky"].as_f64().expect("ky")], 1e-9);
-    assert_close("kmpc", &gains.kmpc, &numbers(&expected["kmpc"]), 1e-9);
+    assert_close("ky", &[gains.ky[0][0]], &[expected["ky"].as_f64().expect("ky")], 1e-9);
+    assert_close("kmpc", &gains.kmpc[0], &numbers(&expected["kmpc"]), 1e-9);
     // K_y is the last entry of K_mpc, since F's last column and R̄s are all ones.
-    assert!((gains.ky - gains.kmpc[4]).abs() < 1e-9 * gains.ky.abs());
+    assert!((gains.ky[0][0] - gains.kmpc[0][4]).abs() < 1e-9 * gains.ky[0][0].abs());
     let radius = controller.spectral_radius().expect("computed");
     assert_close(
         "rho(0.001)",
@@ -83,7 +83,7 @@ fn gains_and_spectral_radius_match() {
     assert!(controller.warnings().is_empty());
 
     let unstable = Controller::new(&SessionConfig {
-        rw: 0.1,
+        rw: Some(0.1),
         ..SessionConfig::default()
     })
     .expect("valid");
@@ -109,7 +109,7 @@ fn step_from(controller: &mut Controller, case: &Value) -> (Vec<f64>, SolveStatu
         .expect("first step");
     let previous_u = case["previous_u"].as_f64().expect("previous_u");
     let output = controller
-        .step(&state, Reference::SetPoint(reference), Some(previous_u))
+        .step(&state, Reference::SetPoint(reference), Some(&[previous_u]))
         .expect("step");
     let delta_u: Vec<f64> = output
         .u_plan
@@ -120,7 +120,7 @@ fn step_from(controller: &mut Controller, case: &Value) -> (Vec<f64>, SolveStatu
             Some(delta)
         })
         .collect();
-    assert!((output.u - previous_u - output.delta_u).abs() < 1e-12);
+    assert!((output.u[0] - previous_u - output.delta_u[0]).abs() < 1e-12);
     (delta_u, output.status, output.iterations, output.cost)
 }
 
@@ -164,22 +164,22 @@ fn a_step_after_a_gap_recovers_the_increment_from_the_model() {
     let (am, bm) = continuous.discrete_model();
     let previous = nalgebra::DVector::from_column_slice(&[0.3, 0.2, -0.01, 0.1]);
     let u_previous = 2.0;
-    let state = am * &previous + bm * u_previous;
+    let state = am * &previous + bm.column(0) * u_previous;
     continuous
         .step(previous.as_slice(), Reference::SetPoint(1.0), None)
         .expect("step");
     let expected = continuous
-        .step(state.as_slice(), Reference::SetPoint(1.0), Some(u_previous))
+        .step(state.as_slice(), Reference::SetPoint(1.0), Some(&[u_previous]))
         .expect("step")
-        .u;
+        .u[0];
     let mut resumed = Controller::new(&config).expect("valid");
     resumed
         .step(&[-0.4, 0.0, 0.05, 0.0], Reference::SetPoint(0.0), None)
         .expect("step");
     let after_gap = resumed
-        .step_after_gap(state.as_slice(), Reference::SetPoint(1.0), Some(u_previous), true)
+        .step_after_gap(state.as_slice(), Reference::SetPoint(1.0), Some(&[u_previous]), true)
         .expect("step")
-        .u;
+        .u[0];
     assert!(
         (after_gap - expected).abs() < 1e-9 * expected.abs().max(1.0),
         "{after_gap} vs {expected}"
@@ -206,7 +206,7 @@ fn a_set_point_and_the_same_value_previewed_give_the_same_step() {
         for k in 0..40 {
             let r = if k < 10 { 0.0 } else { 1.5 - 0.01 * k as f64 };
             let preview = vec![r; config.np];
-            let u_applied = (k % 7 == 3).then_some(0.5);
+            let u_applied = (k % 7 == 3).then_some(&[0.5][..]);
             let a = by_set_point
                 .step(&state, Reference::SetPoint(r), u_applied)
                 .expect("step");

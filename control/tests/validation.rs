@@ -80,9 +80,61 @@ fn bad_configs_name_their_field() {
             "2 rows",
         ),
         (
-            r#"{"plant": {"state_space": {"a": [[0, 1], [0, 0]], "b": [[0, 1], [1, 0]], "c": [[1, 0]]}}}"#,
+            r#"{"plant": {"state_space": {"a": [[0, 1], [0, 0]], "b": [[0, 1], [1]], "c": [[1, 0]]}}}"#,
+            "plant.state_space.b[1]",
+            "2 entries",
+        ),
+        (
+            r#"{"plant": {"state_space": {"a": [[0]], "b": [[1, 1, 1, 1, 1, 1, 1, 1, 1]], "c": [[1]]}}}"#,
             "plant.state_space.b[0]",
-            "1 entries",
+            "between 1 and 8 columns",
+        ),
+        (
+            r#"{"plant": {"state_space": {"a": [[0]], "b": [[1]], "c": [[1], [1], [1], [1], [1], [1], [1], [1], [1]]}}}"#,
+            "plant.state_space.c",
+            "between 1 and 8 rows",
+        ),
+        (
+            r#"{"plant": {"state_space": {"a": [[0]], "b": [[1, 1, 1, 1]], "c": [[1]]}}, "np": 40, "nc": 30}"#,
+            "nc",
+            "nc·m = 30·4",
+        ),
+        (
+            r#"{"plant": {"state_space": {"a": [[0]], "b": [[1]], "c": [[1], [2]]}}, "np": 600}"#,
+            "np",
+            "np·p = 600·2",
+        ),
+        (r#"{"rw": 0.01, "weights": {"du": [0.01]}}"#, "rw", "not both"),
+        (
+            r#"{"weights": {"du": [0.01, 0.02]}}"#,
+            "weights.du",
+            "1 entries (one per input)",
+        ),
+        (
+            r#"{"weights": {"outputs": [1, 2]}}"#,
+            "weights.outputs",
+            "1 entries (one per output)",
+        ),
+        (r#"{"weights": {"outputs": [-1]}}"#, "weights.outputs[0]", "≥ 0"),
+        (
+            r#"{"np": 2, "nc": 2, "weights": {"du": [0]}, "plant": {"state_space": {"a": [[1]], "b": [[0]], "c": [[1]], "discrete": true}}}"#,
+            "weights.du",
+            "positive definite",
+        ),
+        (
+            r#"{"constraints": {"u": [[-1, 1], [-2, 2]]}}"#,
+            "constraints.u",
+            "got 2 pairs",
+        ),
+        (
+            r#"{"plant": {"state_space": {"a": [[0]], "b": [[1, 1]], "c": [[1]]}}, "constraints": {"du": [[-1, 1], [2, 1]]}}"#,
+            "constraints.du[1]",
+            "greater than max",
+        ),
+        (
+            r#"{"constraints": {"states": [{"output": 1, "min": -1, "max": 1}]}}"#,
+            "constraints.states[0].output",
+            "below the number of outputs 1",
         ),
         (
             r#"{"plant": {"state_space": {"a": [[0, 1], [0, 0]], "b": [[0], [1]], "c": [[1, 0, 0]]}}}"#,
@@ -122,9 +174,26 @@ fn bad_configs_name_their_field() {
 }
 
 #[test]
+fn shapes_the_wire_cannot_hold_are_refused_at_decoding() {
+    for (json, part) in [
+        (
+            r#"{"constraints": {"states": [{"index": 0, "output": 0, "min": 0, "max": 1}]}}"#,
+            "exactly one",
+        ),
+        (r#"{"constraints": {"states": [{"min": 0, "max": 1}]}}"#, "exactly one"),
+        (r#"{"plant": {"cart_pendulum": {"outputs": [0, 0]}}}"#, "twice"),
+        (r#"{"plant": {"cart_pendulum": {"outputs": [4]}}}"#, "below 4"),
+        (r#"{"plant": {"cart_pendulum": {"outputs": []}}}"#, "1 to 4"),
+    ] {
+        let error = decode_json::<SessionConfig>(json.as_bytes(), usize::MAX).expect_err(json);
+        assert!(error.to_string().contains(part), "{json}: {error}");
+    }
+}
+
+#[test]
 fn non_finite_values_built_in_rust_are_refused() {
     let config = SessionConfig {
-        rw: f64::NAN,
+        rw: Some(f64::NAN),
         ..SessionConfig::default()
     };
     assert!(matches!(Controller::new(&config), Err(ConfigError::Field { field, .. }) if field == "rw"));
