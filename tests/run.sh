@@ -21,6 +21,7 @@ fi
 
 echo "== the committed reference numbers are what the numpy derivation gives"
 .venv/bin/python tests/reference/derive_reference.py --check
+.venv/bin/python tests/reference/derive_mimo.py --check
 
 echo "== build every target once (release profile; the process tests start the binaries)"
 # --all-targets unifies the features of dev-dependencies into the binaries' build, so the

@@ -24,7 +24,7 @@ use zmpc_proto::{Command, Measurement, Scenario, SessionConfig, SessionInfo};
 
 use crate::plant::{ExecBridge, Plant, PlantError};
 use crate::scenario::{self, ScenarioError};
-use crate::simulate::{Sample, Trajectory, state_names};
+use crate::simulate::{OutputMap, Sample, Trajectory, state_names};
 
 /// Commands queued between the link and the loop.
 const REPLY_QUEUE: usize = 256;
@@ -232,7 +232,7 @@ async fn send(link: &Arc<SessionLink>, replies: &mpsc::Sender<Command>, measurem
 }
 
 /// Integrates a simulated plant in real time: from `since` to `until` under `u`.
-fn catch_up(plant: &mut Plant, u: f64, since: &mut Instant, until: Instant, ts: f64) {
+fn catch_up(plant: &mut Plant, u: &[f64], since: &mut Instant, until: Instant, ts: f64) {
     plant.hold(u, until.saturating_duration_since(*since).as_secs_f64(), ts);
     *since = (*since).max(until);
 }
@@ -289,7 +289,7 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
     let (reply_sender, mut replies) = mpsc::channel(REPLY_QUEUE);
     start_replies(&link, reply_sender.clone());
     let simulated = SimulatedPlant::new(&scenario.session.plant)?;
-    let n_states = simulated.n_states();
+    let (n_states, simulated_inputs) = (simulated.n_states(), simulated.n_inputs());
     let mut plant = match &options.plant {
         PlantSpec::Simulated => Plant::Simulated {
             state: scenario.x0.clone().unwrap_or_else(|| vec![0.0; n_states]),
@@ -300,7 +300,8 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
     };
     let partial_periods = options.realtime && plant.holds_partial_periods();
 
-    let schedule = ReferenceSchedule::new(&scenario.reference, ts);
+    let schedule = ReferenceSchedule::new(&scenario.reference, ts, scenario.session.plant.n_outputs());
+    let outputs = OutputMap::new(&scenario.session.plant)?;
     let mut samples = Vec::with_capacity(scenario.steps);
     let mut round_trip_ns = round_trip_histogram();
     let mut sent_at: VecDeque<(u64, Instant)> = VecDeque::with_capacity(SENT_WINDOW);
@@ -308,7 +309,7 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
         loop_started.notify_one();
     }
     let started = Instant::now();
-    let mut previous_u = 0.0;
+    let mut previous_u = vec![0.0; simulated_inputs];
     for k in 0..scenario.steps {
         let sample_end = started + Duration::from_secs_f64((k + 1) as f64 * ts);
         let state = plant.measure().await?;
@@ -364,7 +365,7 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
                     }
                     pending_deadline = None;
                     if let Some(u) = policy.on_deadline(clock(now), &state, &schedule) {
-                        tracing::warn!(k, stage = policy.source().as_str(), u, "fallback: no command in time");
+                        tracing::warn!(k, stage = policy.source().as_str(), ?u, "fallback: no command in time");
                     }
                     if !options.realtime {
                         break;
@@ -376,20 +377,21 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
         if pending_deadline.is_some() {
             policy.on_deadline(clock(Instant::now()), &state, &schedule);
         }
-        let u = policy.force();
+        let u = policy.force().to_vec();
         if partial_periods {
-            catch_up(&mut plant, u, &mut held_since, sample_end, ts);
+            catch_up(&mut plant, &u, &mut held_since, sample_end, ts);
         } else {
-            plant.apply(u, ts).await?;
+            plant.apply(&u, ts).await?;
         }
         let applied = policy.applied_command();
         samples.push(Sample {
             k,
             t,
-            r: schedule.value_at(t),
+            r: schedule.value_at(t).to_vec(),
+            y: outputs.of(&state),
             state,
-            u,
-            du: u - previous_u,
+            du: u.iter().zip(&previous_u).map(|(u, previous)| u - previous).collect(),
+            u: u.clone(),
             cost: applied.map(|command| command.cost),
             source: policy.source(),
             iterations: applied.map_or(0, |command| command.iterations as usize),

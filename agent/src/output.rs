@@ -9,22 +9,47 @@ use crate::simulate::{Sample, Trajectory};
 
 /// Writes the trajectory as CSV with the header
 /// `k,t,r,<state names>,u,du,cost,status,iterations` (for the cart-pendulum:
-/// `k,t,r,x,xdot,theta,thetadot,u,du,cost,status,iterations`). Numbers are written in
+/// `k,t,r,x,xdot,theta,thetadot,u,du,cost,status,iterations`); with several inputs or
+/// outputs, `k,t,r0…,y0…,<state names>,u0…,du0…,cost,status,iterations`, one column per
+/// reference, output, state, input and input move. Numbers are written in
 /// the shortest form that reads back to the identical f64. `cost` is empty, and
 /// `status` is `fallback_plan`, `fallback_law` or `fallback_hold`, for a sample whose force came from a
 /// fallback.
 pub fn write_csv(trajectory: &Trajectory, mut out: impl Write) -> io::Result<()> {
-    writeln!(
-        out,
-        "k,t,r,{},u,du,cost,status,iterations",
-        trajectory.state_names.join(",")
-    )?;
+    let first = trajectory.samples.first();
+    let (inputs, outputs) = first.map_or((1, 1), |sample| (sample.u.len(), sample.r.len()));
+    let siso = inputs == 1 && outputs == 1;
+    let numbered = |name: &str, count: usize| (0..count).map(|i| format!("{name}{i}")).collect::<Vec<_>>().join(",");
+    if siso {
+        writeln!(
+            out,
+            "k,t,r,{},u,du,cost,status,iterations",
+            trajectory.state_names.join(",")
+        )?;
+    } else {
+        writeln!(
+            out,
+            "k,t,{},{},{},{},{},cost,status,iterations",
+            numbered("r", outputs),
+            numbered("y", outputs),
+            trajectory.state_names.join(","),
+            numbered("u", inputs),
+            numbered("du", inputs)
+        )?;
+    }
     for sample in &trajectory.samples {
-        write!(out, "{},{},{}", sample.k, sample.t, sample.r)?;
-        for value in &sample.state {
+        write!(out, "{},{}", sample.k, sample.t)?;
+        let columns: [&[f64]; 2] = [&sample.r, if siso { &[] } else { &sample.y }];
+        for value in columns
+            .into_iter()
+            .flatten()
+            .chain(&sample.state)
+            .chain(&sample.u)
+            .chain(&sample.du)
+        {
             write!(out, ",{value}")?;
         }
-        write!(out, ",{},{},", sample.u, sample.du)?;
+        write!(out, ",")?;
         if let Some(cost) = sample.cost {
             write!(out, "{cost}")?;
         }
@@ -107,7 +132,7 @@ pub fn write_figures(trajectory: &Trajectory, dir: &Path, title: &str) -> Result
         "position [m]",
         vec![
             Series::new(&output_name, &BLUE, trajectory, state(0)),
-            Series::new("reference", &RED, trajectory, |s| s.r).held(),
+            Series::new("reference", &RED, trajectory, |s| s.r[0]).held(),
         ],
     )];
     if trajectory.state_names.get(2).map(String::as_str) == Some("theta") {
@@ -122,7 +147,7 @@ pub fn write_figures(trajectory: &Trajectory, dir: &Path, title: &str) -> Result
         "force.svg",
         format!("{title}: force"),
         "u [N]",
-        vec![Series::new("u", &BLUE, trajectory, |s| s.u).held()],
+        vec![Series::new("u", &BLUE, trajectory, |s| s.u[0]).held()],
     ));
     figures.push((
         "cost.svg",

@@ -64,7 +64,7 @@ impl Plant {
 
     /// Applies `u` for one period of `ts` seconds (the simulator advances by it; a bridge
     /// is told the force and holds it).
-    pub async fn apply(&mut self, u: f64, ts: f64) -> Result<(), PlantError> {
+    pub async fn apply(&mut self, u: &[f64], ts: f64) -> Result<(), PlantError> {
         match self {
             Plant::Simulated { plant, state, substeps } => {
                 plant.advance(state, u, ts, *substeps);
@@ -82,7 +82,7 @@ impl Plant {
 
     /// Advances a simulator by `dt` seconds (at most one period) under `u`, keeping its
     /// RK4 step length; a bridge ignores it and is told its force by [`Plant::apply`].
-    pub fn hold(&mut self, u: f64, dt: f64, ts: f64) {
+    pub fn hold(&mut self, u: &[f64], dt: f64, ts: f64) {
         if let Plant::Simulated { plant, state, substeps } = self
             && dt > 0.0
         {
@@ -160,12 +160,13 @@ impl ExecBridge {
         Ok(parsed.state)
     }
 
-    async fn write_force(&mut self, u: f64) -> Result<(), PlantError> {
+    async fn write_force(&mut self, u: &[f64]) -> Result<(), PlantError> {
         let stdin = self
             .stdin
             .as_mut()
             .ok_or_else(|| PlantError::Io("stdin closed".to_string()))?;
-        let mut line = serde_json::to_vec(&ForceLine { u }).map_err(|error| PlantError::Io(error.to_string()))?;
+        let mut line =
+            serde_json::to_vec(&ForceLine { u: u.to_vec() }).map_err(|error| PlantError::Io(error.to_string()))?;
         line.push(b'\n');
         stdin
             .write_all(&line)

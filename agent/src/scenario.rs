@@ -104,9 +104,16 @@ pub fn validate(scenario: &Scenario) -> Result<(), ScenarioError> {
         return field("x0", format!("must hold {n_states} finite numbers, got {x0:?}"));
     }
     let mut last_t = f64::NEG_INFINITY;
+    let outputs = scenario.session.plant.n_outputs();
     for (i, change) in scenario.reference.iter().enumerate() {
-        if !(change.t_from.is_finite() && change.value.is_finite()) {
-            return field(&format!("reference[{i}]"), "must be two finite numbers".to_string());
+        let shape_fits = change.value.len() == outputs;
+        if !(shape_fits && change.t_from.is_finite() && change.value.iter().all(|value| value.is_finite())) {
+            let shape = if outputs == 1 {
+                "two finite numbers [t, r]".to_string()
+            } else {
+                format!("[t, r] with r a list of {outputs} finite numbers (one per output)")
+            };
+            return field(&format!("reference[{i}]"), format!("must be {shape}"));
         }
         if change.t_from < last_t {
             return field(&format!("reference[{i}]"), "t_from must not decrease".to_string());
@@ -160,16 +167,7 @@ mod tests {
             ),
             (
                 Scenario {
-                    reference: vec![
-                        SetPointChange {
-                            t_from: 2.0,
-                            value: 1.0,
-                        },
-                        SetPointChange {
-                            t_from: 1.0,
-                            value: 0.0,
-                        },
-                    ],
+                    reference: vec![SetPointChange::scalar(2.0, 1.0), SetPointChange::scalar(1.0, 0.0)],
                     ..Scenario::default()
                 },
                 "reference[1]",

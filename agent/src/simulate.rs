@@ -17,14 +17,16 @@ pub struct Sample {
     pub k: usize,
     /// Time t = k·ts in seconds.
     pub t: f64,
-    /// The reference r(k).
-    pub r: f64,
+    /// The reference r(k), one value per output.
+    pub r: Vec<f64>,
+    /// The outputs y(k) = C·x(k).
+    pub y: Vec<f64>,
     /// The measured plant state x(k).
     pub state: Vec<f64>,
-    /// The force u(k) applied over [t, t + ts).
-    pub u: f64,
-    /// The move Δu(k).
-    pub du: f64,
+    /// The inputs u(k) applied over [t, t + ts) (the force on the cart).
+    pub u: Vec<f64>,
+    /// The moves Δu(k).
+    pub du: Vec<f64>,
     /// The cost J of eq. (16) at the optimum; `None` when the force came from a fallback.
     pub cost: Option<f64>,
     /// Where the force came from: the controller (with its solve status) or a fallback.
@@ -73,43 +75,71 @@ pub fn simulate(scenario: &Scenario) -> Result<Trajectory, SimulateError> {
     let config = &scenario.session;
     let mut controller = Controller::new(config)?;
     let plant = SimulatedPlant::new(&config.plant)?;
-    let schedule = ReferenceSchedule::new(&scenario.reference, config.ts);
+    let outputs = OutputMap::new(&config.plant)?;
+    let p = controller.n_outputs();
+    let schedule = ReferenceSchedule::new(&scenario.reference, config.ts, p);
     let mut state = scenario.x0.clone().unwrap_or_else(|| vec![0.0; plant.n_states()]);
-    let mut preview = vec![0.0; config.np];
+    let mut preview = vec![0.0; config.np * p];
     let mut samples = Vec::with_capacity(scenario.steps);
     for k in 0..scenario.steps {
         let t = k as f64 * config.ts;
-        let r = schedule.value_at(t);
+        let r = schedule.value_at(t).to_vec();
         let reference = if scenario.preview {
-            for (i, value) in preview.iter_mut().enumerate() {
-                *value = schedule.value_at((k + i + 1) as f64 * config.ts);
+            for (i, sample) in preview.chunks_exact_mut(p).enumerate() {
+                sample.copy_from_slice(schedule.value_at((k + i + 1) as f64 * config.ts));
             }
             Reference::Preview(&preview)
         } else {
-            Reference::SetPoint(r)
+            Reference::SetPoints(&r)
         };
         let output = controller
             .step(&state, reference, None)
             .map_err(|source| SimulateError::Step { k, source })?;
+        let u = output.u.to_vec();
         samples.push(Sample {
             k,
             t,
+            y: outputs.of(&state),
             r,
             state: state.clone(),
-            u: output.u,
-            du: output.delta_u,
+            du: output.delta_u.to_vec(),
             cost: Some(output.cost),
             source: Source::Controller(output.status),
             iterations: output.iterations,
             violation: output.violation,
+            u,
         });
-        plant.advance(&mut state, output.u, config.ts, scenario.substeps);
+        plant.advance(&mut state, &samples[k].u, config.ts, scenario.substeps);
     }
     Ok(Trajectory {
         ts: config.ts,
         state_names: state_names(&config.plant),
         samples,
     })
+}
+
+/// y = C·x of a session's outputs.
+#[derive(Debug, Clone)]
+pub struct OutputMap {
+    rows: Vec<Vec<f64>>,
+}
+
+impl OutputMap {
+    /// The outputs of a plant.
+    pub fn new(plant: &Plant) -> Result<Self, ConfigError> {
+        let model = zmpc_control::plant::linear_model(plant)?;
+        Ok(Self {
+            rows: model.c.row_iter().map(|row| row.iter().copied().collect()).collect(),
+        })
+    }
+
+    /// y = C·x.
+    pub fn of(&self, state: &[f64]) -> Vec<f64> {
+        self.rows
+            .iter()
+            .map(|row| row.iter().zip(state).map(|(c, x)| c * x).sum())
+            .collect()
+    }
 }
 
 /// The CSV names of the state columns of a plant.
@@ -125,13 +155,13 @@ pub fn state_names(plant: &Plant) -> Vec<String> {
 pub struct Summary {
     /// Number of samples.
     pub steps: usize,
-    /// Root-mean-square of r(k) − y(k) over the run, y being the first state.
+    /// Root-mean-square of r(k) − y(k) over the run and the outputs.
     pub tracking_rms: f64,
     /// Largest |θ| (state 2) over the run, for a cart-pendulum.
     pub max_abs_theta: Option<f64>,
-    /// Largest |Δu|.
+    /// Largest |Δu| over the inputs.
     pub max_abs_du: f64,
-    /// Largest |u|.
+    /// Largest |u| over the inputs.
     pub max_abs_u: f64,
     /// Largest reported constraint violation.
     pub max_violation: f64,
@@ -140,7 +170,7 @@ pub struct Summary {
     /// Samples whose force came from fallback stage 1 (plan buffer), stage 2 (gain law),
     /// or was held from an earlier sample.
     pub fallback_counts: [usize; 3],
-    /// The tracked output at the last sample.
+    /// The first output at the last sample.
     pub final_output: f64,
 }
 
@@ -149,7 +179,12 @@ impl Summary {
     pub fn of(trajectory: &Trajectory) -> Self {
         let samples = &trajectory.samples;
         let max_abs = |value: fn(&Sample) -> f64| samples.iter().map(value).fold(0.0, |a: f64, b| a.max(b.abs()));
-        let squared_error: f64 = samples.iter().map(|s| (s.r - s.state[0]).powi(2)).sum();
+        let largest = |values: &[f64]| values.iter().fold(0.0, |a: f64, b| a.max(b.abs()));
+        let squared_error: f64 = samples
+            .iter()
+            .map(|s| s.r.iter().zip(&s.y).map(|(r, y)| (r - y).powi(2)).sum::<f64>())
+            .sum();
+        let values = samples.first().map_or(1, |s| s.y.len().max(1));
         let mut status_counts = [0; SolveStatus::ALL.len()];
         let mut fallback_counts = [0; 3];
         for sample in samples {
@@ -166,15 +201,15 @@ impl Summary {
         }
         Self {
             steps: samples.len(),
-            tracking_rms: (squared_error / samples.len().max(1) as f64).sqrt(),
+            tracking_rms: (squared_error / (samples.len() * values).max(1) as f64).sqrt(),
             max_abs_theta: (trajectory.state_names.get(2).map(String::as_str) == Some("theta"))
                 .then(|| max_abs(|s| s.state[2])),
-            max_abs_du: max_abs(|s| s.du),
-            max_abs_u: max_abs(|s| s.u),
+            max_abs_du: samples.iter().map(|s| largest(&s.du)).fold(0.0, f64::max),
+            max_abs_u: samples.iter().map(|s| largest(&s.u)).fold(0.0, f64::max),
             max_violation: max_abs(|s| s.violation),
             status_counts,
             fallback_counts,
-            final_output: samples.last().map_or(0.0, |s| s.state[0]),
+            final_output: samples.last().and_then(|s| s.y.first().copied()).unwrap_or(0.0),
         }
     }
 }

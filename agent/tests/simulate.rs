@@ -26,13 +26,13 @@ fn paper_scenarios_match_the_numpy_closed_loop() {
                 (a - b).abs() <= 1e-9 * b.abs().max(1.0)
             };
             assert!(
-                close(sample.u, &row["u"]),
-                "{name} k={} u {} vs {}",
+                close(sample.u[0], &row["u"]),
+                "{name} k={} u {:?} vs {}",
                 sample.k,
                 sample.u,
                 row["u"]
             );
-            assert!(close(sample.du, &row["du"]), "{name} k={} du", sample.k);
+            assert!(close(sample.du[0], &row["du"]), "{name} k={} du", sample.k);
             assert!(
                 close(sample.cost.expect("cost"), &row["cost"]),
                 "{name} k={} cost",
@@ -64,8 +64,8 @@ fn paper_constrained_keeps_its_bounds_and_settles() {
     for sample in &trajectory.samples {
         assert!(sample.violation < 5e-3, "k={} violation {}", sample.k, sample.violation);
         assert!(
-            sample.du.abs() <= 10.0 + sample.violation + 1e-12,
-            "k={} du {}",
+            sample.du[0].abs() <= 10.0 + sample.violation + 1e-12,
+            "k={} du {:?}",
             sample.k,
             sample.du
         );
@@ -84,7 +84,7 @@ fn paper_constrained_keeps_its_bounds_and_settles() {
     }
     // Without the bound, the first move exceeds it: the constraint matters.
     let free = simulate(&scenario::builtin("paper-unconstrained").expect("built-in")).expect("runs");
-    assert!(free.samples.iter().any(|sample| sample.du.abs() > 10.0));
+    assert!(free.samples.iter().any(|sample| sample.du[0].abs() > 10.0));
 }
 
 /// The bounded scenario keeps θ within ±0.1 rad and the cart on its track, up to the
@@ -105,7 +105,7 @@ fn paper_bounded_keeps_track_and_angle_limits() {
             sample.k,
             sample.state[0]
         );
-        assert!(sample.u.abs() <= 40.0 + sample.violation + 1e-12);
+        assert!(sample.u[0].abs() <= 40.0 + sample.violation + 1e-12);
     }
     assert!((trajectory.samples.last().expect("samples").state[0] - 1.0).abs() < 1e-2);
 }

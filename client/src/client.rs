@@ -21,8 +21,8 @@ use zenoh::pubsub::{Publisher, Subscriber};
 use zenoh::query::{ConsolidationMode, Querier, Reply};
 use zenoh::sample::Sample;
 use zmpc_proto::{
-    Channel, Command, DecodeError, ErrorReply, KeyError, KeySpace, Measurement, ReferenceValue, SessionConfig,
-    SessionInfo, decode_json, limits::MAX_PAYLOAD_BYTES, validate_session_id,
+    Channel, Command, DecodeError, ErrorReply, IntoInputValues, KeyError, KeySpace, Measurement, ReferenceValue,
+    SessionConfig, SessionInfo, SessionTune, decode_json, limits::MAX_PAYLOAD_BYTES, validate_session_id,
 };
 
 /// How long a call waits for its reply unless told otherwise, as in the Python client.
@@ -307,6 +307,15 @@ impl Client {
             .await
     }
 
+    /// Retunes session `id` between two steps: the weights, bounds or solver settings
+    /// `tune` gives replace the session's, and the controller keeps its memory (x(k−1),
+    /// u(k−1), the seq). Returns the new SessionInfo, with its gains recomputed.
+    pub async fn tune(&self, id: &str, tune: &SessionTune) -> Result<SessionInfo, ClientError> {
+        validate_session_id(id)?;
+        self.query(self.keys.session(id, Channel::Tune), Some(encode(tune)))
+            .await
+    }
+
     /// The current configuration of session `id`, with all defaults filled in.
     pub async fn get_config(&self, id: &str) -> Result<SessionConfig, ClientError> {
         validate_session_id(id)?;
@@ -404,7 +413,7 @@ impl Client {
 /// // By query: seq 1, then seq 2 with the force the edge really applied.
 /// let state = [0.0, 0.0, 0.02, 0.0];
 /// let first = cart.step(&state, 1.0).await?;
-/// let second = cart.step(&state, 1.0).u_applied(first.u.clamp(-5.0, 5.0)).await?;
+/// let second = cart.step(&state, 1.0).u_applied(first.u[0].clamp(-5.0, 5.0)).await?;
 /// assert_eq!((first.seq, second.seq), (1, 2));
 ///
 /// // On the stream: seq 3, and the Command that answers it.
@@ -446,6 +455,12 @@ impl SessionHandle {
         let info = self.client.configure(&self.id, config).await?;
         self.last_seq = None;
         Ok(info)
+    }
+
+    /// Retunes the session (see [`Client::tune`]); the seq goes on, as the controller
+    /// keeps its memory.
+    pub async fn tune(&self, tune: &SessionTune) -> Result<SessionInfo, ClientError> {
+        self.client.tune(&self.id, tune).await
     }
 
     /// The session's configuration, with all defaults filled in.
@@ -504,8 +519,8 @@ struct Draft {
     state: Vec<f64>,
     /// r(k), or r(k+1..k+np).
     reference: ReferenceValue,
-    /// The force applied over the last period, when it differs from the last Command.
-    u_applied: Option<f64>,
+    /// The inputs applied over the last period, when they differ from the last Command.
+    u_applied: Option<Vec<f64>>,
     /// A seq given by the caller instead of the next one.
     seq: Option<u64>,
     /// The edge's timestamp, in seconds.
@@ -528,10 +543,11 @@ impl Draft {
 macro_rules! measurement_options {
     ($request:ident) => {
         impl $request<'_> {
-            /// The force actually applied over the last period, in N, when it differs
-            /// from the last Command (a fallback, a clipped force).
-            pub fn u_applied(mut self, u_applied: f64) -> Self {
-                self.draft.u_applied = Some(u_applied);
+            /// The inputs actually applied over the last period (the force in N for
+            /// the cart), when they differ from the last Command (a fallback, a clipped
+            /// force): a number for a single input, else one per input.
+            pub fn u_applied(mut self, u_applied: impl IntoInputValues) -> Self {
+                self.draft.u_applied = Some(u_applied.into_input_values());
                 self
             }
 

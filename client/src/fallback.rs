@@ -6,23 +6,28 @@
 //!    SessionInfo gains, u(k) = u(k−1) + K_y·r(k) − K_mpc·x_aug(k), clamped to the
 //!    session's input bounds.
 
-use zmpc_proto::{Bounds, Plant, SessionInfo};
+use zmpc_proto::{Bounds, InputBounds, SessionInfo};
 
-/// The last command's plan, by sample: u_plan[i] is the force for sample `first + i`.
+/// The last command's plan, by sample: the inputs of sample `first + i` are
+/// plan[i·m .. (i+1)·m].
 #[derive(Debug, Clone, Default)]
 pub struct PlanBuffer {
-    /// The sample of u_plan[0].
+    /// The sample of the plan's first inputs.
     first: u64,
-    /// u(first..first+nc−1) of the last command.
+    /// u(first..first+nc−1) of the last command, time-major, inputs inner.
     plan: Vec<f64>,
+    /// The number of inputs m.
+    inputs: usize,
 }
 
 impl PlanBuffer {
-    /// Replaces the plan with that of a fresh command for sample `first`.
-    pub fn refill(&mut self, first: u64, plan: &[f64]) {
+    /// Replaces the plan with that of a fresh command for sample `first`, of `inputs`
+    /// inputs per sample.
+    pub fn refill(&mut self, first: u64, plan: &[f64], inputs: usize) {
         self.first = first;
         self.plan.clear();
         self.plan.extend_from_slice(plan);
+        self.inputs = inputs.max(1);
     }
 
     /// The sample the plan starts at, if there is one.
@@ -30,67 +35,87 @@ impl PlanBuffer {
         (!self.plan.is_empty()).then_some(self.first)
     }
 
-    /// The planned force for `sample`, if the plan covers it.
-    pub fn at(&self, sample: u64) -> Option<f64> {
+    /// The planned inputs for `sample`, if the plan covers it.
+    pub fn at(&self, sample: u64) -> Option<&[f64]> {
         let offset = usize::try_from(sample.checked_sub(self.first)?).ok()?;
-        self.plan.get(offset).copied()
+        let m = self.inputs.max(1);
+        self.plan.get(offset.checked_mul(m)?..(offset + 1).checked_mul(m)?)
     }
 }
 
 /// The local unconstrained law from a session's gains.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FallbackLaw {
-    /// K_y.
-    ky: f64,
-    /// K_mpc on x_aug = [Δx(k); y(k)].
-    kmpc: Vec<f64>,
-    /// The tracked output row, y = c·x.
-    output_row: Vec<f64>,
+    /// K_y (m × p).
+    ky: Vec<Vec<f64>>,
+    /// K_mpc (m × (n+p)) on x_aug = [Δx(k); y(k)].
+    kmpc: Vec<Vec<f64>>,
+    /// The output matrix C by rows, y = C·x.
+    outputs: Vec<Vec<f64>>,
     /// The session's input amplitude bounds, if any.
-    u_bounds: Option<Bounds>,
+    u_bounds: Option<InputBounds>,
     /// The session's input move bounds, if any.
-    du_bounds: Option<Bounds>,
+    du_bounds: Option<InputBounds>,
 }
 
 impl FallbackLaw {
     /// The law of a configured session.
     pub fn from_session_info(info: &SessionInfo) -> Self {
-        let output_row = match &info.config.plant {
-            Plant::CartPendulum(_) => vec![1.0, 0.0, 0.0, 0.0],
-            Plant::StateSpace(model) => model.c.first().cloned().unwrap_or_default(),
-        };
+        let outputs = zmpc_control::plant::linear_model(&info.config.plant).map_or_else(
+            |_| Vec::new(),
+            |model| model.c.row_iter().map(|row| row.iter().copied().collect()).collect(),
+        );
         Self {
-            ky: info.gains.ky,
+            ky: info.gains.ky.clone(),
             kmpc: info.gains.kmpc.clone(),
-            output_row,
-            u_bounds: info.config.constraints.u,
-            du_bounds: info.config.constraints.du,
+            outputs,
+            u_bounds: info.config.constraints.u.clone(),
+            du_bounds: info.config.constraints.du.clone(),
         }
     }
 
-    /// u(k) from x(k), x(k−1) (None: take Δx = 0), u(k−1) and r(k). Always finite for
-    /// finite inputs; the move is clamped to the Δu bounds, then u to the input bounds,
-    /// as the constrained controller would keep them.
-    pub fn control(&self, state: &[f64], previous_state: Option<&[f64]>, previous_u: f64, reference: f64) -> f64 {
-        let n = self.output_row.len();
-        let mut feedback = 0.0;
-        for i in 0..n.min(state.len()) {
-            let delta = previous_state.map_or(0.0, |previous| state[i] - previous[i]);
-            feedback += self.kmpc[i] * delta;
-        }
-        let output: f64 = self.output_row.iter().zip(state).map(|(c, x)| c * x).sum();
-        feedback += self.kmpc[n] * output;
-        let du = self.ky * reference - feedback;
-        let du = match self.du_bounds {
-            Some(bounds) => du.clamp(bounds.min, bounds.max),
-            None => du,
+    /// u(k) from x(k), x(k−1) (None: take Δx = 0), u(k−1) and r(k) (one value per
+    /// output). Always finite for finite inputs; each move is clamped to its Δu bounds,
+    /// then each input to its amplitude bounds, as the constrained controller would keep
+    /// them. An input whose law is not finite holds u(k−1).
+    pub fn control(
+        &self,
+        state: &[f64],
+        previous_state: Option<&[f64]>,
+        previous_u: &[f64],
+        reference: &[f64],
+    ) -> Vec<f64> {
+        let n = self.outputs.first().map_or(0, Vec::len);
+        let clamp = |value: f64, bounds: Option<Bounds>| match bounds {
+            Some(bounds) => value.clamp(bounds.min, bounds.max),
+            None => value,
         };
-        let u = previous_u + du;
-        let u = match self.u_bounds {
-            Some(bounds) => u.clamp(bounds.min, bounds.max),
-            None => u,
-        };
-        if u.is_finite() { u } else { previous_u }
+        let mut x_aug: Vec<f64> = (0..n)
+            .map(
+                |i| match (state.get(i), previous_state.and_then(|previous| previous.get(i))) {
+                    (Some(x), Some(previous)) => x - previous,
+                    _ => 0.0,
+                },
+            )
+            .collect();
+        x_aug.extend(
+            self.outputs
+                .iter()
+                .map(|row| row.iter().zip(state).map(|(c, x)| c * x).sum::<f64>()),
+        );
+        (0..self.ky.len())
+            .map(|input| {
+                let held = previous_u.get(input).copied().unwrap_or(0.0);
+                let set_point: f64 = self.ky[input].iter().zip(reference).map(|(k, r)| k * r).sum();
+                let feedback: f64 = self.kmpc[input].iter().zip(&x_aug).map(|(k, x)| k * x).sum();
+                let du = clamp(
+                    set_point - feedback,
+                    self.du_bounds.as_ref().and_then(|b| b.of_input(input)),
+                );
+                let u = clamp(held + du, self.u_bounds.as_ref().and_then(|b| b.of_input(input)));
+                if u.is_finite() { u } else { held }
+            })
+            .collect()
     }
 }
 
@@ -116,13 +141,13 @@ mod tests {
         let previous = [0.1, -0.2, 0.03, 0.1];
         let state = [0.12, -0.15, 0.02, 0.05];
         controller
-            .step(&previous, Reference::SetPoint(0.0), Some(0.5))
+            .step(&previous, Reference::SetPoint(0.0), Some(&[0.5]))
             .expect("step");
         let u = controller
-            .step(&state, Reference::SetPoint(1.0), Some(1.5))
+            .step(&state, Reference::SetPoint(1.0), Some(&[1.5]))
             .expect("step")
-            .u;
-        let local = law.control(&state, Some(&previous), 1.5, 1.0);
+            .u[0];
+        let local = law.control(&state, Some(&previous), &[1.5], &[1.0])[0];
         assert!((u - local).abs() < 1e-9 * u.abs().max(1.0), "{u} vs {local}");
     }
 
@@ -136,7 +161,7 @@ mod tests {
             ..SessionConfig::default()
         };
         let law = FallbackLaw::from_session_info(&info(&config));
-        assert_eq!(law.control(&[0.0; 4], None, 0.0, 10.0).abs(), 2.0);
+        assert_eq!(law.control(&[0.0; 4], None, &[0.0], &[10.0])[0].abs(), 2.0);
     }
 
     #[test]
@@ -146,20 +171,53 @@ mod tests {
             du_bounds: None,
             ..law.clone()
         };
-        let free_move = unclamped.control(&[0.0; 4], None, 1.0, 10.0) - 1.0;
+        let free_move = unclamped.control(&[0.0; 4], None, &[1.0], &[10.0])[0] - 1.0;
         assert!(free_move.abs() > 10.0, "the test needs a large move, got {free_move}");
-        assert_eq!(law.control(&[0.0; 4], None, 1.0, 10.0), 1.0 + 10.0 * free_move.signum());
+        assert_eq!(
+            law.control(&[0.0; 4], None, &[1.0], &[10.0]),
+            [1.0 + 10.0 * free_move.signum()]
+        );
     }
 
     #[test]
     fn plan_buffer_yields_the_rest_of_the_plan_once() {
         let mut buffer = PlanBuffer::default();
         assert_eq!(buffer.at(0), None);
-        buffer.refill(10, &[1.0, 2.0, 3.0]);
+        buffer.refill(10, &[1.0, 2.0, 3.0], 1);
         assert_eq!(
             (buffer.at(11), buffer.at(12), buffer.at(13)),
-            (Some(2.0), Some(3.0), None)
+            (Some(&[2.0][..]), Some(&[3.0][..]), None)
         );
         assert_eq!(buffer.at(9), None);
+        buffer.refill(4, &[1.0, -1.0, 2.0, -2.0], 2);
+        assert_eq!(buffer.at(5), Some(&[2.0, -2.0][..]));
+        assert_eq!(buffer.at(6), None);
+    }
+
+    /// With two inputs and two outputs the law is still the controller's first move.
+    #[test]
+    fn law_equals_the_unconstrained_controller_with_two_inputs_and_outputs() {
+        let config: SessionConfig = zmpc_proto::decode_json(
+            br#"{"plant": {"state_space": {"a": [[0, 1, 0], [0.5, 0, 0.2], [0, 0.3, -1]], "b": [[0, 0], [1, 0.2], [0, 1]],
+                 "c": [[1, 0, 0], [0, 0, 1]]}}, "rw": 0.05, "constraints": {}}"#,
+            usize::MAX,
+        )
+        .expect("decodes");
+        let law = FallbackLaw::from_session_info(&info(&config));
+        let mut controller = Controller::new(&config).expect("valid");
+        let previous = [0.1, -0.2, 0.3];
+        let state = [0.12, -0.15, 0.25];
+        controller
+            .step(&previous, Reference::SetPoints(&[0.0, 0.0]), None)
+            .expect("step");
+        let u = controller
+            .step(&state, Reference::SetPoints(&[1.0, -0.5]), Some(&[0.5, 0.1]))
+            .expect("step")
+            .u
+            .to_vec();
+        let local = law.control(&state, Some(&previous), &[0.5, 0.1], &[1.0, -0.5]);
+        for (a, b) in u.iter().zip(&local) {
+            assert!((a - b).abs() < 1e-9 * a.abs().max(1.0), "{u:?} vs {local:?}");
+        }
     }
 }

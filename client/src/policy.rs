@@ -151,8 +151,8 @@ impl std::fmt::Display for Source {
 pub struct SampleAction {
     /// The Measurement to send now.
     pub measurement: Measurement,
-    /// A force to apply now, if it changes at this instant.
-    pub force: Option<f64>,
+    /// The inputs to apply now (the force on the cart), if they change at this instant.
+    pub force: Option<Vec<f64>>,
     /// When to report [`EdgePolicy::on_deadline`], in seconds, if at all.
     pub deadline: Option<f64>,
 }
@@ -170,8 +170,11 @@ pub struct EdgePolicy {
     substeps: usize,
     /// Send r(k+1..k+np) instead of r(k).
     preview: Option<usize>,
-    /// The force in effect.
-    u: f64,
+    /// The session's number of inputs m and outputs p.
+    inputs: usize,
+    outputs: usize,
+    /// The inputs in effect.
+    u: Vec<f64>,
     /// x(k−1) as measured, for the gain law.
     previous_state: Option<Vec<f64>>,
     /// The newest Command's plan.
@@ -209,6 +212,7 @@ impl EdgePolicy {
         substeps: usize,
     ) -> Result<Self, zmpc_control::ConfigError> {
         let model = SimulatedPlant::new(&info.config.plant)?;
+        let inputs = model.n_inputs();
         let ts = info.config.ts;
         Ok(Self {
             policy,
@@ -219,7 +223,9 @@ impl EdgePolicy {
             model,
             substeps: substeps.max(1),
             preview: preview.then_some(info.config.np),
-            u: 0.0,
+            inputs,
+            outputs: info.config.plant.n_outputs(),
+            u: vec![0.0; inputs],
             previous_state: None,
             plan: PlanBuffer::default(),
             awaiting: None,
@@ -239,9 +245,9 @@ impl EdgePolicy {
         self.policy
     }
 
-    /// The force in effect.
-    pub fn force(&self) -> f64 {
-        self.u
+    /// The inputs in effect (the force on the cart).
+    pub fn force(&self) -> &[f64] {
+        &self.u
     }
 
     /// Where the force of the current sample came from (final once the next sample starts).
@@ -265,8 +271,8 @@ impl EdgePolicy {
     /// Sample `k` at time `now`: `state` is the measured x(k).
     pub fn on_sample(&mut self, k: u64, now: f64, state: &[f64], schedule: &ReferenceSchedule) -> SampleAction {
         self.sample = k;
-        // The force held over the last period, before any fallback replaces it now.
-        let held = self.u;
+        // The inputs held over the last period, before any fallback replaces them now.
+        let held = self.u.clone();
         let r = schedule.value_at(k as f64 * self.ts);
         let mut force = None;
         let target = match self.policy {
@@ -280,7 +286,7 @@ impl EdgePolicy {
                     // Already on a fallback: apply it now rather than half a period late;
                     // a Command in time still replaces it.
                     let (u, source) = self.fallback(k, state, r);
-                    self.apply(u, source);
+                    self.apply(&u, source);
                     force = Some(u);
                 } else {
                     self.source = Source::Held;
@@ -297,7 +303,7 @@ impl EdgePolicy {
                     Some(command) => self.apply_command(k, command),
                     None => {
                         let (u, source) = self.fallback(k, state, r);
-                        self.apply(u, source);
+                        self.apply(&u, source);
                         u
                     }
                 };
@@ -312,7 +318,7 @@ impl EdgePolicy {
                 (predicted, Some(u_before), None)
             }
             // The server predicts: x(k), the force applied from k on, and the lead.
-            Policy::ServerCompensated => (state.to_vec(), Some(self.u), u32::try_from(target - k).ok()),
+            Policy::ServerCompensated => (state.to_vec(), Some(self.u.clone()), u32::try_from(target - k).ok()),
             // The force held over the last period (none before the first sample): the
             // server's u(k−1), also when a fallback takes over at this instant.
             Policy::HoldLast | Policy::TwoStage => {
@@ -326,13 +332,12 @@ impl EdgePolicy {
             self.sent.pop_front();
         }
         self.sent.push_back((seq, now));
-        let reference = match self.preview {
-            Some(np) => ReferenceValue::Preview(
-                (1..=np as u64)
-                    .map(|i| schedule.value_at((target + i) as f64 * self.ts))
-                    .collect(),
-            ),
-            None => ReferenceValue::SetPoint(schedule.value_at(target as f64 * self.ts)),
+        let at = |sample: u64| schedule.value_at(sample as f64 * self.ts);
+        let reference = match (self.preview, self.outputs) {
+            (Some(np), 1) => ReferenceValue::List((1..=np as u64).map(|i| at(target + i)[0]).collect()),
+            (Some(np), _) => ReferenceValue::Rows((1..=np as u64).map(|i| at(target + i).to_vec()).collect()),
+            (None, 1) => ReferenceValue::SetPoint(at(target)[0]),
+            (None, _) => ReferenceValue::List(at(target).to_vec()),
         };
         SampleAction {
             measurement: Measurement {
@@ -348,10 +353,11 @@ impl EdgePolicy {
         }
     }
 
-    /// A Command arrived at `now`. Returns the force to apply now, if any. A Command with
-    /// a non-finite force is ignored.
-    pub fn on_command(&mut self, now: f64, command: &Command) -> Option<f64> {
-        if !command.u.is_finite() || !command.u_plan.iter().all(|u| u.is_finite()) {
+    /// A Command arrived at `now`. Returns the inputs to apply now, if any. A Command
+    /// with a non-finite value, or not one per input, is ignored.
+    pub fn on_command(&mut self, now: f64, command: &Command) -> Option<Vec<f64>> {
+        let finite = command.u.iter().chain(&command.u_plan).all(|u| u.is_finite());
+        if !finite || command.u.len() != self.inputs {
             return None;
         }
         if let Some(&(_, sent)) = self.sent.iter().find(|(seq, _)| *seq == command.seq) {
@@ -385,66 +391,69 @@ impl EdgePolicy {
                     }
                 } else if self.plan.first().is_none_or(|first| first < for_sample) {
                     // Too late for its sample, but the newest plan there is.
-                    self.plan.refill(for_sample, &command.u_plan);
+                    self.plan.refill(for_sample, &command.u_plan, self.inputs);
                 }
                 None
             }
         }
     }
 
-    /// The two-stage deadline passed at `now` without the Command: the fallback force.
-    pub fn on_deadline(&mut self, _now: f64, state: &[f64], schedule: &ReferenceSchedule) -> Option<f64> {
+    /// The two-stage deadline passed at `now` without the Command: the fallback inputs.
+    pub fn on_deadline(&mut self, _now: f64, state: &[f64], schedule: &ReferenceSchedule) -> Option<Vec<f64>> {
         let (sample, _) = self.awaiting.take()?;
         if self.source.is_fallback() {
             return None;
         }
         let r = schedule.value_at(sample as f64 * self.ts);
         let (u, source) = self.fallback(sample, state, r);
-        self.apply(u, source);
+        self.apply(&u, source);
         Some(u)
     }
 
     /// Stage 1, the plan; stage 2, the gain law on x(k), x(k−1).
-    fn fallback(&self, sample: u64, state: &[f64], r: f64) -> (f64, Source) {
+    fn fallback(&self, sample: u64, state: &[f64], r: &[f64]) -> (Vec<f64>, Source) {
         match self.plan.at(sample) {
-            Some(u) => (u, Source::PlanBuffer),
+            Some(u) => (u.to_vec(), Source::PlanBuffer),
             None => (
-                self.law.control(state, self.previous_state.as_deref(), self.u, r),
+                self.law.control(state, self.previous_state.as_deref(), &self.u, r),
                 Source::GainLaw,
             ),
         }
     }
 
-    /// Applies the Command for `sample`: its force, and its plan for the samples after.
-    fn apply_command(&mut self, sample: u64, command: Command) -> f64 {
-        self.plan.refill(sample, &command.u_plan);
-        self.apply(command.u, Source::Controller(command.status));
-        let u = command.u;
+    /// Applies the Command for `sample`: its inputs, and its plan for the samples after.
+    fn apply_command(&mut self, sample: u64, command: Command) -> Vec<f64> {
+        self.plan.refill(sample, &command.u_plan, self.inputs);
+        self.apply(&command.u, Source::Controller(command.status));
+        let u = command.u.clone();
         self.applied = Some(command);
         u
     }
 
-    fn apply(&mut self, u: f64, source: Source) {
-        self.u = u;
+    fn apply(&mut self, u: &[f64], source: Source) {
+        self.u.clear();
+        self.u.extend_from_slice(u);
         self.source = source;
     }
 
-    /// x̂(target) from x(k) through the forces expected over samples k..target−1, and the
-    /// last of those forces (the u_applied of the Measurement).
-    fn predict(&mut self, k: u64, target: u64, state: &[f64]) -> (Vec<f64>, f64) {
+    /// x̂(target) from x(k) through the inputs expected over samples k..target−1, and
+    /// the last of those inputs (the u_applied of the Measurement).
+    fn predict(&mut self, k: u64, target: u64, state: &[f64]) -> (Vec<f64>, Vec<f64>) {
         self.predicted.copy_from_slice(state);
-        let mut u = self.u;
+        let mut u = self.u.clone();
         for sample in k..target {
             if sample > k {
-                u = self
+                let expected = self
                     .ahead
                     .iter()
                     .find(|command| command.seq == sample + 1)
-                    .map(|command| command.u)
-                    .or_else(|| self.plan.at(sample))
-                    .unwrap_or(u);
+                    .map(|command| command.u.as_slice())
+                    .or_else(|| self.plan.at(sample));
+                if let Some(expected) = expected {
+                    u = expected.to_vec();
+                }
             }
-            self.model.advance(&mut self.predicted, u, self.ts, self.substeps);
+            self.model.advance(&mut self.predicted, &u, self.ts, self.substeps);
         }
         let finite = self.predicted.iter().all(|x| x.is_finite());
         (if finite { self.predicted.clone() } else { state.to_vec() }, u)
@@ -469,8 +478,8 @@ mod tests {
     fn command(seq: u64, u: f64, u_plan: &[f64]) -> Command {
         Command {
             seq,
-            u,
-            du: 0.0,
+            u: vec![u],
+            du: vec![0.0],
             u_plan: u_plan.to_vec(),
             cost: 0.0,
             status: SolveStatus::Unconstrained,
@@ -482,7 +491,7 @@ mod tests {
     }
 
     fn at_rest() -> (Vec<f64>, ReferenceSchedule) {
-        (vec![0.0, 0.0, 0.01, 0.0], ReferenceSchedule::new(&[], 0.1))
+        (vec![0.0, 0.0, 0.01, 0.0], ReferenceSchedule::new(&[], 0.1, 1))
     }
 
     #[test]
@@ -495,7 +504,7 @@ mod tests {
         assert_eq!(edge.on_command(0.06, &command(1, 7.0, &[7.0, 8.0, 9.0])), None);
         let fallback = edge.on_deadline(0.06, &state, &schedule).expect("a fallback force");
         assert_eq!(edge.source(), Source::GainLaw);
-        assert_ne!(fallback, 7.0);
+        assert_ne!(fallback, [7.0]);
         assert_eq!(edge.force(), fallback);
         // Nor is it applied as the next sample's: its seq names sample 0.
         edge.on_sample(1, 0.1, &state, &schedule);
@@ -508,12 +517,15 @@ mod tests {
         let (state, schedule) = at_rest();
         let mut edge = policy(Policy::TwoStage);
         edge.on_sample(0, 0.0, &state, &schedule);
-        assert_eq!(edge.on_command(0.01, &command(1, 3.0, &[3.0, 4.0, 5.0])), Some(3.0));
+        assert_eq!(
+            edge.on_command(0.01, &command(1, 3.0, &[3.0, 4.0, 5.0])),
+            Some(vec![3.0])
+        );
         assert_eq!(edge.source(), Source::Controller(SolveStatus::Unconstrained));
         assert_eq!(edge.applied_command().map(|applied| applied.seq), Some(1));
         // The deadline then passes without effect.
         assert_eq!(edge.on_deadline(0.05, &state, &schedule), None);
-        assert_eq!(edge.force(), 3.0);
+        assert_eq!(edge.force(), [3.0]);
     }
 
     #[test]
@@ -524,19 +536,19 @@ mod tests {
         edge.on_command(0.01, &command(1, 3.0, &[3.0, 4.0, 5.0]));
         // Samples 1 and 2 get no Command: the rest of the plan, each at the deadline.
         edge.on_sample(1, 0.1, &state, &schedule);
-        assert_eq!(edge.on_deadline(0.15, &state, &schedule), Some(4.0));
+        assert_eq!(edge.on_deadline(0.15, &state, &schedule), Some(vec![4.0]));
         assert_eq!(edge.source(), Source::PlanBuffer);
         // Already on a fallback: the next one is applied at the sample instant.
         let action = edge.on_sample(2, 0.2, &state, &schedule);
-        assert_eq!(action.force, Some(5.0));
+        assert_eq!(action.force, Some(vec![5.0]));
         assert_eq!(edge.source(), Source::PlanBuffer);
         assert_eq!(edge.on_deadline(0.25, &state, &schedule), None);
         // The plan is used up: the gain law.
         let action = edge.on_sample(3, 0.3, &state, &schedule);
         assert_eq!(edge.source(), Source::GainLaw);
-        assert!(action.force.is_some_and(f64::is_finite));
+        assert!(action.force.is_some_and(|u| u.iter().all(|u| u.is_finite())));
         // Every Measurement reports the force really applied over the last period.
-        assert_eq!(action.measurement.u_applied, Some(5.0));
+        assert_eq!(action.measurement.u_applied, Some(vec![5.0]));
     }
 
     #[test]
@@ -545,18 +557,21 @@ mod tests {
         let mut hold = policy(Policy::HoldLast);
         hold.on_sample(0, 0.0, &state, &schedule);
         hold.on_sample(1, 0.1, &state, &schedule);
-        assert_eq!(hold.on_command(0.11, &command(2, 2.0, &[2.0])), Some(2.0));
+        assert_eq!(hold.on_command(0.11, &command(2, 2.0, &[2.0])), Some(vec![2.0]));
         assert_eq!(hold.on_command(0.12, &command(2, 9.0, &[9.0])), None, "duplicate");
         assert_eq!(hold.on_command(0.13, &command(1, 8.0, &[8.0])), None, "older");
-        assert_eq!(hold.force(), 2.0);
+        assert_eq!(hold.force(), [2.0]);
 
         let mut two_stage = policy(Policy::TwoStage);
         two_stage.on_sample(0, 0.0, &state, &schedule);
-        assert_eq!(two_stage.on_command(0.01, &command(1, 1.0, &[1.0, 1.5])), Some(1.0));
+        assert_eq!(
+            two_stage.on_command(0.01, &command(1, 1.0, &[1.0, 1.5])),
+            Some(vec![1.0])
+        );
         assert_eq!(two_stage.on_command(0.02, &command(1, 6.0, &[6.0])), None, "duplicate");
         two_stage.on_sample(1, 0.1, &state, &schedule);
         assert_eq!(two_stage.on_command(0.11, &command(1, 6.0, &[6.0])), None, "older");
-        assert_eq!(two_stage.force(), 1.0);
+        assert_eq!(two_stage.force(), [1.0]);
     }
 
     #[test]
@@ -566,7 +581,10 @@ mod tests {
         edge.on_sample(0, 0.0, &state, &schedule);
         assert_eq!(edge.on_command(0.01, &command(1, f64::NAN, &[0.0])), None);
         assert_eq!(edge.on_command(0.01, &command(1, 1.0, &[f64::INFINITY])), None);
-        assert!(edge.on_deadline(0.05, &state, &schedule).is_some_and(f64::is_finite));
+        assert!(
+            edge.on_deadline(0.05, &state, &schedule)
+                .is_some_and(|u| u.iter().all(|u| u.is_finite()))
+        );
     }
 
     #[test]
@@ -582,15 +600,15 @@ mod tests {
         assert_eq!(edge.lead(), 2);
         // Sample 1 applies that Command, held for it, and asks for sample 3.
         let second = edge.on_sample(1, 0.1, &state, &schedule);
-        assert_eq!(second.force, Some(4.0));
+        assert_eq!(second.force, Some(vec![4.0]));
         assert_eq!(edge.source(), Source::Controller(SolveStatus::Unconstrained));
         assert_eq!((second.measurement.seq, second.measurement.lead), (4, Some(2)));
-        assert_eq!(second.measurement.u_applied, Some(4.0));
+        assert_eq!(second.measurement.u_applied, Some(vec![4.0]));
         // A Command for a sample already past is not applied; its plan is kept.
         edge.on_sample(2, 0.2, &state, &schedule);
         assert_eq!(edge.on_command(0.35, &command(3, 9.0, &[9.0, 6.0])), None);
         let third = edge.on_sample(3, 0.3, &state, &schedule);
-        assert_eq!(third.force, Some(6.0));
+        assert_eq!(third.force, Some(vec![6.0]));
         assert_eq!(edge.source(), Source::PlanBuffer);
     }
 

@@ -91,6 +91,8 @@ pub async fn start(zenoh: Session, keys: KeySpace, registry: Arc<Registry>) -> z
     });
     let config_queryable = zenoh.declare_queryable(keys.all_sessions(Channel::Config)).await?;
     serve_config(&context, config_queryable);
+    let tune_queryable = zenoh.declare_queryable(keys.all_sessions(Channel::Tune)).await?;
+    serve_config(&context, tune_queryable);
     let ctx = Arc::clone(&context);
     let steps = zenoh
         .declare_queryable(keys.all_sessions(Channel::Step))
@@ -123,7 +125,7 @@ fn contained(what: &str, work: impl FnOnce()) {
     }
 }
 
-/// Receives the config queries until `stop`, each handled in its own task.
+/// Receives the config (or tune) queries until `stop`, each handled in its own task.
 fn serve_config(context: &Arc<Context>, queryable: Queryable<FifoChannelHandler<Query>>) {
     let ctx = Arc::clone(context);
     context.tasks.spawn(async move {
@@ -254,10 +256,18 @@ fn session_and_payload(ctx: &Context, query: &Query, channel: Channel) -> (Strin
     (id, payload)
 }
 
+/// Answers a query on `config` (get with no payload, set with one) or `tune`.
 async fn handle_config(ctx: &Context, query: Query) {
-    let (id, payload) = session_and_payload(ctx, &query, Channel::Config);
+    let tuning = ctx
+        .keys
+        .session_id_of(query.key_expr().as_str(), Channel::Tune)
+        .is_some();
+    let channel = if tuning { Channel::Tune } else { Channel::Config };
+    let (id, payload) = session_and_payload(ctx, &query, channel);
     let id = id.as_str();
-    let result = if payload.is_empty() {
+    let result = if tuning {
+        ctx.registry.tune(id, &payload).await.map(|info| encode(&info))
+    } else if payload.is_empty() {
         ctx.registry.config(id).map(|config| encode(&config))
     } else {
         ctx.registry
@@ -270,7 +280,7 @@ async fn handle_config(ctx: &Context, query: Query) {
         Err(error) => {
             ctx.registry.metrics().record_error(error.code());
             let refused = Refused::from(error);
-            refused.log("zenoh config", id);
+            refused.log(if tuning { "zenoh tune" } else { "zenoh config" }, id);
             query.reply_err(encode(&refused.reply())).await
         }
     };

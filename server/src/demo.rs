@@ -34,7 +34,7 @@ pub async fn run(config: &ServerConfig, out: &Path) -> anyhow::Result<()> {
         .samples
         .iter()
         .zip(&offline.samples)
-        .map(|(networked, local)| (networked.u - local.u).abs())
+        .flat_map(|(networked, local)| networked.u.iter().zip(&local.u).map(|(a, b)| (a - b).abs()))
         .fold(0.0, f64::max);
     println!("demo               paper-constrained over zenoh {connect} (stream mode), session \"demo\"");
     println!("{report}");

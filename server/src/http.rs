@@ -7,6 +7,7 @@
 //! | `GET /metrics` | Prometheus text |
 //! | `GET /api/v1/sessions` | lists sessions |
 //! | `PUT /api/v1/sessions/{id}` | config body; 201 created, 200 replaced, 403 over a quota |
+//! | `PATCH /api/v1/sessions/{id}` | SessionTune body: retunes, keeping the controller's memory |
 //! | `GET /api/v1/sessions/{id}` | SessionInfo plus live stats |
 //! | `DELETE /api/v1/sessions/{id}` | removes the session, from the store too |
 //! | `POST /api/v1/sessions/{id}/step` | Measurement → Command; 429 over the step rate |
@@ -86,7 +87,10 @@ pub fn router(state: AppState) -> Router {
         .route("/sessions", get(list_sessions))
         .route(
             "/sessions/{id}",
-            get(get_session).put(put_session).delete(delete_session),
+            get(get_session)
+                .put(put_session)
+                .patch(tune_session)
+                .delete(delete_session),
         )
         .route("/sessions/{id}/step", post(step_session))
         .route("/sessions/{id}/reset", post(reset_session))
@@ -168,6 +172,23 @@ async fn put_session(
 }
 
 #[utoipa::path(
+    patch, path = "/api/v1/sessions/{id}", request_body = zmpc_proto::SessionTune,
+    params(("id" = String, Path, description = "Session id, [A-Za-z0-9_-]{1,64}")),
+    responses((status = 200, body = SessionInfo, description = "Retuned; the controller keeps its memory"),
+               (status = 400, body = ErrorReply, description = "bad_config, e.g. a tune naming plant, ts, np or nc"),
+               (status = 403, body = ErrorReply, description = "quota_exceeded"),
+               (status = 404, body = ErrorReply), (status = 413, body = ErrorReply)),
+    security(("bearer" = []))
+)]
+async fn tune_session(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    Body(payload): Body,
+) -> Result<Json<SessionInfo>, Refused> {
+    Ok(Json(state.registry.tune(&id, &payload).await?))
+}
+
+#[utoipa::path(
     get, path = "/api/v1/sessions/{id}", params(("id" = String, Path)),
     responses((status = 200, body = SessionStatus), (status = 404, body = ErrorReply)), security(("bearer" = []))
 )]
@@ -234,7 +255,7 @@ impl utoipa::Modify for BearerToken {
 #[derive(OpenApi)]
 #[openapi(
     info(title = "zmpc admin API", description = "MPC sessions: configuration, status, metrics and steps over HTTP."),
-    paths(healthz, metrics, list_sessions, put_session, get_session, delete_session, step_session, reset_session, openapi),
+    paths(healthz, metrics, list_sessions, put_session, tune_session, get_session, delete_session, step_session, reset_session, openapi),
     modifiers(&BearerToken)
 )]
 #[derive(Debug)]

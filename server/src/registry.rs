@@ -14,12 +14,13 @@
 //! seq rules, so that a refused step leaves the session as it was.
 
 use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard, RwLock};
 
-use zmpc_control::{Controller, Refusal, SessionController};
+use zmpc_control::{ConfigError, Controller, Refusal, SessionController};
 use zmpc_proto::{
     Command, Measurement, SessionConfig, SessionInfo, SessionList, SessionListEntry, SessionStats, SessionStatus,
-    decode_json, limits::MAX_PAYLOAD_BYTES, validate_session_id,
+    SessionTune, decode_json, limits::MAX_PAYLOAD_BYTES, validate_session_id,
 };
 
 use hdrhistogram::Histogram;
@@ -44,10 +45,11 @@ const HOSTED_OVERHEAD_BYTES: usize = SOLVE_TIME_WINDOW * std::mem::size_of::<u64
 /// what goes with it.
 #[derive(Debug)]
 pub struct Hosted {
-    /// Whether one step may take long enough to stall an async worker.
-    heavy: bool,
+    /// Whether one step may take long enough to stall an async worker (a tune may
+    /// change it).
+    heavy: AtomicBool,
     /// The bytes the session holds, by estimate, as the memory budget counts them.
-    footprint_bytes: usize,
+    footprint_bytes: AtomicUsize,
     /// How fast the session may step.
     step_rate: StepRate,
     /// The controller and what goes with it.
@@ -57,7 +59,11 @@ pub struct Hosted {
 impl Hosted {
     /// Whether steps of this session should run on the blocking pool.
     pub fn is_heavy(&self) -> bool {
-        self.heavy
+        self.heavy.load(Ordering::Relaxed)
+    }
+
+    fn footprint_bytes(&self) -> usize {
+        self.footprint_bytes.load(Ordering::Relaxed)
     }
 
     fn lock(&self) -> Result<MutexGuard<'_, HostedState>, ServiceError> {
@@ -157,11 +163,20 @@ fn build(id: &str, config: &SessionConfig) -> Result<(SessionController, Session
 
 fn new_hosted(controller: SessionController, info: SessionInfo, step_rate: StepRate) -> Arc<Hosted> {
     Arc::new(Hosted {
-        heavy: controller.controller().worst_case_work() > HEAVY_STEP_WORK,
-        footprint_bytes: controller.footprint_bytes() + HOSTED_OVERHEAD_BYTES,
+        heavy: AtomicBool::new(is_heavy(controller.controller())),
+        footprint_bytes: AtomicUsize::new(footprint_of(&controller)),
         step_rate,
         state: Mutex::new(HostedState::new(controller, info)),
     })
+}
+
+fn is_heavy(controller: &Controller) -> bool {
+    controller.worst_case_work() > HEAVY_STEP_WORK
+}
+
+/// The bytes a session holds, as the memory budget counts them.
+fn footprint_of(controller: &SessionController) -> usize {
+    controller.footprint_bytes() + HOSTED_OVERHEAD_BYTES
 }
 
 /// Mebibytes, for messages.
@@ -188,7 +203,7 @@ impl Registry {
                 Err(error) => tracing::error!(session = %id, %error, "stored session could not be restored; skipped"),
             }
         }
-        let footprint: usize = sessions.values().map(|hosted| hosted.footprint_bytes).sum();
+        let footprint: usize = sessions.values().map(|hosted| hosted.footprint_bytes()).sum();
         tracing::info!(
             sessions = sessions.len(),
             memory_mib = mib(footprint),
@@ -214,7 +229,7 @@ impl Registry {
 
     /// Publishes how many sessions there are and the bytes they hold.
     fn publish_population(&self, sessions: &BTreeMap<String, Arc<Hosted>>) {
-        let footprint = sessions.values().map(|hosted| hosted.footprint_bytes).sum();
+        let footprint = sessions.values().map(|hosted| hosted.footprint_bytes()).sum();
         self.metrics.set_sessions(sessions.len(), footprint);
     }
 
@@ -231,23 +246,24 @@ impl Registry {
         )))
     }
 
-    /// Refuses `hosted` as session `id` when the sessions would then hold more than the
-    /// memory budget (a replaced session's own bytes are freed by the swap).
-    fn check_footprint(&self, id: &str, hosted: &Hosted) -> Result<(), ServiceError> {
+    /// Refuses `footprint_bytes` as session `id`'s when the sessions would then hold
+    /// more than the memory budget (a replaced or retuned session's own bytes are freed
+    /// by the swap).
+    fn check_footprint(&self, id: &str, footprint_bytes: usize) -> Result<(), ServiceError> {
         let sessions = self.read();
         let others: usize = sessions
             .iter()
             .filter(|(other, _)| other.as_str() != id)
-            .map(|(_, other)| other.footprint_bytes)
+            .map(|(_, other)| other.footprint_bytes())
             .sum();
         let budget = self.limits.session_memory_bytes;
-        if others.saturating_add(hosted.footprint_bytes) <= budget {
+        if others.saturating_add(footprint_bytes) <= budget {
             return Ok(());
         }
         Err(ServiceError::QuotaExceeded(format!(
             "this session needs {:.2} MiB, and {:.2} MiB of the server's {:.0} MiB session memory \
              (--session-memory-mib) are left; use a shorter horizon or fewer constraints",
-            mib(hosted.footprint_bytes),
+            mib(footprint_bytes),
             mib(budget.saturating_sub(others)),
             mib(budget)
         )))
@@ -313,7 +329,7 @@ impl Registry {
                 None => step_rate,
             };
             let hosted = new_hosted(controller, info, step_rate);
-            registry.check_footprint(&owned_id, &hosted)?;
+            registry.check_footprint(&owned_id, hosted.footprint_bytes())?;
             let json = serde_json::to_string(&hosted.lock()?.info.config)
                 .map_err(|error| ServiceError::Internal(error.to_string()))?;
             registry
@@ -333,6 +349,66 @@ impl Registry {
         };
         tracing::info!(session = %id, created, "session configured");
         Ok((info, created))
+    }
+
+    /// Retunes session `id` from a SessionTune payload, between two steps: the tuned
+    /// config is validated, checked against the memory budget and persisted, then its
+    /// controller takes over the running one's memory under the session's lock (so no
+    /// step in between is lost). A tune naming `plant`, `ts`, `np` or `nc` is refused as
+    /// `bad_config` naming that field; a refused tune leaves the session untouched.
+    /// Returns the new SessionInfo.
+    pub async fn tune(self: &Arc<Self>, id: &str, payload: &[u8]) -> Result<SessionInfo, ServiceError> {
+        let tune: SessionTune =
+            decode_json(payload, MAX_PAYLOAD_BYTES).map_err(|error| match SessionTune::fixed_field(&error) {
+                Some(field) => ServiceError::BadConfig(ConfigError::field(
+                    field,
+                    "a tune cannot change the model's dimensions or discretisation; replace the config with PUT",
+                )),
+                None => ServiceError::decode("tune", error),
+            })?;
+        let hosted = self.hosted(id)?;
+        let _writing = self.config_writes.lock().await;
+        let config = hosted.lock()?.info.config.tuned(&tune);
+        let registry = Arc::clone(self);
+        let owned_id = id.to_string();
+        let (tuned, info) = tokio::task::spawn_blocking(move || {
+            let tuned = Controller::new(&config).map_err(ServiceError::BadConfig)?;
+            let info = tuned.info(&owned_id);
+            let json =
+                serde_json::to_string(&info.config).map_err(|error| ServiceError::Internal(error.to_string()))?;
+            // The budget is checked with the tuned controller's arrays in place of the
+            // running one's, before anything is persisted.
+            let retuned_footprint = {
+                let state = hosted.lock()?;
+                footprint_of(&state.controller) - state.controller.controller().footprint_bytes()
+                    + tuned.footprint_bytes()
+            };
+            registry.check_footprint(&owned_id, retuned_footprint)?;
+            registry
+                .store
+                .put(&owned_id, &json)
+                .map_err(|error| ServiceError::Internal(error.to_string()))?;
+            Ok::<_, ServiceError>((tuned, info))
+        })
+        .await
+        .map_err(|error| ServiceError::Internal(error.to_string()))??;
+        let hosted = self.hosted(id)?;
+        {
+            let mut state = hosted.lock()?;
+            let heavy = is_heavy(&tuned);
+            state
+                .controller
+                .retune(tuned)
+                .map_err(|_| ServiceError::Internal("the tuned controller has other dimensions".to_string()))?;
+            state.info = info.clone();
+            hosted.heavy.store(heavy, Ordering::Relaxed);
+            hosted
+                .footprint_bytes
+                .store(footprint_of(&state.controller), Ordering::Relaxed);
+        }
+        self.publish_population(&self.read());
+        tracing::info!(session = %id, "session retuned");
+        Ok(info)
     }
 
     /// Removes session `id`, from the store first.

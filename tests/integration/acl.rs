@@ -105,7 +105,7 @@ async fn an_agent_drives_its_own_session_and_no_other() {
 
     // Each drives its own session: configure, read back, step by query, stream.
     let own = SessionConfig {
-        rw: 0.5,
+        rw: Some(0.5),
         ..SessionConfig::default()
     };
     for (client, id) in [(&cart1, "cart-1"), (&cart2, "cart-2")] {
@@ -115,17 +115,17 @@ async fn an_agent_drives_its_own_session_and_no_other() {
         let read = within(10.0, client.with_timeout(LONG).get_config(id))
             .await
             .expect("own config");
-        assert_eq!(read.rw, 0.5);
+        assert_eq!(read.rw, Some(0.5));
         let command = within(10.0, client.with_timeout(LONG).step(id, &measurement(1)))
             .await
             .expect("own step");
         assert_eq!(command.seq, 1);
-        assert!(command.u.is_finite());
+        assert!(command.u[0].is_finite());
     }
 
     // cart-1 cannot configure, read or step cart-2's session...
     let hostile = SessionConfig {
-        rw: 99.0,
+        rw: Some(99.0),
         ..SessionConfig::default()
     };
     refused(
@@ -190,7 +190,7 @@ async fn an_agent_drives_its_own_session_and_no_other() {
         .await
         .expect("cart-2 step");
     assert!(
-        via_query.u.abs() < 1000.0,
+        via_query.u[0].abs() < 1000.0,
         "answered by the server, not by the impostor"
     );
     let status = acl.server.registry().status("cart-2").expect("cart-2");
@@ -199,7 +199,7 @@ async fn an_agent_drives_its_own_session_and_no_other() {
         steps_before + 21,
         "only cart-2's own measurements reached its session"
     );
-    assert_eq!(status.info.config.rw, 0.5, "cart-1's configure did not land");
+    assert_eq!(status.info.config.rw, Some(0.5), "cart-1's configure did not land");
 
     tokio::time::sleep(Duration::from_millis(200)).await;
     assert!(

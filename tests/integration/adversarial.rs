@@ -160,7 +160,9 @@ fn bad_config(rng: &mut Rng) -> Vec<u8> {
         9 => value["solver"]["max_iterations"] = json!(10_000_000_000u64),
         10 => value["solver"]["tolerance"] = json!(-1.0),
         11 => value["solver"]["kind"] = json!("guess"),
-        12 => value["plant"] = json!({"state_space": {"a": [[1.0]], "b": [[1.0, 2.0]], "c": [[1.0]]}}),
+        12 => {
+            value["plant"] = json!({"state_space": {"a": [[1.0]], "b": [[1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0]], "c": [[1.0]]}})
+        }
         _ => value["np"] = json!("twenty"),
     }
     value.to_string().into_bytes()
@@ -222,7 +224,7 @@ async fn clean_forces(endpoint: &str, mode: Mode) -> Vec<u64> {
     let report = within(120.0, zmpc_agent::run(&options(endpoint, mode)))
         .await
         .expect("clean run");
-    report.trajectory.samples.iter().map(|s| s.u.to_bits()).collect()
+    report.trajectory.samples.iter().map(|s| s.u[0].to_bits()).collect()
 }
 
 fn resident_kib(pid: u32) -> u64 {
@@ -280,7 +282,7 @@ async fn ten_thousand_hostile_payloads_leave_a_clean_session_untouched() {
     let reference_query = clean_forces(&endpoint, Mode::Query).await;
     let reference_stream = clean_forces(&endpoint, Mode::Stream).await;
     let victim_config = SessionConfig {
-        rw: 0.02,
+        rw: Some(0.02),
         ..SessionConfig::default()
     };
     raw_get(
@@ -435,7 +437,7 @@ async fn ten_thousand_hostile_payloads_leave_a_clean_session_untouched() {
         .expect("the victim still steps"),
     )
     .expect("Command");
-    assert!(next.u.is_finite());
+    assert!(next.u[0].is_finite());
     // Bounded memory: 10⁴ payloads of up to 68 KiB went through; the server keeps none.
     assert!(
         rss_after < rss_before + 64 * 1024,
@@ -595,7 +597,7 @@ async fn flooding_tenants_are_refused_and_a_clean_cart_keeps_its_forces() {
     // for bit, in every run.
     let offline = zmpc_agent::simulate(&scenario::builtin("paper-constrained").expect("built-in")).expect("offline");
     let forces = |trajectory: &zmpc_agent::Trajectory| -> Vec<u64> {
-        trajectory.samples.iter().map(|s| s.u.to_bits()).collect()
+        trajectory.samples.iter().map(|s| s.u[0].to_bits()).collect()
     };
     for (run, report) in reports.iter().enumerate() {
         assert_eq!(

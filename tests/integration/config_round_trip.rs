@@ -16,13 +16,17 @@ async fn config_round_trips_through_zenoh_and_http() {
     let timeout = Duration::from_secs(5);
 
     // Written through Zenoh, read through HTTP and Zenoh.
-    let mut config = SessionConfig::default();
-    config.constraints.u = Some(Bounds { min: -50.0, max: 50.0 });
+    // With rw given, the config comes back as sent (a missing rw comes back filled in).
+    let mut config = SessionConfig {
+        rw: Some(SessionConfig::DEFAULT_RW),
+        ..SessionConfig::default()
+    };
+    config.constraints.u = Some(Bounds { min: -50.0, max: 50.0 }.into());
     let info = within(10.0, client.with_timeout(timeout).configure("cart-1", &config))
         .await
         .expect("configured");
     assert_eq!(info.config, config);
-    assert_eq!(info.gains.kmpc.len(), 5);
+    assert_eq!(info.gains.kmpc[0].len(), 5);
     assert!(info.spectral_radius.expect("computed") < 1.0);
     let (code, body) = http(server.http, "GET", "/api/v1/sessions/cart-1", None, None).await;
     assert_eq!(code, 200);

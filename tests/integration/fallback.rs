@@ -54,7 +54,7 @@ async fn agent_keeps_the_pendulum_up_when_the_server_stops() {
     let law_steps = samples.iter().filter(|s| s.source == Source::GainLaw).count();
     assert!(law_steps >= 20, "gain-law steps: {law_steps}");
     for sample in samples {
-        assert!(sample.u.is_finite());
+        assert!(sample.u[0].is_finite());
         assert!(
             sample.state[2].abs() < 0.35,
             "k={} fell: theta {}",

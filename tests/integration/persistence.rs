@@ -40,7 +40,7 @@ async fn configs_survive_kill_9_and_restart() {
         kept.info.config,
         SessionConfig {
             np: 25,
-            rw: 0.002,
+            rw: Some(0.002),
             ..SessionConfig::default()
         }
     );

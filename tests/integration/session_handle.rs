@@ -38,16 +38,18 @@ async fn the_handle_numbers_measurements_and_its_forces_are_the_controllers() {
     let expected = controller
         .step(&states[0], Reference::SetPoint(1.0), None)
         .expect("step")
-        .u;
-    assert_eq!((first.seq, first.u), (1, expected));
-    let clipped = first.u.clamp(-2.0, 2.0);
+        .u
+        .to_vec();
+    assert_eq!((first.seq, &first.u), (1, &expected));
+    let clipped = first.u[0].clamp(-2.0, 2.0);
     let second = within(10.0, cart.step(&states[1], 1.0).u_applied(clipped).t(0.1))
         .await
         .expect("step 2");
     let expected = controller
-        .step(&states[1], Reference::SetPoint(1.0), Some(clipped))
+        .step(&states[1], Reference::SetPoint(1.0), Some(&[clipped]))
         .expect("step")
-        .u;
+        .u
+        .to_vec();
     assert_eq!((second.seq, second.u), (2, expected));
 
     // On the stream, the numbering goes on: seq 3, answered by its Command.
@@ -57,7 +59,8 @@ async fn the_handle_numbers_measurements_and_its_forces_are_the_controllers() {
     let expected = controller
         .step(&states[2], Reference::SetPoint(1.0), None)
         .expect("step")
-        .u;
+        .u
+        .to_vec();
     assert_eq!((streamed.seq, streamed.u), (3, expected));
     assert_eq!(cart.last_seq(), Some(3));
 

@@ -169,7 +169,7 @@ async fn mutual_tls_admits_only_the_lab_ca_s_clients() {
         .expect("a run over mutual TLS");
     let offline = zmpc_agent::simulate(&scenario).expect("offline");
     let forces = |trajectory: &zmpc_agent::Trajectory| -> Vec<u64> {
-        trajectory.samples.iter().map(|s| s.u.to_bits()).collect()
+        trajectory.samples.iter().map(|s| s.u[0].to_bits()).collect()
     };
     assert_eq!(forces(&report.trajectory), forces(&offline));
     println!(
@@ -225,7 +225,7 @@ async fn server_side_tls_is_checked_by_the_client() {
     )
     .await
     .expect("stepped over TLS");
-    assert!(command.u.is_finite());
+    assert!(command.u[0].is_finite());
     client.close().await;
 
     assert!(

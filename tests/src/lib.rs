@@ -31,9 +31,15 @@ pub async fn assert_matches_offline(options: &AgentOptions) -> AgentReport {
             "{id} k={} fell back",
             networked.k
         );
+        let largest = networked
+            .u
+            .iter()
+            .zip(&local.u)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
         assert!(
-            (networked.u - local.u).abs() <= 1e-9,
-            "{id} k={}: {} vs {}",
+            networked.u.len() == local.u.len() && largest <= 1e-9,
+            "{id} k={}: {:?} vs {:?}",
             networked.k,
             networked.u,
             local.u

@@ -139,12 +139,17 @@ pub fn run(
     let mut edge = EdgePolicy::new(policy, info, None, false, task.substeps)?;
     let draws = Draws::new(seed);
     let network = NetworkModel::new(conditions, draws, task.step_at, task.duration);
+    let outputs = info.config.plant.n_outputs();
+    // The step on the first output; any others are held at 0.
+    let mut step = vec![0.0; outputs];
+    step[0] = task.step;
     let schedule = ReferenceSchedule::new(
         &[SetPointChange {
             t_from: task.step_at,
-            value: task.step,
+            value: step,
         }],
         ts,
+        outputs,
     );
     let mut server = SessionController::new(controller.clone())?;
     let mut crash_pending = network.outages().iter().find(|outage| outage.server).copied();
@@ -179,7 +184,7 @@ pub fn run(
                 if k == steps {
                     break;
                 }
-                let r = schedule.value_at(k as f64 * ts);
+                let r = schedule.value_at(k as f64 * ts)[0];
                 squared_error += (r - state[0]).powi(2);
                 for (i, value) in measured.iter_mut().enumerate() {
                     *value = state[i] + task.noise[i] * draws.normal(Stream::Noise, 4 * k + i as u64);

@@ -68,14 +68,8 @@ pub fn scenario(cell: &Cell, variant: Variant, task: &Task) -> Scenario {
         steps: (task.duration / cell.ts).round() as usize,
         substeps: task.substeps,
         reference: vec![
-            SetPointChange {
-                t_from: 0.0,
-                value: 0.0,
-            },
-            SetPointChange {
-                t_from: task.step_at,
-                value: task.step,
-            },
+            SetPointChange::scalar(0.0, 0.0),
+            SetPointChange::scalar(task.step_at, task.step),
         ],
         preview: false,
     }
@@ -122,7 +116,7 @@ pub fn outcome_of(trajectory: &Trajectory) -> RunOutcome {
             break;
         }
         outcome.sources[sample.source.slot()] += 1;
-        squared_error += (sample.r - sample.state[0]).powi(2);
+        squared_error += (sample.r[0] - sample.y[0]).powi(2);
         counted += 1;
     }
     outcome.tracking_rms = (squared_error / counted.max(1) as f64).sqrt();

@@ -256,6 +256,7 @@ pub async fn run(options: &LoadOptions) -> Result<LoadReport, ClientError> {
                 .map_err(config_error)?,
             plant: SimulatedPlant::new(&config.plant).map_err(config_error)?,
             ts,
+            outputs: info.config.plant.n_outputs(),
             counts_falls: !options.echo,
         };
         carts.push(tokio::spawn(cart.run(started + phase, end)));
@@ -295,6 +296,8 @@ struct Cart {
     plant: SimulatedPlant,
     /// The sampling period, in seconds.
     ts: f64,
+    /// The session's number of outputs p (references are held at 0).
+    outputs: usize,
     /// Whether a fall means anything: not against the echo peer's canned forces.
     counts_falls: bool,
 }
@@ -307,7 +310,7 @@ impl Cart {
     async fn run(mut self, first_tick: Instant, end: Instant) -> CartStats {
         let mut stats = CartStats::default();
         let ts = self.ts;
-        let schedule = ReferenceSchedule::new(&[], ts);
+        let schedule = ReferenceSchedule::new(&[], ts, self.outputs);
         let mut state = Self::TILTED.to_vec();
         let mut ticks = tokio::time::interval_at(first_tick, Duration::from_secs_f64(ts));
         ticks.set_missed_tick_behavior(MissedTickBehavior::Skip);
@@ -359,8 +362,8 @@ struct SeqOnly {
 fn echo_command(seq: u64, nc: usize) -> Vec<u8> {
     let command = Command {
         seq,
-        u: 1.234_567_890_123,
-        du: 0.123_456_789_012,
+        u: vec![1.234_567_890_123],
+        du: vec![0.123_456_789_012],
         u_plan: vec![1.234_567_890_123; nc],
         cost: 12.345_678_901_23,
         status: SolveStatus::Unconstrained,
