@@ -17,3 +17,4 @@ mod persistence;
 mod session_handle;
 mod step_paths;
 mod tls;
+mod tune;
