@@ -1,5 +1,7 @@
 //! Per-step cost of `Controller::step` on the paper's scenarios, with Hildreth (the
-//! default) and the exact active-set solver, and of Clarabel on the identical QPs.
+//! default) and the exact active-set solver, on a 4-input, 4-output plant (Np = 30,
+//! Nc = 5: 20 unknowns, with u, Δu and output bounds), and of Clarabel on the identical
+//! QPs.
 //!
 //! Run: `cargo bench -p zmpc-control --bench step`
 //!
@@ -22,13 +24,28 @@ use criterion::{Criterion, Throughput};
 use hdrhistogram::Histogram;
 use nalgebra::DMatrix;
 use zmpc_control::{Controller, Reference, simulation::SimulatedPlant};
-use zmpc_proto::{Constraints, SessionConfig, SolverKind, StateBound};
+use zmpc_proto::{Constraints, SessionConfig, SolverKind, StateBound, decode_json};
 
 struct Case {
     name: &'static str,
     config: SessionConfig,
-    /// (state, reference) of every sample of the closed-loop run.
-    inputs: Vec<(Vec<f64>, f64)>,
+    /// (state, set-points) of every sample of the closed-loop run.
+    inputs: Vec<(Vec<f64>, Vec<f64>)>,
+}
+
+/// A discrete 4-state plant with 4 coupled inputs and 4 outputs, one mode unstable,
+/// with every kind of bound: per-input u, Δu, and bounds on two outputs.
+fn four_by_four() -> SessionConfig {
+    let text = br#"{
+        "plant": {"state_space": {"discrete": true,
+            "a": [[1.02, 0.05, 0.0, 0.01], [0.0, 0.95, 0.04, 0.0], [0.02, 0.0, 0.9, 0.05], [0.0, 0.03, 0.0, 0.97]],
+            "b": [[0.10, 0.02, 0.0, 0.0], [0.0, 0.08, 0.02, 0.0], [0.01, 0.0, 0.09, 0.02], [0.0, 0.01, 0.0, 0.1]],
+            "c": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}},
+        "ts": 0.1, "np": 30, "nc": 5, "weights": {"outputs": [1, 1, 2, 2], "du": [0.01, 0.01, 0.02, 0.02]},
+        "constraints": {"u": [[-2, 2], [-2, 2], [-1.5, 1.5], [-1.5, 1.5]], "du": [-0.5, 0.5],
+                        "states": [{"output": 0, "min": -0.2, "max": 1.05}, {"output": 2, "min": -0.6, "max": 0.6}]},
+        "solver": {"kind": "active_set"}}"#;
+    decode_json(text, usize::MAX).expect("the 4×4 benchmark config")
 }
 
 fn cases() -> Vec<Case> {
@@ -37,11 +54,7 @@ fn cases() -> Vec<Case> {
         ..Constraints::paper_bounded()
     };
     let angle_only = Constraints {
-        states: vec![StateBound {
-            index: 2,
-            min: -0.1,
-            max: 0.1,
-        }],
+        states: vec![StateBound::state(2, -0.1, 0.1)],
         ..Constraints::paper()
     };
     let hildreth = SolverKind::Hildreth;
@@ -64,37 +77,50 @@ fn cases() -> Vec<Case> {
         config.solver.kind = kind;
         Case {
             name,
-            inputs: record(&config),
+            inputs: record(&config, &[1.0]),
             config,
         }
     })
+    .chain(std::iter::once({
+        let config = four_by_four();
+        Case {
+            name: "4 inputs, 4 outputs, np 30, nc 5 (200 rows), active set",
+            inputs: record(&config, &[1.0, -0.5, 0.8, 0.3]),
+            config,
+        }
+    }))
     .collect()
 }
 
-/// The measurements of a 150-sample closed loop with a 1 m step at t = 1 s.
-fn record(config: &SessionConfig) -> Vec<(Vec<f64>, f64)> {
+/// The measurements of a 150-sample closed loop with a step to `set_points` at
+/// t = 1 s.
+fn record(config: &SessionConfig, set_points: &[f64]) -> Vec<(Vec<f64>, Vec<f64>)> {
     let mut controller = Controller::new(config).expect("valid");
     let plant = SimulatedPlant::new(&config.plant).expect("valid");
-    let mut state = vec![0.0; 4];
+    let mut state = vec![0.0; plant.n_states()];
     (0..150)
         .map(|k| {
-            let r = if k >= 10 { 1.0 } else { 0.0 };
-            let u = controller.step(&state, Reference::SetPoint(r), None).expect("step").u;
+            let r: Vec<f64> = set_points.iter().map(|r| if k >= 10 { *r } else { 0.0 }).collect();
+            let u = controller
+                .step(&state, Reference::SetPoints(&r), None)
+                .expect("step")
+                .u
+                .to_vec();
             let sample = (state.clone(), r);
-            plant.advance(&mut state, u, config.ts, 10);
+            plant.advance(&mut state, &u, config.ts, 10);
             sample
         })
         .collect()
 }
 
-fn replay(controller: &mut Controller, inputs: &[(Vec<f64>, f64)]) {
+fn replay(controller: &mut Controller, inputs: &[(Vec<f64>, Vec<f64>)]) {
     controller.reset();
     for (state, r) in inputs {
         black_box(
             controller
-                .step(black_box(state), Reference::SetPoint(*r), None)
+                .step(black_box(state), Reference::SetPoints(r), None)
                 .expect("step")
-                .u,
+                .u[0],
         );
     }
 }
@@ -152,7 +178,7 @@ fn percentile_report(cases: &[Case]) {
             for (state, r) in &case.inputs {
                 let start = Instant::now();
                 let output = controller
-                    .step(black_box(state), Reference::SetPoint(*r), None)
+                    .step(black_box(state), Reference::SetPoints(r), None)
                     .expect("step");
                 let elapsed = start.elapsed();
                 let active = output.status != zmpc_control::SolveStatus::Unconstrained;
@@ -167,9 +193,13 @@ fn percentile_report(cases: &[Case]) {
             }
         }
         let clarabel = (rows > 0).then(|| {
-            let (_, phi) = controller.prediction_matrices();
-            let nc = phi.ncols();
-            let E = (phi.transpose() * phi + DMatrix::identity(nc, nc) * case.config.rw) * 2.0;
+            // E = 2(ΦᵀQ̄Φ + R̄), from the precomputed E⁻¹.
+            let E: DMatrix<f64> = controller
+                .qp()
+                .hessian_inverse()
+                .clone()
+                .try_inverse()
+                .expect("E is invertible");
             let M = controller.qp().constraint_matrix().clone();
             let mut solver = ClarabelQp::new(&E, &M, &qps[0].0, &qps[0].1, false);
             let mut times = histogram();

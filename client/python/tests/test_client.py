@@ -154,3 +154,35 @@ def test_fallback_law_matches_the_unconstrained_controller(server):
         command = client.step("py-law", state, 1.0, u_applied=1.5)
     local = law.control(state, previous, 1.5, 1.0)
     assert abs(command.u - local) <= 1e-9 * max(1.0, abs(command.u))
+
+
+COUPLED = {
+    "plant": {"state_space": {"a": [[1.1, 0.2, 0.0], [0.0, 0.8, 0.1], [0.3, 0.0, 0.7]],
+                              "b": [[0.5, 0.1], [0.0, 0.4], [0.2, 0.6]],
+                              "c": [[1, 0, 0], [0, 0, 1]], "discrete": True}},
+    "weights": {"outputs": [1, 2], "du": [0.05, 0.1]},
+    "constraints": {"u": [[-1.2, 1.2], [-0.8, 0.8]]},
+}
+
+
+def test_several_inputs_and_outputs_and_a_tune_that_keeps_the_seq(server):
+    with Client(server.endpoint) as client:
+        info = client.configure("py-mimo", COUPLED)
+        assert len(info.gains.ky) == 2 and len(info.gains.ky[0]) == 2
+        assert len(info.gains.kmpc) == 2 and len(info.gains.kmpc[0]) == 5
+        first = client.step("py-mimo", [0.2, -0.1, 0.05], [1.0, -0.5])
+        assert first.seq == 1 and len(first.u) == 2 and len(first.u_plan) == 3 and len(first.u_plan[0]) == 2
+        assert all(-1.2 <= u <= 1.2 for u in [row[0] for row in first.u_plan])
+        second = client.step("py-mimo", [0.2, -0.1, 0.05], [[1.0, -0.5]] * 20, u_applied=[0.1, -0.1])
+        assert second.seq == 2
+        tuned = client.tune("py-mimo", {"weights": {"du": [0.5, 0.5]}})
+        assert tuned.config["weights"]["du"] == [0.5, 0.5] and tuned.config["weights"]["outputs"] == [1.0, 2.0]
+        assert tuned.gains.ky != info.gains.ky
+        third = client.step("py-mimo", [0.25, -0.1, 0.06], [1.0, -0.5])
+        assert third.seq == 3, "a tune keeps the seq"
+        with pytest.raises(ZmpcError) as refused:
+            client.tune("py-mimo", {"np": 30})
+        assert refused.value.code == "bad_config" and "np" in str(refused.value)
+        with pytest.raises(ZmpcError) as refused:
+            client.step("py-mimo", [0.25, -0.1, 0.06], 1.0)
+        assert refused.value.code == "bad_measurement"

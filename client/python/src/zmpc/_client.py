@@ -18,18 +18,22 @@ from ._types import Command, SessionInfo
 # replies are always JSON objects, so this cannot be mistaken for one.
 _ZENOH_TIMEOUT = b"Timeout"
 
-Reference = Union[float, Sequence[float]]
-"""A set-point r(k) held over the window, or the np future set-points r(k+1..k+np)."""
+Reference = Union[float, Sequence[float], Sequence[Sequence[float]]]
+"""A set-point r(k) held over the window, or the np future set-points r(k+1..k+np); with
+several outputs, p set-points held, or np lists of p."""
 
 
-def _measurement(seq: int, state: Sequence[float], reference: Reference, u_applied: Optional[float], t: Optional[float]) -> bytes:
+def _numbers(value: Any) -> Any:
+    if isinstance(value, (int, float)):
+        return float(value)
+    return [_numbers(item) for item in value]
+
+
+def _measurement(seq: int, state: Sequence[float], reference: Reference, u_applied: Any, t: Optional[float]) -> bytes:
     message: Dict[str, Any] = {"seq": int(seq), "state": [float(x) for x in state]}
-    if isinstance(reference, (int, float)):
-        message["reference"] = float(reference)
-    else:
-        message["reference"] = [float(r) for r in reference]
+    message["reference"] = _numbers(reference)
     if u_applied is not None:
-        message["u_applied"] = float(u_applied)
+        message["u_applied"] = _numbers(u_applied)
     if t is not None:
         message["t"] = float(t)
     return json.dumps(message, allow_nan=False).encode()
@@ -123,6 +127,15 @@ class Client:
         self._last_seq.pop(session_id, None)
         return info
 
+    def tune(self, session_id: str, partial: Dict[str, Any], timeout: Optional[float] = None) -> SessionInfo:
+        """Retunes a live session between two steps: ``partial`` gives any of
+        ``weights``, ``rw``, ``constraints`` and ``solver``, which replace the session's.
+        The controller keeps its memory (x(k-1), u(k-1), the seq), so seq numbering goes
+        on. Returns the new SessionInfo, with the gains recomputed. A tune naming
+        ``plant``, ``ts``, ``np`` or ``nc`` raises ZmpcError ``bad_config``."""
+        payload = json.dumps(partial, allow_nan=False).encode()
+        return SessionInfo.from_dict(self._query(self._key(session_id, "tune"), payload, timeout))
+
     def get_config(self, session_id: str, timeout: Optional[float] = None) -> Dict[str, Any]:
         """The current configuration of a session, with all defaults filled in."""
         return self._query(self._key(session_id, "config"), None, timeout)
@@ -139,7 +152,7 @@ class Client:
         state: Sequence[float],
         reference: Reference,
         seq: Optional[int] = None,
-        u_applied: Optional[float] = None,
+        u_applied: Optional[Union[float, Sequence[float]]] = None,
         timeout: Optional[float] = None,
         t: Optional[float] = None,
     ) -> Command:
@@ -206,7 +219,7 @@ class Stream:
         state: Sequence[float],
         reference: Reference,
         seq: Optional[int] = None,
-        u_applied: Optional[float] = None,
+        u_applied: Optional[Union[float, Sequence[float]]] = None,
         t: Optional[float] = None,
     ) -> int:
         """Publishes a Measurement; returns its seq (tracked per session when omitted)."""

@@ -3,7 +3,18 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Union
+
+Numbers = Union[float, List[float], List[List[float]]]
+"""A number for a single input or output, a list for several, lists of lists for plans
+and previews of several."""
+
+
+def numbers(value: Any) -> Numbers:
+    """A wire number, or a list (of lists) of them, as floats of the same shape."""
+    if isinstance(value, list):
+        return [numbers(item) for item in value]
+    return float(value)
 
 
 @dataclass(frozen=True)
@@ -12,13 +23,14 @@ class Command:
 
     ``u`` is the force (N) to apply over the next period; ``u_plan`` the planned forces
     u(k..k+nc-1), whose next element is the first fallback when a command is lost.
+    With several inputs ``u`` and ``du`` are lists of m and ``u_plan`` nc lists of m.
     ``status`` is ``"unconstrained"``, ``"optimal"`` or ``"iteration_limit"``.
     """
 
     seq: int
-    u: float
-    du: float
-    u_plan: List[float]
+    u: Numbers
+    du: Numbers
+    u_plan: List[Any]
     cost: float
     status: str
     iterations: int
@@ -31,9 +43,9 @@ class Command:
     def from_dict(cls, raw: Dict[str, Any]) -> "Command":
         return cls(
             seq=int(raw["seq"]),
-            u=float(raw["u"]),
-            du=float(raw["du"]),
-            u_plan=[float(u) for u in raw["u_plan"]],
+            u=numbers(raw["u"]),
+            du=numbers(raw["du"]),
+            u_plan=numbers(raw["u_plan"]),
             cost=float(raw["cost"]),
             status=str(raw["status"]),
             iterations=int(raw["iterations"]),
@@ -46,10 +58,13 @@ class Command:
 
 @dataclass(frozen=True)
 class Gains:
-    """The unconstrained law: du(k) = ky*r(k) - kmpc . [dx(k); y(k)]."""
+    """The unconstrained law: du(k) = ky*r(k) - kmpc . [dx(k); y(k)].
 
-    ky: float
-    kmpc: List[float]
+    For one input and one output ``ky`` is a number and ``kmpc`` a list of n + 1; else
+    ``ky`` is m lists of p and ``kmpc`` m lists of n + p."""
+
+    ky: Numbers
+    kmpc: List[Any]
 
 
 @dataclass(frozen=True)
@@ -69,7 +84,7 @@ class SessionInfo:
         return cls(
             id=str(raw["id"]),
             config=raw["config"],
-            gains=Gains(ky=float(gains["ky"]), kmpc=[float(k) for k in gains["kmpc"]]),
+            gains=Gains(ky=numbers(gains["ky"]), kmpc=numbers(gains["kmpc"])),
             spectral_radius=raw.get("spectral_radius"),
             warnings=list(raw.get("warnings", [])),
             raw=raw,
