@@ -582,9 +582,9 @@ impl Controller {
             };
             let free = &mut work.free_response[..np];
             multiply(&prediction.F, &work.x_aug_bound, free);
-            for i in 0..np {
-                work.b[row + i] = -prediction.bounds.min + free[i];
-                work.b[row + np + i] = prediction.bounds.max - free[i];
+            for (i, free) in free.iter().enumerate() {
+                work.b[row + i] = -prediction.bounds.min + free;
+                work.b[row + np + i] = prediction.bounds.max - free;
             }
             row += 2 * np;
         }

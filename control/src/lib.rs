@@ -44,5 +44,5 @@ pub use controller::{Controller, Memory, Reference, StepOutput};
 pub use error::{ConfigError, StepError};
 pub use hildreth::Hildreth;
 pub use qp::{DualQp, QpSolution, QpSolver, SolveStatus};
-pub use session::{Answer, Refusal, SessionController};
+pub use session::{Answer, OtherDimensions, Refusal, SessionController};
 pub use simulation::{FALL_ANGLE, ReferenceSchedule, SimulatedPlant};

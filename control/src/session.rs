@@ -30,6 +30,12 @@ pub enum Refusal {
     Step(#[from] StepError),
 }
 
+/// A retune with a controller of other dimensions, period or horizons: its memory
+/// would not fit. Replace the config instead.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("the tuned controller has other dimensions, period or horizons; replace the config instead")]
+pub struct OtherDimensions;
+
 /// A Command, and whether it is the replay of the last one (a repeated seq: nothing
 /// was solved).
 #[derive(Debug, Clone, PartialEq)]
@@ -83,10 +89,10 @@ impl SessionController {
     /// session remembers: x(k−1), u(k−1), the seq and last Command, the active-set warm
     /// start (when the QPs have the same rows) and the plans kept for `lead`. Between
     /// two steps, the next step answers as the tuned controller would have with that
-    /// memory. Returns `tuned` back, changing nothing, if its dimensions differ.
-    pub fn retune(&mut self, mut tuned: Controller) -> Result<(), Controller> {
+    /// memory. Changes nothing if `tuned` has other dimensions.
+    pub fn retune(&mut self, mut tuned: Controller) -> Result<(), OtherDimensions> {
         if !tuned.carry_over(&self.controller) {
-            return Err(tuned);
+            return Err(OtherDimensions);
         }
         self.controller = tuned;
         Ok(())
