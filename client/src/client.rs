@@ -223,12 +223,12 @@ impl ClientBuilder {
 ///
 /// let client = Client::connect(["tcp/127.0.0.1:7447"]).await?;
 /// let info = client.configure("cart-1", &SessionConfig::default()).await?;
-/// println!("K_y = {}, spectral radius {:?}", info.gains.ky, info.spectral_radius);
+/// println!("K_y = {}, spectral radius {:?}", info.gains.ky[0][0], info.spectral_radius);
 ///
 /// // One step with a Measurement built by hand; a SessionHandle numbers them itself.
 /// let measurement = Measurement::new(1, vec![0.0, 0.0, 0.02, 0.0], 1.0);
 /// let command = client.step("cart-1", &measurement).await?;
-/// println!("apply {} N", command.u);
+/// println!("apply {} N", command.u[0]);
 ///
 /// // Another timeout for some calls: a clone that shares the session.
 /// let patient = client.with_timeout(Duration::from_secs(5));

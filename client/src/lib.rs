@@ -21,7 +21,7 @@
 //! let mut cart = client.session("cart-1")?;
 //! cart.configure(&Default::default()).await?;
 //! let command = cart.step(&[0.0, 0.0, 0.02, 0.0], 1.0).await?;
-//! println!("apply {} N", command.u);
+//! println!("apply {} N", command.u[0]);
 //! # Ok(()) }
 //! ```
 
