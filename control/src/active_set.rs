@@ -19,8 +19,9 @@
 //! (g, b), dropping rows until λ_W ≥ 0, so that it starts dual feasible.
 //!
 //! With nc unknowns at most nc constraints are linearly independent, so W has at most
-//! nc rows and H_WW is factorised from scratch (Cholesky) at each change: cheap for the
-//! small nc of MPC. Nothing is allocated per solve.
+//! nc rows. The Cholesky factor of H_WW is kept row by row in the order of W: adding a
+//! row computes one new factor row (O(q²)), dropping row j recomputes the rows after j,
+//! each exactly as a factorisation from scratch would. Nothing is allocated per solve.
 #![allow(non_snake_case)]
 
 use crate::qp::{DualQp, QpSolution, SolveStatus, largest_violation, multiply};
@@ -34,6 +35,8 @@ pub struct ActiveSet {
     max_iterations: usize,
     /// The working set W, in the order added.
     working: Vec<usize>,
+    /// Whether each row is in W (rows), set while the most violated row is sought.
+    in_working: Vec<bool>,
     /// λ of each row of `working`.
     lambda_working: Vec<f64>,
     /// The working set of the last solve, to warm-start the next one.
@@ -65,6 +68,7 @@ impl ActiveSet {
             dual,
             max_iterations,
             working: Vec::with_capacity(n + 1),
+            in_working: vec![false; rows],
             lambda_working: Vec::with_capacity(n + 1),
             warm: Vec::with_capacity(n + 1),
             warm_before: Vec::with_capacity(n + 1),
@@ -95,10 +99,16 @@ impl ActiveSet {
 
     /// Factorises H_WW; false if it is not positive definite (dependent rows).
     fn factorise(&mut self) -> bool {
+        self.factorise_from(0)
+    }
+
+    /// Recomputes the factor's rows `first..q`, the rows before being those of H_WW's
+    /// factor already; false if H_WW is not positive definite (dependent rows).
+    fn factorise_from(&mut self, first: usize) -> bool {
         let q = self.working.len();
         let stride = self.dual.n_variables() + 1;
         let H = &self.dual.H;
-        for i in 0..q {
+        for i in first..q {
             for j in 0..=i {
                 let mut sum = H[(self.working[i], self.working[j])];
                 for k in 0..j {
@@ -225,7 +235,7 @@ impl ActiveSet {
         self.warm_start();
         for (j, &row) in self.working.iter().enumerate() {
             let lambda = self.lambda_working[j];
-            for (value, coefficient) in x.iter_mut().zip(self.dual.E_inv_Mt.column(row).iter()) {
+            for (value, coefficient) in x.iter_mut().zip(self.dual.E_inv_Mt.column(row).as_slice()) {
                 *value -= coefficient * lambda;
             }
         }
@@ -233,11 +243,17 @@ impl ActiveSet {
         let mut iterations = 0;
         let status = 'outer: loop {
             multiply(&self.dual.M, x, &mut self.Mx);
+            for &row in &self.working {
+                self.in_working[row] = true;
+            }
             let violated = (0..rows)
-                .filter(|row| !self.working.contains(row))
+                .filter(|&row| !self.in_working[row])
                 .map(|row| (row, self.Mx[row] - b[row]))
                 .filter(|&(row, excess)| excess > 1e-9 * (1.0 + b[row].abs()))
                 .max_by(|a, b| a.1.total_cmp(&b.1));
+            for &row in &self.working {
+                self.in_working[row] = false;
+            }
             let Some((p, mut excess)) = violated else {
                 break SolveStatus::Optimal;
             };
@@ -257,12 +273,12 @@ impl ActiveSet {
                     schur += self.dual.H[(row, p)] * self.r[j];
                 }
                 // z = −E⁻¹·(m_p + M_Wᵀ·r)
-                for (value, coefficient) in self.z.iter_mut().zip(self.dual.E_inv_Mt.column(p).iter()) {
+                for (value, coefficient) in self.z.iter_mut().zip(self.dual.E_inv_Mt.column(p).as_slice()) {
                     *value = -coefficient;
                 }
                 for (j, &row) in self.working.iter().enumerate() {
                     let scale = self.r[j];
-                    for (value, coefficient) in self.z.iter_mut().zip(self.dual.E_inv_Mt.column(row).iter()) {
+                    for (value, coefficient) in self.z.iter_mut().zip(self.dual.E_inv_Mt.column(row).as_slice()) {
                         *value -= coefficient * scale;
                     }
                 }
@@ -293,7 +309,7 @@ impl ActiveSet {
                 if full_step <= partial_step {
                     self.working.push(p);
                     self.lambda_working.push(lambda_p);
-                    if !self.factorise() {
+                    if !self.factorise_from(q) {
                         // p is independent of W when its Schur complement is positive;
                         // a failure here is numerical: stop with what we have.
                         self.working.pop();
@@ -308,9 +324,7 @@ impl ActiveSet {
                 };
                 self.working.remove(blocking);
                 self.lambda_working.remove(blocking);
-                if !self.working.is_empty() {
-                    self.factorise();
-                }
+                self.factorise_from(blocking);
                 if iterations >= self.max_iterations {
                     break 'outer SolveStatus::IterationLimit;
                 }
