@@ -167,7 +167,7 @@ impl Hildreth {
         for (i, &lambda) in self.lambda.iter().enumerate() {
             if lambda > 0.0 {
                 self.active.push(i);
-                for (value, coefficient) in x.iter_mut().zip(self.dual.E_inv_Mt.column(i).iter()) {
+                for (value, coefficient) in x.iter_mut().zip(self.dual.E_inv_Mt.column(i).as_slice()) {
                     *value -= coefficient * lambda;
                 }
             }

@@ -174,13 +174,17 @@ impl QpSolver {
     }
 }
 
-/// out = A·v for a column-major A, without allocating.
+/// out = A·v for a column-major A, without allocating. Each column is a contiguous
+/// slice, so the inner loop vectorises; every entry still sums its terms in column
+/// order, so the result does not depend on how it is vectorised.
 pub(crate) fn multiply(a: &DMatrix<f64>, v: &[f64], out: &mut [f64]) {
     debug_assert!(a.ncols() == v.len() && a.nrows() == out.len());
     out.fill(0.0);
-    for (column, &scale) in a.column_iter().zip(v) {
+    let (rows, data) = (a.nrows(), a.as_slice());
+    for (j, &scale) in v.iter().enumerate() {
         if scale != 0.0 {
-            for (value, coefficient) in out.iter_mut().zip(column.iter()) {
+            let column = &data[j * rows..(j + 1) * rows];
+            for (value, coefficient) in out.iter_mut().zip(column) {
                 *value += coefficient * scale;
             }
         }
