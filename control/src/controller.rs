@@ -210,8 +210,6 @@ struct Workspace {
     x_aug_bound: Vec<f64>,
     /// The set-points r(k) (p).
     set_points: Vec<f64>,
-    /// u(k−1) of this step (m).
-    previous_u: Vec<f64>,
     /// Rs − F·x_aug (np·p), then the residual Rs − Y.
     tracking_error: Vec<f64>,
     /// F·x_aug or F_s·x_aug_bound (np·p).
@@ -253,6 +251,8 @@ pub struct Controller {
     am_inverse: Option<DMatrix<f64>>,
     /// The output matrix C (p × n).
     c: DMatrix<f64>,
+    /// C by rows, contiguous (p·n), for y = C·x in the step.
+    c_rows: Vec<f64>,
     /// The augmented model of the outputs (eq. 10).
     augmented: AugmentedModel,
     /// F (np·p × (n+p)) of eq. 15.
@@ -422,6 +422,7 @@ impl Controller {
             am_inverse: am.clone().try_inverse(),
             am,
             bm,
+            c_rows: c.transpose().as_slice().to_vec(),
             c,
             augmented,
             F,
@@ -445,7 +446,6 @@ impl Controller {
                 x_aug: vec![0.0; n_aug],
                 x_aug_bound: vec![0.0; n + 1],
                 set_points: vec![0.0; p],
-                previous_u: vec![0.0; m],
                 tracking_error: vec![0.0; np * p],
                 free_response: vec![0.0; np * p],
                 forced_response: vec![0.0; np * p],
@@ -489,8 +489,7 @@ impl Controller {
         let np = self.config.np;
         let continuous = self.memory.has_previous && !samples_missed;
         let work = &mut self.work;
-        work.previous_u
-            .copy_from_slice(u_applied.unwrap_or(&self.memory.previous_u));
+        let previous_u = u_applied.unwrap_or(&self.memory.previous_u);
 
         // x_aug(k) = [Δx(k); y(k)], with Δx = 0 on the first step, and after a gap
         // Δx = x(k) − Am⁻¹(x(k) − Bm·u(k−1)).
@@ -502,8 +501,8 @@ impl Controller {
             }
             (Some(am_inverse), false, true) => {
                 for (i, (scratch, x)) in work.scratch_state.iter_mut().zip(state).enumerate() {
-                    let forced = (1..m).fold(self.bm[(i, 0)] * work.previous_u[0], |sum, input| {
-                        sum + self.bm[(i, input)] * work.previous_u[input]
+                    let forced = (1..m).fold(self.bm[(i, 0)] * previous_u[0], |sum, input| {
+                        sum + self.bm[(i, input)] * previous_u[input]
                     });
                     *scratch = x - forced;
                 }
@@ -514,8 +513,10 @@ impl Controller {
             }
             _ => work.x_aug[..n].fill(0.0),
         }
+        // (Index arithmetic rather than chunks: a chunk count costs a division.)
         for (output, y) in work.x_aug[n..].iter_mut().enumerate() {
-            *y = self.c.row(output).iter().zip(state).map(|(c, x)| c * x).sum();
+            let row = &self.c_rows[output * n..(output + 1) * n];
+            *y = row.iter().zip(state).map(|(c, x)| c * x).sum();
         }
 
         // The reference: the set-points r(k), or Rs − F·x_aug for a preview.
@@ -550,7 +551,7 @@ impl Controller {
         } else {
             multiply(&self.set_point.G_x, &work.x_aug, &mut work.g);
             for (output, r) in work.set_points.iter().enumerate() {
-                for (g, g_r) in work.g.iter_mut().zip(self.set_point.g_r.column(output).iter()) {
+                for (g, g_r) in work.g.iter_mut().zip(self.set_point.g_r.column(output).as_slice()) {
                     *g += r * g_r;
                 }
             }
@@ -559,18 +560,24 @@ impl Controller {
         // Right-hand side b, in the row order of M.
         let moves = self.config.nc * m;
         let mut row = 0;
+        let nc = self.config.nc;
         if let Some(bounds) = &self.u_bounds {
-            for i in 0..moves {
-                let (bound, previous) = (bounds[i % m], work.previous_u[i % m]);
-                work.b[row + i] = -bound.min + previous;
-                work.b[row + moves + i] = bound.max - previous;
+            for sample in 0..nc {
+                for (input, (bound, previous)) in bounds.iter().zip(previous_u).enumerate() {
+                    let i = row + sample * m + input;
+                    work.b[i] = -bound.min + previous;
+                    work.b[i + moves] = bound.max - previous;
+                }
             }
             row += 2 * moves;
         }
         if let Some(bounds) = &self.du_bounds {
-            for i in 0..moves {
-                work.b[row + i] = -bounds[i % m].min;
-                work.b[row + moves + i] = bounds[i % m].max;
+            for sample in 0..nc {
+                for (input, bound) in bounds.iter().enumerate() {
+                    let i = row + sample * m + input;
+                    work.b[i] = -bound.min;
+                    work.b[i + moves] = bound.max;
+                }
             }
             row += 2 * moves;
         }
@@ -596,10 +603,10 @@ impl Controller {
             multiply(&self.phi, &work.delta_u, &mut work.forced_response);
             let tracking: f64 = work
                 .tracking_error
-                .iter()
-                .zip(&work.forced_response)
-                .enumerate()
-                .map(|(i, (error, forced))| self.output_weights[i % p] * (error - forced) * (error - forced))
+                .chunks_exact(p)
+                .zip(work.forced_response.chunks_exact(p))
+                .flat_map(|(errors, forced)| errors.iter().zip(forced).zip(&self.output_weights))
+                .map(|((error, forced), q)| q * (error - forced) * (error - forced))
                 .sum();
             let effort: f64 = (0..m)
                 .map(|input| {
@@ -620,13 +627,10 @@ impl Controller {
             (error_squared + dot(&work.g, &work.delta_u) + quadratic_form(&terms.hessian, &work.delta_u)).max(0.0)
         };
 
-        for input in 0..m {
-            let mut planned = work.previous_u[input];
-            let plan = work.u_plan[input..].iter_mut().step_by(m);
-            for (plan, move_) in plan.zip(work.delta_u[input..].iter().step_by(m)) {
-                planned += move_;
-                *plan = planned;
-            }
+        // u(k+i) = u(k+i−1) + Δu(k+i), input by input.
+        for i in 0..moves {
+            let before = if i < m { previous_u[i] } else { work.u_plan[i - m] };
+            work.u_plan[i] = before + work.delta_u[i];
         }
         if !(cost.is_finite() && work.u_plan.iter().all(|value| value.is_finite())) {
             self.qp.discard_last_solve();
@@ -722,7 +726,7 @@ impl Controller {
         let (n, m, p) = (self.n_states, self.n_inputs, self.n_outputs);
         let (moves, predicted) = (self.config.nc * m, self.config.np * p);
         let (aug, rows) = (n + p, self.qp.n_constraints());
-        let plant = 2 * n * n + 2 * n * m + p * n + aug * aug + aug * m;
+        let plant = 2 * n * n + 2 * n * m + 2 * p * n + aug * aug + aug * m;
         let predictions = predicted * aug
             + self.bound_predictions.len() * self.config.np * (n + 1)
             + 2 * predicted * moves
@@ -732,9 +736,9 @@ impl Controller {
         let set_point = moves * p + moves * aug + aug * p + p + aug * aug + moves * moves;
         let dual = rows * rows + 2 * rows * moves + moves * moves;
         // The solver's buffers: Hildreth's four row vectors, or the active set's row
-        // vectors, its (moves+1)² factor and its working sets.
-        let solver = 5 * rows + (moves + 1) * (moves + 1) + 7 * (moves + 1);
-        let workspace = aug + n + 1 + p + m + 3 * predicted + 3 * moves + rows + 2 * n;
+        // vectors and row mask, its (moves+1)² factor and its working sets.
+        let solver = 5 * rows + rows.div_ceil(8) + (moves + 1) * (moves + 1) + 7 * (moves + 1);
+        let workspace = aug + n + 1 + p + 3 * predicted + 3 * moves + rows + 2 * n;
         let words = plant + predictions + set_point + dual + solver + workspace;
         words * std::mem::size_of::<f64>() + CONTROLLER_OVERHEAD_BYTES
     }
@@ -870,6 +874,7 @@ pub(crate) fn check_applied_input(values: &[f64], inputs: usize) -> Result<(), S
 
 /// Output j's share of ‖Rs − F·x_aug‖²_Q̄ for a set point, without the quadratic term
 /// in x_aug: np·q_j·r_j² − 2r_j·(1_jᵀQ̄F)·x_aug.
+#[inline(always)]
 fn set_point_error(terms: &SetPointTerms, set_points: &[f64], x_aug: &[f64], output: usize) -> f64 {
     let r = set_points[output];
     terms.np_q[output] * r * r - 2.0 * r * dot(terms.ones_QF.column(output).as_slice(), x_aug)
