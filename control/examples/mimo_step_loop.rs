@@ -1,0 +1,48 @@
+//! Replays the 4-input, 4-output benchmark's closed loop many times, for a profiler.
+use zmpc_control::{Controller, Reference, SimulatedPlant};
+use zmpc_proto::{SessionConfig, decode_json};
+
+fn main() {
+    let text = br#"{
+        "plant": {"state_space": {"discrete": true,
+            "a": [[1.02, 0.05, 0.0, 0.01], [0.0, 0.95, 0.04, 0.0], [0.02, 0.0, 0.9, 0.05], [0.0, 0.03, 0.0, 0.97]],
+            "b": [[0.10, 0.02, 0.0, 0.0], [0.0, 0.08, 0.02, 0.0], [0.01, 0.0, 0.09, 0.02], [0.0, 0.01, 0.0, 0.1]],
+            "c": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}},
+        "ts": 0.1, "np": 30, "nc": 5, "weights": {"outputs": [1, 1, 2, 2], "du": [0.01, 0.01, 0.02, 0.02]},
+        "constraints": {"u": [[-2, 2], [-2, 2], [-1.5, 1.5], [-1.5, 1.5]], "du": [-0.5, 0.5],
+                        "states": [{"output": 0, "min": -0.2, "max": 1.05}, {"output": 2, "min": -0.6, "max": 0.6}]},
+        "solver": {"kind": "active_set"}}"#;
+    let config: SessionConfig = decode_json(text, usize::MAX).expect("config");
+    let mut controller = Controller::new(&config).expect("valid");
+    let plant = SimulatedPlant::new(&config.plant).expect("valid");
+    let mut inputs = Vec::new();
+    let mut state = vec![0.0; 4];
+    for k in 0..150 {
+        let r: Vec<f64> = [1.0, -0.5, 0.8, 0.3]
+            .iter()
+            .map(|r| if k >= 10 { *r } else { 0.0 })
+            .collect();
+        let u = controller
+            .step(&state, Reference::SetPoints(&r), None)
+            .expect("step")
+            .u
+            .to_vec();
+        inputs.push((state.clone(), r));
+        plant.advance(&mut state, &u, config.ts, 1);
+    }
+    let started = std::time::Instant::now();
+    let (mut iterations, mut steps) = (0, 0);
+    for _ in 0..400 {
+        controller.reset();
+        for (state, r) in &inputs {
+            let output = controller.step(state, Reference::SetPoints(r), None).expect("step");
+            iterations += output.iterations;
+            steps += 1;
+        }
+    }
+    println!(
+        "{:.2} µs per step, {:.2} working-set changes per step",
+        started.elapsed().as_secs_f64() * 1e6 / steps as f64,
+        iterations as f64 / steps as f64
+    );
+}
