@@ -186,3 +186,17 @@ def test_several_inputs_and_outputs_and_a_tune_that_keeps_the_seq(server):
         with pytest.raises(ZmpcError) as refused:
             client.step("py-mimo", [0.25, -0.1, 0.06], 1.0)
         assert refused.value.code == "bad_measurement"
+
+
+def test_fallback_law_of_two_inputs_matches_the_unconstrained_controller(server):
+    config = dict(COUPLED, constraints={})
+    with Client(server.endpoint) as client:
+        info = client.configure("py-law-mimo", config)
+        law = FallbackLaw.from_session_info(info)
+        previous, state = [0.1, -0.2, 0.3], [0.12, -0.15, 0.25]
+        client.step("py-law-mimo", previous, [0.0, 0.0], u_applied=[0.5, 0.1])
+        command = client.step("py-law-mimo", state, [1.0, -0.5], u_applied=[0.5, 0.1])
+    local = law.control(state, previous, [0.5, 0.1], [1.0, -0.5])
+    assert len(local) == 2
+    for a, b in zip(command.u, local):
+        assert abs(a - b) <= 1e-9 * max(1.0, abs(a))
