@@ -31,3 +31,42 @@ async fn paper_scenario_over_query_and_stream_matches_the_in_process_controller(
     }
     within(20.0, server.server.shutdown()).await;
 }
+
+/// A two-input, two-output scenario through the agent: the forces equal the offline
+/// simulation's, the CSV has a column per reference, output, state, input and move,
+/// and the outputs settle at their set-points.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_two_input_two_output_scenario_runs_through_the_agent() {
+    let data = TempDir::new("closed-loop-mimo");
+    let server = start_server(data.path(), None).await;
+    let scenario: zmpc_proto::Scenario = zmpc_proto::decode_json(
+        br#"{"session": {"plant": {"state_space": {"a": [[1.1, 0.2, 0.0], [0.0, 0.8, 0.1], [0.3, 0.0, 0.7]],
+               "b": [[0.5, 0.1], [0.0, 0.4], [0.2, 0.6]], "c": [[1, 0, 0], [0, 0, 1]], "discrete": true}},
+               "weights": {"outputs": [1, 2], "du": [0.05, 0.1]},
+               "constraints": {"u": [[-1.2, 1.2], [-1.5, 1.5]], "du": [-0.4, 0.4]}},
+             "steps": 80, "reference": [[0, [0, 0]], [1, [1.0, -0.5]]], "preview": true}"#,
+        usize::MAX,
+    )
+    .expect("scenario");
+    let options = AgentOptions {
+        deadline: Some(std::time::Duration::from_millis(500)),
+        ..AgentOptions::new(vec![server.endpoint.clone()], "mimo-agent", scenario)
+    };
+    let report = assert_matches_offline(&options).await;
+    let last = report.trajectory.samples.last().expect("samples");
+    assert!(
+        (last.y[0] - 1.0).abs() < 1e-3 && (last.y[1] + 0.5).abs() < 1e-3,
+        "{:?}",
+        last.y
+    );
+    let mut csv = Vec::new();
+    zmpc_agent::write_csv(&report.trajectory, &mut csv).expect("CSV");
+    let header = String::from_utf8(csv)
+        .expect("UTF-8")
+        .lines()
+        .next()
+        .expect("header")
+        .to_string();
+    assert_eq!(header, "k,t,r0,r1,y0,y1,x0,x1,x2,u0,u1,du0,du1,cost,status,iterations");
+    within(20.0, server.server.shutdown()).await;
+}

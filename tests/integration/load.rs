@@ -19,6 +19,7 @@ fn options(endpoint: &str, mode: Mode, echo: bool, low_latency: bool) -> LoadOpt
         echo,
         server_pid: Some(std::process::id()),
         low_latency,
+        config: None,
     }
 }
 
@@ -88,4 +89,38 @@ async fn load_runs_carts_against_the_server_and_the_echo_peer() {
         .await
         .expect("echo task")
         .expect("echo stops cleanly");
+}
+
+/// The load carts drive a session of any plant: two inputs and two outputs here, at its
+/// own rate (ts = 0.1 s), held at its set-points without a fall or an error.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn load_runs_a_two_input_two_output_session() {
+    let data = TempDir::new("load-mimo");
+    let server = start_server(data.path(), None).await;
+    let config: zmpc_proto::SessionConfig = zmpc_proto::decode_json(
+        br#"{"plant": {"state_space": {"a": [[1.1, 0.2, 0.0], [0.0, 0.8, 0.1], [0.3, 0.0, 0.7]],
+             "b": [[0.5, 0.1], [0.0, 0.4], [0.2, 0.6]], "c": [[1, 0, 0], [0, 0, 1]], "discrete": true}},
+             "weights": {"outputs": [1, 2], "du": [0.05, 0.1]}, "constraints": {"u": [[-2, 2], [-2, 2]]}}"#,
+        usize::MAX,
+    )
+    .expect("config");
+    let options = LoadOptions {
+        sessions: 2,
+        config: Some(config),
+        ..options(&server.endpoint, Mode::Stream, false, false)
+    };
+    let report = within(30.0, load::run(&options)).await.expect("load runs");
+    // 2 carts × 10 Hz × 2 s.
+    assert!((36..=44).contains(&report.sent), "sent {}", report.sent);
+    assert!(
+        report.answered * 10 >= report.sent * 9,
+        "answered {} of {}",
+        report.answered,
+        report.sent
+    );
+    assert_eq!((report.errors, report.falls), (0, 0));
+    let status = server.server.registry().status("load-1").expect("configured");
+    assert_eq!(status.info.gains.ky.len(), 2);
+    assert!(status.stats.steps > 0);
+    within(20.0, server.server.shutdown()).await;
 }

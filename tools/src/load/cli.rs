@@ -80,6 +80,10 @@ pub struct LoadArgs {
     /// Also print the reports as one JSON line (prefixed `json `), for scripts.
     #[arg(long)]
     pub json: bool,
+    /// A session config JSON file for every cart instead of the paper's cart at --rate
+    /// (any plant, several inputs and outputs too); its `ts` sets the rate.
+    #[arg(long)]
+    pub config: Option<std::path::PathBuf>,
 }
 
 /// Arguments of `zmpc-load echo`.
@@ -113,7 +117,18 @@ impl LoadArgs {
             self.duration.is_finite() && self.duration > 0.0,
             "--duration must be positive"
         );
+        let config = match &self.config {
+            Some(path) => {
+                let text = std::fs::read(path).map_err(|error| anyhow::anyhow!("{}: {error}", path.display()))?;
+                Some(
+                    zmpc_proto::decode_json(&text, usize::MAX)
+                        .map_err(|error| anyhow::anyhow!("{}: {error}", path.display()))?,
+                )
+            }
+            None => None,
+        };
         Ok(super::LoadOptions {
+            config,
             connect,
             prefix: self.prefix.clone(),
             sessions: self.sessions,

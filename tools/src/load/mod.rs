@@ -48,6 +48,9 @@ pub struct LoadOptions {
     pub server_pid: Option<u32>,
     /// Zenoh's low-latency transport with QoS off.
     pub low_latency: bool,
+    /// The carts' session config instead of [`load_config`] at `rate_hz`: any plant,
+    /// with several inputs and outputs too; its `ts` sets the rate.
+    pub config: Option<SessionConfig>,
 }
 
 /// The controller configuration of the load carts at `rate_hz`.
@@ -206,7 +209,7 @@ struct CartStats {
 
 /// Runs the load and returns its report.
 pub async fn run(options: &LoadOptions) -> Result<LoadReport, ClientError> {
-    let config = load_config(options.rate_hz);
+    let config = options.config.clone().unwrap_or_else(|| load_config(options.rate_hz));
     let ts = config.ts;
     let deadline = Duration::from_secs_f64(0.5 * ts);
     let client = Client::builder()
@@ -257,6 +260,7 @@ pub async fn run(options: &LoadOptions) -> Result<LoadReport, ClientError> {
             plant: SimulatedPlant::new(&config.plant).map_err(config_error)?,
             ts,
             outputs: info.config.plant.n_outputs(),
+            start: Cart::start(&config.plant),
             counts_falls: !options.echo,
         };
         carts.push(tokio::spawn(cart.run(started + phase, end)));
@@ -298,20 +302,45 @@ struct Cart {
     ts: f64,
     /// The session's number of outputs p (references are held at 0).
     outputs: usize,
+    /// The state the cart starts from, and is set back to after a fall.
+    start: Vec<f64>,
     /// Whether a fall means anything: not against the echo peer's canned forces.
     counts_falls: bool,
 }
 
 impl Cart {
-    /// The state the cart starts from, and is set back to after a fall.
+    /// The state the paper's cart starts from, and is set back to after a fall.
     const TILTED: [f64; 4] = [0.0, 0.0, 0.05, 0.0];
+
+    /// A state beyond which another plant counts as fallen (diverged).
+    const DIVERGED: f64 = 1e3;
+
+    /// The start: the tilted pendulum for the cart, every state at 0.05 otherwise.
+    fn start(plant: &zmpc_proto::Plant) -> Vec<f64> {
+        match plant {
+            zmpc_proto::Plant::CartPendulum(_) => Self::TILTED.to_vec(),
+            zmpc_proto::Plant::StateSpace(_) => vec![0.05; plant.n_states()],
+        }
+    }
+
+    /// Whether `state` is a fall: the pendulum past [`FALL_ANGLE`], another plant past
+    /// [`Cart::DIVERGED`], or a non-finite state.
+    fn fallen(&self, state: &[f64]) -> bool {
+        let cart = self.start.len() == 4 && self.start == Self::TILTED;
+        !state.iter().all(|value| value.is_finite())
+            || if cart {
+                state[2].abs() >= FALL_ANGLE
+            } else {
+                state.iter().any(|value| value.abs() >= Self::DIVERGED)
+            }
+    }
 
     /// Runs at the rate from `first_tick` until `end`.
     async fn run(mut self, first_tick: Instant, end: Instant) -> CartStats {
         let mut stats = CartStats::default();
         let ts = self.ts;
         let schedule = ReferenceSchedule::new(&[], ts, self.outputs);
-        let mut state = Self::TILTED.to_vec();
+        let mut state = self.start.clone();
         let mut ticks = tokio::time::interval_at(first_tick, Duration::from_secs_f64(ts));
         ticks.set_missed_tick_behavior(MissedTickBehavior::Skip);
         // The policy's clock, in seconds since the first tick.
@@ -342,9 +371,9 @@ impl Cart {
                 }
             }
             self.plant.advance(&mut state, self.policy.force(), ts, 4);
-            if !(state.iter().all(|value| value.is_finite()) && state[2].abs() < FALL_ANGLE) {
+            if self.fallen(&state) {
                 stats.falls += u64::from(self.counts_falls);
-                state = Self::TILTED.to_vec();
+                state.clone_from(&self.start);
             }
             k += 1;
         }
