@@ -74,10 +74,11 @@ impl Plant {
         }
     }
 
-    /// Whether the force can change within a period (a simulator), or only once per
-    /// period (a bridge: one force line per state line).
+    /// Whether the force can change within a period (a continuous simulator), or only
+    /// once per period (a bridge: one force line per state line; a discrete plant,
+    /// which advances by whole samples).
     pub fn holds_partial_periods(&self) -> bool {
-        matches!(self, Plant::Simulated { .. })
+        matches!(self, Plant::Simulated { plant, .. } if !plant.is_discrete())
     }
 
     /// Advances a simulator by `dt` seconds (at most one period) under `u`, keeping its

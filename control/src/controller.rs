@@ -628,9 +628,9 @@ impl Controller {
         };
 
         // u(k+i) = u(k+i−1) + Δu(k+i), input by input.
-        for i in 0..moves {
+        for (i, move_) in work.delta_u.iter().enumerate() {
             let before = if i < m { previous_u[i] } else { work.u_plan[i - m] };
-            work.u_plan[i] = before + work.delta_u[i];
+            work.u_plan[i] = before + move_;
         }
         if !(cost.is_finite() && work.u_plan.iter().all(|value| value.is_finite())) {
             self.qp.discard_last_solve();

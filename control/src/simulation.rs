@@ -60,6 +60,12 @@ impl SimulatedPlant {
         }
     }
 
+    /// Whether the plant is discrete: it advances by whole samples only, so that a
+    /// caller changing the inputs within a sample cannot integrate it in between.
+    pub fn is_discrete(&self) -> bool {
+        matches!(self, SimulatedPlant::Discrete { .. })
+    }
+
     /// Number of inputs m.
     pub fn n_inputs(&self) -> usize {
         match self {

@@ -91,6 +91,11 @@ pub struct CellArgs {
     /// Seeded runs per policy.
     #[arg(long, default_value_t = 100)]
     pub runs: u64,
+    /// A session config JSON file to study instead of the paper's cart at --ts: any
+    /// plant, several inputs and outputs too (its ts replaces --ts; the step is on its
+    /// first output, and a plant other than the cart "falls" when a state passes 1e3).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
 }
 
 /// The transport a proxy forwards.
@@ -239,17 +244,28 @@ fn run_cell(args: &CellArgs) -> anyhow::Result<()> {
         "--ts must be in (0, 10] s"
     );
     anyhow::ensure!((0.0..=100.0).contains(&args.loss), "--loss must be in [0, 100] %");
+    let session = match &args.config {
+        Some(path) => Some(
+            zmpc_proto::decode_json(&std::fs::read(path)?, usize::MAX)
+                .map_err(|error| anyhow::anyhow!("{}: {error}", path.display()))?,
+        ),
+        None => None,
+    };
+    // A session's own period replaces --ts.
+    let ts = session
+        .as_ref()
+        .map_or(args.ts, |session: &zmpc_proto::SessionConfig| session.ts);
     let outage = match (args.outage_samples, args.server_outage) {
         (Some(_), Some(_)) => anyhow::bail!("give --outage-samples or --server-outage, not both"),
         (Some(samples), None) => OutageClass::Link {
-            duration: samples * args.ts,
+            duration: samples * ts,
             count: matrix::LINK_OUTAGES_PER_RUN,
         },
         (None, Some(duration)) => OutageClass::Server { duration },
         (None, None) => OutageClass::None,
     };
     let cell = Cell {
-        ts: args.ts,
+        ts,
         conditions: Conditions {
             round_trip: milliseconds(args.rtt_ms, "--rtt-ms")?.as_secs_f64(),
             jitter_fraction: matrix::JITTER_FRACTION,
@@ -257,7 +273,11 @@ fn run_cell(args: &CellArgs) -> anyhow::Result<()> {
             outage,
         },
     };
-    let result = matrix::run_cell(&cell, &Variant::ALL, args.runs, &Task::default())?;
+    let task = Task {
+        session,
+        ..Task::default()
+    };
+    let result = matrix::run_cell(&cell, &Variant::ALL, args.runs, &task)?;
     println!("{}", matrix::markdown_tables(&[result]));
     Ok(())
 }

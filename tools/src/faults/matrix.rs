@@ -93,10 +93,10 @@ impl Variant {
     }
 
     /// The session configuration at period `ts`.
-    pub fn config(&self, ts: f64) -> SessionConfig {
-        let mut config = load_config(1.0 / ts);
+    pub fn config(&self, ts: f64, session: Option<&SessionConfig>) -> SessionConfig {
+        let mut config = session.cloned().unwrap_or_else(|| load_config(1.0 / ts));
         if self.long_plan {
-            config.nc = (2 * config.nc).max(10);
+            config.nc = (2 * config.nc).max(10).min(config.np);
         }
         config
     }
@@ -233,7 +233,7 @@ pub fn run_matrix(
 pub fn run_cell(cell: &Cell, variants: &[Variant], runs: u64, task: &Task) -> Result<CellResult, ConfigError> {
     let mut aggregates = Vec::with_capacity(variants.len());
     for variant in variants {
-        let controller = Controller::new(&variant.config(cell.ts))?;
+        let controller = Controller::new(&variant.config(cell.ts, task.session.as_ref()))?;
         let info = controller.info("fault-study");
         let outcomes = (1..=runs)
             .map(|seed| sim::run(&info, &controller, variant.policy, cell.conditions, task, seed))
@@ -297,4 +297,66 @@ pub fn markdown_tables(results: &[CellResult]) -> String {
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::faults::network::OutageClass;
+    use crate::faults::sim::Task;
+
+    /// The study runs a session of any continuous plant: a 2-input, 2-output one with
+    /// an unstable mode stays up and tracks over a clean link, and with a tenth of the
+    /// messages lost it falls back without falling. A discrete plant is refused.
+    #[test]
+    fn a_two_input_two_output_session_is_studied_too() {
+        let session: SessionConfig = zmpc_proto::decode_json(
+            br#"{"plant": {"state_space": {"a": [[0.5, 1.0, 0.0], [0.0, -1.0, 0.5], [1.0, 0.0, -2.0]],
+                 "b": [[1.0, 0.2], [0.0, 1.0], [0.3, 1.0]], "c": [[1, 0, 0], [0, 0, 1]]}},
+                 "weights": {"outputs": [1, 2], "du": [0.05, 0.1]}, "constraints": {"u": [[-5, 5], [-5, 5]]}}"#,
+            usize::MAX,
+        )
+        .expect("config");
+        let task = Task {
+            duration: 5.0,
+            session: Some(session),
+            ..Task::default()
+        };
+        for (loss, fallbacks_expected) in [(0.0, false), (0.1, true)] {
+            let cell = Cell {
+                ts: 0.1,
+                conditions: Conditions {
+                    round_trip: 0.005,
+                    jitter_fraction: JITTER_FRACTION,
+                    loss,
+                    outage: OutageClass::None,
+                },
+            };
+            let result = run_cell(&cell, &[Variant::plain(Policy::TwoStage)], 10, &task).expect("runs");
+            let aggregate = result.variants[0].1;
+            assert_eq!(aggregate.falls, 0, "loss {loss}");
+            assert!(
+                aggregate.tracking_rms.is_some_and(|rms| rms < 0.5),
+                "loss {loss}: {aggregate:?}"
+            );
+            let fallbacks = aggregate.sources[1] + aggregate.sources[2];
+            assert_eq!(fallbacks > 0, fallbacks_expected, "loss {loss}: {aggregate:?}");
+        }
+        let mut discrete = task.clone();
+        if let Some(zmpc_proto::Plant::StateSpace(model)) = discrete.session.as_mut().map(|session| &mut session.plant)
+        {
+            model.discrete = true;
+        }
+        let cell = Cell {
+            ts: 0.1,
+            conditions: Conditions {
+                round_trip: 0.005,
+                jitter_fraction: JITTER_FRACTION,
+                loss: 0.0,
+                outage: OutageClass::None,
+            },
+        };
+        let refused = run_cell(&cell, &[Variant::plain(Policy::TwoStage)], 1, &discrete).expect_err("discrete");
+        assert!(refused.to_string().contains("continuous-time"), "{refused}");
+    }
 }

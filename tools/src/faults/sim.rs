@@ -1,4 +1,5 @@
-//! One closed-loop run in simulated time: the nonlinear cart (5)–(6), the edge policy,
+//! One closed-loop run in simulated time: the nonlinear cart (5)–(6) (or the session's
+//! own plant, with any number of inputs and outputs), the edge policy,
 //! the modelled network and the server's controller with the server's seq rules, as
 //! discrete events. Forces change exactly when the policy says (a Command's arrival, a
 //! deadline or a sample instant) and the plant is integrated by RK4 in between.
@@ -8,7 +9,7 @@ use std::collections::BinaryHeap;
 
 use zmpc_client::{EdgePolicy, Policy, Source};
 use zmpc_control::{ConfigError, Controller, FALL_ANGLE, ReferenceSchedule, SessionController, SimulatedPlant};
-use zmpc_proto::{Command, Measurement, SessionInfo, SetPointChange};
+use zmpc_proto::{Command, Measurement, Plant, SessionInfo, SetPointChange};
 
 use super::network::{Conditions, NetworkModel};
 use super::rng::{Draws, Stream};
@@ -25,10 +26,14 @@ pub struct Task {
     pub step_at: f64,
     /// The step, in metres.
     pub step: f64,
-    /// Standard deviation of the measurement noise on each state.
+    /// Standard deviation of the measurement noise on each of the first four states
+    /// (the cart's); any further states are measured without noise.
     pub noise: [f64; 4],
     /// RK4 steps per sample.
     pub substeps: usize,
+    /// The session studied instead of the paper's cart at the cell's rate: any plant,
+    /// with several inputs and outputs too; its own `ts` then sets the rate.
+    pub session: Option<zmpc_proto::SessionConfig>,
 }
 
 impl Default for Task {
@@ -40,6 +45,7 @@ impl Default for Task {
             step: 1.0,
             noise: [0.001, 0.005, 0.001, 0.005],
             substeps: 10,
+            session: None,
         }
     }
 }
@@ -47,11 +53,12 @@ impl Default for Task {
 /// The figures of one run.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct RunOutcome {
-    /// When the pendulum fell or the cart left the track, if it did.
+    /// When the pendulum fell or the cart left the track (another plant: diverged), if
+    /// it did.
     pub fell_at: Option<f64>,
-    /// Largest |θ| seen, in rad.
+    /// Largest |θ| seen, in rad (0 for a plant other than the cart).
     pub max_abs_theta: f64,
-    /// RMS of r − x over the samples, in m.
+    /// RMS of r − y over the samples, y the first output, in its unit.
     pub tracking_rms: f64,
     /// Samples whose force came from: the controller, the plan, the gain law, held.
     pub sources: [usize; 4],
@@ -136,6 +143,21 @@ pub fn run(
 ) -> Result<RunOutcome, ConfigError> {
     let ts = info.config.ts;
     let plant = SimulatedPlant::new(&info.config.plant)?;
+    if plant.is_discrete() {
+        // Forces change between samples here; a discrete model cannot be integrated there.
+        return Err(ConfigError::field(
+            "plant.state_space.discrete",
+            "the fault study integrates the plant between events; give the continuous-time model",
+        ));
+    }
+    let cart = matches!(info.config.plant, Plant::CartPendulum(_));
+    // y_0 = c_0·x, the output the step is on.
+    let output_row: Vec<f64> = zmpc_control::plant::linear_model(&info.config.plant)?
+        .c
+        .row(0)
+        .iter()
+        .copied()
+        .collect();
     let mut edge = EdgePolicy::new(policy, info, None, false, task.substeps)?;
     let draws = Draws::new(seed);
     let network = NetworkModel::new(conditions, draws, task.step_at, task.duration);
@@ -170,8 +192,10 @@ pub fn run(
             let substeps = ((now - t_plant) / h).ceil().max(1.0) as usize;
             plant.advance(&mut state, edge.force(), now - t_plant, substeps);
             t_plant = now;
-            outcome.max_abs_theta = outcome.max_abs_theta.max(state[2].abs());
-            if has_fallen(&state) {
+            if cart {
+                outcome.max_abs_theta = outcome.max_abs_theta.max(state[2].abs());
+            }
+            if has_fallen(&info.config.plant, &state) {
                 outcome.fell_at = Some(now);
                 break;
             }
@@ -185,9 +209,11 @@ pub fn run(
                     break;
                 }
                 let r = schedule.value_at(k as f64 * ts)[0];
-                squared_error += (r - state[0]).powi(2);
+                let y: f64 = output_row.iter().zip(&state).map(|(c, x)| c * x).sum();
+                squared_error += (r - y).powi(2);
                 for (i, value) in measured.iter_mut().enumerate() {
-                    *value = state[i] + task.noise[i] * draws.normal(Stream::Noise, 4 * k + i as u64);
+                    let sigma = task.noise.get(i).copied().unwrap_or(0.0);
+                    *value = state[i] + sigma * draws.normal(Stream::Noise, 4 * k + i as u64);
                 }
                 let action = edge.on_sample(k, now, &measured, &schedule);
                 if let Some(deadline) = action.deadline {
@@ -230,7 +256,16 @@ fn count(sources: &mut [usize; 4], source: Source) {
     sources[source.slot()] += 1;
 }
 
-/// Whether the cart-pendulum in `state` (x, ẋ, θ, θ̇) has fallen or left the track.
-pub fn has_fallen(state: &[f64]) -> bool {
-    state[2].abs() > FALL_ANGLE || state[0].abs() > TRACK_HALF_LENGTH || !state[2].is_finite()
+/// Whether the cart-pendulum in `state` (x, ẋ, θ, θ̇) has fallen or left the track;
+/// for another plant, whether a state diverged past [`DIVERGED`] or is not finite.
+pub fn has_fallen(plant: &Plant, state: &[f64]) -> bool {
+    match plant {
+        Plant::CartPendulum(_) => {
+            state[2].abs() > FALL_ANGLE || state[0].abs() > TRACK_HALF_LENGTH || !state[2].is_finite()
+        }
+        Plant::StateSpace(_) => state.iter().any(|value| !value.is_finite() || value.abs() > DIVERGED),
+    }
 }
+
+/// A state of a plant other than the cart beyond which a run counts as fallen.
+pub const DIVERGED: f64 = 1e3;

@@ -62,16 +62,22 @@ pub struct RealRun {
 
 /// The agent's scenario for `task` at the cell's period, on `variant`'s session.
 pub fn scenario(cell: &Cell, variant: Variant, task: &Task) -> Scenario {
+    let session = variant.config(cell.ts, task.session.as_ref());
     Scenario {
-        session: variant.config(cell.ts),
         x0: None,
-        steps: (task.duration / cell.ts).round() as usize,
+        steps: (task.duration / session.ts).round() as usize,
         substeps: task.substeps,
-        reference: vec![
-            SetPointChange::scalar(0.0, 0.0),
-            SetPointChange::scalar(task.step_at, task.step),
-        ],
+        // The step on the first output; any others are held at 0.
+        reference: [(0.0, 0.0), (task.step_at, task.step)]
+            .into_iter()
+            .map(|(t_from, first)| {
+                let mut value = vec![0.0; session.plant.n_outputs()];
+                value[0] = first;
+                SetPointChange { t_from, value }
+            })
+            .collect(),
         preview: false,
+        session,
     }
 }
 
@@ -105,13 +111,15 @@ pub fn fault_spec(cell: &Cell, task: &Task, seed: u64) -> Result<FaultSpec, Vali
 
 /// What a real trajectory comes to, counted as the model counts its runs: up to the
 /// sample at which it fell, if it did.
-pub fn outcome_of(trajectory: &Trajectory) -> RunOutcome {
+pub fn outcome_of(trajectory: &Trajectory, plant: &zmpc_proto::Plant) -> RunOutcome {
     let mut outcome = RunOutcome::default();
     let mut squared_error = 0.0;
     let mut counted = 0;
     for sample in &trajectory.samples {
-        outcome.max_abs_theta = outcome.max_abs_theta.max(sample.state[2].abs());
-        if has_fallen(&sample.state) {
+        if matches!(plant, zmpc_proto::Plant::CartPendulum(_)) {
+            outcome.max_abs_theta = outcome.max_abs_theta.max(sample.state[2].abs());
+        }
+        if has_fallen(plant, &sample.state) {
             outcome.fell_at = Some(sample.t);
             break;
         }
@@ -156,12 +164,13 @@ pub async fn real_run(
         loop_started: Some(loop_started),
         ..AgentOptions::new(vec![format!("udp/{listen}")], session, scenario(cell, variant, task))
     };
+    let plant = options.scenario.session.plant.clone();
     let report = zmpc_agent::run(&options).await;
     let _ = stop.send(true);
     let counts = proxy.await.map_err(|join| std::io::Error::other(join.to_string()))??;
     let report = report?;
     Ok(RealRun {
-        outcome: outcome_of(&report.trajectory),
+        outcome: outcome_of(&report.trajectory, &plant),
         round_trip_p50_ms: report.round_trip_us(0.5).map(|us| us / 1e3),
         proxy: counts,
     })
