@@ -208,8 +208,6 @@ struct Workspace {
     x_aug: Vec<f64>,
     /// [Δx(k); v_s(k)] for one bounded state or output.
     x_aug_bound: Vec<f64>,
-    /// The set-points r(k) (p).
-    set_points: Vec<f64>,
     /// Rs − F·x_aug (np·p), then the residual Rs − Y.
     tracking_error: Vec<f64>,
     /// F·x_aug or F_s·x_aug_bound (np·p).
@@ -445,7 +443,6 @@ impl Controller {
                 scratch_state: vec![0.0; n],
                 x_aug: vec![0.0; n_aug],
                 x_aug_bound: vec![0.0; n + 1],
-                set_points: vec![0.0; p],
                 tracking_error: vec![0.0; np * p],
                 free_response: vec![0.0; np * p],
                 forced_response: vec![0.0; np * p],
@@ -520,26 +517,22 @@ impl Controller {
         }
 
         // The reference: the set-points r(k), or Rs − F·x_aug for a preview.
-        let preview = match reference {
-            Reference::SetPoint(r) => {
-                work.set_points[0] = r;
-                false
-            }
-            Reference::SetPoints(values) => {
-                work.set_points.copy_from_slice(values);
-                false
-            }
+        // `set_points` is empty for a preview.
+        let set_points: &[f64] = match &reference {
+            Reference::SetPoint(r) => std::slice::from_ref(r),
+            Reference::SetPoints(values) => values,
             Reference::Preview(values) => {
                 work.tracking_error.copy_from_slice(values);
-                true
+                &[]
             }
             Reference::PreviewRows(rows) => {
-                for (sample, row) in work.tracking_error.chunks_exact_mut(p).zip(rows) {
+                for (sample, row) in work.tracking_error.chunks_exact_mut(p).zip(rows.iter()) {
                     sample.copy_from_slice(row);
                 }
-                true
+                &[]
             }
         };
+        let preview = set_points.is_empty();
 
         // g = −2ΦᵀQ̄(Rs − F·x_aug).
         if preview {
@@ -550,7 +543,7 @@ impl Controller {
             multiply(&self.minus_two_qphi_t, &work.tracking_error, &mut work.g);
         } else {
             multiply(&self.set_point.G_x, &work.x_aug, &mut work.g);
-            for (output, r) in work.set_points.iter().enumerate() {
+            for (output, r) in set_points.iter().enumerate() {
                 for (g, g_r) in work.g.iter_mut().zip(self.set_point.g_r.column(output).as_slice()) {
                     *g += r * g_r;
                 }
@@ -619,10 +612,9 @@ impl Controller {
             // Expanded: ‖e‖²_Q̄ + gᵀΔU + ΔUᵀ(ΦᵀQ̄Φ + R̄)ΔU with e = Rs − F·x_aug. J is a
             // sum of squares; the clamp only removes rounding below zero.
             let terms = &self.set_point;
-            let set_point_terms = (1..p).fold(
-                set_point_error(terms, &work.set_points, &work.x_aug, 0),
-                |sum, output| sum + set_point_error(terms, &work.set_points, &work.x_aug, output),
-            );
+            let set_point_terms = (1..p).fold(set_point_error(terms, set_points, &work.x_aug, 0), |sum, output| {
+                sum + set_point_error(terms, set_points, &work.x_aug, output)
+            });
             let error_squared = set_point_terms + quadratic_form(&terms.FtQF, &work.x_aug);
             (error_squared + dot(&work.g, &work.delta_u) + quadratic_form(&terms.hessian, &work.delta_u)).max(0.0)
         };
@@ -738,7 +730,7 @@ impl Controller {
         // The solver's buffers: Hildreth's four row vectors, or the active set's row
         // vectors and row mask, its (moves+1)² factor and its working sets.
         let solver = 5 * rows + rows.div_ceil(8) + (moves + 1) * (moves + 1) + 7 * (moves + 1);
-        let workspace = aug + n + 1 + p + 3 * predicted + 3 * moves + rows + 2 * n;
+        let workspace = aug + n + 1 + 3 * predicted + 3 * moves + rows + 2 * n;
         let words = plant + predictions + set_point + dual + solver + workspace;
         words * std::mem::size_of::<f64>() + CONTROLLER_OVERHEAD_BYTES
     }
