@@ -478,7 +478,6 @@ impl From<Bounds> for InputBounds {
 
 /// A bound min ≤ v ≤ max over the prediction horizon, on a plant state
 /// (`{"index": i, …}`) or on an output (`{"output": j, …}`).
-#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(try_from = "StateBoundFields", into = "StateBoundFields")]
 pub struct StateBound {
@@ -511,7 +510,6 @@ impl StateBound {
 }
 
 /// What a [`StateBound`] bounds.
-#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum BoundTarget {
     /// Plant state `index` (0 = x, 2 = θ for the cart-pendulum).
@@ -521,16 +519,31 @@ pub enum BoundTarget {
 }
 
 /// The wire form of a [`StateBound`]: exactly one of `index` and `output`.
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, Copy, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct StateBoundFields {
+    /// A plant state's index (0 = x, 2 = θ for the cart-pendulum); or give `output`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     index: Option<usize>,
+    /// An output's index; or give `index`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     output: Option<usize>,
+    /// Lower bound, in the bounded value's unit.
     min: f64,
+    /// Upper bound, in the bounded value's unit.
     max: f64,
 }
+
+#[cfg(feature = "openapi")]
+impl utoipa::PartialSchema for StateBound {
+    fn schema() -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
+        <StateBoundFields as utoipa::PartialSchema>::schema()
+    }
+}
+
+#[cfg(feature = "openapi")]
+impl utoipa::ToSchema for StateBound {}
 
 impl TryFrom<StateBoundFields> for StateBound {
     type Error = &'static str;
