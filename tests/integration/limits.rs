@@ -19,7 +19,18 @@ async fn quotas_and_step_rates_are_refused_with_their_codes() {
     let config = server_config(
         port,
         data.path(),
-        &["--max-sessions", "2", "--step-burst", "2", "--session-memory-mib", "8"],
+        // 1/ts = 10 steps per second: a step's debt takes 100 ms to repay, far longer
+        // than the few requests below take even on a loaded machine.
+        &[
+            "--max-sessions",
+            "2",
+            "--step-burst",
+            "2",
+            "--step-rate-factor",
+            "1",
+            "--session-memory-mib",
+            "8",
+        ],
         None,
     );
     let server = within(20.0, RunningServer::start(&config)).await.expect("starts");
@@ -106,8 +117,8 @@ async fn quotas_and_step_rates_are_refused_with_their_codes() {
     assert_eq!(status, 200);
     let (status, _) = http(address, "POST", "/api/v1/sessions/a/step", Some(&measurement(1)), None).await;
     assert_eq!(status, 429, "the burst is not refilled by a PUT");
-    // At 10/ts = 100 steps per second, one is admitted again within 10 ms.
-    tokio::time::sleep(std::time::Duration::from_millis(30)).await;
+    // At 1/ts = 10 steps per second, one is admitted again within 100 ms.
+    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
     let (status, body) = http(address, "POST", "/api/v1/sessions/a/step", Some(&measurement(1)), None).await;
     assert_eq!(status, 200, "{}", String::from_utf8_lossy(&body));
 

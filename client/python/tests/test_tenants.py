@@ -16,7 +16,10 @@ DEPLOY = ROOT / "deploy"
 
 
 def test_quota_and_step_rate_arrive_as_zmpc_errors(binaries, tmp_path):
-    server = Server(binaries["server"], tmp_path / "data", ["--max-sessions", "1", "--step-burst", "2"])
+    # 1/ts = 10 steps per second: a step's debt takes 100 ms to repay, far longer than
+    # four steps take even on a loaded machine.
+    flags = ["--max-sessions", "1", "--step-burst", "2", "--step-rate-factor", "1"]
+    server = Server(binaries["server"], tmp_path / "data", flags)
     try:
         with Client(server.endpoint) as client:
             client.configure("py-a", {})
