@@ -6,36 +6,14 @@
 
 mod common;
 
-use common::ClarabelQp;
-use nalgebra::{DMatrix, DVector};
+use common::{ClarabelQp, assert_close, numbers, row_major};
+use nalgebra::DVector;
 use serde_json::Value;
 use zmpc_control::{Controller, Reference, SessionController, SimulatedPlant, SolveStatus};
 use zmpc_proto::{Measurement, SessionConfig, SessionTune, decode_json};
 
 fn reference() -> Value {
     serde_json::from_str(include_str!("../../tests/reference/mimo_reference.json")).expect("reference JSON")
-}
-
-fn numbers(value: &Value) -> Vec<f64> {
-    match value {
-        Value::Array(items) => items.iter().flat_map(numbers).collect(),
-        Value::Number(number) => vec![number.as_f64().expect("f64")],
-        other => panic!("not a number: {other}"),
-    }
-}
-
-fn assert_close(name: &str, actual: &[f64], expected: &[f64], tolerance: f64) {
-    assert_eq!(actual.len(), expected.len(), "{name}: length");
-    for (i, (a, b)) in actual.iter().zip(expected).enumerate() {
-        assert!(
-            (a - b).abs() <= tolerance * b.abs().max(1.0),
-            "{name}[{i}]: {a} vs {b} (tolerance {tolerance})"
-        );
-    }
-}
-
-fn row_major(matrix: &DMatrix<f64>) -> Vec<f64> {
-    matrix.transpose().iter().copied().collect()
 }
 
 fn config_of(case: &Value) -> SessionConfig {

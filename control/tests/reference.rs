@@ -2,36 +2,15 @@
 //! `tests/reference/derive_reference.py` (numpy and scipy; see that script for how each
 //! quantity is derived differently from the Rust code).
 
-use nalgebra::DMatrix;
+mod common;
+
+use common::{assert_close, numbers, row_major};
 use serde_json::Value;
 use zmpc_control::{Controller, Reference, SolveStatus};
 use zmpc_proto::{Constraints, SessionConfig, decode_json};
 
 fn reference() -> Value {
     serde_json::from_str(include_str!("../../tests/reference/paper_reference.json")).expect("reference JSON")
-}
-
-fn numbers(value: &Value) -> Vec<f64> {
-    match value {
-        Value::Array(items) => items.iter().flat_map(numbers).collect(),
-        Value::Number(number) => vec![number.as_f64().expect("f64")],
-        other => panic!("not a number: {other}"),
-    }
-}
-
-/// Asserts |a − b| ≤ tolerance·max(1, |b|) element-wise.
-fn assert_close(name: &str, actual: &[f64], expected: &[f64], tolerance: f64) {
-    assert_eq!(actual.len(), expected.len(), "{name}: length");
-    for (i, (a, b)) in actual.iter().zip(expected).enumerate() {
-        assert!(
-            (a - b).abs() <= tolerance * b.abs().max(1.0),
-            "{name}[{i}]: {a} vs {b} (tolerance {tolerance})"
-        );
-    }
-}
-
-fn row_major(matrix: &DMatrix<f64>) -> Vec<f64> {
-    matrix.transpose().iter().copied().collect()
 }
 
 fn unconstrained_paper() -> SessionConfig {

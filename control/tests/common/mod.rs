@@ -1,5 +1,6 @@
 //! Helpers shared by the control core's tests and benchmark: a second QP solver
-//! (Clarabel, interior point) and a small seeded random generator.
+//! (Clarabel, interior point), a small seeded random generator, and the comparisons
+//! with the numpy references.
 #![allow(dead_code, non_snake_case)]
 
 use clarabel::algebra::CscMatrix;
@@ -68,4 +69,29 @@ impl Random {
     pub fn vector(&mut self, len: usize) -> Vec<f64> {
         (0..len).map(|_| self.uniform()).collect()
     }
+}
+
+/// Every number of a JSON value (nested arrays flattened, in order).
+pub fn numbers(value: &serde_json::Value) -> Vec<f64> {
+    match value {
+        serde_json::Value::Array(items) => items.iter().flat_map(numbers).collect(),
+        serde_json::Value::Number(number) => vec![number.as_f64().expect("f64")],
+        other => panic!("not a number: {other}"),
+    }
+}
+
+/// Asserts |a − b| ≤ tolerance·max(1, |b|) element-wise.
+pub fn assert_close(name: &str, actual: &[f64], expected: &[f64], tolerance: f64) {
+    assert_eq!(actual.len(), expected.len(), "{name}: length");
+    for (i, (a, b)) in actual.iter().zip(expected).enumerate() {
+        assert!(
+            (a - b).abs() <= tolerance * b.abs().max(1.0),
+            "{name}[{i}]: {a} vs {b} (tolerance {tolerance})"
+        );
+    }
+}
+
+/// A matrix's entries row by row, as numpy writes them.
+pub fn row_major(matrix: &DMatrix<f64>) -> Vec<f64> {
+    matrix.transpose().iter().copied().collect()
 }
