@@ -34,17 +34,10 @@ struct Case {
 }
 
 /// A discrete 4-state plant with 4 coupled inputs and 4 outputs, one mode unstable,
-/// with every kind of bound: per-input u, Δu, and bounds on two outputs.
+/// with every kind of bound: per-input u, Δu, and bounds on two outputs
+/// (`four_by_four.json`, which the example `mimo_step_loop` profiles too).
 fn four_by_four() -> SessionConfig {
-    let text = br#"{
-        "plant": {"state_space": {"discrete": true,
-            "a": [[1.02, 0.05, 0.0, 0.01], [0.0, 0.95, 0.04, 0.0], [0.02, 0.0, 0.9, 0.05], [0.0, 0.03, 0.0, 0.97]],
-            "b": [[0.10, 0.02, 0.0, 0.0], [0.0, 0.08, 0.02, 0.0], [0.01, 0.0, 0.09, 0.02], [0.0, 0.01, 0.0, 0.1]],
-            "c": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}},
-        "ts": 0.1, "np": 30, "nc": 5, "weights": {"outputs": [1, 1, 2, 2], "du": [0.01, 0.01, 0.02, 0.02]},
-        "constraints": {"u": [[-2, 2], [-2, 2], [-1.5, 1.5], [-1.5, 1.5]], "du": [-0.5, 0.5],
-                        "states": [{"output": 0, "min": -0.2, "max": 1.05}, {"output": 2, "min": -0.6, "max": 0.6}]},
-        "solver": {"kind": "active_set"}}"#;
+    let text = include_bytes!("four_by_four.json");
     decode_json(text, usize::MAX).expect("the 4×4 benchmark config")
 }
 

@@ -3,15 +3,7 @@ use zmpc_control::{Controller, Reference, SimulatedPlant};
 use zmpc_proto::{SessionConfig, decode_json};
 
 fn main() {
-    let text = br#"{
-        "plant": {"state_space": {"discrete": true,
-            "a": [[1.02, 0.05, 0.0, 0.01], [0.0, 0.95, 0.04, 0.0], [0.02, 0.0, 0.9, 0.05], [0.0, 0.03, 0.0, 0.97]],
-            "b": [[0.10, 0.02, 0.0, 0.0], [0.0, 0.08, 0.02, 0.0], [0.01, 0.0, 0.09, 0.02], [0.0, 0.01, 0.0, 0.1]],
-            "c": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}},
-        "ts": 0.1, "np": 30, "nc": 5, "weights": {"outputs": [1, 1, 2, 2], "du": [0.01, 0.01, 0.02, 0.02]},
-        "constraints": {"u": [[-2, 2], [-2, 2], [-1.5, 1.5], [-1.5, 1.5]], "du": [-0.5, 0.5],
-                        "states": [{"output": 0, "min": -0.2, "max": 1.05}, {"output": 2, "min": -0.6, "max": 0.6}]},
-        "solver": {"kind": "active_set"}}"#;
+    let text = include_bytes!("../benches/four_by_four.json");
     let config: SessionConfig = decode_json(text, usize::MAX).expect("config");
     let mut controller = Controller::new(&config).expect("valid");
     let plant = SimulatedPlant::new(&config.plant).expect("valid");
