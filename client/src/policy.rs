@@ -344,6 +344,7 @@ impl EdgePolicy {
                 seq,
                 t: Some(target as f64 * self.ts),
                 state: state_sent,
+                measured: None,
                 reference,
                 u_applied,
                 lead,
@@ -487,6 +488,8 @@ mod tests {
             active: Vec::new(),
             violation: 0.0,
             solve_ns: 0,
+            state_estimate: None,
+            slack: None,
         }
     }
 

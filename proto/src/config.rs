@@ -53,6 +53,10 @@ pub struct SessionConfig {
     /// Settings of Hildreth's QP solver.
     #[serde(default)]
     pub solver: SolverSettings,
+    /// A state estimator at the server, for an edge that measures only some states.
+    /// Absent: every Measurement carries the full state.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub estimator: Option<EstimatorConfig>,
 }
 
 impl Default for SessionConfig {
@@ -66,6 +70,7 @@ impl Default for SessionConfig {
             weights: None,
             constraints: Constraints::paper(),
             solver: SolverSettings::default(),
+            estimator: None,
         }
     }
 }
@@ -156,9 +161,9 @@ pub struct SessionTune {
 }
 
 impl SessionTune {
-    /// The fields a tune may not change: they fix the model's dimensions and its
-    /// discretisation.
-    pub const FIXED_FIELDS: [&'static str; 4] = ["plant", "ts", "np", "nc"];
+    /// The fields a tune may not change: they fix the model's dimensions, its
+    /// discretisation and the estimator designed on it.
+    pub const FIXED_FIELDS: [&'static str; 5] = ["plant", "ts", "np", "nc", "estimator"];
 
     /// The fixed field a tune payload gave, if that is why it did not decode, so that
     /// the refusal can name it as a config error rather than an unknown field.
@@ -477,7 +482,7 @@ impl From<Bounds> for InputBounds {
 }
 
 /// A bound min ≤ v ≤ max over the prediction horizon, on a plant state
-/// (`{"index": i, …}`) or on an output (`{"output": j, …}`).
+/// (`{"index": i, …}`) or on an output (`{"output": j, …}`), hard or soft.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(try_from = "StateBoundFields", into = "StateBoundFields")]
 pub struct StateBound {
@@ -487,25 +492,59 @@ pub struct StateBound {
     pub min: f64,
     /// Upper bound, in the bounded value's unit.
     pub max: f64,
+    /// Present: the bound is soft, and may be violated at this price.
+    pub soft: Option<SoftPenalty>,
+}
+
+/// The price of violating a soft bound by ε ≥ 0 (the bound's largest violation over
+/// the horizon, in its unit): linear·ε + quadratic·ε² is added to the cost J
+/// (`docs/control.md`, "Soft bounds"). Defaults: linear 1000, quadratic 10.
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SoftPenalty {
+    /// ρ₁ ≥ 0, the exact penalty's weight. The soft solution is the hard one whenever
+    /// the hard problem is feasible and ρ₁ exceeds the sum of the bound's multipliers.
+    pub linear: f64,
+    /// ρ₂ > 0, which keeps the QP strictly convex.
+    pub quadratic: f64,
+}
+
+impl Default for SoftPenalty {
+    fn default() -> Self {
+        Self {
+            linear: 1000.0,
+            quadratic: 10.0,
+        }
+    }
 }
 
 impl StateBound {
-    /// min ≤ x[index] ≤ max.
+    /// min ≤ x[index] ≤ max, hard.
     pub fn state(index: usize, min: f64, max: f64) -> Self {
         Self {
             target: BoundTarget::State(index),
             min,
             max,
+            soft: None,
         }
     }
 
-    /// min ≤ y[output] ≤ max.
+    /// min ≤ y[output] ≤ max, hard.
     pub fn output(output: usize, min: f64, max: f64) -> Self {
         Self {
             target: BoundTarget::Output(output),
             min,
             max,
+            soft: None,
         }
+    }
+
+    /// The same bound, soft at the price `penalty`.
+    #[must_use]
+    pub fn softened(mut self, penalty: SoftPenalty) -> Self {
+        self.soft = Some(penalty);
+        self
     }
 }
 
@@ -533,6 +572,9 @@ struct StateBoundFields {
     min: f64,
     /// Upper bound, in the bounded value's unit.
     max: f64,
+    /// Makes the bound soft, at this price; `{}` takes the default weights.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    soft: Option<SoftPenalty>,
 }
 
 #[cfg(feature = "openapi")]
@@ -558,6 +600,7 @@ impl TryFrom<StateBoundFields> for StateBound {
             target,
             min: fields.min,
             max: fields.max,
+            soft: fields.soft,
         })
     }
 }
@@ -573,8 +616,49 @@ impl From<StateBound> for StateBoundFields {
             output,
             min: bound.min,
             max: bound.max,
+            soft: bound.soft,
         }
     }
+}
+
+/// A state estimator at the server (`docs/control.md`, "Estimation"): the edge sends
+/// the measured states only (Measurement `measured`), and a steady-state Kalman filter
+/// on the plant model with an input-disturbance integrator estimates the full state.
+///
+/// ```json
+/// {"kind": "kalman", "measured": [0, 2], "process_noise": [1e-8, 1e-6, 1e-8, 1e-4],
+///  "measurement_noise": [1e-8, 1e-6], "disturbance_noise": [0.01]}
+/// ```
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EstimatorConfig {
+    /// The estimator. Only `kalman`.
+    pub kind: EstimatorKind,
+    /// The state indices the edge measures, in the order of Measurement `measured`
+    /// (`[0, 2]`: the cart's position and angle).
+    pub measured: Vec<usize>,
+    /// Variance per sample of the noise on each state's update x(k+1) = A·x + B·(u + d),
+    /// in the state's unit squared (n values). Default: `docs/control.md`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub process_noise: Option<Vec<f64>>,
+    /// Variance of the noise on each measured value, in its unit squared, one per entry
+    /// of `measured`. Default: a quantisation step's variance q²/12 (`docs/control.md`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub measurement_noise: Option<Vec<f64>>,
+    /// Variance per sample of the random walk of the disturbance d on each input, in
+    /// the input's unit squared (m values). Default 0.01 (N² for the cart).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub disturbance_noise: Option<Vec<f64>>,
+}
+
+/// The kinds of [`EstimatorConfig`].
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EstimatorKind {
+    /// A steady-state Kalman filter.
+    Kalman,
 }
 
 /// Which QP solver runs each step.

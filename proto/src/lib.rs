@@ -27,8 +27,8 @@ mod shape;
 pub mod transport;
 
 pub use config::{
-    BoundTarget, Bounds, CartOutputs, CartPendulumParams, Constraints, InputBounds, Plant, SessionConfig, SessionTune,
-    SolverKind, SolverSettings, StateBound, StateSpace, Weights,
+    BoundTarget, Bounds, CartOutputs, CartPendulumParams, Constraints, EstimatorConfig, EstimatorKind, InputBounds,
+    Plant, SessionConfig, SessionTune, SoftPenalty, SolverKind, SolverSettings, StateBound, StateSpace, Weights,
 };
 pub use decode::{DecodeError, decode_json};
 pub use keys::{Channel, KeyError, KeySpace, validate_session_id};
@@ -36,7 +36,7 @@ pub use message::{
     Command, ErrorBody, ErrorCode, ErrorReply, Gains, IntoInputValues, Measurement, ReferenceValue, SeqOrder,
     SessionInfo, SessionList, SessionListEntry, SessionStats, SessionStatus, SolveStatus,
 };
-pub use scenario::{Scenario, SetPointChange};
+pub use scenario::{Disturbance, MeasurementModel, Scenario, SetPointChange};
 
 /// Version of the message schema. Bumped on any incompatible change.
 pub const SCHEMA_VERSION: u32 = 1;

@@ -21,8 +21,14 @@ pub struct Measurement {
     /// The edge's timestamp of the sample, in seconds (optional, informational).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub t: Option<f64>,
-    /// The measured plant state x(k), in the plant's units.
+    /// The measured plant state x(k), in the plant's units. Absent (empty) for a
+    /// session with an estimator, which takes `measured` instead.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub state: Vec<f64>,
+    /// For a session with an estimator: the measured states, in the order of its
+    /// `estimator.measured`, instead of `state`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub measured: Option<Vec<f64>>,
     /// The set-point r(k), or a preview r(k+1..k+np).
     pub reference: ReferenceValue,
     /// The inputs actually applied over the last period (the force in N for the cart),
@@ -61,9 +67,19 @@ impl Measurement {
             seq,
             t: None,
             state,
+            measured: None,
             reference: reference.into(),
             u_applied: None,
             lead: None,
+        }
+    }
+
+    /// The Measurement of sample `seq` for a session with an estimator: the measured
+    /// states, in the order of its `estimator.measured`, and the reference.
+    pub fn of_measured(seq: u64, measured: Vec<f64>, reference: impl Into<ReferenceValue>) -> Self {
+        Self {
+            measured: Some(measured),
+            ..Self::new(seq, Vec::new(), reference)
         }
     }
 
@@ -270,6 +286,12 @@ pub struct Command {
     pub violation: f64,
     /// Time spent in the solve step on the server, in nanoseconds.
     pub solve_ns: u64,
+    /// For a session with an estimator: the state x̂(k) the step used (predicted over
+    /// `lead` when the Measurement asks for it).
+    pub state_estimate: Option<Vec<f64>>,
+    /// For a session with soft bounds: the largest bound violation the plan accepts, in
+    /// the bound's unit (0 when every soft bound holds).
+    pub slack: Option<f64>,
 }
 
 impl Command {
@@ -313,6 +335,10 @@ impl Serialize for Command {
             active: &'a [u32],
             violation: f64,
             solve_ns: u64,
+            #[serde(skip_serializing_if = "Option::is_none")]
+            state_estimate: Option<&'a [f64]>,
+            #[serde(skip_serializing_if = "Option::is_none")]
+            slack: Option<f64>,
         }
         Wire {
             seq: self.seq,
@@ -328,6 +354,8 @@ impl Serialize for Command {
             active: &self.active,
             violation: self.violation,
             solve_ns: self.solve_ns,
+            state_estimate: self.state_estimate.as_deref(),
+            slack: self.slack,
         }
         .serialize(serializer)
     }
@@ -350,6 +378,10 @@ struct CommandFields {
     active: Vec<u32>,
     violation: f64,
     solve_ns: u64,
+    #[serde(default)]
+    state_estimate: Option<Vec<f64>>,
+    #[serde(default)]
+    slack: Option<f64>,
 }
 
 impl TryFrom<CommandFields> for Command {
@@ -375,6 +407,8 @@ impl TryFrom<CommandFields> for Command {
             active: fields.active,
             violation: fields.violation,
             solve_ns: fields.solve_ns,
+            state_estimate: fields.state_estimate,
+            slack: fields.slack,
         })
     }
 }

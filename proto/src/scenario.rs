@@ -5,10 +5,20 @@
 //! {"session": {}, "x0": [0, 0, 0, 0], "steps": 150, "substeps": 10,
 //!  "reference": [[0.0, 0.0], [1.0, 1.0], [8.0, 0.0]], "preview": false}
 //! ```
+//!
+//! A scenario may also simulate a plant other than the session's model (`plant`), a
+//! constant force on it (`disturbance`) and an edge that reads only some states,
+//! quantised and noisy (`measurement`):
+//!
+//! ```json
+//! {"plant": {"cart_pendulum": {"pendulum_mass": 0.432}},
+//!  "disturbance": {"force": 1.0, "from": 3.0},
+//!  "measurement": {"measured": [0, 2], "quantise": [2e-5, 0.0015], "noise": [1e-4, 1e-3], "seed": 7}}
+//! ```
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::SessionConfig;
+use crate::config::{Plant, SessionConfig};
 use crate::shape;
 
 /// One closed-loop experiment: a controller configuration, an initial state and a
@@ -37,6 +47,52 @@ pub struct Scenario {
     /// as in the paper.
     #[serde(default)]
     pub preview: bool,
+    /// The simulated plant, in the session's plant format, when it differs from the
+    /// session's model (a model error). Default: the session's plant.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub plant: Option<Plant>,
+    /// A constant force on the simulated plant from a given time. Default: none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub disturbance: Option<Disturbance>,
+    /// What the edge reads of the plant. Default: the full state, exactly.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub measurement: Option<MeasurementModel>,
+}
+
+/// `{"force": 1.0, "from": 3.0}`: a constant force added to the plant's inputs from
+/// `from` seconds on (N on the cart; for a `state_space` plant, on its inputs).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Disturbance {
+    /// The force: one number for every input, or one per input.
+    #[serde(
+        serialize_with = "shape::serialize_values",
+        deserialize_with = "shape::deserialize_values"
+    )]
+    pub force: Vec<f64>,
+    /// The time in seconds from which it acts. Default 0.
+    #[serde(default)]
+    pub from: f64,
+}
+
+/// `{"measured": [0, 2], "quantise": [2e-5, 0.0015], "noise": [1e-4, 1e-3], "seed": 7}`:
+/// the edge reads the states `measured`, each rounded to a multiple of its `quantise`
+/// step (0: not quantised) after Gaussian noise of standard deviation `noise` is added.
+/// The same seed gives the same noise.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MeasurementModel {
+    /// The state indices read, in the order of the session's `estimator.measured`.
+    pub measured: Vec<usize>,
+    /// The quantisation step of each, in its unit. Default: none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub quantise: Option<Vec<f64>>,
+    /// The standard deviation of the noise on each, in its unit. Default: none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub noise: Option<Vec<f64>>,
+    /// The noise generator's seed. Default 0.
+    #[serde(default)]
+    pub seed: u64,
 }
 
 /// A reference change `[t_from, r]`: from time `t_from` (s) the reference is r, a
@@ -105,6 +161,9 @@ impl Default for Scenario {
             substeps: default_substeps(),
             reference: default_reference(),
             preview: false,
+            plant: None,
+            disturbance: None,
+            measurement: None,
         }
     }
 }
@@ -133,6 +192,21 @@ mod tests {
         assert_eq!(scenario.reference[1].value, vec![1.0, 0.0]);
         let encoded = serde_json::to_string(&scenario.reference).expect("encodes");
         assert_eq!(encoded, "[[0.0,1.5],[2.0,[1.0,0.0]]]");
+    }
+
+    #[test]
+    fn plant_disturbance_and_measurement_decode() {
+        let text = br#"{"plant": {"cart_pendulum": {"pendulum_mass": 0.432}},
+                        "disturbance": {"force": 1.0, "from": 3.0},
+                        "measurement": {"measured": [0, 2], "quantise": [2e-5, 0.0015], "noise": [1e-4, 1e-3], "seed": 7}}"#;
+        let scenario: Scenario = decode_json(text, usize::MAX).expect("decodes");
+        assert_eq!(scenario.disturbance.as_ref().map(|d| d.force.clone()), Some(vec![1.0]));
+        let measurement = scenario.measurement.as_ref().expect("given");
+        assert_eq!(measurement.measured, vec![0, 2]);
+        assert_eq!(measurement.seed, 7);
+        let encoded = serde_json::to_vec(&scenario).expect("encodes");
+        let again: Scenario = decode_json(&encoded, usize::MAX).expect("decodes again");
+        assert_eq!(again, scenario);
     }
 
     #[test]

@@ -37,6 +37,7 @@ fn measurement(seq: u64) -> Measurement {
         seq,
         t: None,
         state: vec![0.01 * seq as f64, 0.0, 0.01, 0.0],
+        measured: None,
         reference: ReferenceValue::SetPoint(1.0),
         u_applied: None,
         lead: None,

@@ -78,6 +78,7 @@ pub fn scenario(cell: &Cell, variant: Variant, task: &Task) -> Scenario {
             .collect(),
         preview: false,
         session,
+        ..Scenario::default()
     }
 }
 

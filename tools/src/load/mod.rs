@@ -400,6 +400,8 @@ fn echo_command(seq: u64, nc: usize) -> Vec<u8> {
         active: Vec::new(),
         violation: 0.0,
         solve_ns: 1000,
+        state_estimate: None,
+        slack: None,
     };
     serde_json::to_vec(&command).unwrap_or_default()
 }
