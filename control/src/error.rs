@@ -35,6 +35,16 @@ pub enum StepError {
         /// A description of what was received, e.g. "3" or "a non-finite value at index 2".
         got: String,
     },
+    /// `measured` is missing, has the wrong length or a non-finite entry (a session with
+    /// an estimator), or is given to a session without one.
+    #[error("measured must hold {expected} finite numbers (one per estimator.measured), got {got}")]
+    BadMeasured {
+        /// The number of measured states (0: the session has no estimator and takes
+        /// `state`).
+        expected: usize,
+        /// A description of what was received.
+        got: String,
+    },
     /// The reference is non-finite, or of the wrong shape for the session's outputs.
     #[error("reference must be {expected}, got {got}")]
     BadReference {

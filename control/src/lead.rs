@@ -97,8 +97,7 @@ impl LeadPredictor {
     }
 
     /// The inputs the edge applies at the sample of `seq`, or `held` if no plan reaches it.
-    #[cfg(test)]
-    fn force_for<'a>(&'a self, seq: u64, held: &'a [f64]) -> &'a [f64] {
+    pub(crate) fn force_for<'a>(&'a self, seq: u64, held: &'a [f64]) -> &'a [f64] {
         let m = self.inputs;
         self.planned(seq)
             .map_or(held, |(slot, offset)| &self.plans[slot][offset * m..(offset + 1) * m])

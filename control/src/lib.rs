@@ -18,6 +18,8 @@
 //! - [`lead`]: delay compensation at the server: a state predicted over `lead` samples.
 //! - [`session`]: a controller behind the protocol's seq rules and `lead`, as every
 //!   transport answers a Measurement.
+//! - [`estimator`]: the steady-state Kalman filter of a session whose edge measures
+//!   only some states.
 //! - [`error`]: configuration and step-input errors.
 //!
 //! Invariants: this crate does no IO, no async, and knows nothing of zenoh or axum.
@@ -30,6 +32,7 @@ pub mod analysis;
 pub mod controller;
 pub mod discretise;
 pub mod error;
+pub mod estimator;
 pub mod hildreth;
 pub mod lead;
 pub mod plant;
@@ -42,6 +45,7 @@ pub use active_set::ActiveSet;
 pub use analysis::Gains;
 pub use controller::{Controller, Memory, Reference, StepOutput};
 pub use error::{ConfigError, StepError};
+pub use estimator::Estimator;
 pub use hildreth::Hildreth;
 pub use qp::{DualQp, QpSolution, QpSolver, SolveStatus};
 pub use session::{Answer, OtherDimensions, Refusal, SessionController};

@@ -5,13 +5,21 @@
 //!   refused; a gap means the edge ran on a fallback, so the step estimates the
 //!   increment from the model ([`Controller::step_after_gap`]).
 //! - `lead`: the state is predicted forward first ([`crate::lead`]).
+//! - an estimator: a Measurement carries `measured` instead of `state`, and the step
+//!   uses the Kalman filter's x̂ ([`crate::estimator`]). The filter predicts through
+//!   every sample since its last measurement with the inputs the edge applied: the
+//!   Measurement's `u_applied` for the last one, the server's Commands (or the plan the
+//!   edge falls back on) for the others. After a gap longer than the Commands kept
+//!   for `lead` (`limits::MAX_LEAD` + 1 samples) it starts afresh from the measured
+//!   values.
 
 use std::time::Instant;
 
-use zmpc_proto::{Command, Measurement, SeqOrder};
+use zmpc_proto::{Command, Measurement, SeqOrder, limits::MAX_LEAD};
 
 use crate::controller::{Controller, Reference};
 use crate::error::{ConfigError, StepError};
+use crate::estimator::Estimator;
 use crate::lead::LeadPredictor;
 
 /// Why a Measurement was refused. The session is left untouched.
@@ -51,19 +59,35 @@ pub struct Answer {
 pub struct SessionController {
     controller: Controller,
     lead: LeadPredictor,
+    /// The session's estimator, if its config has one.
+    estimator: Option<Estimator>,
+    /// The sample (seq − lead) of the estimator's last measurement.
+    estimated_sample: u64,
     last_command: Option<Command>,
 }
 
 impl SessionController {
-    /// Wraps a fresh controller.
+    /// Wraps a fresh controller, with the estimator its config asks for.
     pub fn new(controller: Controller) -> Result<Self, ConfigError> {
         let config = controller.config();
         let lead = LeadPredictor::new(&config.plant, config.ts, config.nc)?;
+        let (am, bm) = controller.discrete_model();
+        let estimator = match &config.estimator {
+            Some(estimator) => Some(Estimator::new(am, bm, &config.plant, estimator)?),
+            None => None,
+        };
         Ok(Self {
             controller,
             lead,
+            estimator,
+            estimated_sample: 0,
             last_command: None,
         })
+    }
+
+    /// The session's estimator, if it has one.
+    pub fn estimator(&self) -> Option<&Estimator> {
+        self.estimator.as_ref()
     }
 
     /// The controller.
@@ -76,7 +100,8 @@ impl SessionController {
     /// the plan of the last Command.
     pub fn footprint_bytes(&self) -> usize {
         let last_plan = self.controller.config().nc * self.controller.n_inputs() * std::mem::size_of::<f64>();
-        self.controller.footprint_bytes() + self.lead.footprint_bytes() + last_plan
+        let estimator = self.estimator.as_ref().map_or(0, Estimator::footprint_bytes);
+        self.controller.footprint_bytes() + self.lead.footprint_bytes() + last_plan + estimator
     }
 
     /// The last Command answered, if any.
@@ -89,7 +114,8 @@ impl SessionController {
     /// session remembers: x(k−1), u(k−1), the seq and last Command, the active-set warm
     /// start (when the QPs have the same rows) and the plans kept for `lead`. Between
     /// two steps, the next step answers as the tuned controller would have with that
-    /// memory. Changes nothing if `tuned` has other dimensions.
+    /// memory. The estimator, which a tune cannot change, keeps its estimate. Changes
+    /// nothing if `tuned` has other dimensions.
     pub fn retune(&mut self, mut tuned: Controller) -> Result<(), OtherDimensions> {
         if !tuned.carry_over(&self.controller) {
             return Err(OtherDimensions);
@@ -102,6 +128,9 @@ impl SessionController {
     pub fn reset(&mut self) {
         self.controller.reset();
         self.lead.clear();
+        if let Some(estimator) = &mut self.estimator {
+            estimator.reset();
+        }
         self.last_command = None;
     }
 
@@ -125,25 +154,99 @@ impl SessionController {
             _ => {}
         }
         let started = Instant::now();
+        let estimates = self.estimator.is_some();
+        let measured_state = measured_state(
+            &mut self.estimator,
+            self.estimated_sample,
+            &self.lead,
+            self.controller.previous_u(),
+            measurement,
+        )?;
         let (state, u_applied) = match measurement.lead {
             Some(lead) => {
                 let u_known = measurement.u_applied.as_deref().unwrap_or(self.controller.previous_u());
-                let (state, u_before) = self.lead.predict(&measurement.state, u_known, measurement.seq, lead)?;
+                let (state, u_before) = self.lead.predict(measured_state, u_known, measurement.seq, lead)?;
                 (state, Some(u_before))
             }
-            None => (measurement.state.as_slice(), measurement.u_applied.as_deref()),
+            None => (measured_state, measurement.u_applied.as_deref()),
         };
+        let state_estimate = estimates.then(|| state.to_vec());
         let reference = Reference::from_wire(&measurement.reference, self.controller.n_outputs());
         let output = self
             .controller
             .step_after_gap(state, reference, u_applied, order == SeqOrder::AfterGap)?;
-        let command = output.command(measurement.seq, started.elapsed().as_nanos() as u64);
+        let mut command = output.command(measurement.seq, started.elapsed().as_nanos() as u64);
+        command.state_estimate = state_estimate;
+        if let Some(estimator) = &mut self.estimator {
+            estimator.commit();
+            self.estimated_sample = measurement.seq.saturating_sub(u64::from(measurement.lead.unwrap_or(0)));
+        }
         self.lead.record(command.seq, &command.u_plan);
         self.last_command = Some(command.clone());
         Ok(Answer {
             command,
             replayed: false,
         })
+    }
+}
+
+/// The state x(k) of the measured sample: the Measurement's `state`, or with an
+/// estimator the filter's candidate x̂(k) from `measured` (committed only once the step
+/// succeeds), predicted from `estimated_sample` with the inputs the edge applied.
+fn measured_state<'a>(
+    estimator: &'a mut Option<Estimator>,
+    estimated_sample: u64,
+    lead: &LeadPredictor,
+    previous_u: &[f64],
+    measurement: &'a Measurement,
+) -> Result<&'a [f64], StepError> {
+    {
+        let Some(estimator) = estimator else {
+            if measurement.measured.is_some() {
+                return Err(StepError::BadMeasured {
+                    expected: 0,
+                    got: "measured values, but this session has no estimator: send the full state".to_string(),
+                });
+            }
+            return Ok(&measurement.state);
+        };
+        let expected = estimator.n_measured();
+        let Some(measured) = measurement.measured.as_deref() else {
+            return Err(StepError::BadMeasured {
+                expected,
+                got: "none (this session estimates its state: send measured, not state)".to_string(),
+            });
+        };
+        if !measurement.state.is_empty() {
+            return Err(StepError::BadMeasured {
+                expected,
+                got: "a state as well (this session estimates its state: send measured only)".to_string(),
+            });
+        }
+        estimator.check(measured)?;
+        if measurement.lead.is_some_and(|lead| lead > MAX_LEAD) {
+            // Refused by the lead prediction with its own error; predict nothing.
+            return Ok(&measurement.state);
+        }
+        let sample = measurement.seq.saturating_sub(u64::from(measurement.lead.unwrap_or(0)));
+        let from = estimated_sample;
+        let within_history = sample.saturating_sub(from) <= u64::from(MAX_LEAD) + 1;
+        if within_history && estimator.resume() {
+            // The inputs of samples from … sample − 1: the Commands (or the plan the edge
+            // falls back on) for each, and `u_applied` for the last when it is u(k−1).
+            let mut held = previous_u;
+            for i in from..sample {
+                let u = match measurement.u_applied.as_deref() {
+                    Some(u_applied) if measurement.lead.is_none() && i + 1 == sample => u_applied,
+                    _ => lead.force_for(i, held),
+                };
+                estimator.predict(u);
+                held = u;
+            }
+        } else {
+            estimator.initialise(measured);
+        }
+        Ok(estimator.correct(measured))
     }
 }
 
@@ -157,6 +260,7 @@ mod tests {
             seq,
             t: None,
             state: vec![0.0, 0.0, 0.05, 0.0],
+            measured: None,
             reference: ReferenceValue::SetPoint(1.0),
             u_applied: None,
             lead: None,

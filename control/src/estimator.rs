@@ -1,0 +1,442 @@
+//! State estimation at the server: a steady-state Kalman filter on the plant model with
+//! an input-disturbance integrator (`docs/control.md`, "Estimation").
+//!
+//! With ξ = [x; d], d a constant disturbance on the inputs, and z the measured states:
+//!
+//! ```text
+//! ξ(k+1) = A_e·ξ(k) + B_e·u(k) + w(k),   A_e = [Am Bm; 0 I_m],  B_e = [Bm; 0]
+//! z(k)   = C_e·ξ(k) + v(k),              C_e = [S 0]  (S: the rows of I_n of `measured`)
+//! w ~ N(0, diag(process_noise, disturbance_noise)),  v ~ N(0, diag(measurement_noise))
+//! ```
+//!
+//! P, the prior covariance, solves the filter DARE
+//! P = A_e·P·A_eᵀ − A_e·P·C_eᵀ·(C_e·P·C_eᵀ + R)⁻¹·C_e·P·A_eᵀ + Q_w, and the filter gain is
+//! L = P·C_eᵀ·(C_e·P·C_eᵀ + R)⁻¹. Each sample:
+//!
+//! ```text
+//! ξ⁻(k) = A_e·ξ̂(k−1) + B_e·u(k−1)        (once per sample since the last measurement)
+//! ξ̂(k) = ξ⁻(k) + L·(z(k) − C_e·ξ⁻(k))
+//! ```
+//!
+//! The estimate error evolves as (I − L·C_e)·A_e, whose spectral radius is below 1
+//! exactly when (A_e, C_e) is detectable; a configuration that is not is refused.
+//! Allocates nothing per sample: [`Estimator::resume`] (or [`Estimator::initialise`]),
+//! [`Estimator::predict`] and [`Estimator::correct`] work on a candidate that
+//! [`Estimator::commit`] makes the estimate, so that a refused step changes nothing.
+#![allow(non_snake_case)]
+
+use nalgebra::DMatrix;
+use zmpc_proto::{EstimatorConfig, Plant};
+
+use crate::analysis::spectral_radius;
+use crate::error::{ConfigError, StepError};
+
+/// Doubling steps of the DARE solver; it converges quadratically, in a few dozen.
+const MAX_DOUBLINGS: usize = 200;
+
+/// The default measurement-noise variance of a measured state: a quantisation step's
+/// q²/12, with the cart's encoders (20 µm on the position, 4096 counts per revolution
+/// on the angle), and 1e-6 in the state's unit squared otherwise.
+pub fn default_measurement_noise(plant: &Plant, state: usize) -> f64 {
+    let step: f64 = match (plant, state) {
+        (Plant::CartPendulum(_), 0) => 2e-5,
+        (Plant::CartPendulum(_), 2) => 2.0 * std::f64::consts::PI / 4096.0,
+        _ => return 1e-6,
+    };
+    step * step / 12.0
+}
+
+/// The default process-noise variance of state `state` per sample: for the cart,
+/// 1e-8 m² on the position, 1e-6 (m/s)² on the velocity, 1e-8 rad² on the angle and
+/// 1e-4 (rad/s)² on the angular velocity; 1e-6 in the state's unit squared otherwise.
+pub fn default_process_noise(plant: &Plant, state: usize) -> f64 {
+    match (plant, state) {
+        (Plant::CartPendulum(_), 0 | 2) => 1e-8,
+        (Plant::CartPendulum(_), 1) => 1e-6,
+        (Plant::CartPendulum(_), _) => 1e-4,
+        _ => 1e-6,
+    }
+}
+
+/// The default variance per sample of the disturbance's random walk, per input.
+pub const DEFAULT_DISTURBANCE_NOISE: f64 = 0.01;
+
+/// A steady-state Kalman filter for one session.
+#[derive(Debug, Clone)]
+pub struct Estimator {
+    /// n, the plant's states.
+    n: usize,
+    /// m, the plant's inputs (and disturbances).
+    m: usize,
+    /// The measured state indices, in Measurement order.
+    measured: Vec<usize>,
+    /// Am by rows (n·n).
+    am_rows: Vec<f64>,
+    /// Bm by rows (n·m).
+    bm_rows: Vec<f64>,
+    /// L by rows ((n+m) · measured).
+    gain_rows: Vec<f64>,
+    /// L ((n+m) × measured).
+    gain: DMatrix<f64>,
+    /// P, the prior covariance ((n+m) × (n+m)).
+    covariance: DMatrix<f64>,
+    /// ξ̂ = [x̂; d̂] after the last committed measurement.
+    estimate: Vec<f64>,
+    /// Whether `estimate` holds anything (false until the first measurement).
+    has_estimate: bool,
+    /// The candidate of [`Estimator::propose`].
+    candidate: Vec<f64>,
+    /// A buffer for one prediction.
+    scratch: Vec<f64>,
+}
+
+impl Estimator {
+    /// Designs the filter of `config` for the discrete plant (Am, Bm) of `plant`.
+    pub fn new(
+        am: &DMatrix<f64>,
+        bm: &DMatrix<f64>,
+        plant: &Plant,
+        config: &EstimatorConfig,
+    ) -> Result<Self, ConfigError> {
+        let (n, m) = (am.nrows(), bm.ncols());
+        let measured = config.measured.clone();
+        if measured.is_empty() {
+            return Err(ConfigError::field("estimator.measured", "must list at least one state"));
+        }
+        for (slot, &index) in measured.iter().enumerate() {
+            if index >= n {
+                return Err(ConfigError::field(
+                    format!("estimator.measured[{slot}]"),
+                    format!("must be below the number of plant states {n}, got {index}"),
+                ));
+            }
+            if measured[..slot].contains(&index) {
+                return Err(ConfigError::field(
+                    format!("estimator.measured[{slot}]"),
+                    format!("state {index} is listed twice"),
+                ));
+            }
+        }
+        let variances =
+            |field: &str, given: &Option<Vec<f64>>, expected: usize, positive: bool, default: &dyn Fn(usize) -> f64| {
+                let values = given.clone().unwrap_or_else(|| (0..expected).map(default).collect());
+                if values.len() != expected {
+                    return Err(ConfigError::field(
+                        field,
+                        format!("must have {expected} entries, got {}", values.len()),
+                    ));
+                }
+                match values
+                    .iter()
+                    .position(|&value| !(value.is_finite() && (value > 0.0 || (!positive && value == 0.0))))
+                {
+                    Some(index) => Err(ConfigError::field(
+                        format!("{field}[{index}]"),
+                        format!(
+                            "must be a finite variance {}, got {}",
+                            if positive { "> 0" } else { "≥ 0" },
+                            values[index]
+                        ),
+                    )),
+                    None => Ok(values),
+                }
+            };
+        let process = variances("estimator.process_noise", &config.process_noise, n, false, &|state| {
+            default_process_noise(plant, state)
+        })?;
+        let disturbance = variances(
+            "estimator.disturbance_noise",
+            &config.disturbance_noise,
+            m,
+            true,
+            &|_| DEFAULT_DISTURBANCE_NOISE,
+        )?;
+        let measurement = variances(
+            "estimator.measurement_noise",
+            &config.measurement_noise,
+            measured.len(),
+            true,
+            &|slot| default_measurement_noise(plant, measured[slot]),
+        )?;
+
+        let size = n + m;
+        let mut A_e = DMatrix::<f64>::identity(size, size);
+        A_e.view_mut((0, 0), (n, n)).copy_from(am);
+        A_e.view_mut((0, n), (n, m)).copy_from(bm);
+        let C_e = DMatrix::from_fn(
+            measured.len(),
+            size,
+            |row, column| {
+                if column == measured[row] { 1.0 } else { 0.0 }
+            },
+        );
+        let Q_w = DMatrix::from_diagonal(&nalgebra::DVector::from_iterator(
+            size,
+            process.iter().chain(&disturbance).copied(),
+        ));
+        let R = DMatrix::from_diagonal(&nalgebra::DVector::from_column_slice(&measurement));
+        let undetectable = || {
+            ConfigError::field(
+                "estimator.measured",
+                "the plant with a disturbance on each input is not detectable from these states; measure more of them",
+            )
+        };
+        let covariance = filter_dare(&A_e, &C_e, &Q_w, &R).ok_or_else(undetectable)?;
+        let innovation = &C_e * &covariance * C_e.transpose() + &R;
+        let gain = &covariance * C_e.transpose() * innovation.try_inverse().ok_or_else(undetectable)?;
+        let error_dynamics = (DMatrix::identity(size, size) - &gain * &C_e) * &A_e;
+        match spectral_radius(&error_dynamics) {
+            Some(radius) if radius < 1.0 - 1e-9 && gain.iter().all(|value| value.is_finite()) => {}
+            _ => return Err(undetectable()),
+        }
+        Ok(Self {
+            n,
+            m,
+            am_rows: am.transpose().as_slice().to_vec(),
+            bm_rows: bm.transpose().as_slice().to_vec(),
+            gain_rows: gain.transpose().as_slice().to_vec(),
+            gain,
+            covariance,
+            estimate: vec![0.0; size],
+            has_estimate: false,
+            candidate: vec![0.0; size],
+            scratch: vec![0.0; size],
+            measured,
+        })
+    }
+
+    /// The filter gain L ((n+m) × measured).
+    pub fn gain(&self) -> &DMatrix<f64> {
+        &self.gain
+    }
+
+    /// The prior covariance P of the filter DARE ((n+m) × (n+m)).
+    pub fn covariance(&self) -> &DMatrix<f64> {
+        &self.covariance
+    }
+
+    /// The number of measured states.
+    pub fn n_measured(&self) -> usize {
+        self.measured.len()
+    }
+
+    /// x̂ after the last committed measurement (n).
+    pub fn state(&self) -> &[f64] {
+        &self.estimate[..self.n]
+    }
+
+    /// d̂, the estimated disturbance on each input (m).
+    pub fn disturbance(&self) -> &[f64] {
+        &self.estimate[self.n..]
+    }
+
+    /// Whether a measurement has been committed since creation or [`Estimator::reset`].
+    pub fn has_estimate(&self) -> bool {
+        self.has_estimate
+    }
+
+    /// Forgets the estimate: the next measurement initialises it.
+    pub fn reset(&mut self) {
+        self.has_estimate = false;
+    }
+
+    /// An estimate of the heap bytes the estimator holds.
+    pub fn footprint_bytes(&self) -> usize {
+        let size = self.n + self.m;
+        let p = self.measured.len();
+        let words = self.n * self.n + self.n * self.m + 2 * size * p + size * size + 3 * size;
+        words * std::mem::size_of::<f64>() + p * std::mem::size_of::<usize>()
+    }
+
+    /// Checks that `measured` holds one finite value per measured state.
+    pub fn check(&self, measured: &[f64]) -> Result<(), StepError> {
+        let expected = self.measured.len();
+        if measured.len() != expected {
+            return Err(StepError::BadMeasured {
+                expected,
+                got: measured.len().to_string(),
+            });
+        }
+        match measured.iter().position(|value| !value.is_finite()) {
+            Some(index) => Err(StepError::BadMeasured {
+                expected,
+                got: format!("a non-finite value at index {index}"),
+            }),
+            None => Ok(()),
+        }
+    }
+
+    /// Starts a candidate at the measured states `measured`, the others and the
+    /// disturbance 0: the first measurement, or one after too long a gap.
+    pub fn initialise(&mut self, measured: &[f64]) {
+        self.candidate.fill(0.0);
+        for (&index, &value) in self.measured.iter().zip(measured) {
+            self.candidate[index] = value;
+        }
+    }
+
+    /// Starts a candidate at the committed estimate; `false`, starting nothing, if
+    /// there is none.
+    pub fn resume(&mut self) -> bool {
+        self.candidate.copy_from_slice(&self.estimate);
+        self.has_estimate
+    }
+
+    /// Predicts the candidate one sample on with the inputs `u` applied over it:
+    /// x⁻ = Am·x̂ + Bm·(u + d̂), d⁻ = d̂.
+    pub fn predict(&mut self, u: &[f64]) {
+        let (n, m) = (self.n, self.m);
+        for i in 0..n {
+            let am_row = &self.am_rows[i * n..(i + 1) * n];
+            let bm_row = &self.bm_rows[i * m..(i + 1) * m];
+            let free: f64 = am_row.iter().zip(&self.candidate[..n]).map(|(a, x)| a * x).sum();
+            let forced: f64 = bm_row
+                .iter()
+                .zip(u.iter().zip(&self.candidate[n..]))
+                .map(|(b, (u, d))| b * (u + d))
+                .sum();
+            self.scratch[i] = free + forced;
+        }
+        self.candidate[..n].copy_from_slice(&self.scratch[..n]);
+    }
+
+    /// Corrects the candidate with the measured values z:
+    /// ξ̂ = ξ⁻ + L·(z − C_e·ξ⁻). Returns x̂.
+    pub fn correct(&mut self, measured: &[f64]) -> &[f64] {
+        let p = self.measured.len();
+        for (slot, (&index, &value)) in self.measured.iter().zip(measured).enumerate() {
+            self.scratch[slot] = value - self.candidate[index];
+        }
+        for (row, estimate) in self.candidate.iter_mut().enumerate() {
+            let gain_row = &self.gain_rows[row * p..(row + 1) * p];
+            *estimate += gain_row.iter().zip(&self.scratch[..p]).map(|(l, e)| l * e).sum::<f64>();
+        }
+        &self.candidate[..self.n]
+    }
+
+    /// The candidate x̂.
+    pub fn candidate(&self) -> &[f64] {
+        &self.candidate[..self.n]
+    }
+
+    /// Makes the candidate the estimate.
+    pub fn commit(&mut self) {
+        self.estimate.copy_from_slice(&self.candidate);
+        self.has_estimate = true;
+    }
+}
+
+/// The stabilising solution P of the filter DARE
+/// P = A·P·Aᵀ − A·P·Cᵀ·(C·P·Cᵀ + R)⁻¹·C·P·Aᵀ + Q, by the structure-preserving doubling
+/// algorithm on its dual control form (Chu, Fan & Lin 2005): with Â = Aᵀ, G = Cᵀ·R⁻¹·C,
+/// H = Q, the iteration
+/// Â ← Â·W⁻¹·Â, G ← G + Â·W⁻¹·G·Âᵀ, H ← H + Âᵀ·H·W⁻¹·Â, W = I + G·H,
+/// converges quadratically to H = P. `None` if it does not converge to a finite P.
+fn filter_dare(A: &DMatrix<f64>, C: &DMatrix<f64>, Q: &DMatrix<f64>, R: &DMatrix<f64>) -> Option<DMatrix<f64>> {
+    let size = A.nrows();
+    let identity = DMatrix::<f64>::identity(size, size);
+    let mut a = A.transpose();
+    let mut g = C.transpose() * R.clone().try_inverse()? * C;
+    let mut h = Q.clone();
+    for _ in 0..MAX_DOUBLINGS {
+        let w_inverse = (&identity + &g * &h).try_inverse()?;
+        let w_inverse_a = &w_inverse * &a;
+        let h_next = &h + a.transpose() * &h * &w_inverse_a;
+        let g_next = &g + &a * &w_inverse * &g * a.transpose();
+        a = &a * &w_inverse_a;
+        let change = (&h_next - &h).norm();
+        h = h_next;
+        g = g_next;
+        if !h.iter().all(|value| value.is_finite()) {
+            return None;
+        }
+        if change <= 1e-14 * h.norm().max(1e-300) {
+            // Symmetrise away the rounding.
+            return Some((&h + h.transpose()) * 0.5);
+        }
+    }
+    None
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use zmpc_proto::{EstimatorKind, SessionConfig};
+
+    fn cart_estimator(measured: Vec<usize>) -> Result<Estimator, ConfigError> {
+        let controller = crate::Controller::new(&SessionConfig::default()).expect("valid");
+        let (am, bm) = controller.discrete_model();
+        let config = EstimatorConfig {
+            kind: EstimatorKind::Kalman,
+            measured,
+            process_noise: None,
+            measurement_noise: None,
+            disturbance_noise: None,
+        };
+        Estimator::new(am, bm, &SessionConfig::default().plant, &config)
+    }
+
+    /// P solves the DARE it is the solution of.
+    #[test]
+    fn the_covariance_solves_the_riccati_equation() {
+        let estimator = cart_estimator(vec![0, 2]).expect("detectable");
+        let controller = crate::Controller::new(&SessionConfig::default()).expect("valid");
+        let (am, bm) = controller.discrete_model();
+        let mut A = DMatrix::<f64>::identity(5, 5);
+        A.view_mut((0, 0), (4, 4)).copy_from(am);
+        A.view_mut((0, 4), (4, 1)).copy_from(bm);
+        let C = DMatrix::from_fn(2, 5, |row, column| if column == [0, 2][row] { 1.0 } else { 0.0 });
+        let plant = SessionConfig::default().plant;
+        let Q = DMatrix::from_diagonal(&nalgebra::DVector::from_iterator(
+            5,
+            (0..4)
+                .map(|state| default_process_noise(&plant, state))
+                .chain([DEFAULT_DISTURBANCE_NOISE]),
+        ));
+        let R = DMatrix::from_diagonal(&nalgebra::DVector::from_column_slice(&[
+            default_measurement_noise(&plant, 0),
+            default_measurement_noise(&plant, 2),
+        ]));
+        let P = estimator.covariance();
+        let S = &C * P * C.transpose() + &R;
+        let residual = &A * P * A.transpose()
+            - &A * P * C.transpose() * S.try_inverse().expect("invertible") * &C * P * A.transpose()
+            + &Q
+            - P;
+        assert!(residual.norm() <= 1e-9 * P.norm(), "residual {}", residual.norm());
+    }
+
+    /// The angle alone cannot tell the cart's position: refused.
+    #[test]
+    fn an_undetectable_choice_is_refused() {
+        assert!(matches!(
+            cart_estimator(vec![2]),
+            Err(ConfigError::Field { field, .. }) if field == "estimator.measured"
+        ));
+        assert!(cart_estimator(vec![0]).is_ok(), "the position alone observes the cart");
+        assert!(
+            matches!(cart_estimator(vec![0, 4]), Err(ConfigError::Field { field, .. }) if field == "estimator.measured[1]")
+        );
+    }
+
+    /// The first measurement initialises the estimate at the measured values; a refused
+    /// proposal leaves the estimate as it was.
+    #[test]
+    fn the_first_measurement_initialises_and_only_commit_keeps() {
+        let mut estimator = cart_estimator(vec![0, 2]).expect("detectable");
+        assert!(!estimator.resume());
+        estimator.initialise(&[0.1, 0.02]);
+        assert_eq!(estimator.candidate(), [0.1, 0.0, 0.02, 0.0]);
+        assert!(!estimator.has_estimate());
+        estimator.commit();
+        assert!(estimator.resume());
+        estimator.predict(&[1.0]);
+        let proposed = estimator.correct(&[0.1, 0.02]).to_vec();
+        assert_eq!(estimator.state(), [0.1, 0.0, 0.02, 0.0]);
+        assert_ne!(proposed, estimator.state());
+        assert!(
+            proposed[1] > 0.0,
+            "a push to the right moves the cart right: {proposed:?}"
+        );
+    }
+}
