@@ -19,17 +19,24 @@
 //! 3. for every state or output bound s in configuration order (eq. 23):
 //!    −Φ_s·ΔU ≤ −v_min + F_s·[Δx(k); v_s(k)], then Φ_s·ΔU ≤ v_max − F_s·[Δx(k); v_s(k)],
 //!    where v_s = c_s·x (c_s = e_sᵀ for a state, row j of C for an output) and (F_s, Φ_s)
-//!    predict v_s(k+1..k+np) through the augmented model of the row c_s.
+//!    predict v_s(k+1..k+np) through the augmented model of the row c_s;
+//! 4. for every soft bound, in configuration order, its slack's −ε ≤ 0.
+//!
+//! A soft bound s has a slack ε_s ≥ 0, an unknown after ΔU, subtracted from each of its
+//! rows (−Φ_s·ΔU − ε_s ≤ …, Φ_s·ΔU − ε_s ≤ …), and ρ₁·ε_s + ρ₂·ε_s² is added to J:
+//! E gains the diagonal 2ρ₂ and g the constant ρ₁ for it (`docs/control.md`, "Soft
+//! bounds").
 //!
 //! Blocks 1 and 2 run over the control horizon time-major with the inputs inner (row
 //! i·m + j is input j at sample k+i), block 3 over the prediction horizon in time
 //! order, so a truncated Hildreth result is reproducible. Only the first move is
-//! applied: u(k) = u(k−1) + Δu(k).
+//! applied: u(k) = u(k−1) + Δu(k). Whatever the solver returns, the plan is projected
+//! onto the hard input bounds before it leaves ([`project_plan`]).
 #![allow(non_snake_case)]
 
 use nalgebra::{DMatrix, RowDVector};
 use zmpc_proto::{
-    BoundTarget, Bounds, InputBounds, SessionConfig, SolverKind,
+    BoundTarget, Bounds, InputBounds, SessionConfig, SoftPenalty, SolverKind,
     limits::{MAX_CONSTRAINT_ROWS, MAX_ITERATIONS, MAX_MOVES, MAX_NC, MAX_NP, MAX_PREDICTIONS},
 };
 
@@ -89,8 +96,12 @@ pub struct StepOutput<'a> {
     pub iterations: usize,
     /// Indices of the active constraint rows (ordered as in the module docs).
     pub active: &'a [usize],
-    /// Largest constraint violation of the returned ΔU (0 when feasible).
+    /// Largest constraint violation of the solver's own ΔU (0 when feasible), before
+    /// the plan was projected onto the hard input bounds.
     pub violation: f64,
+    /// With soft bounds: the largest slack max_s ε_s, the largest bound violation the
+    /// plan accepts. `None` without soft bounds.
+    pub slack: Option<f64>,
 }
 
 impl StepOutput<'_> {
@@ -108,6 +119,8 @@ impl StepOutput<'_> {
             active: self.active.iter().map(|&row| row as u32).collect(),
             violation: self.violation,
             solve_ns,
+            state_estimate: None,
+            slack: self.slack,
         }
     }
 }
@@ -121,6 +134,9 @@ struct BoundPrediction {
     F: DMatrix<f64>,
     /// The bounds on v_s.
     bounds: Bounds,
+    /// For a soft bound: its penalty (its slack is the next unknown after the earlier
+    /// soft bounds' slacks).
+    soft: Option<SoftPenalty>,
 }
 
 /// The set-point path, precomputed. For a reference held over the horizon,
@@ -214,9 +230,9 @@ struct Workspace {
     free_response: Vec<f64>,
     /// Φ·ΔU (np·p).
     forced_response: Vec<f64>,
-    /// The linear term g of the QP (nc·m).
+    /// The linear term g of the QP (nc·m, then ρ₁ per soft bound, constant).
     g: Vec<f64>,
-    /// The optimal ΔU (nc·m).
+    /// The solver's ΔU (nc·m), then the slacks; after the projection, the applied moves.
     delta_u: Vec<f64>,
     /// u(k..k+nc−1) (nc·m).
     u_plan: Vec<f64>,
@@ -268,6 +284,8 @@ pub struct Controller {
     /// The input bounds per input, if any: amplitude and rate.
     u_bounds: Option<Vec<Bounds>>,
     du_bounds: Option<Vec<Bounds>>,
+    /// The number of soft bounds (slack unknowns after ΔU).
+    n_soft: usize,
     /// The QP (E = 2(ΦᵀQ̄Φ + R̄) and the constraint matrix M).
     qp: QpSolver,
     /// Predictions of the bounded states and outputs, in configuration order.
@@ -339,6 +357,9 @@ impl Controller {
                 max: bound.max,
             };
             validate_bounds(&format!("constraints.states[{bound_idx}]"), bounds)?;
+            if let Some(penalty) = bound.soft {
+                validate_penalty(&format!("constraints.states[{bound_idx}].soft"), penalty)?;
+            }
             let (F_s, phi_s) = prediction_matrices(
                 &augment(&am, &bm, &DMatrix::from_row_slice(1, n, row.as_slice())),
                 np,
@@ -348,21 +369,42 @@ impl Controller {
                 target: bound.target,
                 F: F_s,
                 bounds,
+                soft: bound.soft,
             });
             bound_blocks.push(phi_s);
         }
         let moves = nc * m;
+        let soft: Vec<Option<SoftPenalty>> = bound_predictions.iter().map(|prediction| prediction.soft).collect();
+        let n_soft = soft.iter().flatten().count();
+        let unknowns = moves + n_soft;
+        if unknowns > MAX_MOVES {
+            return Err(ConfigError::field(
+                "constraints",
+                format!(
+                    "nc·m moves and one slack per soft bound make {unknowns} QP unknowns, above the limit of {MAX_MOVES}"
+                ),
+            ));
+        }
         let rows = 2 * moves * (usize::from(u_bounds.is_some()) + usize::from(du_bounds.is_some()))
-            + 2 * np * constraints.states.len();
+            + 2 * np * constraints.states.len()
+            + n_soft;
         if rows > MAX_CONSTRAINT_ROWS {
             return Err(ConfigError::field(
                 "constraints",
                 format!(
-                    "make {rows} QP rows (2·nc·m per input bound, 2·np per state or output bound), above the limit of {MAX_CONSTRAINT_ROWS}"
+                    "make {rows} QP rows (2·nc·m per input bound, 2·np per state or output bound, 1 per soft bound), above the limit of {MAX_CONSTRAINT_ROWS}"
                 ),
             ));
         }
-        let M = constraint_matrix(nc, m, u_bounds.is_some(), du_bounds.is_some(), &bound_blocks, rows);
+        let M = constraint_matrix(
+            nc,
+            m,
+            u_bounds.is_some(),
+            du_bounds.is_some(),
+            &bound_blocks,
+            &soft,
+            rows,
+        );
 
         // Q̄Φ: Φ's rows scaled by their output's weight (exactly Φ when q = 1).
         let mut qphi = phi.clone();
@@ -372,7 +414,11 @@ impl Controller {
         let qphi_t = qphi.transpose();
         let r_bar = DMatrix::from_fn(moves, moves, |i, j| if i == j { move_weights[i % m] } else { 0.0 });
         let hessian = phi.transpose() * &qphi + r_bar;
-        let E = &hessian * 2.0;
+        let mut E = DMatrix::zeros(unknowns, unknowns);
+        E.view_mut((0, 0), (moves, moves)).copy_from(&(&hessian * 2.0));
+        for (slot, penalty) in soft.iter().flatten().enumerate() {
+            E[(moves + slot, moves + slot)] = 2.0 * penalty.quadratic;
+        }
         let dual = DualQp::new(&E, &M).map_err(|error| match error {
             QpSetupError::HessianNotPositiveDefinite => ConfigError::field(
                 if config.weights.as_ref().is_some_and(|weights| weights.du.is_some()) {
@@ -391,8 +437,8 @@ impl Controller {
             }
             SolverKind::ActiveSet => QpSolver::ActiveSet(ActiveSet::from_dual(dual, solver.max_iterations)),
         };
-        // (ΦᵀQ̄Φ + R̄)⁻¹ = 2·E⁻¹.
-        let hessian_inverse = qp.hessian_inverse() * 2.0;
+        // (ΦᵀQ̄Φ + R̄)⁻¹ = 2·E⁻¹, E⁻¹'s block of the moves (E is block diagonal).
+        let hessian_inverse = qp.hessian_inverse().view((0, 0), (moves, moves)) * 2.0;
         let gains = analysis::unconstrained_gains(&hessian_inverse, &qphi_t, &F, m, p);
         let closed_loop = analysis::closed_loop(&augmented.a, &augmented.b, &gains.kmpc);
         let spectral_radius = analysis::spectral_radius(&closed_loop);
@@ -429,6 +475,7 @@ impl Controller {
             move_weights,
             u_bounds,
             du_bounds,
+            n_soft,
             qp,
             bound_predictions,
             gains,
@@ -446,8 +493,8 @@ impl Controller {
                 tracking_error: vec![0.0; np * p],
                 free_response: vec![0.0; np * p],
                 forced_response: vec![0.0; np * p],
-                g: vec![0.0; moves],
-                delta_u: vec![0.0; moves],
+                g: moves_then_penalties(moves, &soft),
+                delta_u: vec![0.0; unknowns],
                 u_plan: vec![0.0; moves],
                 b: vec![0.0; rows],
             },
@@ -535,23 +582,26 @@ impl Controller {
         let preview = set_points.is_empty();
 
         // g = −2ΦᵀQ̄(Rs − F·x_aug).
+        let moves = self.config.nc * m;
         if preview {
             multiply(&self.F, &work.x_aug, &mut work.free_response);
             for (error, free) in work.tracking_error.iter_mut().zip(&work.free_response) {
                 *error -= free;
             }
-            multiply(&self.minus_two_qphi_t, &work.tracking_error, &mut work.g);
+            multiply(&self.minus_two_qphi_t, &work.tracking_error, &mut work.g[..moves]);
         } else {
-            multiply(&self.set_point.G_x, &work.x_aug, &mut work.g);
+            multiply(&self.set_point.G_x, &work.x_aug, &mut work.g[..moves]);
             for (output, r) in set_points.iter().enumerate() {
-                for (g, g_r) in work.g.iter_mut().zip(self.set_point.g_r.column(output).as_slice()) {
+                for (g, g_r) in work.g[..moves]
+                    .iter_mut()
+                    .zip(self.set_point.g_r.column(output).as_slice())
+                {
                     *g += r * g_r;
                 }
             }
         }
 
-        // Right-hand side b, in the row order of M.
-        let moves = self.config.nc * m;
+        // Right-hand side b, in the row order of M (the slacks' rows are 0, constant).
         let mut row = 0;
         let nc = self.config.nc;
         if let Some(bounds) = &self.u_bounds {
@@ -590,10 +640,11 @@ impl Controller {
         }
 
         let solution = self.qp.solve(&work.g, &work.b, &mut work.delta_u);
+        let (moves_solved, slacks) = work.delta_u.split_at(moves);
 
         // J of eq. (16) at the returned ΔU: ‖Rs − F·x_aug − Φ·ΔU‖²_Q̄ + ‖ΔU‖²_R̄.
         let cost = if preview {
-            multiply(&self.phi, &work.delta_u, &mut work.forced_response);
+            multiply(&self.phi, moves_solved, &mut work.forced_response);
             let tracking: f64 = work
                 .tracking_error
                 .chunks_exact(p)
@@ -603,7 +654,7 @@ impl Controller {
                 .sum();
             let effort: f64 = (0..m)
                 .map(|input| {
-                    let moves_squared: f64 = work.delta_u[input..].iter().step_by(m).map(|move_| move_ * move_).sum();
+                    let moves_squared: f64 = moves_solved[input..].iter().step_by(m).map(|move_| move_ * move_).sum();
                     self.move_weights[input] * moves_squared
                 })
                 .sum();
@@ -616,15 +667,33 @@ impl Controller {
                 sum + set_point_error(terms, set_points, &work.x_aug, output)
             });
             let error_squared = set_point_terms + quadratic_form(&terms.FtQF, &work.x_aug);
-            (error_squared + dot(&work.g, &work.delta_u) + quadratic_form(&terms.hessian, &work.delta_u)).max(0.0)
+            (error_squared + dot(&work.g[..moves], moves_solved) + quadratic_form(&terms.hessian, moves_solved))
+                .max(0.0)
+        };
+        // The soft bounds' price, ρ₁·ε + ρ₂·ε² each, and the largest slack.
+        let (cost, slack) = if self.n_soft == 0 {
+            (cost, None)
+        } else {
+            let penalties = self.bound_predictions.iter().filter_map(|prediction| prediction.soft);
+            let price: f64 = penalties
+                .zip(slacks)
+                .map(|(penalty, &slack)| penalty.linear * slack + penalty.quadratic * slack * slack)
+                .sum();
+            (
+                cost + price,
+                Some(slacks.iter().fold(0.0, |largest: f64, &slack| largest.max(slack))),
+            )
         };
 
-        // u(k+i) = u(k+i−1) + Δu(k+i), input by input.
-        for (i, move_) in work.delta_u.iter().enumerate() {
-            let before = if i < m { previous_u[i] } else { work.u_plan[i - m] };
-            work.u_plan[i] = before + move_;
-        }
-        if !(cost.is_finite() && work.u_plan.iter().all(|value| value.is_finite())) {
+        project_plan(
+            &mut work.delta_u[..moves],
+            &mut work.u_plan,
+            previous_u,
+            self.u_bounds.as_deref(),
+            self.du_bounds.as_deref(),
+        );
+        if !(cost.is_finite() && slack.is_none_or(f64::is_finite) && work.u_plan.iter().all(|value| value.is_finite()))
+        {
             self.qp.discard_last_solve();
             return Err(StepError::NonFiniteResult);
         }
@@ -641,6 +710,7 @@ impl Controller {
             iterations: solution.iterations,
             active: self.qp.active_set(),
             violation: solution.violation,
+            slack,
         })
     }
 
@@ -705,9 +775,9 @@ impl Controller {
     pub fn worst_case_work(&self) -> usize {
         let rows = self.qp.n_constraints();
         let (n, p) = (self.n_states, self.n_outputs);
-        let moves = self.config.nc * self.n_inputs;
+        let unknowns = self.config.nc * self.n_inputs + self.n_soft;
         let predictions = self.config.np * (p * (n + p) + (n + 1) * self.bound_predictions.len());
-        predictions + 2 * rows * moves + rows * rows * self.config.solver.max_iterations
+        predictions + 2 * rows * unknowns + rows * rows * self.config.solver.max_iterations
     }
 
     /// An estimate of the heap bytes this controller holds, from its dimensions: every
@@ -726,11 +796,12 @@ impl Controller {
             + m
             + 4 * m;
         let set_point = moves * p + moves * aug + aug * p + p + aug * aug + moves * moves;
-        let dual = rows * rows + 2 * rows * moves + moves * moves;
+        let unknowns = moves + self.n_soft;
+        let dual = rows * rows + 2 * rows * unknowns + unknowns * unknowns;
         // The solver's buffers: Hildreth's four row vectors, or the active set's row
-        // vectors and row mask, its (moves+1)² factor and its working sets.
-        let solver = 5 * rows + rows.div_ceil(8) + (moves + 1) * (moves + 1) + 7 * (moves + 1);
-        let workspace = aug + n + 1 + 3 * predicted + 3 * moves + rows + 2 * n;
+        // vectors and row mask, its (unknowns+1)² factor and its working sets.
+        let solver = 5 * rows + rows.div_ceil(8) + (unknowns + 1) * (unknowns + 1) + 7 * (unknowns + 1);
+        let workspace = aug + n + 1 + 3 * predicted + 3 * unknowns + rows + 2 * n;
         let words = plant + predictions + set_point + dual + solver + workspace;
         words * std::mem::size_of::<f64>() + CONTROLLER_OVERHEAD_BYTES
     }
@@ -996,6 +1067,63 @@ fn validate_scalars(config: &SessionConfig) -> Result<(), ConfigError> {
     Ok(())
 }
 
+fn validate_penalty(field: &str, penalty: SoftPenalty) -> Result<(), ConfigError> {
+    if !(penalty.linear.is_finite() && penalty.linear >= 0.0) {
+        return Err(ConfigError::field(
+            format!("{field}.linear"),
+            format!("must be a finite number ≥ 0, got {}", penalty.linear),
+        ));
+    }
+    if !(penalty.quadratic.is_finite() && penalty.quadratic > 0.0) {
+        return Err(ConfigError::field(
+            format!("{field}.quadratic"),
+            format!(
+                "must be a finite number > 0 (the dual solvers need a strictly convex QP), got {}",
+                penalty.quadratic
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// g's initial value: 0 for the moves (written every step), then ρ₁ of each soft bound.
+fn moves_then_penalties(moves: usize, soft: &[Option<SoftPenalty>]) -> Vec<f64> {
+    let mut g = vec![0.0; moves];
+    g.extend(soft.iter().flatten().map(|penalty| penalty.linear));
+    g
+}
+
+/// Projects a plan onto the hard input bounds, in plan order: for i = 0 … nc−1 and each
+/// input, Δu_i ← clamp(Δu_i, Δu bounds), then u_i ← clamp(u_{i−1} + Δu_i, u bounds),
+/// with u_{−1} = u(k−1); the moves become u_i − u_{i−1}. A feasible plan is unchanged,
+/// bit for bit; an `infeasible` or truncated solve never reaches a cart outside its
+/// bounds.
+pub(crate) fn project_plan(
+    moves: &mut [f64],
+    u_plan: &mut [f64],
+    previous_u: &[f64],
+    u_bounds: Option<&[Bounds]>,
+    du_bounds: Option<&[Bounds]>,
+) {
+    let m = previous_u.len();
+    for i in 0..moves.len() {
+        let input = i % m;
+        let before = if i < m { previous_u[i] } else { u_plan[i - m] };
+        let mut move_ = moves[i];
+        if let Some(bounds) = du_bounds {
+            move_ = move_.clamp(bounds[input].min, bounds[input].max);
+        }
+        let mut u = before + move_;
+        if let Some(bounds) = u_bounds {
+            u = u.clamp(bounds[input].min, bounds[input].max);
+        }
+        if u != before + moves[i] {
+            moves[i] = u - before;
+        }
+        u_plan[i] = u;
+    }
+}
+
 fn validate_bounds(field: &str, bounds: Bounds) -> Result<(), ConfigError> {
     if !(bounds.min.is_finite() && bounds.max.is_finite()) {
         return Err(ConfigError::field(field, "bounds must be finite"));
@@ -1010,34 +1138,56 @@ fn validate_bounds(field: &str, bounds: Bounds) -> Result<(), ConfigError> {
 }
 
 /// M of eq. (25): [−C2; C2] for u (C2 = L ⊗ I_m), [−I; I] for Δu, [−Φ_s; Φ_s] for each
-/// state or output bound.
+/// state or output bound (with −1 in its slack's column when it is soft), then −1 in
+/// each slack's column for ε ≥ 0.
 fn constraint_matrix(
     nc: usize,
     m: usize,
     has_u: bool,
     has_du: bool,
     bound_blocks: &[DMatrix<f64>],
+    soft: &[Option<SoftPenalty>],
     rows: usize,
 ) -> DMatrix<f64> {
     let moves = nc * m;
-    let mut M = DMatrix::zeros(rows, moves);
+    let unknowns = moves + soft.iter().flatten().count();
+    let mut M = DMatrix::zeros(rows, unknowns);
     let mut row = 0;
-    let mut push_pair = |block: &DMatrix<f64>| {
+    let mut push_pair = |block: &DMatrix<f64>, slack: Option<usize>| {
         let height = block.nrows();
         M.view_mut((row, 0), (height, moves)).copy_from(&(-block));
         M.view_mut((row + height, 0), (height, moves)).copy_from(block);
+        if let Some(column) = slack {
+            M.view_mut((row, column), (2 * height, 1)).fill(-1.0);
+        }
         row += 2 * height;
     };
     if has_u {
-        push_pair(&DMatrix::from_fn(moves, moves, |i, j| {
-            if i / m >= j / m && i % m == j % m { 1.0 } else { 0.0 }
-        }));
+        push_pair(
+            &DMatrix::from_fn(
+                moves,
+                moves,
+                |i, j| {
+                    if i / m >= j / m && i % m == j % m { 1.0 } else { 0.0 }
+                },
+            ),
+            None,
+        );
     }
     if has_du {
-        push_pair(&DMatrix::identity(moves, moves));
+        push_pair(&DMatrix::identity(moves, moves), None);
     }
-    for block in bound_blocks {
-        push_pair(block);
+    let mut slack_column = moves;
+    for (block, penalty) in bound_blocks.iter().zip(soft) {
+        let slack = penalty.map(|_| {
+            slack_column += 1;
+            slack_column - 1
+        });
+        push_pair(block, slack);
+    }
+    for column in moves..unknowns {
+        M[(row, column)] = -1.0;
+        row += 1;
     }
     M
 }

@@ -1,7 +1,8 @@
-//! Single-input, single-output sessions are today's controller bit for bit: closed loops
-//! and SessionInfo recorded from the controller before it took several inputs and
-//! outputs (files under `golden/`: the trajectory CSVs of `zmpc-agent simulate` and the
-//! SessionInfo a server returned) are reproduced exactly, every f64 to the bit.
+//! Single-input, single-output sessions compute their recorded numbers bit for bit:
+//! closed loops and SessionInfo recorded from the controller (files under `golden/`: the
+//! trajectory CSVs of `zmpc-agent simulate` and the SessionInfo a server returned) are
+//! reproduced exactly, every f64 to the bit. A change to these files is a deliberate
+//! change of the numbers, and its commit says why.
 
 use zmpc_control::{Controller, Reference, ReferenceSchedule, SimulatedPlant};
 use zmpc_proto::{Constraints, Scenario, SessionConfig, decode_json};
