@@ -251,6 +251,7 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
     if let Some(config) = &options.config {
         scenario.session = config.clone();
     }
+    let scenario = scenario::with_estimator(scenario);
     scenario::validate(&scenario)?;
     let ts = scenario.session.ts;
     let deadline = options.deadline.unwrap_or_else(|| Duration::from_secs_f64(0.5 * ts));
@@ -288,16 +289,28 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
     );
     let (reply_sender, mut replies) = mpsc::channel(REPLY_QUEUE);
     start_replies(&link, reply_sender.clone());
-    let simulated = SimulatedPlant::new(&scenario.session.plant)?;
+    let simulated = SimulatedPlant::new(scenario.plant.as_ref().unwrap_or(&scenario.session.plant))?;
     let (n_states, simulated_inputs) = (simulated.n_states(), simulated.n_inputs());
+    // With an estimator the edge reads only the measured states: a simulated plant
+    // through the scenario's sensor, a bridge by itself.
+    let sensor = scenario::sensor(&scenario, n_states)?;
+    let measured = scenario
+        .session
+        .estimator
+        .as_ref()
+        .map(|estimator| estimator.measured.clone());
     let mut plant = match &options.plant {
         PlantSpec::Simulated => Plant::Simulated {
             state: scenario.x0.clone().unwrap_or_else(|| vec![0.0; n_states]),
             plant: simulated,
             substeps: scenario.substeps,
         },
-        PlantSpec::Exec(command) => Plant::Exec(ExecBridge::spawn(command, n_states)?),
+        PlantSpec::Exec(command) => {
+            let values = measured.as_ref().map_or(n_states, Vec::len);
+            Plant::Exec(ExecBridge::spawn(command, values)?)
+        }
     };
+    let bridged = matches!(plant, Plant::Exec(_));
     let partial_periods = options.realtime && plant.holds_partial_periods();
 
     let schedule = ReferenceSchedule::new(&scenario.reference, ts, scenario.session.plant.n_outputs());
@@ -312,7 +325,19 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
     let mut previous_u = vec![0.0; simulated_inputs];
     for k in 0..scenario.steps {
         let sample_end = started + Duration::from_secs_f64((k + 1) as f64 * ts);
-        let state = plant.measure().await?;
+        let measured_values = plant.measure().await?;
+        let (reading, state) = match (&sensor, &measured) {
+            // A bridge reads the measured states; the others are unknown (NaN in the CSV).
+            (_, Some(indices)) if bridged => {
+                let mut state = vec![f64::NAN; n_states];
+                for (&index, &value) in indices.iter().zip(&measured_values) {
+                    state[index] = value;
+                }
+                (measured_values, state)
+            }
+            (Some(sensor), _) => (sensor.read(&measured_values, k as u64), measured_values),
+            (None, _) => (measured_values.clone(), measured_values),
+        };
         let t = k as f64 * ts;
         // The policy's clock: the wall clock in real time, the sample instant otherwise.
         let clock = |now: Instant| {
@@ -322,7 +347,7 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
                 t
             }
         };
-        let action = policy.on_sample(k as u64, clock(Instant::now()), &state, &schedule);
+        let action = policy.on_sample(k as u64, clock(Instant::now()), &reading, &schedule);
         let seq = action.measurement.seq;
         let mut held_since = Instant::now();
         if sent_at.len() == SENT_WINDOW {
@@ -390,6 +415,7 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
             r: schedule.value_at(t).to_vec(),
             y: outputs.of(&state),
             state,
+            state_estimate: applied.and_then(|command| command.state_estimate.clone()),
             du: u.iter().zip(&previous_u).map(|(u, previous)| u - previous).collect(),
             u: u.clone(),
             cost: applied.map(|command| command.cost),

@@ -72,6 +72,20 @@ pub struct RunArgs {
     /// or `server-compensated` (see docs/reliability.md).
     #[arg(long, default_value = "two-stage")]
     pub policy: Policy,
+    /// Measured-outputs mode: the states the edge reads, by name (`x,theta`) or index
+    /// (`0,2`); the server estimates the others. Replaces the scenario's `measurement`,
+    /// and gives the session a Kalman filter on them if its config has no estimator.
+    #[arg(long, value_delimiter = ',')]
+    pub measure: Vec<String>,
+    /// The quantisation step of each measured state, in its unit (`2e-5,0.0015`).
+    #[arg(long, value_delimiter = ',', requires = "measure")]
+    pub quantise: Vec<f64>,
+    /// The standard deviation of Gaussian noise on each measured state.
+    #[arg(long, value_delimiter = ',', requires = "measure")]
+    pub noise: Vec<f64>,
+    /// The seed of the measurement noise.
+    #[arg(long, default_value_t = 0, requires = "measure")]
+    pub seed: u64,
     /// Where to write the trajectory CSV.
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -83,7 +97,33 @@ pub struct RunArgs {
 impl RunArgs {
     /// Validates the raw arguments into the agent's options.
     pub fn options(&self) -> anyhow::Result<AgentOptions> {
-        let scenario = scenario::load(&self.scenario)?;
+        let mut scenario = scenario::load(&self.scenario)?;
+        if !self.measure.is_empty() {
+            let names = crate::simulate::state_names(&scenario.session.plant);
+            let measured = self
+                .measure
+                .iter()
+                .map(|name| {
+                    names
+                        .iter()
+                        .position(|candidate| candidate == name.trim())
+                        .or_else(|| name.trim().parse().ok())
+                        .with_context(|| {
+                            format!(
+                                "--measure: {name:?} is neither a state name ({}) nor an index",
+                                names.join(", ")
+                            )
+                        })
+                })
+                .collect::<anyhow::Result<Vec<usize>>>()?;
+            let per_state = |values: &[f64]| (!values.is_empty()).then(|| values.to_vec());
+            scenario.measurement = Some(zmpc_proto::MeasurementModel {
+                measured,
+                quantise: per_state(&self.quantise),
+                noise: per_state(&self.noise),
+                seed: self.seed,
+            });
+        }
         let config = match &self.config {
             Some(path) => {
                 let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;

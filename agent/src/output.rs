@@ -14,25 +14,28 @@ use crate::simulate::{Sample, Trajectory};
 /// reference, output, state, input and input move. Numbers are written in
 /// the shortest form that reads back to the identical f64. `cost` is empty, and
 /// `status` is `fallback_plan`, `fallback_law` or `fallback_hold`, for a sample whose force came from a
-/// fallback.
+/// fallback. For a session with an estimator, columns `xhat0…` follow the state columns:
+/// the x̂(k) the controller used (empty for a fallback's sample), while the state columns
+/// keep the true state.
 pub fn write_csv(trajectory: &Trajectory, mut out: impl Write) -> io::Result<()> {
     let first = trajectory.samples.first();
     let (inputs, outputs) = first.map_or((1, 1), |sample| (sample.u.len(), sample.r.len()));
     let siso = inputs == 1 && outputs == 1;
     let numbered = |name: &str, count: usize| (0..count).map(|i| format!("{name}{i}")).collect::<Vec<_>>().join(",");
+    let n_states = trajectory.state_names.len();
+    let estimated = trajectory.samples.iter().any(|sample| sample.state_estimate.is_some());
+    let mut states = trajectory.state_names.join(",");
+    if estimated {
+        states = format!("{states},{}", numbered("xhat", n_states));
+    }
     if siso {
-        writeln!(
-            out,
-            "k,t,r,{},u,du,cost,status,iterations",
-            trajectory.state_names.join(",")
-        )?;
+        writeln!(out, "k,t,r,{states},u,du,cost,status,iterations")?;
     } else {
         writeln!(
             out,
-            "k,t,{},{},{},{},{},cost,status,iterations",
+            "k,t,{},{},{states},{},{},cost,status,iterations",
             numbered("r", outputs),
             numbered("y", outputs),
-            trajectory.state_names.join(","),
             numbered("u", inputs),
             numbered("du", inputs)
         )?;
@@ -40,13 +43,16 @@ pub fn write_csv(trajectory: &Trajectory, mut out: impl Write) -> io::Result<()>
     for sample in &trajectory.samples {
         write!(out, "{},{}", sample.k, sample.t)?;
         let columns: [&[f64]; 2] = [&sample.r, if siso { &[] } else { &sample.y }];
-        for value in columns
-            .into_iter()
-            .flatten()
-            .chain(&sample.state)
-            .chain(&sample.u)
-            .chain(&sample.du)
-        {
+        for value in columns.into_iter().flatten().chain(&sample.state) {
+            write!(out, ",{value}")?;
+        }
+        if estimated {
+            match &sample.state_estimate {
+                Some(estimate) => estimate.iter().try_for_each(|value| write!(out, ",{value}"))?,
+                None => (0..n_states).try_for_each(|_| write!(out, ","))?,
+            }
+        }
+        for value in sample.u.iter().chain(&sample.du) {
             write!(out, ",{value}")?;
         }
         write!(out, ",")?;

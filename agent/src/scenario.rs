@@ -2,8 +2,9 @@
 
 use std::path::Path;
 
+use zmpc_control::{ConfigError, Sensor};
 use zmpc_proto::{
-    Constraints, Scenario, SessionConfig, decode_json,
+    Constraints, EstimatorConfig, EstimatorKind, MeasurementModel, Scenario, SessionConfig, decode_json,
     limits::{MAX_SCENARIO_STEPS, MAX_SUBSTEPS},
 };
 
@@ -77,6 +78,49 @@ pub fn load(name_or_path: &str) -> Result<Scenario, ScenarioError> {
     })
 }
 
+/// The scenario with an estimator on its session when its `measurement` reads only some
+/// states and the session has none: a Kalman filter on those states, each measured
+/// value's variance q²/12 + σ² from the sensor's quantisation step q and noise σ (the
+/// estimator's defaults where both are 0), the other noises at their defaults.
+pub fn with_estimator(mut scenario: Scenario) -> Scenario {
+    if let (Some(model), None) = (&scenario.measurement, &scenario.session.estimator) {
+        let variance = |values: &Option<Vec<f64>>, slot: usize| values.as_ref().and_then(|v| v.get(slot)).copied();
+        let noises: Option<Vec<f64>> = (0..model.measured.len())
+            .map(|slot| {
+                let q = variance(&model.quantise, slot).unwrap_or(0.0);
+                let sigma = variance(&model.noise, slot).unwrap_or(0.0);
+                let total = q * q / 12.0 + sigma * sigma;
+                (total > 0.0).then_some(total)
+            })
+            .collect();
+        scenario.session.estimator = Some(EstimatorConfig {
+            kind: EstimatorKind::Kalman,
+            measured: model.measured.clone(),
+            process_noise: None,
+            measurement_noise: noises,
+            disturbance_noise: None,
+        });
+    }
+    scenario
+}
+
+/// What the edge reads of a simulated plant with `n_states` states: the scenario's
+/// `measurement`, or the exact measured states of the session's estimator, or (`None`)
+/// the full state.
+pub fn sensor(scenario: &Scenario, n_states: usize) -> Result<Option<Sensor>, ConfigError> {
+    let model = match (&scenario.measurement, &scenario.session.estimator) {
+        (Some(model), _) => model.clone(),
+        (None, Some(estimator)) => MeasurementModel {
+            measured: estimator.measured.clone(),
+            quantise: None,
+            noise: None,
+            seed: 0,
+        },
+        (None, None) => return Ok(None),
+    };
+    Sensor::new(&model, n_states).map(Some)
+}
+
 /// Checks the fields of a scenario that the controller does not check itself.
 pub fn validate(scenario: &Scenario) -> Result<(), ScenarioError> {
     let field = |field: &str, reason: String| {
@@ -98,6 +142,47 @@ pub fn validate(scenario: &Scenario) -> Result<(), ScenarioError> {
         );
     }
     let n_states = scenario.session.plant.n_states();
+    if let Some(plant) = &scenario.plant
+        && (plant.n_states(), plant.n_inputs()) != (n_states, scenario.session.plant.n_inputs())
+    {
+        return field(
+            "plant",
+            format!(
+                "must have the session plant's {n_states} states and {} inputs",
+                scenario.session.plant.n_inputs()
+            ),
+        );
+    }
+    match (&scenario.measurement, &scenario.session.estimator) {
+        (Some(model), Some(estimator)) if model.measured != estimator.measured => {
+            return field(
+                "measurement.measured",
+                format!(
+                    "must be the session's estimator.measured {:?}, got {:?}",
+                    estimator.measured, model.measured
+                ),
+            );
+        }
+        (Some(_), None) => {
+            return field(
+                "measurement",
+                "needs a session with an estimator (run it through with_estimator)".to_string(),
+            );
+        }
+        _ => {}
+    }
+    if let Some(disturbance) = &scenario.disturbance {
+        let inputs = scenario.session.plant.n_inputs();
+        if !(disturbance.force.len() == 1 || disturbance.force.len() == inputs)
+            || !disturbance.force.iter().all(|force| force.is_finite())
+            || !disturbance.from.is_finite()
+        {
+            return field(
+                "disturbance",
+                format!("force must be one finite number, or {inputs} (one per input), and from a finite time"),
+            );
+        }
+    }
     if let Some(x0) = &scenario.x0
         && (x0.len() != n_states || x0.iter().any(|value| !value.is_finite()))
     {

@@ -1,12 +1,17 @@
 //! The offline closed loop: a simulated plant driven by an in-process controller.
 //!
-//! Row k holds the state measured at t = k·ts, the force u(k) computed from it and held
-//! over [t, t + ts), and that step's cost, status and iterations. The plant is then
-//! advanced by one sample with `substeps` RK4 steps.
+//! Row k holds the true state at t = k·ts, the force u(k) computed from it (or from
+//! what the scenario's sensor read of it) and held over [t, t + ts), and that step's
+//! cost, status and iterations. The controller answers each sample's Measurement as
+//! the server does ([`SessionController`]: the seq rules, the estimator). The plant,
+//! the scenario's `plant` when it gives one, is then advanced by one sample with
+//! `substeps` RK4 steps under u(k) plus the scenario's disturbance.
 
 use zmpc_client::Source;
-use zmpc_control::{ConfigError, Controller, Reference, ReferenceSchedule, SimulatedPlant, SolveStatus, StepError};
-use zmpc_proto::{Plant, Scenario};
+use zmpc_control::{
+    ConfigError, Controller, ReferenceSchedule, Refusal, SessionController, SimulatedPlant, SolveStatus,
+};
+use zmpc_proto::{Measurement, Plant, ReferenceValue, Scenario};
 
 use crate::scenario::{self, ScenarioError};
 
@@ -21,8 +26,10 @@ pub struct Sample {
     pub r: Vec<f64>,
     /// The outputs y(k) = C·x(k).
     pub y: Vec<f64>,
-    /// The measured plant state x(k).
+    /// The plant's true state x(k).
     pub state: Vec<f64>,
+    /// The state x̂(k) the controller used, for a session with an estimator.
+    pub state_estimate: Option<Vec<f64>>,
     /// The inputs u(k) applied over [t, t + ts) (the force on the cart).
     pub u: Vec<f64>,
     /// The moves Δu(k).
@@ -65,51 +72,75 @@ pub enum SimulateError {
         /// The sample at which the step failed.
         k: usize,
         /// The controller's reason.
-        source: StepError,
+        source: Refusal,
     },
 }
 
 /// Runs `scenario` closed loop with the controller in process.
+///
+/// A scenario whose `measurement` reads only some states gets an estimator on its
+/// session if it has none ([`scenario::with_estimator`]).
 pub fn simulate(scenario: &Scenario) -> Result<Trajectory, SimulateError> {
+    let scenario = &scenario::with_estimator(scenario.clone());
     scenario::validate(scenario)?;
     let config = &scenario.session;
-    let mut controller = Controller::new(config)?;
-    let plant = SimulatedPlant::new(&config.plant)?;
+    let mut session = SessionController::new(Controller::new(config)?)?;
+    let plant = SimulatedPlant::new(scenario.plant.as_ref().unwrap_or(&config.plant))?;
+    let sensor = scenario::sensor(scenario, plant.n_states())?;
     let outputs = OutputMap::new(&config.plant)?;
-    let p = controller.n_outputs();
+    let p = session.controller().n_outputs();
     let schedule = ReferenceSchedule::new(&scenario.reference, config.ts, p);
     let mut state = scenario.x0.clone().unwrap_or_else(|| vec![0.0; plant.n_states()]);
-    let mut preview = vec![0.0; config.np * p];
     let mut samples = Vec::with_capacity(scenario.steps);
+    let mut applied = vec![0.0; plant.n_inputs()];
     for k in 0..scenario.steps {
         let t = k as f64 * config.ts;
         let r = schedule.value_at(t).to_vec();
         let reference = if scenario.preview {
-            for (i, sample) in preview.chunks_exact_mut(p).enumerate() {
-                sample.copy_from_slice(schedule.value_at((k + i + 1) as f64 * config.ts));
+            let at = |i: usize| schedule.value_at((k + i + 1) as f64 * config.ts);
+            match p {
+                1 => ReferenceValue::List((0..config.np).map(|i| at(i)[0]).collect()),
+                _ => ReferenceValue::Rows((0..config.np).map(|i| at(i).to_vec()).collect()),
             }
-            Reference::Preview(&preview)
         } else {
-            Reference::SetPoints(&r)
+            match p {
+                1 => ReferenceValue::SetPoint(r[0]),
+                _ => ReferenceValue::List(r.clone()),
+            }
         };
-        let output = controller
-            .step(&state, reference, None)
-            .map_err(|source| SimulateError::Step { k, source })?;
-        let u = output.u.to_vec();
+        let measurement = match &sensor {
+            Some(sensor) => Measurement::of_measured(k as u64, sensor.read(&state, k as u64), reference),
+            None => Measurement::new(k as u64, state.clone(), reference),
+        };
+        let command = session
+            .answer(&measurement)
+            .map_err(|source| SimulateError::Step { k, source })?
+            .command;
+        applied.copy_from_slice(&command.u);
+        if let Some(disturbance) = scenario
+            .disturbance
+            .as_ref()
+            .filter(|disturbance| t >= disturbance.from)
+        {
+            for (u, force) in applied.iter_mut().zip(disturbance.force.iter().cycle()) {
+                *u += force;
+            }
+        }
         samples.push(Sample {
             k,
             t,
             y: outputs.of(&state),
             r,
             state: state.clone(),
-            du: output.delta_u.to_vec(),
-            cost: Some(output.cost),
-            source: Source::Controller(output.status),
-            iterations: output.iterations,
-            violation: output.violation,
-            u,
+            state_estimate: command.state_estimate,
+            du: command.du,
+            cost: Some(command.cost),
+            source: Source::Controller(command.status),
+            iterations: command.iterations as usize,
+            violation: command.violation,
+            u: command.u,
         });
-        plant.advance(&mut state, &samples[k].u, config.ts, scenario.substeps);
+        plant.advance(&mut state, &applied, config.ts, scenario.substeps);
     }
     Ok(Trajectory {
         ts: config.ts,

@@ -27,7 +27,7 @@
 
 use std::collections::VecDeque;
 
-use zmpc_control::{ReferenceSchedule, SimulatedPlant};
+use zmpc_control::{Controller, Estimator, ReferenceSchedule, SimulatedPlant};
 use zmpc_proto::{Command, Measurement, ReferenceValue, SessionInfo, SolveStatus};
 
 use crate::fallback::{FallbackLaw, PlanBuffer};
@@ -198,6 +198,9 @@ pub struct EdgePolicy {
     applied: Option<Command>,
     /// Scratch for the prediction.
     predicted: Vec<f64>,
+    /// For a session with an estimator: the edge's own copy of the server's filter,
+    /// run on the forces actually applied, whose x̂ feeds the gain law.
+    estimator: Option<Estimator>,
 }
 
 impl EdgePolicy {
@@ -214,7 +217,22 @@ impl EdgePolicy {
         let model = SimulatedPlant::new(&info.config.plant)?;
         let inputs = model.n_inputs();
         let ts = info.config.ts;
+        let estimator = match &info.config.estimator {
+            Some(_) if policy == Policy::Compensated => {
+                return Err(zmpc_control::ConfigError::field(
+                    "estimator",
+                    "the compensated policy predicts and sends a full state; with an estimator use server-compensated",
+                ));
+            }
+            Some(estimator) => {
+                let controller = Controller::new(&info.config)?;
+                let (am, bm) = controller.discrete_model();
+                Some(Estimator::new(am, bm, &info.config.plant, estimator)?)
+            }
+            None => None,
+        };
         Ok(Self {
+            estimator,
             policy,
             ts,
             deadline: deadline.unwrap_or(0.5 * ts),
@@ -268,11 +286,27 @@ impl EdgePolicy {
         (((worst + LEAD_GUARD) / self.ts).ceil() as u64).clamp(1, MAX_LEAD)
     }
 
-    /// Sample `k` at time `now`: `state` is the measured x(k).
-    pub fn on_sample(&mut self, k: u64, now: f64, state: &[f64], schedule: &ReferenceSchedule) -> SampleAction {
+    /// Sample `k` at time `now`: `reading` is the measured x(k), or for a session with
+    /// an estimator the measured states in the order of its `estimator.measured`.
+    pub fn on_sample(&mut self, k: u64, now: f64, reading: &[f64], schedule: &ReferenceSchedule) -> SampleAction {
         self.sample = k;
         // The inputs held over the last period, before any fallback replaces them now.
         let held = self.u.clone();
+        let estimate;
+        let state = match &mut self.estimator {
+            Some(estimator) => {
+                if estimator.resume() {
+                    estimator.predict(&held);
+                } else {
+                    estimator.initialise(reading);
+                }
+                estimator.correct(reading);
+                estimator.commit();
+                estimate = estimator.state().to_vec();
+                estimate.as_slice()
+            }
+            None => reading,
+        };
         let r = schedule.value_at(k as f64 * self.ts);
         let mut force = None;
         let target = match self.policy {
@@ -339,12 +373,16 @@ impl EdgePolicy {
             (None, 1) => ReferenceValue::SetPoint(at(target)[0]),
             (None, _) => ReferenceValue::List(at(target).to_vec()),
         };
+        let (state_sent, measured) = match self.estimator {
+            Some(_) => (Vec::new(), Some(reading.to_vec())),
+            None => (state_sent, None),
+        };
         SampleAction {
             measurement: Measurement {
                 seq,
                 t: Some(target as f64 * self.ts),
                 state: state_sent,
-                measured: None,
+                measured,
                 reference,
                 u_applied,
                 lead,
@@ -400,12 +438,14 @@ impl EdgePolicy {
     }
 
     /// The two-stage deadline passed at `now` without the Command: the fallback inputs.
+    /// `state` is the sample's x(k); with an estimator the edge's own x̂(k) replaces it.
     pub fn on_deadline(&mut self, _now: f64, state: &[f64], schedule: &ReferenceSchedule) -> Option<Vec<f64>> {
         let (sample, _) = self.awaiting.take()?;
         if self.source.is_fallback() {
             return None;
         }
         let r = schedule.value_at(sample as f64 * self.ts);
+        let state = self.estimator.as_ref().map_or(state, Estimator::state);
         let (u, source) = self.fallback(sample, state, r);
         self.apply(&u, source);
         Some(u)
@@ -464,7 +504,6 @@ impl EdgePolicy {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use zmpc_control::Controller;
     use zmpc_proto::SessionConfig;
 
     /// The paper's session: ts = 0.1 s, so the two-stage deadline is at 0.05 s.

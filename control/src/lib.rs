@@ -14,7 +14,8 @@
 //!   `SessionConfig`: constraints (eq. 18–25), cost (eq. 16), `Controller::step`.
 //! - [`analysis`]: unconstrained gains K_y, K_mpc and the closed-loop spectral radius.
 //! - [`simulation`]: the plant integrated by RK4 for offline closed-loop runs and the
-//!   edge, the reference schedule of a run, and the fall angle.
+//!   edge, the reference schedule of a run, the fall angle, and a quantised, noisy
+//!   sensor with its seeded noise.
 //! - [`lead`]: delay compensation at the server: a state predicted over `lead` samples.
 //! - [`session`]: a controller behind the protocol's seq rules and `lead`, as every
 //!   transport answers a Measurement.
@@ -49,4 +50,4 @@ pub use estimator::Estimator;
 pub use hildreth::Hildreth;
 pub use qp::{DualQp, QpSolution, QpSolver, SolveStatus};
 pub use session::{Answer, OtherDimensions, Refusal, SessionController};
-pub use simulation::{FALL_ANGLE, ReferenceSchedule, SimulatedPlant};
+pub use simulation::{FALL_ANGLE, Noise, ReferenceSchedule, Sensor, SimulatedPlant};

@@ -7,10 +7,11 @@
 //! integrated the same way; a discrete one is iterated once per sample.
 //!
 //! A run's reference is a [`ReferenceSchedule`]: piecewise constant in time, from a
-//! scenario's set-point changes.
+//! scenario's set-point changes. An edge that reads only some states, quantised and
+//! noisy, is a [`Sensor`], whose noise comes from the seeded, counter-based [`Noise`].
 
 use nalgebra::{DMatrix, DVector};
-use zmpc_proto::{Plant, SetPointChange};
+use zmpc_proto::{MeasurementModel, Plant, SetPointChange};
 
 use crate::error::ConfigError;
 use crate::plant::{CartPendulum, linear_model};
@@ -207,5 +208,119 @@ mod tests {
         let mut state = [1.0];
         plant.advance(&mut state, &[0.0], 0.5, 50);
         assert!((state[0] - (-0.5f64).exp()).abs() < 1e-10);
+    }
+}
+
+/// SplitMix64 (Steele, Lea & Flood, 2014), the mixing function of [`Noise`].
+fn splitmix64(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// Seeded, counter-based random numbers: draw `index` of stream `stream` depends on
+/// nothing else, so that runs compared with one seed meet the identical noise and a run
+/// replays bit for bit. SplitMix64 as a hash of (seed, stream, index): a fixed,
+/// documented function, so that results do not move with a library's version.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Noise {
+    seed: u64,
+}
+
+impl Noise {
+    /// The draws of run `seed`.
+    pub fn new(seed: u64) -> Self {
+        Self { seed }
+    }
+
+    /// A uniform number in [0, 1): draw `index` of `stream`.
+    pub fn uniform(&self, stream: u64, index: u64) -> f64 {
+        let key = splitmix64(self.seed ^ splitmix64(stream << 56 ^ index));
+        (splitmix64(key) >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    /// A standard normal number (Box–Muller over two uniforms): draw `index` of `stream`.
+    pub fn normal(&self, stream: u64, index: u64) -> f64 {
+        let u1 = 1.0 - self.uniform(stream, 2 * index);
+        let u2 = self.uniform(stream, 2 * index + 1);
+        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+    }
+}
+
+/// What an edge reads of a simulated plant: some states, each with Gaussian noise of a
+/// given standard deviation, then rounded to a multiple of its quantisation step (a
+/// scenario's `measurement`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Sensor {
+    measured: Vec<usize>,
+    quantise: Vec<f64>,
+    noise: Vec<f64>,
+    draws: Noise,
+}
+
+impl Sensor {
+    /// The noise stream of a sensor's draws.
+    const STREAM: u64 = 0x5e;
+
+    /// The sensor of `model` on a plant with `n_states` states.
+    pub fn new(model: &MeasurementModel, n_states: usize) -> Result<Self, ConfigError> {
+        let count = model.measured.len();
+        if count == 0 {
+            return Err(ConfigError::field(
+                "measurement.measured",
+                "must list at least one state",
+            ));
+        }
+        if let Some(slot) = model.measured.iter().position(|&index| index >= n_states) {
+            return Err(ConfigError::field(
+                format!("measurement.measured[{slot}]"),
+                format!("must be below the number of plant states {n_states}"),
+            ));
+        }
+        let per_state = |field: &str, values: &Option<Vec<f64>>| match values {
+            None => Ok(vec![0.0; count]),
+            Some(values) if values.len() != count => Err(ConfigError::field(
+                field,
+                format!("must have one entry per measured state ({count}), got {}", values.len()),
+            )),
+            Some(values) => match values.iter().position(|value| !(value.is_finite() && *value >= 0.0)) {
+                Some(index) => Err(ConfigError::field(
+                    format!("{field}[{index}]"),
+                    "must be a finite number ≥ 0",
+                )),
+                None => Ok(values.clone()),
+            },
+        };
+        Ok(Self {
+            measured: model.measured.clone(),
+            quantise: per_state("measurement.quantise", &model.quantise)?,
+            noise: per_state("measurement.noise", &model.noise)?,
+            draws: Noise::new(model.seed),
+        })
+    }
+
+    /// The state indices read, in order.
+    pub fn measured(&self) -> &[usize] {
+        &self.measured
+    }
+
+    /// The reading of `state` at sample `sample`: x_i + σ_i·n, rounded to a multiple of
+    /// q_i (when q_i > 0), for each measured state i.
+    pub fn read(&self, state: &[f64], sample: u64) -> Vec<f64> {
+        let count = self.measured.len() as u64;
+        self.measured
+            .iter()
+            .zip(self.quantise.iter().zip(&self.noise))
+            .enumerate()
+            .map(|(slot, (&index, (&step, &sigma)))| {
+                let noisy = state[index] + sigma * self.draws.normal(Self::STREAM, sample * count + slot as u64);
+                if step > 0.0 {
+                    (noisy / step).round() * step
+                } else {
+                    noisy
+                }
+            })
+            .collect()
     }
 }

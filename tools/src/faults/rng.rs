@@ -2,8 +2,9 @@
 //! depends on nothing else, so the policies compared in one run meet the identical losses,
 //! delays, noise and outages, and a run replays bit for bit from its seed.
 //!
-//! SplitMix64 (Steele, Lea & Flood, 2014) as a hash of (seed, stream, index): a fixed,
-//! documented function, so that results do not move with a library's version.
+//! The numbers are [`zmpc_control::Noise`]'s, one stream per kind of event.
+
+use zmpc_control::Noise;
 
 /// The streams of one run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -22,36 +23,28 @@ pub enum Stream {
     Outage,
 }
 
-fn splitmix64(mut z: u64) -> u64 {
-    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
-}
-
 /// The random source of one seeded run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Draws {
-    seed: u64,
+    noise: Noise,
 }
 
 impl Draws {
     /// The draws of run `seed`.
     pub fn new(seed: u64) -> Self {
-        Self { seed }
+        Self {
+            noise: Noise::new(seed),
+        }
     }
 
     /// A uniform number in [0, 1): draw `index` of `stream`.
     pub fn uniform(&self, stream: Stream, index: u64) -> f64 {
-        let key = splitmix64(self.seed ^ splitmix64((stream as u64) << 56 ^ index));
-        (splitmix64(key) >> 11) as f64 / (1u64 << 53) as f64
+        self.noise.uniform(stream as u64, index)
     }
 
-    /// A standard normal number (Box–Muller over two uniforms): draw `index` of `stream`.
+    /// A standard normal number: draw `index` of `stream`.
     pub fn normal(&self, stream: Stream, index: u64) -> f64 {
-        let u1 = 1.0 - self.uniform(stream, 2 * index);
-        let u2 = self.uniform(stream, 2 * index + 1);
-        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+        self.noise.normal(stream as u64, index)
     }
 }
 
