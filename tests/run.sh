@@ -12,16 +12,17 @@ cargo fmt --all -- --check
 echo "== clippy (every target, warnings are errors)"
 cargo clippy --workspace --all-targets --release --locked -- -D warnings
 
-echo "== Python environment: the reference derivation (numpy, scipy) and the zmpc package"
+echo "== Python environment: the reference derivations (numpy, scipy, quadprog) and the zmpc package"
 if [ ! -x .venv/bin/python ]; then
     python3 -m venv .venv
 fi
 .venv/bin/pip install --quiet --disable-pip-version-check -r tests/reference/requirements.txt
 .venv/bin/pip install --quiet --disable-pip-version-check "./client/python[test]"
 
-echo "== the committed reference numbers are what the numpy derivation gives"
+echo "== the committed reference numbers are what the numpy derivations give"
 .venv/bin/python tests/reference/derive_reference.py --check
 .venv/bin/python tests/reference/derive_mimo.py --check
+.venv/bin/python tests/reference/derive_estimation.py --check
 
 echo "== build every target once (release profile; the process tests start the binaries)"
 # --all-targets unifies the features of dev-dependencies into the binaries' build, so the

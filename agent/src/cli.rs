@@ -25,7 +25,7 @@ pub enum AgentCommand {
     /// controller in process.
     Simulate(SimulateArgs),
     /// Runs the edge agent: a plant closed loop against the controller on a zmpc server.
-    Run(RunArgs),
+    Run(Box<RunArgs>),
 }
 
 /// Arguments of `zmpc-agent run`.

@@ -57,7 +57,10 @@ fn measured_and_estimated(config: &SessionConfig) -> (usize, usize) {
     let mut session = SessionController::new(Controller::new(config).expect("valid")).expect("valid");
     let mut last = None;
     for seq in 1..=u64::from(MAX_LEAD) + 10 {
-        let measurement = Measurement::new(seq, vec![0.01, 0.0, 0.01, 0.0], 1.0);
+        let measurement = match config.estimator {
+            Some(_) => Measurement::of_measured(seq, vec![0.01, 0.01], 1.0),
+            None => Measurement::new(seq, vec![0.01, 0.0, 0.01, 0.0], 1.0),
+        };
         last = Some(session.answer(&measurement).expect("answered").command);
     }
     // The last Command is kept by the session; the one returned here is a copy.
@@ -91,6 +94,20 @@ fn config(np: usize, nc: usize, angle_bound: bool, kind: SolverKind) -> SessionC
     config
 }
 
+/// paper-bounded with a soft angle bound and a Kalman filter on x and θ.
+fn soft_and_estimated() -> SessionConfig {
+    let mut config = config(20, 3, true, SolverKind::ActiveSet);
+    config.constraints.states[0].soft = Some(zmpc_proto::SoftPenalty::default());
+    config.estimator = Some(zmpc_proto::EstimatorConfig {
+        kind: zmpc_proto::EstimatorKind::Kalman,
+        measured: vec![0, 2],
+        process_noise: None,
+        measurement_noise: None,
+        disturbance_noise: None,
+    });
+    config
+}
+
 #[test]
 fn the_estimate_is_within_a_tenth_of_the_bytes_held() {
     // The largest accepted QP: 4·nc input rows and 2·np angle rows fill every row.
@@ -100,6 +117,7 @@ fn the_estimate_is_within_a_tenth_of_the_bytes_held() {
         (config(20, 3, true, SolverKind::Hildreth), "paper-bounded, Hildreth"),
         (config(20, 3, true, SolverKind::ActiveSet), "paper-bounded, active set"),
         (config(200, 20, true, SolverKind::ActiveSet), "np 200, nc 20"),
+        (soft_and_estimated(), "soft angle bound, estimator"),
         (
             config(largest_np, MAX_NC, true, SolverKind::Hildreth),
             "the largest accepted",

@@ -1,4 +1,5 @@
-//! `Controller::step` performs no heap allocation, for each kind of constraint set.
+//! `Controller::step` performs no heap allocation, for each kind of constraint set, soft
+//! bounds included, and neither does the estimator's update.
 //!
 //! A counting global allocator counts the allocations made by this thread only, so
 //! tests running on other threads do not disturb the count.
@@ -9,8 +10,8 @@ mod common;
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
-use zmpc_control::{Controller, Reference, simulation::SimulatedPlant};
-use zmpc_proto::{Constraints, SessionConfig, SolverKind};
+use zmpc_control::{Controller, Estimator, Reference, simulation::SimulatedPlant};
+use zmpc_proto::{Constraints, EstimatorConfig, EstimatorKind, SessionConfig, SoftPenalty, SolverKind};
 
 struct CountingAllocator;
 
@@ -47,7 +48,11 @@ fn allocations() -> usize {
 #[test]
 fn step_does_not_allocate() {
     let bounded = Constraints::paper_bounded();
-    let cases = [Constraints::default(), Constraints::paper(), bounded]
+    let mut soft = Constraints::paper_bounded();
+    for bound in &mut soft.states {
+        bound.soft = Some(SoftPenalty::default());
+    }
+    let cases = [Constraints::default(), Constraints::paper(), bounded, soft]
         .into_iter()
         .flat_map(|constraints| [SolverKind::Hildreth, SolverKind::ActiveSet].map(|kind| (constraints.clone(), kind)));
     for (constraints, kind) in cases {
@@ -80,4 +85,29 @@ fn step_does_not_allocate() {
         }
         assert!(!statuses.is_empty());
     }
+}
+
+#[test]
+fn the_estimator_update_does_not_allocate() {
+    let controller = Controller::new(&SessionConfig::default()).expect("valid");
+    let (am, bm) = controller.discrete_model();
+    let config = EstimatorConfig {
+        kind: EstimatorKind::Kalman,
+        measured: vec![0, 2],
+        process_noise: None,
+        measurement_noise: None,
+        disturbance_noise: None,
+    };
+    let mut estimator = Estimator::new(am, bm, &SessionConfig::default().plant, &config).expect("valid");
+    let before = allocations();
+    estimator.initialise(&[0.0, 0.01]);
+    estimator.commit();
+    for k in 0..100 {
+        assert!(estimator.resume());
+        estimator.predict(&[0.5]);
+        let x = estimator.correct(&[0.001 * k as f64, 0.01]);
+        assert!(x.iter().all(|x| x.is_finite()));
+        estimator.commit();
+    }
+    assert_eq!(allocations() - before, 0, "the estimator allocated");
 }
