@@ -152,11 +152,26 @@ class Mpc:
         b = np.concatenate(rhs) if rhs else np.zeros(0)
         return x_aug, Rs, g, A_cons, b
 
+    def project(self, dU):
+        """The plan projected onto the hard input bounds, sample by sample: du clipped,
+        then u = u_prev + du clipped (docs/control.md); returns the applied moves."""
+        moves, before = [], self.u_prev
+        for move in dU:
+            if self.du is not None:
+                move = min(max(move, self.du[0]), self.du[1])
+            u = before + move
+            if self.u is not None:
+                u = min(max(u, self.u[0]), self.u[1])
+            moves.append(u - before)
+            before = u
+        return np.array(moves)
+
     def step(self, state, r):
         x_aug, Rs, g, A_cons, b = self.qp(state, r)
         dU, status, sweeps, _ = qphild(self.E, g, A_cons, b)
         residual = Rs - self.F @ x_aug - self.Phi @ dU
         cost = residual @ residual + self.rw * dU @ dU
+        dU = self.project(dU)
         u = self.u_prev + dU[0]
         self.x_prev, self.u_prev = state.copy(), u
         return u, dU, cost, status, sweeps
