@@ -161,3 +161,97 @@ fn cli_writes_the_csv_and_the_figures() {
     assert!(String::from_utf8_lossy(&bad.stderr).contains("no-such-scenario"));
     std::fs::remove_dir_all(&dir).expect("clean up");
 }
+
+/// The lab cart's scenarios: only x and θ measured, on 20 µm and 4096-count encoders
+/// with noise of 0.1 mm and 1 mrad, and either a constant 1 N push from t = 3 s or a
+/// pendulum 20 % heavier than the model. The cart settles at the set-point: its mean
+/// error over the last 10 s is below 1 mm, and the pendulum stays up.
+#[test]
+fn an_estimating_session_is_offset_free_under_a_force_and_a_mass_error() {
+    for name in ["lab-cart-force", "lab-cart-mass"] {
+        let path = format!("{}/scenarios/{name}.json", env!("CARGO_MANIFEST_DIR"));
+        let scenario = scenario::load(&path).expect("scenario");
+        let trajectory = simulate(&scenario).expect("runs");
+        let samples = &trajectory.samples;
+        let last = &samples[samples.len() - 100..];
+        let mean_error = last.iter().map(|sample| sample.state[0] - 1.0).sum::<f64>() / last.len() as f64;
+        let wander = last
+            .iter()
+            .map(|sample| (sample.state[0] - 1.0).abs())
+            .fold(0.0, f64::max);
+        println!(
+            "{name}: mean error {:.3} mm, largest {:.2} mm",
+            mean_error * 1e3,
+            wander * 1e3
+        );
+        assert!(mean_error.abs() < 1e-3, "{name}: mean error {mean_error}");
+        assert!(wander < 0.02, "{name}: the cart wanders {wander} m");
+        assert!(
+            samples
+                .iter()
+                .all(|sample| sample.state[2].abs() < zmpc_control::FALL_ANGLE)
+        );
+        // The estimate follows the true state it never sees whole.
+        for sample in last {
+            let estimate = sample.state_estimate.as_ref().expect("estimated");
+            assert!(
+                (estimate[0] - sample.state[0]).abs() < 1e-3,
+                "{name} k={}: {estimate:?}",
+                sample.k
+            );
+            assert!(
+                (estimate[2] - sample.state[2]).abs() < 5e-3,
+                "{name} k={}: {estimate:?}",
+                sample.k
+            );
+        }
+    }
+}
+
+/// The CSV keeps the true states and adds the estimate's columns.
+#[test]
+fn the_csv_of_an_estimating_session_has_xhat_columns() {
+    let path = format!("{}/scenarios/lab-cart-force.json", env!("CARGO_MANIFEST_DIR"));
+    let mut scenario = scenario::load(&path).expect("scenario");
+    scenario.steps = 5;
+    let trajectory = simulate(&scenario).expect("runs");
+    let mut csv = Vec::new();
+    zmpc_agent::write_csv(&trajectory, &mut csv).expect("csv");
+    let text = String::from_utf8(csv).expect("utf-8");
+    assert_eq!(
+        text.lines().next(),
+        Some("k,t,r,x,xdot,theta,thetadot,xhat0,xhat1,xhat2,xhat3,u,du,cost,status,iterations")
+    );
+    assert_eq!(text.lines().nth(1).map(|line| line.split(',').count()), Some(16));
+}
+
+/// paper-bounded with a soft track end at 0.9 m that the 1 m step presses against:
+/// never infeasible, and past the track end by no more than the plan's slack.
+#[test]
+fn paper_bounded_with_a_soft_track_limit_is_always_feasible() {
+    let path = format!("{}/scenarios/paper-bounded-soft.json", env!("CARGO_MANIFEST_DIR"));
+    let trajectory = simulate(&scenario::load(&path).expect("scenario")).expect("runs");
+    for sample in &trajectory.samples {
+        assert_ne!(
+            sample.source,
+            Source::Controller(SolveStatus::Infeasible),
+            "k={}",
+            sample.k
+        );
+        assert!(sample.state[2].abs() < zmpc_control::FALL_ANGLE);
+        assert!(
+            sample.u[0].abs() <= 40.0 && sample.du[0].abs() <= 10.0,
+            "k={}",
+            sample.k
+        );
+    }
+    let largest = trajectory
+        .samples
+        .iter()
+        .map(|sample| sample.state[0])
+        .fold(f64::MIN, f64::max);
+    assert!(
+        largest < 1.0,
+        "the cart holds near its soft track end, x reached {largest}"
+    );
+}

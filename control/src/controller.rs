@@ -16,11 +16,11 @@
 //! 1. input amplitude (eq. 18–20): −C2·ΔU ≤ −u_min + u(k−1), then C2·ΔU ≤ u_max − u(k−1),
 //!    with C2 = L ⊗ I_m and L the nc × nc lower-triangular matrix of ones;
 //! 2. input rate (eq. 21–22): −ΔU ≤ −Δu_min, then ΔU ≤ Δu_max;
-//! 3. for every state or output bound s in configuration order (eq. 23):
+//! 3. for every soft bound, in configuration order, its slack's −ε ≤ 0;
+//! 4. for every state or output bound s in configuration order (eq. 23):
 //!    −Φ_s·ΔU ≤ −v_min + F_s·[Δx(k); v_s(k)], then Φ_s·ΔU ≤ v_max − F_s·[Δx(k); v_s(k)],
 //!    where v_s = c_s·x (c_s = e_sᵀ for a state, row j of C for an output) and (F_s, Φ_s)
-//!    predict v_s(k+1..k+np) through the augmented model of the row c_s;
-//! 4. for every soft bound, in configuration order, its slack's −ε ≤ 0.
+//!    predict v_s(k+1..k+np) through the augmented model of the row c_s.
 //!
 //! A soft bound s has a slack ε_s ≥ 0, an unknown after ΔU, subtracted from each of its
 //! rows (−Φ_s·ΔU − ε_s ≤ …, Φ_s·ΔU − ε_s ≤ …), and ρ₁·ε_s + ρ₂·ε_s² is added to J:
@@ -28,8 +28,10 @@
 //! bounds").
 //!
 //! Blocks 1 and 2 run over the control horizon time-major with the inputs inner (row
-//! i·m + j is input j at sample k+i), block 3 over the prediction horizon in time
-//! order, so a truncated Hildreth result is reproducible. Only the first move is
+//! i·m + j is input j at sample k+i), block 4 over the prediction horizon in time
+//! order, so a truncated Hildreth result is reproducible. The slacks' rows come before
+//! the bounds they relax, so that Hildreth's first sweep settles ε ≥ 0 before the rows
+//! that depend on it. Only the first move is
 //! applied: u(k) = u(k−1) + Δu(k). Whatever the solver returns, the plan is projected
 //! onto the hard input bounds before it leaves ([`project_plan`]).
 #![allow(non_snake_case)]
@@ -601,7 +603,7 @@ impl Controller {
             }
         }
 
-        // Right-hand side b, in the row order of M (the slacks' rows are 0, constant).
+        // Right-hand side b, in the row order of M (the slacks' rows, 0, are constant).
         let mut row = 0;
         let nc = self.config.nc;
         if let Some(bounds) = &self.u_bounds {
@@ -624,6 +626,7 @@ impl Controller {
             }
             row += 2 * moves;
         }
+        row += self.n_soft;
         for prediction in &self.bound_predictions {
             work.x_aug_bound[..n].copy_from_slice(&work.x_aug[..n]);
             work.x_aug_bound[n] = match prediction.target {
@@ -1137,9 +1140,9 @@ fn validate_bounds(field: &str, bounds: Bounds) -> Result<(), ConfigError> {
     Ok(())
 }
 
-/// M of eq. (25): [−C2; C2] for u (C2 = L ⊗ I_m), [−I; I] for Δu, [−Φ_s; Φ_s] for each
-/// state or output bound (with −1 in its slack's column when it is soft), then −1 in
-/// each slack's column for ε ≥ 0.
+/// M of eq. (25): [−C2; C2] for u (C2 = L ⊗ I_m), [−I; I] for Δu, −1 in each slack's
+/// column for ε ≥ 0, then [−Φ_s; Φ_s] for each state or output bound (with −1 in its
+/// slack's column when it is soft).
 fn constraint_matrix(
     nc: usize,
     m: usize,
@@ -1153,29 +1156,31 @@ fn constraint_matrix(
     let unknowns = moves + soft.iter().flatten().count();
     let mut M = DMatrix::zeros(rows, unknowns);
     let mut row = 0;
-    let mut push_pair = |block: &DMatrix<f64>, slack: Option<usize>| {
+    let push_pair = |M: &mut DMatrix<f64>, row: &mut usize, block: &DMatrix<f64>, slack: Option<usize>| {
         let height = block.nrows();
-        M.view_mut((row, 0), (height, moves)).copy_from(&(-block));
-        M.view_mut((row + height, 0), (height, moves)).copy_from(block);
+        M.view_mut((*row, 0), (height, moves)).copy_from(&(-block));
+        M.view_mut((*row + height, 0), (height, moves)).copy_from(block);
         if let Some(column) = slack {
-            M.view_mut((row, column), (2 * height, 1)).fill(-1.0);
+            M.view_mut((*row, column), (2 * height, 1)).fill(-1.0);
         }
-        row += 2 * height;
+        *row += 2 * height;
     };
     if has_u {
-        push_pair(
-            &DMatrix::from_fn(
-                moves,
-                moves,
-                |i, j| {
-                    if i / m >= j / m && i % m == j % m { 1.0 } else { 0.0 }
-                },
-            ),
-            None,
+        let C2 = DMatrix::from_fn(
+            moves,
+            moves,
+            |i, j| {
+                if i / m >= j / m && i % m == j % m { 1.0 } else { 0.0 }
+            },
         );
+        push_pair(&mut M, &mut row, &C2, None);
     }
     if has_du {
-        push_pair(&DMatrix::identity(moves, moves), None);
+        push_pair(&mut M, &mut row, &DMatrix::identity(moves, moves), None);
+    }
+    for column in moves..unknowns {
+        M[(row, column)] = -1.0;
+        row += 1;
     }
     let mut slack_column = moves;
     for (block, penalty) in bound_blocks.iter().zip(soft) {
@@ -1183,11 +1188,7 @@ fn constraint_matrix(
             slack_column += 1;
             slack_column - 1
         });
-        push_pair(block, slack);
-    }
-    for column in moves..unknowns {
-        M[(row, column)] = -1.0;
-        row += 1;
+        push_pair(&mut M, &mut row, block, slack);
     }
     M
 }

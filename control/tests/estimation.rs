@@ -346,7 +346,7 @@ fn soft_limits_make_the_paper_bounded_scenario_always_feasible() {
         }
         // The nonlinear plant may drift past the linear prediction by a little.
         assert!(
-            beyond <= largest_slack + 0.01,
+            beyond <= largest_slack + 0.01 && beyond <= 0.01,
             "{:?}: {beyond} m beyond the track, slack {largest_slack}",
             solver.kind
         );

@@ -498,7 +498,7 @@ pub struct StateBound {
 
 /// The price of violating a soft bound by ε ≥ 0 (the bound's largest violation over
 /// the horizon, in its unit): linear·ε + quadratic·ε² is added to the cost J
-/// (`docs/control.md`, "Soft bounds"). Defaults: linear 1000, quadratic 10.
+/// (`docs/control.md`, "Soft bounds"). Defaults: linear 1000, quadratic 1000.
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -506,7 +506,8 @@ pub struct SoftPenalty {
     /// ρ₁ ≥ 0, the exact penalty's weight. The soft solution is the hard one whenever
     /// the hard problem is feasible and ρ₁ exceeds the sum of the bound's multipliers.
     pub linear: f64,
-    /// ρ₂ > 0, which keeps the QP strictly convex.
+    /// ρ₂ > 0, which keeps the QP strictly convex. A large ρ₂ also keeps the slack's
+    /// coupling of the bound's rows weak, which Hildreth's sweeps need to converge.
     pub quadratic: f64,
 }
 
@@ -514,7 +515,7 @@ impl Default for SoftPenalty {
     fn default() -> Self {
         Self {
             linear: 1000.0,
-            quadratic: 10.0,
+            quadratic: 1000.0,
         }
     }
 }

@@ -118,7 +118,7 @@ def closed_loop(Am, Bm, L):
 
 def soft_qps(Am, Bm):
     """The step of x(k) after a sample at rest, under |u| <= 40, |du| <= 10 and
-    |theta| <= 0.05 (soft: linear 1000, quadratic 10), r = 0."""
+    |theta| <= 0.05 (soft, at the default price: linear 1000, quadratic 1000), r = 0."""
     Cy = np.array([[1.0, 0, 0, 0]])
     A, B, C = augmented(Am, Bm, Cy)
     F, Phi = prediction(A, B, C, NP, NC)
@@ -126,7 +126,7 @@ def soft_qps(Am, Bm):
     Ft, Phit = prediction(At, Bt, Ct, NP, NC)
     H = Phi.T @ Phi + RW * np.eye(NC)
     L = np.tril(np.ones((NC, NC)))
-    linear, quadratic = 1000.0, 10.0
+    linear, quadratic = 1000.0, 1000.0
     cases = []
     for name, x in [("feasible", [0.0, 0.0, 0.03, 0.0]), ("tilted", [0.0, 0.0, 0.08, 0.0]),
                     ("push", [0.0, 0.0, 0.03, 0.6])]:
