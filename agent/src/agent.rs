@@ -311,6 +311,14 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
         }
     };
     let bridged = matches!(plant, Plant::Exec(_));
+    // The scenario's disturbance acts on a simulated plant (a bridge's cart has its own).
+    let disturbed = |u: &[f64], t: f64| {
+        if bridged {
+            u.to_vec()
+        } else {
+            scenario::disturbed(&scenario, u, t)
+        }
+    };
     let partial_periods = options.realtime && plant.holds_partial_periods();
 
     let schedule = ReferenceSchedule::new(&scenario.reference, ts, scenario.session.plant.n_outputs());
@@ -373,7 +381,7 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
                 Some(command) = replies.recv() => {
                     let now = Instant::now();
                     if partial_periods {
-                        catch_up(&mut plant, policy.force(), &mut held_since, now, ts);
+                        catch_up(&mut plant, &disturbed(policy.force(), t), &mut held_since, now, ts);
                     }
                     if let Some(&(_, sent)) = sent_at.iter().find(|(s, _)| *s == command.seq) {
                         let _ = round_trip_ns.record(now.duration_since(sent).as_nanos() as u64);
@@ -386,7 +394,7 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
                 () = deadline_sleep => {
                     let now = Instant::now();
                     if partial_periods {
-                        catch_up(&mut plant, policy.force(), &mut held_since, now, ts);
+                        catch_up(&mut plant, &disturbed(policy.force(), t), &mut held_since, now, ts);
                     }
                     pending_deadline = None;
                     if let Some(u) = policy.on_deadline(clock(now), &state, &schedule) {
@@ -404,9 +412,9 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
         }
         let u = policy.force().to_vec();
         if partial_periods {
-            catch_up(&mut plant, &u, &mut held_since, sample_end, ts);
+            catch_up(&mut plant, &disturbed(&u, t), &mut held_since, sample_end, ts);
         } else {
-            plant.apply(&u, ts).await?;
+            plant.apply(&disturbed(&u, t), ts).await?;
         }
         let applied = policy.applied_command();
         samples.push(Sample {

@@ -121,6 +121,22 @@ pub fn sensor(scenario: &Scenario, n_states: usize) -> Result<Option<Sensor>, Co
     Sensor::new(&model, n_states).map(Some)
 }
 
+/// The inputs `u` with the scenario's disturbance added when it acts at time `t`.
+pub fn disturbed(scenario: &Scenario, u: &[f64], t: f64) -> Vec<f64> {
+    match scenario
+        .disturbance
+        .as_ref()
+        .filter(|disturbance| t >= disturbance.from)
+    {
+        Some(disturbance) => u
+            .iter()
+            .zip(disturbance.force.iter().cycle())
+            .map(|(u, d)| u + d)
+            .collect(),
+        None => u.to_vec(),
+    }
+}
+
 /// Checks the fields of a scenario that the controller does not check itself.
 pub fn validate(scenario: &Scenario) -> Result<(), ScenarioError> {
     let field = |field: &str, reason: String| {

@@ -92,7 +92,6 @@ pub fn simulate(scenario: &Scenario) -> Result<Trajectory, SimulateError> {
     let schedule = ReferenceSchedule::new(&scenario.reference, config.ts, p);
     let mut state = scenario.x0.clone().unwrap_or_else(|| vec![0.0; plant.n_states()]);
     let mut samples = Vec::with_capacity(scenario.steps);
-    let mut applied = vec![0.0; plant.n_inputs()];
     for k in 0..scenario.steps {
         let t = k as f64 * config.ts;
         let r = schedule.value_at(t).to_vec();
@@ -116,16 +115,7 @@ pub fn simulate(scenario: &Scenario) -> Result<Trajectory, SimulateError> {
             .answer(&measurement)
             .map_err(|source| SimulateError::Step { k, source })?
             .command;
-        applied.copy_from_slice(&command.u);
-        if let Some(disturbance) = scenario
-            .disturbance
-            .as_ref()
-            .filter(|disturbance| t >= disturbance.from)
-        {
-            for (u, force) in applied.iter_mut().zip(disturbance.force.iter().cycle()) {
-                *u += force;
-            }
-        }
+        let applied = scenario::disturbed(scenario, &command.u, t);
         samples.push(Sample {
             k,
             t,

@@ -9,6 +9,7 @@ mod bridge;
 mod closed_loop;
 mod config_round_trip;
 mod crash_restart;
+mod estimation;
 mod fallback;
 mod limits;
 mod load;
