@@ -28,11 +28,11 @@ def test_config_round_trip(server):
         assert fetched["solver"] == {"kind": "hildreth", "max_iterations": 38, "tolerance": 1e-7}
 
 
-def rust_trajectory(binaries, tmp_path):
+def rust_trajectory(binaries, tmp_path, scenario="paper-constrained"):
     """The Rust offline simulation of the same scenario, as CSV rows."""
     out = tmp_path / "rust.csv"
     subprocess.run(
-        [str(binaries["agent"]), "simulate", "--scenario", "paper-constrained", "--out", str(out)],
+        [str(binaries["agent"]), "simulate", "--scenario", str(scenario), "--out", str(out)],
         check=True, capture_output=True, timeout=60,
     )
     with out.open() as handle:
@@ -200,3 +200,37 @@ def test_fallback_law_of_two_inputs_matches_the_unconstrained_controller(server)
     assert len(local) == 2
     for a, b in zip(command.u, local):
         assert abs(a - b) <= 1e-9 * max(1.0, abs(a))
+
+
+@pytest.mark.parametrize("mode", ["step", "stream"])
+def test_measured_mode_matches_the_rust_simulation(server, binaries, agent_module, tmp_path, mode):
+    """Only x and theta, on 20 um and 4096-count encoders: the server's estimate drives the
+    same forces as the Rust simulation of that sensor."""
+    scenario = tmp_path / "encoders.json"
+    scenario.write_text(json.dumps({
+        "session": {"constraints": {"du": [-10, 10]}},
+        "measurement": {"measured": [0, 2], "quantise": [2e-5, 0.0015]},
+    }))
+    with Client(server.endpoint, timeout=2.0) as client:
+        rows = agent_module.run(client, f"py-measured-{mode}", mode=mode, deadline=2.0,
+                                measure=[0, 2], quantise=[2e-5, 0.0015])
+    expected = rust_trajectory(binaries, tmp_path, scenario)
+    assert len(rows) == len(expected) == 150
+    for row, reference in zip(rows, expected):
+        assert not row["source"].startswith("fallback"), f"k={row['k']} fell back"
+        assert abs(row["u"] - float(reference["u"])) <= 1e-9, (row["k"], row["u"], reference["u"])
+        for i, value in enumerate(row["estimate"]):
+            assert abs(value - float(reference[f"xhat{i}"])) <= 1e-9, (row["k"], i)
+    assert abs(rows[-1]["state"][0] - 1.0) < 1e-2
+
+
+def test_a_session_with_an_estimator_refuses_a_full_state(server):
+    with Client(server.endpoint) as client:
+        client.configure("py-estimator", {"estimator": {"kind": "kalman", "measured": [0, 2]}})
+        command = client.step("py-estimator", measured=[0.0, 0.01], reference=0.0)
+        assert command.state_estimate == [0.0, 0.0, 0.01, 0.0] and command.slack is None
+        with pytest.raises(ZmpcError) as refused:
+            client.step("py-estimator", [0.0, 0.0, 0.01, 0.0], 0.0)
+        assert refused.value.code == "bad_measurement"
+        with pytest.raises(TypeError):
+            client.step("py-estimator", reference=0.0)

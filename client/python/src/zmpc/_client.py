@@ -29,8 +29,27 @@ def _numbers(value: Any) -> Any:
     return [_numbers(item) for item in value]
 
 
-def _measurement(seq: int, state: Sequence[float], reference: Reference, u_applied: Any, t: Optional[float]) -> bytes:
-    message: Dict[str, Any] = {"seq": int(seq), "state": [float(x) for x in state]}
+def _check(state: Optional[Sequence[float]], reference: Optional[Reference], measured: Optional[Sequence[float]]) -> None:
+    if reference is None:
+        raise TypeError("reference is required")
+    if (state is None) == (measured is None):
+        raise TypeError("give either state (the full state) or measured (for a session with an estimator)")
+
+
+def _measurement(
+    seq: int,
+    state: Optional[Sequence[float]],
+    reference: Optional[Reference],
+    u_applied: Any,
+    t: Optional[float],
+    measured: Optional[Sequence[float]] = None,
+) -> bytes:
+    _check(state, reference, measured)
+    message: Dict[str, Any] = {"seq": int(seq)}
+    if state is not None:
+        message["state"] = [float(x) for x in state]
+    else:
+        message["measured"] = [float(x) for x in measured]
     message["reference"] = _numbers(reference)
     if u_applied is not None:
         message["u_applied"] = _numbers(u_applied)
@@ -149,20 +168,24 @@ class Client:
     def step(
         self,
         session_id: str,
-        state: Sequence[float],
-        reference: Reference,
+        state: Optional[Sequence[float]] = None,
+        reference: Optional[Reference] = None,
         seq: Optional[int] = None,
         u_applied: Optional[Union[float, Sequence[float]]] = None,
         timeout: Optional[float] = None,
         t: Optional[float] = None,
+        measured: Optional[Sequence[float]] = None,
     ) -> Command:
         """One solve step by query: sends the Measurement, returns the Command.
 
         ``seq`` is tracked per session when omitted (last seq + 1). ``u_applied`` is the
         force actually applied over the last period, when it differs from the last
-        command (a fallback, a clipped force).
+        command (a fallback, a clipped force). A session with an estimator takes
+        ``measured`` (its ``estimator.measured`` states, in order) instead of ``state``,
+        and its Command carries ``state_estimate``.
         """
-        payload = _measurement(self._next_seq(session_id, seq), state, reference, u_applied, t)
+        _check(state, reference, measured)
+        payload = _measurement(self._next_seq(session_id, seq), state, reference, u_applied, t, measured)
         return Command.from_dict(self._query(self._key(session_id, "step"), payload, timeout))
 
     def stream(self, session_id: str, callback: Optional[Callable[[Union[Command, ZmpcError]], None]] = None) -> "Stream":
@@ -216,15 +239,19 @@ class Stream:
 
     def send(
         self,
-        state: Sequence[float],
-        reference: Reference,
+        state: Optional[Sequence[float]] = None,
+        reference: Optional[Reference] = None,
         seq: Optional[int] = None,
         u_applied: Optional[Union[float, Sequence[float]]] = None,
         t: Optional[float] = None,
+        measured: Optional[Sequence[float]] = None,
     ) -> int:
-        """Publishes a Measurement; returns its seq (tracked per session when omitted)."""
+        """Publishes a Measurement; returns its seq (tracked per session when omitted).
+        As :meth:`Client.step`, ``measured`` replaces ``state`` for a session with an
+        estimator."""
+        _check(state, reference, measured)
         seq = self._client._next_seq(self._session_id, seq)
-        self._publisher.put(_measurement(seq, state, reference, u_applied, t))
+        self._publisher.put(_measurement(seq, state, reference, u_applied, t, measured))
         return seq
 
     def recv(self, timeout: Optional[float] = None) -> Command:

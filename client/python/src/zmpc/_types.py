@@ -24,7 +24,10 @@ class Command:
     ``u`` is the force (N) to apply over the next period; ``u_plan`` the planned forces
     u(k..k+nc-1), whose next element is the first fallback when a command is lost.
     With several inputs ``u`` and ``du`` are lists of m and ``u_plan`` nc lists of m.
-    ``status`` is ``"unconstrained"``, ``"optimal"`` or ``"iteration_limit"``.
+    ``status`` is ``"unconstrained"``, ``"optimal"``, ``"iteration_limit"`` or
+    ``"infeasible"``; whatever it is, ``u`` and ``u_plan`` are within the hard input bounds.
+    ``state_estimate`` is the x-hat(k) a session with an estimator used, ``slack`` the
+    largest soft-bound violation the plan accepts (each ``None`` otherwise).
     """
 
     seq: int
@@ -38,6 +41,8 @@ class Command:
     violation: float
     solve_ns: int
     raw: Dict[str, Any] = field(repr=False, compare=False)
+    state_estimate: Optional[List[float]] = None
+    slack: Optional[float] = None
 
     @classmethod
     def from_dict(cls, raw: Dict[str, Any]) -> "Command":
@@ -53,6 +58,8 @@ class Command:
             violation=float(raw["violation"]),
             solve_ns=int(raw["solve_ns"]),
             raw=raw,
+            state_estimate=[float(x) for x in raw["state_estimate"]] if "state_estimate" in raw else None,
+            slack=float(raw["slack"]) if "slack" in raw else None,
         )
 
 
