@@ -5,7 +5,7 @@ use std::fmt::Write as _;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use zmpc_control::{ConfigError, Controller};
-use zmpc_proto::SessionConfig;
+use zmpc_proto::{EstimatorConfig, EstimatorKind, SessionConfig};
 
 use super::network::{Conditions, OutageClass};
 use super::sim::{self, RunOutcome, Task};
@@ -60,36 +60,47 @@ pub struct Variant {
     /// Configure the session with a longer control horizon (nc ≥ 10), so that `u_plan`
     /// covers more lost Commands.
     pub long_plan: bool,
+    /// The edge measures only the cart's position and angle, and the server estimates
+    /// the state (a Kalman filter on x and θ, `docs/control.md`).
+    pub measured: bool,
 }
 
 impl Variant {
     /// The policies of the report.
-    pub const ALL: [Variant; 5] = [
+    pub const ALL: [Variant; 6] = [
         Variant::plain(Policy::HoldLast),
         Variant::plain(Policy::TwoStage),
         Variant::plain(Policy::Compensated),
         Variant::plain(Policy::ServerCompensated),
         Variant {
-            policy: Policy::ServerCompensated,
             long_plan: true,
+            ..Variant::plain(Policy::ServerCompensated)
+        },
+        Variant {
+            measured: true,
+            ..Variant::plain(Policy::TwoStage)
         },
     ];
 
-    /// The policy with the default plan length.
+    /// The policy with the default plan length, on the full state.
     pub const fn plain(policy: Policy) -> Self {
         Self {
             policy,
             long_plan: false,
+            measured: false,
         }
     }
 
     /// The report's name.
     pub fn label(&self) -> String {
+        let mut label = self.policy.as_str().to_string();
         if self.long_plan {
-            format!("{} + long plan", self.policy.as_str())
-        } else {
-            self.policy.as_str().to_string()
+            label.push_str(" + long plan");
         }
+        if self.measured {
+            label.push_str(" + x, θ only");
+        }
+        label
     }
 
     /// The session configuration at period `ts`.
@@ -97,6 +108,17 @@ impl Variant {
         let mut config = session.cloned().unwrap_or_else(|| load_config(1.0 / ts));
         if self.long_plan {
             config.nc = (2 * config.nc).max(10).min(config.np);
+        }
+        if self.measured {
+            // The study's noise on x and θ (`Task::noise`) is the measurement noise.
+            let noise = Task::default().noise;
+            config.estimator = Some(EstimatorConfig {
+                kind: EstimatorKind::Kalman,
+                measured: vec![0, 2],
+                process_noise: None,
+                measurement_noise: Some(vec![noise[0] * noise[0], noise[2] * noise[2]]),
+                disturbance_noise: None,
+            });
         }
         config
     }

@@ -180,7 +180,11 @@ pub fn run(
     let mut agenda = Agenda::default();
     agenda.push(0.0, Event::Sample(0));
     let mut state = vec![0.0; plant.n_states()];
-    let mut measured = state.clone();
+    let read: Vec<usize> = match &info.config.estimator {
+        Some(estimator) => estimator.measured.clone(),
+        None => (0..plant.n_states()).collect(),
+    };
+    let mut measured = Vec::with_capacity(read.len());
     let mut t_plant = 0.0;
     let h = ts / task.substeps.max(1) as f64;
     let mut outcome = RunOutcome::default();
@@ -211,9 +215,11 @@ pub fn run(
                 let r = schedule.value_at(k as f64 * ts)[0];
                 let y: f64 = output_row.iter().zip(&state).map(|(c, x)| c * x).sum();
                 squared_error += (r - y).powi(2);
-                for (i, value) in measured.iter_mut().enumerate() {
+                // The full state, or the estimator's measured states, each with its noise.
+                measured.clear();
+                for (slot, &i) in read.iter().enumerate() {
                     let sigma = task.noise.get(i).copied().unwrap_or(0.0);
-                    *value = state[i] + sigma * draws.normal(Stream::Noise, 4 * k + i as u64);
+                    measured.push(state[i] + sigma * draws.normal(Stream::Noise, 4 * k + slot as u64));
                 }
                 let action = edge.on_sample(k, now, &measured, &schedule);
                 if let Some(deadline) = action.deadline {
