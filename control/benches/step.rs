@@ -1,7 +1,8 @@
 //! Per-step cost of `Controller::step` on the paper's scenarios, with Hildreth (the
-//! default) and the exact active-set solver, on a 4-input, 4-output plant (Np = 30,
-//! Nc = 5: 20 unknowns, with u, Δu and output bounds), and of Clarabel on the identical
-//! QPs.
+//! default) and the exact active-set solver, with a soft angle bound, on a 4-input,
+//! 4-output plant (Np = 30, Nc = 5: 20 unknowns, with u, Δu and output bounds), and of
+//! Clarabel on the identical QPs; and what the Kalman filter's update adds to the
+//! paper's step, both timed in the same run.
 //!
 //! Run: `cargo bench -p zmpc-control --bench step`
 //!
@@ -23,8 +24,10 @@ use common::ClarabelQp;
 use criterion::{Criterion, Throughput};
 use hdrhistogram::Histogram;
 use nalgebra::DMatrix;
-use zmpc_control::{Controller, Reference, simulation::SimulatedPlant};
-use zmpc_proto::{Constraints, SessionConfig, SolverKind, StateBound, decode_json};
+use zmpc_control::{Controller, Estimator, Reference, simulation::SimulatedPlant};
+use zmpc_proto::{
+    Constraints, EstimatorConfig, EstimatorKind, SessionConfig, SoftPenalty, SolverKind, StateBound, decode_json,
+};
 
 struct Case {
     name: &'static str,
@@ -50,6 +53,10 @@ fn cases() -> Vec<Case> {
         states: vec![StateBound::state(2, -0.1, 0.1)],
         ..Constraints::paper()
     };
+    let soft_angle = Constraints {
+        states: vec![StateBound::state(2, -0.1, 0.1).softened(SoftPenalty::default())],
+        ..Constraints::paper()
+    };
     let hildreth = SolverKind::Hildreth;
     let active_set = SolverKind::ActiveSet;
     [
@@ -58,6 +65,8 @@ fn cases() -> Vec<Case> {
         ("paper-constrained, active set", Constraints::paper(), active_set),
         ("du+angle (46 rows)", angle_only.clone(), hildreth),
         ("du+angle (46 rows), active set", angle_only, active_set),
+        ("du+soft angle (46 rows + slack)", soft_angle.clone(), hildreth),
+        ("du+soft angle (46 rows + slack), active set", soft_angle, active_set),
         ("du+track+angle (86 rows)", track_and_angle.clone(), hildreth),
         ("du+track+angle (86 rows), active set", track_and_angle, active_set),
     ]
@@ -245,6 +254,68 @@ fn percentile_report(cases: &[Case]) {
     }
 }
 
+/// The paper-constrained step on the full state against the same step on the estimate
+/// of a Kalman filter fed x and θ: the filter's update (predict, correct, commit)
+/// timed inside the step's measurement, in the same run, from the same recorded states.
+fn estimation_report(cases: &[Case]) {
+    let case = cases.iter().find(|case| case.name == "paper-constrained").expect("the paper's case");
+    let mut controller = Controller::new(&case.config).expect("valid");
+    let (am, bm) = controller.discrete_model();
+    let config = EstimatorConfig {
+        kind: EstimatorKind::Kalman,
+        measured: vec![0, 2],
+        process_noise: None,
+        measurement_noise: None,
+        disturbance_noise: None,
+    };
+    let mut estimator = Estimator::new(am, bm, &case.config.plant, &config).expect("detectable");
+    let (mut plain, mut estimated, mut update) = (histogram(), histogram(), histogram());
+    for _ in 0..400 {
+        controller.reset();
+        for (state, r) in &case.inputs {
+            let start = Instant::now();
+            black_box(controller.step(black_box(state), Reference::SetPoints(r), None).expect("step").u[0]);
+            record_time(&mut plain, start.elapsed());
+        }
+        controller.reset();
+        estimator.reset();
+        for (state, r) in &case.inputs {
+            let reading = [state[0], state[2]];
+            let start = Instant::now();
+            if estimator.resume() {
+                estimator.predict(controller.previous_u());
+            } else {
+                estimator.initialise(black_box(&reading));
+            }
+            estimator.correct(black_box(&reading));
+            estimator.commit();
+            let updated = start.elapsed();
+            black_box(
+                controller
+                    .step(black_box(estimator.state()), Reference::SetPoints(r), None)
+                    .expect("step")
+                    .u[0],
+            );
+            record_time(&mut estimated, start.elapsed());
+            record_time(&mut update, updated);
+        }
+    }
+    println!("\nThe Kalman filter on x and θ (n = 4, one disturbance), paper-constrained, same run:");
+    println!("| step | p50 µs | p99 µs |");
+    println!("|---|---|---|");
+    for (name, times) in [
+        ("full state", &plain),
+        ("estimator update alone", &update),
+        ("estimator update + step", &estimated),
+    ] {
+        println!("| {name} | {:.3} | {:.3} |", micros(times, 0.5), micros(times, 0.99));
+    }
+    println!(
+        "| added by the estimator, p50 | {:.3} | |",
+        micros(&estimated, 0.5) - micros(&plain, 0.5)
+    );
+}
+
 fn main() {
     let cases = cases();
     let mut criterion = Criterion::default().configure_from_args();
@@ -253,5 +324,6 @@ fn main() {
     // `cargo test --benches` passes --test or --list: run the benches once, skip the report.
     if !std::env::args().any(|arg| arg == "--test" || arg == "--list") {
         percentile_report(&cases);
+        estimation_report(&cases);
     }
 }
