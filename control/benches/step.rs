@@ -25,9 +25,7 @@ use criterion::{Criterion, Throughput};
 use hdrhistogram::Histogram;
 use nalgebra::DMatrix;
 use zmpc_control::{Controller, Estimator, Reference, simulation::SimulatedPlant};
-use zmpc_proto::{
-    Constraints, EstimatorConfig, EstimatorKind, SessionConfig, SoftPenalty, SolverKind, StateBound, decode_json,
-};
+use zmpc_proto::{Constraints, SessionConfig, SoftPenalty, SolverKind, StateBound, decode_json};
 
 struct Case {
     name: &'static str,
@@ -258,23 +256,25 @@ fn percentile_report(cases: &[Case]) {
 /// of a Kalman filter fed x and θ: the filter's update (predict, correct, commit)
 /// timed inside the step's measurement, in the same run, from the same recorded states.
 fn estimation_report(cases: &[Case]) {
-    let case = cases.iter().find(|case| case.name == "paper-constrained").expect("the paper's case");
+    let case = cases
+        .iter()
+        .find(|case| case.name == "paper-constrained")
+        .expect("the paper's case");
     let mut controller = Controller::new(&case.config).expect("valid");
     let (am, bm) = controller.discrete_model();
-    let config = EstimatorConfig {
-        kind: EstimatorKind::Kalman,
-        measured: vec![0, 2],
-        process_noise: None,
-        measurement_noise: None,
-        disturbance_noise: None,
-    };
+    let config = common::kalman_on_x_and_theta();
     let mut estimator = Estimator::new(am, bm, &case.config.plant, &config).expect("detectable");
     let (mut plain, mut estimated, mut update) = (histogram(), histogram(), histogram());
     for _ in 0..400 {
         controller.reset();
         for (state, r) in &case.inputs {
             let start = Instant::now();
-            black_box(controller.step(black_box(state), Reference::SetPoints(r), None).expect("step").u[0]);
+            black_box(
+                controller
+                    .step(black_box(state), Reference::SetPoints(r), None)
+                    .expect("step")
+                    .u[0],
+            );
             record_time(&mut plain, start.elapsed());
         }
         controller.reset();

@@ -5,14 +5,14 @@
 
 mod common;
 
-use common::{assert_close, numbers};
+use common::{assert_close, numbers, plan_moves};
 use serde_json::Value;
 use zmpc_control::{
     Controller, Estimator, FALL_ANGLE, Reference, SessionController, SimulatedPlant, SolveStatus, StepError,
 };
 use zmpc_proto::{
-    Bounds, Constraints, EstimatorConfig, EstimatorKind, InputBounds, Measurement, SessionConfig, SoftPenalty,
-    SolverKind, SolverSettings, StateBound,
+    Bounds, Constraints, EstimatorConfig, InputBounds, Measurement, SessionConfig, SoftPenalty, SolverKind,
+    SolverSettings, StateBound,
 };
 
 fn reference() -> Value {
@@ -21,11 +21,8 @@ fn reference() -> Value {
 
 fn estimator_config(measurement_noise: Option<Vec<f64>>) -> EstimatorConfig {
     EstimatorConfig {
-        kind: EstimatorKind::Kalman,
-        measured: vec![0, 2],
-        process_noise: None,
         measurement_noise,
-        disturbance_noise: None,
+        ..common::kalman_on_x_and_theta()
     }
 }
 
@@ -140,14 +137,6 @@ fn step_after_rest(
     let moves = plan_moves(output.u_plan, &[0.0]);
     let (slack, cost, status, violation) = (output.slack, output.cost, output.status, output.violation);
     (controller, moves, slack, cost, status, violation)
-}
-
-/// The moves of a plan: u_i − u_{i−1}, u_{−1} = `previous`.
-fn plan_moves(plan: &[f64], previous: &[f64]) -> Vec<f64> {
-    let m = previous.len();
-    (0..plan.len())
-        .map(|i| plan[i] - if i < m { previous[i] } else { plan[i - m] })
-        .collect()
 }
 
 #[test]

@@ -6,6 +6,8 @@
 //! tests running on other threads do not disturb the count.
 #![allow(unsafe_code)]
 
+mod common;
+
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
@@ -98,13 +100,7 @@ fn config(np: usize, nc: usize, angle_bound: bool, kind: SolverKind) -> SessionC
 fn soft_and_estimated() -> SessionConfig {
     let mut config = config(20, 3, true, SolverKind::ActiveSet);
     config.constraints.states[0].soft = Some(zmpc_proto::SoftPenalty::default());
-    config.estimator = Some(zmpc_proto::EstimatorConfig {
-        kind: zmpc_proto::EstimatorKind::Kalman,
-        measured: vec![0, 2],
-        process_noise: None,
-        measurement_noise: None,
-        disturbance_noise: None,
-    });
+    config.estimator = Some(common::kalman_on_x_and_theta());
     config
 }
 

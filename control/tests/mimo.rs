@@ -105,7 +105,7 @@ fn the_active_set_solves_the_larger_qp_exactly() {
         );
         let (g, b) = controller.last_qp_data();
         let lambda = controller.qp().multipliers().to_vec();
-        let x = DVector::from_column_slice(&moves_of(&plan, &previous_u));
+        let x = DVector::from_column_slice(&common::plan_moves(&plan, &previous_u));
         // Stationarity E·x + g + Mᵀλ = 0, primal and dual feasibility, complementarity.
         let stationarity =
             &E * &x + DVector::from_column_slice(g) + M.transpose() * DVector::from_column_slice(&lambda);
@@ -134,14 +134,6 @@ fn the_active_set_solves_the_larger_qp_exactly() {
         plant.advance(&mut state, &u, config.ts, 1);
     }
     assert!(active_steps >= 5, "steps with active bounds: {active_steps}");
-}
-
-/// ΔU from the plan u(k..k+nc−1) and u(k−1), inputs inner.
-fn moves_of(plan: &[f64], previous_u: &[f64]) -> Vec<f64> {
-    let m = previous_u.len();
-    (0..plan.len())
-        .map(|i| plan[i] - if i < m { previous_u[i] } else { plan[i - m] })
-        .collect()
 }
 
 /// A tune at k = 50 continues exactly as a controller built with the new settings that

@@ -11,7 +11,7 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
 use zmpc_control::{Controller, Estimator, Reference, simulation::SimulatedPlant};
-use zmpc_proto::{Constraints, EstimatorConfig, EstimatorKind, SessionConfig, SoftPenalty, SolverKind};
+use zmpc_proto::{Constraints, SessionConfig, SoftPenalty, SolverKind};
 
 struct CountingAllocator;
 
@@ -91,13 +91,7 @@ fn step_does_not_allocate() {
 fn the_estimator_update_does_not_allocate() {
     let controller = Controller::new(&SessionConfig::default()).expect("valid");
     let (am, bm) = controller.discrete_model();
-    let config = EstimatorConfig {
-        kind: EstimatorKind::Kalman,
-        measured: vec![0, 2],
-        process_noise: None,
-        measurement_noise: None,
-        disturbance_noise: None,
-    };
+    let config = common::kalman_on_x_and_theta();
     let mut estimator = Estimator::new(am, bm, &SessionConfig::default().plant, &config).expect("valid");
     let before = allocations();
     estimator.initialise(&[0.0, 0.01]);

@@ -1,11 +1,11 @@
 //! A table of bad configurations, each refused with an error that names its field.
 
-use zmpc_control::{ConfigError, Controller};
+use zmpc_control::{ConfigError, Controller, SessionController};
 use zmpc_proto::{SessionConfig, decode_json};
 
 fn error_for(json: &str) -> ConfigError {
     let config: SessionConfig = decode_json(json.as_bytes(), usize::MAX).unwrap_or_else(|e| panic!("{json}: {e}"));
-    match Controller::new(&config) {
+    match Controller::new(&config).and_then(SessionController::new) {
         Ok(_) => panic!("{json}: accepted"),
         Err(error) => error,
     }
@@ -23,6 +23,46 @@ fn bad_configs_name_their_field() {
         (r#"{"ts": -0.1}"#, "ts", "positive"),
         (r#"{"ts": 1e300}"#, "ts", "not finite"),
         (r#"{"rw": -1}"#, "rw", "≥ 0"),
+        (
+            r#"{"constraints": {"states": [{"index": 0, "min": -1, "max": 1, "soft": {"quadratic": 0}}]}}"#,
+            "constraints.states[0].soft.quadratic",
+            "> 0",
+        ),
+        (
+            r#"{"constraints": {"states": [{"index": 0, "min": -1, "max": 1, "soft": {"linear": -1}}]}}"#,
+            "constraints.states[0].soft.linear",
+            "≥ 0",
+        ),
+        (
+            r#"{"estimator": {"kind": "kalman", "measured": [2]}}"#,
+            "estimator.measured",
+            "not detectable",
+        ),
+        (
+            r#"{"estimator": {"kind": "kalman", "measured": []}}"#,
+            "estimator.measured",
+            "at least one",
+        ),
+        (
+            r#"{"estimator": {"kind": "kalman", "measured": [0, 4]}}"#,
+            "estimator.measured[1]",
+            "below",
+        ),
+        (
+            r#"{"estimator": {"kind": "kalman", "measured": [0, 0]}}"#,
+            "estimator.measured[1]",
+            "twice",
+        ),
+        (
+            r#"{"estimator": {"kind": "kalman", "measured": [0, 2], "measurement_noise": [0, 1e-6]}}"#,
+            "estimator.measurement_noise[0]",
+            "> 0",
+        ),
+        (
+            r#"{"estimator": {"kind": "kalman", "measured": [0, 2], "process_noise": [1e-6]}}"#,
+            "estimator.process_noise",
+            "4 entries",
+        ),
         (
             r#"{"np": 2, "nc": 2, "rw": 0, "plant": {"state_space": {"a": [[1]], "b": [[0]], "c": [[1]], "discrete": true}}}"#,
             "rw",

@@ -747,6 +747,34 @@ mod tests {
     }
 
     #[test]
+    fn soft_bounds_and_an_estimator_round_trip() {
+        let text = r#"{"constraints": {"states": [{"index": 0, "min": -0.8, "max": 0.8, "soft": {"linear": 1000, "quadratic": 10}},
+                                                  {"index": 2, "min": -0.1, "max": 0.1, "soft": {}}]},
+                       "estimator": {"kind": "kalman", "measured": [0, 2], "process_noise": [1e-8, 1e-6, 1e-8, 1e-4],
+                                     "measurement_noise": [1e-8, 1e-6]}}"#;
+        let config = decode(text).expect("decodes");
+        let states = &config.constraints.states;
+        assert_eq!(
+            states[0].soft,
+            Some(SoftPenalty {
+                linear: 1000.0,
+                quadratic: 10.0
+            })
+        );
+        assert_eq!(states[1].soft, Some(SoftPenalty::default()));
+        let estimator = config.estimator.as_ref().expect("estimator");
+        assert_eq!(
+            (estimator.kind, estimator.measured.clone()),
+            (EstimatorKind::Kalman, vec![0, 2])
+        );
+        let encoded = serde_json::to_string(&config).expect("encodes");
+        assert_eq!(decode(&encoded).expect("decodes again"), config);
+        // A hard bound is written as before, without `soft`.
+        let hard = serde_json::to_string(&StateBound::state(0, -1.0, 1.0)).expect("encodes");
+        assert_eq!(hard, r#"{"index":0,"min":-1.0,"max":1.0}"#);
+    }
+
+    #[test]
     fn state_space_round_trips() {
         let text = r#"{"plant": {"state_space": {"a": [[0, 1], [0, 0]], "b": [[0], [1]], "c": [[1, 0]]}}}"#;
         let config = decode(text).expect("decodes");

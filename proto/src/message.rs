@@ -690,6 +690,22 @@ mod tests {
     }
 
     #[test]
+    fn measured_values_replace_the_state_and_the_command_reports_the_estimate() {
+        let m: Measurement = round_trip(r#"{"seq": 7, "measured": [0.0213, 0.0015], "reference": 1.0}"#);
+        assert!(m.state.is_empty());
+        assert_eq!(m.measured, Some(vec![0.0213, 0.0015]));
+        let text = serde_json::to_string(&m).expect("encodes");
+        assert_eq!(text, r#"{"seq":7,"measured":[0.0213,0.0015],"reference":1.0}"#);
+        let c: Command = round_trip(
+            r#"{"seq": 7, "u": 1.5, "du": 0.5, "u_plan": [1.5, 2.0, 2.0], "cost": 1.0, "status": "optimal",
+                "iterations": 2, "active": [6], "violation": 0.0, "solve_ns": 400,
+                "state_estimate": [0.0213, 0.1, 0.0015, -0.2], "slack": 0.003}"#,
+        );
+        assert_eq!(c.state_estimate.as_deref(), Some(&[0.0213, 0.1, 0.0015, -0.2][..]));
+        assert_eq!(c.slack, Some(0.003));
+    }
+
+    #[test]
     fn measurement_round_trips_in_both_reference_forms() {
         let m: Measurement =
             round_trip(r#"{"seq": 42, "t": 4.2, "state": [0.1, 0, 0.02, 0], "reference": 1.0, "u_applied": 3.1}"#);

@@ -14,10 +14,8 @@ Nothing here is shared with the Rust code. Each quantity is derived a different 
 - soft QPs with an explicit slack variable solved by quadprog, and the hard QPs beside
   them (infeasible ones reported as such), with the hard multipliers.
 """
-import json
 import math
 import pathlib
-import sys
 
 import numpy as np
 import quadprog
@@ -178,26 +176,8 @@ def derive():
 
 
 def main():
-    text = json.dumps(derive(), indent=1) + "\n"
-    if "--check" in sys.argv:
-        stored = json.loads(OUT.read_text()) if OUT.exists() else None
-        if stored is None or not close(stored, json.loads(text)):
-            sys.exit(f"{OUT} is stale: rerun {sys.argv[0]}")
-        print(f"{OUT.name} is up to date")
-        return
-    OUT.write_text(text)
-    print(f"wrote {OUT}")
-
-
-def close(a, b):
-    """As derive_reference.close, with a tolerance for the solvers' last digits."""
-    if isinstance(a, dict):
-        return a.keys() == b.keys() and all(close(a[k], b[k]) for k in a)
-    if isinstance(a, list):
-        return len(a) == len(b) and all(close(x, y) for x, y in zip(a, b))
-    if isinstance(a, float) or isinstance(b, float):
-        return abs(a - b) <= 1e-9 * max(1.0, abs(a), abs(b))
-    return a == b
+    # quadprog's and scipy's last digits vary by a few ulps between runs.
+    paper.write_or_check(OUT, derive(), tolerance=1e-9)
 
 
 if __name__ == "__main__":

@@ -14,9 +14,7 @@ Two plants: a 2-input, 2-output discrete plant with a coupled, open-loop unstabl
 and the paper's cart with outputs [x, theta] (its nonlinear model from
 derive_reference.py, integrated by its own RK4).
 """
-import json
 import pathlib
-import sys
 
 import numpy as np
 from scipy.signal import cont2discrete
@@ -137,15 +135,7 @@ def derive():
 
 
 def main():
-    text = json.dumps(derive(), indent=1) + "\n"
-    if "--check" in sys.argv:
-        stored = json.loads(OUT.read_text()) if OUT.exists() else None
-        if stored is None or not paper.close(stored, json.loads(text)):
-            sys.exit(f"{OUT} is stale: rerun {sys.argv[0]}")
-        print(f"{OUT.name} is up to date")
-        return
-    OUT.write_text(text)
-    print(f"wrote {OUT}")
+    paper.write_or_check(OUT, derive())
 
 
 if __name__ == "__main__":

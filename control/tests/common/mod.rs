@@ -95,3 +95,22 @@ pub fn assert_close(name: &str, actual: &[f64], expected: &[f64], tolerance: f64
 pub fn row_major(matrix: &DMatrix<f64>) -> Vec<f64> {
     matrix.transpose().iter().copied().collect()
 }
+
+/// ΔU from a plan u(k..k+nc−1) and u(k−1), inputs inner: u_i − u_{i−1}.
+pub fn plan_moves(plan: &[f64], previous_u: &[f64]) -> Vec<f64> {
+    let m = previous_u.len();
+    (0..plan.len())
+        .map(|i| plan[i] - if i < m { previous_u[i] } else { plan[i - m] })
+        .collect()
+}
+
+/// A Kalman filter on the cart's x and θ with the default noises.
+pub fn kalman_on_x_and_theta() -> zmpc_proto::EstimatorConfig {
+    zmpc_proto::EstimatorConfig {
+        kind: zmpc_proto::EstimatorKind::Kalman,
+        measured: vec![0, 2],
+        process_noise: None,
+        measurement_noise: None,
+        disturbance_noise: None,
+    }
+}
