@@ -416,10 +416,13 @@ impl Controller {
         let qphi_t = qphi.transpose();
         let r_bar = DMatrix::from_fn(moves, moves, |i, j| if i == j { move_weights[i % m] } else { 0.0 });
         let hessian = phi.transpose() * &qphi + r_bar;
-        let mut E = DMatrix::zeros(unknowns, unknowns);
-        E.view_mut((0, 0), (moves, moves)).copy_from(&(&hessian * 2.0));
-        for (slot, penalty) in soft.iter().flatten().enumerate() {
-            E[(moves + slot, moves + slot)] = 2.0 * penalty.quadratic;
+        // E = blockdiag(2(ΦᵀQ̄Φ + R̄), 2ρ₂ per soft bound).
+        let mut E = &hessian * 2.0;
+        if n_soft > 0 {
+            E = E.resize(unknowns, unknowns, 0.0);
+            for (slot, penalty) in soft.iter().flatten().enumerate() {
+                E[(moves + slot, moves + slot)] = 2.0 * penalty.quadratic;
+            }
         }
         let dual = DualQp::new(&E, &M).map_err(|error| match error {
             QpSetupError::HessianNotPositiveDefinite => ConfigError::field(

@@ -200,54 +200,52 @@ fn measured_state<'a>(
     previous_u: &[f64],
     measurement: &'a Measurement,
 ) -> Result<&'a [f64], StepError> {
-    {
-        let Some(estimator) = estimator else {
-            if measurement.measured.is_some() {
-                return Err(StepError::BadMeasured {
-                    expected: 0,
-                    got: "measured values, but this session has no estimator: send the full state".to_string(),
-                });
-            }
-            return Ok(&measurement.state);
-        };
-        let expected = estimator.n_measured();
-        let Some(measured) = measurement.measured.as_deref() else {
+    let Some(estimator) = estimator else {
+        if measurement.measured.is_some() {
             return Err(StepError::BadMeasured {
-                expected,
-                got: "none (this session estimates its state: send measured, not state)".to_string(),
-            });
-        };
-        if !measurement.state.is_empty() {
-            return Err(StepError::BadMeasured {
-                expected,
-                got: "a state as well (this session estimates its state: send measured only)".to_string(),
+                expected: 0,
+                got: "measured values, but this session has no estimator: send the full state".to_string(),
             });
         }
-        estimator.check(measured)?;
-        if measurement.lead.is_some_and(|lead| lead > MAX_LEAD) {
-            // Refused by the lead prediction with its own error; predict nothing.
-            return Ok(&measurement.state);
-        }
-        let sample = measurement.seq.saturating_sub(u64::from(measurement.lead.unwrap_or(0)));
-        let from = estimated_sample;
-        let within_history = sample.saturating_sub(from) <= u64::from(MAX_LEAD) + 1;
-        if within_history && estimator.resume() {
-            // The inputs of samples from … sample − 1: the Commands (or the plan the edge
-            // falls back on) for each, and `u_applied` for the last when it is u(k−1).
-            let mut held = previous_u;
-            for i in from..sample {
-                let u = match measurement.u_applied.as_deref() {
-                    Some(u_applied) if measurement.lead.is_none() && i + 1 == sample => u_applied,
-                    _ => lead.force_for(i, held),
-                };
-                estimator.predict(u);
-                held = u;
-            }
-        } else {
-            estimator.initialise(measured);
-        }
-        Ok(estimator.correct(measured))
+        return Ok(&measurement.state);
+    };
+    let expected = estimator.n_measured();
+    let Some(measured) = measurement.measured.as_deref() else {
+        return Err(StepError::BadMeasured {
+            expected,
+            got: "none (this session estimates its state: send measured, not state)".to_string(),
+        });
+    };
+    if !measurement.state.is_empty() {
+        return Err(StepError::BadMeasured {
+            expected,
+            got: "a state as well (this session estimates its state: send measured only)".to_string(),
+        });
     }
+    estimator.check(measured)?;
+    if measurement.lead.is_some_and(|lead| lead > MAX_LEAD) {
+        // Refused by the lead prediction with its own error; predict nothing.
+        return Ok(&measurement.state);
+    }
+    let sample = measurement.seq.saturating_sub(u64::from(measurement.lead.unwrap_or(0)));
+    let from = estimated_sample;
+    let within_history = sample.saturating_sub(from) <= u64::from(MAX_LEAD) + 1;
+    if within_history && estimator.resume() {
+        // The inputs of samples from … sample − 1: the Commands (or the plan the edge
+        // falls back on) for each, and `u_applied` for the last when it is u(k−1).
+        let mut held = previous_u;
+        for i in from..sample {
+            let u = match measurement.u_applied.as_deref() {
+                Some(u_applied) if measurement.lead.is_none() && i + 1 == sample => u_applied,
+                _ => lead.force_for(i, held),
+            };
+            estimator.predict(u);
+            held = u;
+        }
+    } else {
+        estimator.initialise(measured);
+    }
+    Ok(estimator.correct(measured))
 }
 
 #[cfg(test)]
