@@ -10,7 +10,8 @@ Nothing here is shared with the Rust code. Each quantity is derived a different 
 - Am, Bm by scipy's zero-order-hold discretisation;
 - F and Phi (eq. 15) by explicit matrix powers, not by recursion;
 - gains and the spectral radius with numpy's solve and eigvals;
-- Hildreth's QP as a literal transcription of Wang's QPhild.m (2009, p. 62);
+- Hildreth's QP as a literal transcription of Wang's QPhild.m (2009, p. 62), its plan
+  then projected onto the hard input bounds as docs/control.md states;
 - the closed loop with its own RK4 of the nonlinear model (5)-(6).
 The Rust tests read paper_reference.json and compare within stated tolerances.
 """
@@ -251,92 +252,6 @@ def derive():
 def main():
     # Compared numerically: libraries may differ in the last bit across versions.
     write_or_check(OUT, derive())
-
-
-def closed_loop(controller, steps=150, substeps=10):
-    state = np.zeros(4)
-    rows = []
-    for k in range(steps):
-        t = k * TS
-        r = 1.0 if t >= 1.0 - 1e-9 * TS else 0.0
-        u, dU, cost, status, sweeps = controller.step(state, r)
-        rows.append({"state": state.tolist(), "u": u, "du": dU[0], "cost": cost, "status": status, "iterations": sweeps})
-        state = rk4(state, u, TS, substeps)
-    return rows
-
-
-def spectral_radius(rw):
-    c = Mpc(rw=rw)
-    H = c.Phi.T @ c.Phi + rw * np.eye(NC)
-    gain = np.linalg.solve(H, c.Phi.T)[0]
-    kmpc = gain @ c.F
-    return float(max(abs(np.linalg.eigvals(c.A - np.outer(c.B, kmpc)))))
-
-
-def derive():
-    A, B = linearised()
-    c = Mpc()
-    H = c.Phi.T @ c.Phi + RW * np.eye(NC)
-    first_row = np.linalg.solve(H, c.Phi.T)[0]
-    ky = float(first_row @ np.ones(NP))
-    kmpc = first_row @ c.F
-
-    # One step of an unconstrained controller from a non-trivial state.
-    unconstrained = Mpc(du=None)
-    previous = np.array([0.1, -0.2, 0.03, 0.1])
-    state = np.array([0.12, -0.15, 0.02, 0.05])
-    unconstrained.x_prev, unconstrained.u_prev = previous, 1.5
-    x_aug, Rs, g, _, _ = unconstrained.qp(state, 1.0)
-    dU = np.linalg.solve(H, c.Phi.T @ (Rs - c.F @ x_aug))
-    residual = Rs - c.F @ x_aug - c.Phi @ dU
-    cost = residual @ residual + RW * dU @ dU
-
-    # One step of a controller with every kind of bound, from a state that activates them.
-    bounded = Mpc(du=(-10.0, 10.0), u=(-20.0, 20.0), states=[(0, -0.5, 1.1), (2, -0.05, 0.05)])
-    bounded.x_prev, bounded.u_prev = previous, 15.0
-    _, _, g_b, A_b, b_b = bounded.qp(state, 1.0)
-    dU_b, status_b, sweeps_b, _ = qphild(bounded.E, g_b, A_b, b_b)
-
-    return {
-        "generated_by": "tests/reference/derive_reference.py",
-        "ts": TS, "np": NP, "nc": NC, "rw": RW,
-        "a_continuous": A.tolist(), "b_continuous": B.tolist(),
-        "am": c.Am.tolist(), "bm": c.Bm.tolist(),
-        "f": c.F.tolist(), "phi": c.Phi.tolist(),
-        "ky": ky, "kmpc": kmpc.tolist(),
-        "spectral_radius": {"0.001": spectral_radius(0.001), "0.1": spectral_radius(0.1)},
-        "one_step": {
-            "previous_state": previous.tolist(), "state": state.tolist(), "previous_u": 1.5, "reference": 1.0,
-            "delta_u": dU.tolist(), "cost": float(cost),
-        },
-        "bounded_step": {
-            "config": {"constraints": {"du": [-10, 10], "u": [-20, 20],
-                                       "states": [{"index": 0, "min": -0.5, "max": 1.1},
-                                                  {"index": 2, "min": -0.05, "max": 0.05}]}},
-            "previous_state": previous.tolist(), "state": state.tolist(), "previous_u": 15.0, "reference": 1.0,
-            "m": A_b.tolist(), "b": b_b.tolist(), "g": g_b.tolist(),
-            "delta_u": dU_b.tolist(), "status": status_b, "iterations": sweeps_b,
-        },
-        "trajectories": {
-            "paper-unconstrained": closed_loop(Mpc(du=None)),
-            "paper-constrained": closed_loop(Mpc(du=(-10.0, 10.0))),
-        },
-    }
-
-
-def main():
-    text = json.dumps(derive(), indent=1) + "\n"
-    if "--check" in sys.argv:
-        if not OUT.exists() or OUT.read_text() != text:
-            # Compare numerically: libraries may differ in the last bit across versions.
-            stored = json.loads(OUT.read_text()) if OUT.exists() else None
-            fresh = json.loads(text)
-            if stored is None or not close(stored, fresh):
-                sys.exit(f"{OUT} is stale: rerun {sys.argv[0]}")
-        print(f"{OUT.name} is up to date")
-        return
-    OUT.write_text(text)
-    print(f"wrote {OUT}")
 
 
 def close(a, b, tolerance=1e-12):
