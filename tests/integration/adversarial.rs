@@ -669,9 +669,10 @@ async fn flooding_tenants_are_refused_and_a_clean_cart_keeps_its_forces() {
     let budget_kib = (MEMORY_MIB * 1024) as u64;
     // Beyond the sessions' budget: zenoh's buffers, and the allocator's fragmentation
     // from 30 concurrent builds of ~10 MiB sessions, 18 of them refused and freed. That
-    // part moves with the order of allocations and the machine's load (160–167 MiB in
-    // all, standalone and under the whole suite), while the bytes the sessions hold are
-    // checked to 1 % by control/tests/footprint.rs; an unbounded growth still fails.
+    // part moves with the order of allocations and the machine's load (RSS grew by
+    // 156–163 MiB in all, standalone and under the whole suite), while the bytes the
+    // sessions hold are checked to 1 % by control/tests/footprint.rs. An unbounded
+    // growth still fails.
     assert!(
         rss_after < rss_before + budget_kib + 48 * 1024,
         "RSS grew from {rss_before} KiB to {rss_after} KiB, past the {MEMORY_MIB} MiB budget"
