@@ -11,7 +11,7 @@ use zmpc_client::Source;
 use zmpc_control::{
     ConfigError, Controller, ReferenceSchedule, Refusal, SessionController, SimulatedPlant, SolveStatus,
 };
-use zmpc_proto::{Measurement, Plant, ReferenceValue, Scenario};
+use zmpc_proto::{Measurement, Plant, Scenario};
 
 use crate::scenario::{self, ScenarioError};
 
@@ -95,18 +95,7 @@ pub fn simulate(scenario: &Scenario) -> Result<Trajectory, SimulateError> {
     for k in 0..scenario.steps {
         let t = k as f64 * config.ts;
         let r = schedule.value_at(t).to_vec();
-        let reference = if scenario.preview {
-            let at = |i: usize| schedule.value_at((k + i + 1) as f64 * config.ts);
-            match p {
-                1 => ReferenceValue::List((0..config.np).map(|i| at(i)[0]).collect()),
-                _ => ReferenceValue::Rows((0..config.np).map(|i| at(i).to_vec()).collect()),
-            }
-        } else {
-            match p {
-                1 => ReferenceValue::SetPoint(r[0]),
-                _ => ReferenceValue::List(r.clone()),
-            }
-        };
+        let reference = schedule.wire_reference(k as u64, config.ts, scenario.preview.then_some(config.np));
         let measurement = match &sensor {
             Some(sensor) => Measurement::of_measured(k as u64, sensor.read(&state, k as u64), reference),
             None => Measurement::new(k as u64, state.clone(), reference),

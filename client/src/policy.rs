@@ -28,7 +28,7 @@
 use std::collections::VecDeque;
 
 use zmpc_control::{Controller, Estimator, ReferenceSchedule, SimulatedPlant};
-use zmpc_proto::{Command, Measurement, ReferenceValue, SessionInfo, SolveStatus};
+use zmpc_proto::{Command, Measurement, SessionInfo, SolveStatus};
 
 use crate::fallback::{FallbackLaw, PlanBuffer};
 
@@ -170,9 +170,8 @@ pub struct EdgePolicy {
     substeps: usize,
     /// Send r(k+1..k+np) instead of r(k).
     preview: Option<usize>,
-    /// The session's number of inputs m and outputs p.
+    /// The session's number of inputs m.
     inputs: usize,
-    outputs: usize,
     /// The inputs in effect.
     u: Vec<f64>,
     /// x(k−1) as measured, for the gain law.
@@ -242,7 +241,6 @@ impl EdgePolicy {
             substeps: substeps.max(1),
             preview: preview.then_some(info.config.np),
             inputs,
-            outputs: info.config.plant.n_outputs(),
             u: vec![0.0; inputs],
             previous_state: None,
             plan: PlanBuffer::default(),
@@ -366,13 +364,7 @@ impl EdgePolicy {
             self.sent.pop_front();
         }
         self.sent.push_back((seq, now));
-        let at = |sample: u64| schedule.value_at(sample as f64 * self.ts);
-        let reference = match (self.preview, self.outputs) {
-            (Some(np), 1) => ReferenceValue::List((1..=np as u64).map(|i| at(target + i)[0]).collect()),
-            (Some(np), _) => ReferenceValue::Rows((1..=np as u64).map(|i| at(target + i).to_vec()).collect()),
-            (None, 1) => ReferenceValue::SetPoint(at(target)[0]),
-            (None, _) => ReferenceValue::List(at(target).to_vec()),
-        };
+        let reference = schedule.wire_reference(target, self.ts, self.preview);
         let (state_sent, measured) = match self.estimator {
             Some(_) => (Vec::new(), Some(reading.to_vec())),
             None => (state_sent, None),

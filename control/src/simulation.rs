@@ -11,7 +11,7 @@
 //! noisy, is a [`Sensor`], whose noise comes from the seeded, counter-based [`Noise`].
 
 use nalgebra::{DMatrix, DVector};
-use zmpc_proto::{MeasurementModel, Plant, SetPointChange};
+use zmpc_proto::{MeasurementModel, Plant, ReferenceValue, SetPointChange};
 
 use crate::error::ConfigError;
 use crate::plant::{CartPendulum, linear_model};
@@ -149,6 +149,19 @@ impl ReferenceSchedule {
             .take_while(|change| change.t_from <= t + self.time_tolerance)
             .last()
             .map_or(&self.before, |change| &change.value)
+    }
+
+    /// The Measurement `reference` of sample `sample` with period `ts`: r(k) held over
+    /// the window, or with `preview` = Some(np) the np values r(k+1..k+np); a number or
+    /// np numbers for one output, p numbers or np lists of p for several.
+    pub fn wire_reference(&self, sample: u64, ts: f64, preview: Option<usize>) -> ReferenceValue {
+        let at = |sample: u64| self.value_at(sample as f64 * ts);
+        match (preview, self.before.len()) {
+            (Some(np), 1) => ReferenceValue::List((1..=np as u64).map(|i| at(sample + i)[0]).collect()),
+            (Some(np), _) => ReferenceValue::Rows((1..=np as u64).map(|i| at(sample + i).to_vec()).collect()),
+            (None, 1) => ReferenceValue::SetPoint(at(sample)[0]),
+            (None, _) => ReferenceValue::List(at(sample).to_vec()),
+        }
     }
 }
 
