@@ -521,6 +521,7 @@ mod tests {
             solve_ns: 0,
             state_estimate: None,
             slack: None,
+            server: None,
         }
     }
 

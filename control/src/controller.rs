@@ -123,6 +123,7 @@ impl StepOutput<'_> {
             solve_ns,
             state_estimate: None,
             slack: self.slack,
+            server: None,
         }
     }
 }

@@ -64,6 +64,9 @@ pub struct SessionController {
     /// The sample (seq − lead) of the estimator's last measurement.
     estimated_sample: u64,
     last_command: Option<Command>,
+    /// Whether this controller takes over a running session from another server: its
+    /// first Measurement then comes mid-run, and x(k−1) is estimated as after a gap.
+    taking_over: bool,
 }
 
 impl SessionController {
@@ -82,6 +85,7 @@ impl SessionController {
             estimator,
             estimated_sample: 0,
             last_command: None,
+            taking_over: false,
         })
     }
 
@@ -132,6 +136,16 @@ impl SessionController {
             estimator.reset();
         }
         self.last_command = None;
+        self.taking_over = false;
+    }
+
+    /// Marks the session as taken over from another server (a cluster's failover): if
+    /// this controller has answered nothing yet, its first Measurement that reports
+    /// `u_applied` is treated as coming after a gap, so that Δx(k) is the model's
+    /// estimate from x(k) and u(k−1) rather than 0, and Δu is measured from the force
+    /// the edge applied. A controller that answered before sees the gap in seq anyway.
+    pub fn take_over(&mut self) {
+        self.taking_over = true;
     }
 
     /// Answers one Measurement, or refuses it leaving the session untouched.
@@ -172,9 +186,13 @@ impl SessionController {
         };
         let state_estimate = estimates.then(|| state.to_vec());
         let reference = Reference::from_wire(&measurement.reference, self.controller.n_outputs());
-        let output = self
-            .controller
-            .step_after_gap(state, reference, u_applied, order == SeqOrder::AfterGap)?;
+        let resumed_mid_run = self.taking_over && order == SeqOrder::First && u_applied.is_some();
+        let output = self.controller.step_after_gap(
+            state,
+            reference,
+            u_applied,
+            order == SeqOrder::AfterGap || resumed_mid_run,
+        )?;
         let mut command = output.command(measurement.seq, started.elapsed().as_nanos() as u64);
         command.state_estimate = state_estimate;
         if let Some(estimator) = &mut self.estimator {
@@ -183,6 +201,7 @@ impl SessionController {
         }
         self.lead.record(command.seq, &command.u_plan);
         self.last_command = Some(command.clone());
+        self.taking_over = false;
         Ok(Answer {
             command,
             replayed: false,

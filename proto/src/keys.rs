@@ -111,6 +111,23 @@ impl KeySpace {
         format!("{}/server/*", self.prefix)
     }
 
+    /// The key a server replicates a config write of session `id` on (a query to every
+    /// other server, answered by a [`crate::ConfigAck`]).
+    pub fn replication(&self, id: &str) -> String {
+        format!("{}/cluster/replicate/{id}", self.prefix)
+    }
+
+    /// The key expression of every session's replication key.
+    pub fn all_replication(&self) -> String {
+        format!("{}/cluster/replicate/*", self.prefix)
+    }
+
+    /// The key a joining server asks the others for every [`crate::ConfigRecord`] they
+    /// hold, tombstones included.
+    pub fn config_records(&self) -> String {
+        format!("{}/cluster/records", self.prefix)
+    }
+
     /// The session id in a key `P/session/{id}/{channel}`, unchecked against the id
     /// rules (so that a bad id can be reported as such). `None` if the key has another shape.
     pub fn session_id_of<'k>(&self, key: &'k str, channel: Channel) -> Option<&'k str> {
@@ -130,6 +147,9 @@ mod tests {
         assert_eq!(keys.session("cart-1", Channel::Tune), "zmpc/session/cart-1/tune");
         assert_eq!(keys.all_sessions(Channel::Measurement), "zmpc/session/*/measurement");
         assert_eq!(keys.server_token("abc"), "zmpc/server/abc");
+        assert_eq!(keys.replication("cart-1"), "zmpc/cluster/replicate/cart-1");
+        assert_eq!(keys.all_replication(), "zmpc/cluster/replicate/*");
+        assert_eq!(keys.config_records(), "zmpc/cluster/records");
         assert_eq!(
             keys.session_id_of("zmpc/session/cart-1/config", Channel::Config),
             Some("cart-1")

@@ -33,8 +33,9 @@ pub use config::{
 pub use decode::{DecodeError, decode_json};
 pub use keys::{Channel, KeyError, KeySpace, validate_session_id};
 pub use message::{
-    Command, ErrorBody, ErrorCode, ErrorReply, Gains, IntoInputValues, Measurement, ReferenceValue, SeqOrder,
-    SessionInfo, SessionList, SessionListEntry, SessionStats, SessionStatus, SolveStatus,
+    ClusterServer, ClusterView, Command, ConfigAck, ConfigRecord, ErrorBody, ErrorCode, ErrorReply, Gains,
+    IntoInputValues, Measurement, ReferenceValue, SeqOrder, SessionInfo, SessionList, SessionListEntry, SessionStats,
+    SessionStatus, SolveStatus,
 };
 pub use scenario::{Disturbance, MeasurementModel, Scenario, SetPointChange};
 

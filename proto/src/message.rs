@@ -292,6 +292,9 @@ pub struct Command {
     /// For a session with soft bounds: the largest bound violation the plan accepts, in
     /// the bound's unit (0 when every soft bound holds).
     pub slack: Option<f64>,
+    /// The zenoh id of the server that computed it (lowercase hex, as zenoh prints it);
+    /// absent from a Command computed in process.
+    pub server: Option<String>,
 }
 
 impl Command {
@@ -339,6 +342,8 @@ impl Serialize for Command {
             state_estimate: Option<&'a [f64]>,
             #[serde(skip_serializing_if = "Option::is_none")]
             slack: Option<f64>,
+            #[serde(skip_serializing_if = "Option::is_none")]
+            server: Option<&'a str>,
         }
         Wire {
             seq: self.seq,
@@ -356,6 +361,7 @@ impl Serialize for Command {
             solve_ns: self.solve_ns,
             state_estimate: self.state_estimate.as_deref(),
             slack: self.slack,
+            server: self.server.as_deref(),
         }
         .serialize(serializer)
     }
@@ -382,6 +388,8 @@ struct CommandFields {
     state_estimate: Option<Vec<f64>>,
     #[serde(default)]
     slack: Option<f64>,
+    #[serde(default)]
+    server: Option<String>,
 }
 
 impl TryFrom<CommandFields> for Command {
@@ -409,6 +417,7 @@ impl TryFrom<CommandFields> for Command {
             solve_ns: fields.solve_ns,
             state_estimate: fields.state_estimate,
             slack: fields.slack,
+            server: fields.server,
         })
     }
 }
@@ -550,11 +559,17 @@ pub enum ErrorCode {
     /// The session is stepped faster than its limit (`--step-rate-factor` / ts, with
     /// `--step-burst`); the step was not solved.
     RateLimited,
+    /// HTTP only, in a cluster: another server owns the session and answers its steps;
+    /// the message names it. Nothing was solved.
+    NotOwner,
+    /// In a cluster: a config write is persisted on the server that took it, but not
+    /// every live server confirmed it in time; write it again (writes are idempotent).
+    ReplicationIncomplete,
 }
 
 impl ErrorCode {
     /// Every code, in a fixed order.
-    pub const ALL: [ErrorCode; 11] = [
+    pub const ALL: [ErrorCode; 13] = [
         ErrorCode::BadRequest,
         ErrorCode::BadMeasurement,
         ErrorCode::BadConfig,
@@ -566,6 +581,8 @@ impl ErrorCode {
         ErrorCode::Unauthorized,
         ErrorCode::QuotaExceeded,
         ErrorCode::RateLimited,
+        ErrorCode::NotOwner,
+        ErrorCode::ReplicationIncomplete,
     ];
 
     /// The code as written on the wire.
@@ -582,6 +599,8 @@ impl ErrorCode {
             ErrorCode::Unauthorized => "unauthorized",
             ErrorCode::QuotaExceeded => "quota_exceeded",
             ErrorCode::RateLimited => "rate_limited",
+            ErrorCode::NotOwner => "not_owner",
+            ErrorCode::ReplicationIncomplete => "replication_incomplete",
         }
     }
 }
@@ -652,6 +671,8 @@ pub struct SessionStatus {
     pub info: SessionInfo,
     /// Live statistics.
     pub stats: SessionStats,
+    /// The zenoh id of the server that answers the session's steps.
+    pub owner: String,
 }
 
 /// One entry of `GET /api/v1/sessions`.
@@ -672,6 +693,57 @@ pub struct SessionListEntry {
 pub struct SessionList {
     /// The sessions, ordered by id.
     pub sessions: Vec<SessionListEntry>,
+}
+
+/// `GET /api/v1/cluster`: this server and the live servers of its prefix as it sees
+/// them. Ids are zenoh ids as zenoh prints them (lowercase hex).
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ClusterView {
+    /// This server's zenoh id.
+    #[serde(rename = "self")]
+    pub self_id: String,
+    /// The live servers, ordered by id, this one included.
+    pub servers: Vec<ClusterServer>,
+}
+
+/// One live server of a [`ClusterView`].
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ClusterServer {
+    /// Its zenoh id.
+    pub id: String,
+    /// How many sessions it owns.
+    pub sessions: usize,
+}
+
+/// What a server tells the others of a config write, on the cluster's replication key:
+/// the session's config after the write (`None` for a delete, which leaves a
+/// tombstone), the write's HLC timestamp, which orders concurrent writes (the last
+/// writer wins), and whether it was a tune, which keeps a running controller's memory.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ConfigRecord {
+    /// The session id.
+    pub id: String,
+    /// The config, with defaults filled in; `None` once deleted.
+    pub config: Option<crate::SessionConfig>,
+    /// The zenoh HLC timestamp of the write, as zenoh prints it (`<ntp64>/<id>`).
+    pub stamp: String,
+    /// Whether the write was a tune.
+    #[serde(default)]
+    pub tune: bool,
+}
+
+/// A server's acknowledgement of a [`ConfigRecord`]: it holds the record, or a later
+/// one, in its store.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ConfigAck {
+    /// The acknowledging server's zenoh id.
+    pub server: String,
 }
 
 #[cfg(test)]
@@ -801,9 +873,11 @@ mod tests {
                 warnings: vec![],
             },
             stats: SessionStats::default(),
+            owner: "4f2a".into(),
         };
         let value = serde_json::to_value(&status).expect("encodes");
         assert_eq!(value["id"], "a");
+        assert_eq!(value["owner"], "4f2a");
         assert_eq!(value["stats"]["steps"], 0);
         let again: SessionStatus = serde_json::from_value(value).expect("decodes");
         assert_eq!(again, status);

@@ -10,6 +10,11 @@
 //! per session, which keeps their order and whose queue holds the newest few, dropping
 //! the oldest, since a late measurement is worth nothing to a cart that has already
 //! fallen back. Configuration queries, which write the store, are handled in tasks.
+//!
+//! In a cluster every server receives every query and measurement of the prefix, and
+//! only the session's owner ([`crate::membership`]) answers; the others drop them
+//! unanswered, before any decoding. The token is declared before the queryables, so
+//! that the servers that owned this one's sessions fall silent before it answers.
 
 use std::collections::{HashMap, VecDeque};
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
@@ -26,6 +31,7 @@ use zenoh::sample::Sample;
 use zenoh::{Session, Wait};
 use zmpc_proto::{Channel, Command, KeySpace};
 
+use crate::cluster::Cluster;
 use crate::error::Refused;
 use crate::metrics::Transport;
 use crate::registry::{self, Registry};
@@ -58,6 +64,8 @@ struct Context {
     keys: KeySpace,
     /// The sessions.
     registry: Arc<Registry>,
+    /// Config writes go through the cluster, which replicates them.
+    cluster: Arc<Cluster>,
     /// Tasks, so that `stop` waits for in-flight replies.
     tasks: TaskTracker,
     /// The tokio runtime, for the tasks that callbacks start.
@@ -77,13 +85,18 @@ struct SessionStream {
     worker: Option<Arc<StreamQueue>>,
 }
 
-/// Declares the queryables, the subscriber and the liveliness token, and starts
+/// Declares the liveliness token, then the queryables and the subscriber, and starts
 /// serving them.
-pub async fn start(zenoh: Session, keys: KeySpace, registry: Arc<Registry>) -> zenoh::Result<Bus> {
+pub async fn start(zenoh: Session, keys: KeySpace, cluster: Arc<Cluster>) -> zenoh::Result<Bus> {
+    let token = zenoh
+        .liveliness()
+        .declare_token(keys.server_token(&zenoh.zid().to_string()))
+        .await?;
     let context = Arc::new(Context {
         zenoh: zenoh.clone(),
         keys: keys.clone(),
-        registry,
+        registry: Arc::clone(cluster.registry()),
+        cluster,
         tasks: TaskTracker::new(),
         runtime: tokio::runtime::Handle::current(),
         stop: CancellationToken::new(),
@@ -102,10 +115,6 @@ pub async fn start(zenoh: Session, keys: KeySpace, registry: Arc<Registry>) -> z
     let measurements = zenoh
         .declare_subscriber(keys.all_sessions(Channel::Measurement))
         .callback(move |sample| contained("measurement", || on_measurement(&ctx, sample)))
-        .await?;
-    let token = zenoh
-        .liveliness()
-        .declare_token(keys.server_token(&zenoh.zid().to_string()))
         .await?;
     Ok(Bus {
         context,
@@ -265,15 +274,15 @@ async fn handle_config(ctx: &Context, query: Query) {
     let channel = if tuning { Channel::Tune } else { Channel::Config };
     let (id, payload) = session_and_payload(ctx, &query, channel);
     let id = id.as_str();
+    if !ctx.registry.membership().owns(id) {
+        return;
+    }
     let result = if tuning {
-        ctx.registry.tune(id, &payload).await.map(|info| encode(&info))
+        ctx.cluster.tune(id, &payload).await.map(|info| encode(&info))
     } else if payload.is_empty() {
         ctx.registry.config(id).map(|config| encode(&config))
     } else {
-        ctx.registry
-            .configure(id, &payload)
-            .await
-            .map(|(info, _)| encode(&info))
+        ctx.cluster.configure(id, &payload).await.map(|(info, _)| encode(&info))
     };
     let reply = match result {
         Ok(bytes) => query.reply(query.key_expr().clone(), bytes).await,
@@ -347,6 +356,9 @@ fn on_step_query(ctx: &Arc<Context>, query: Query) {
     }
     let arrived = Instant::now();
     let (id, payload) = session_and_payload(ctx, &query, Channel::Step);
+    if !ctx.registry.membership().owns(&id) {
+        return;
+    }
     match ctx.registry.hosted(&id) {
         Ok(hosted) if hosted.is_heavy() => {
             let registry = Arc::clone(&ctx.registry);
@@ -373,6 +385,9 @@ fn on_measurement(ctx: &Arc<Context>, sample: Sample) {
     let Some(id) = ctx.keys.session_id_of(sample.key_expr().as_str(), Channel::Measurement) else {
         return;
     };
+    if !ctx.registry.membership().owns(id) {
+        return;
+    }
     let hosted = match ctx.registry.hosted(id) {
         Ok(hosted) => hosted,
         Err(error) => {

@@ -39,8 +39,9 @@ impl ZenohMode {
     about = "MPC sessions as a service over Zenoh, with an HTTP admin API"
 )]
 pub struct ServerArgs {
-    /// Zenoh endpoint to listen on (repeatable). Default: tcp/127.0.0.1:7447, unless a
-    /// --zenoh-config file sets listen endpoints.
+    /// Zenoh endpoint to listen on (repeatable). Default: tcp/127.0.0.1:7447 in router
+    /// and peer mode, unless a --zenoh-config file sets listen endpoints; nothing in
+    /// client mode.
     #[arg(long = "listen", value_name = "ENDPOINT")]
     pub listen: Vec<String>,
     /// Zenoh endpoint to connect to, e.g. an existing zenohd router (repeatable).
@@ -183,19 +184,12 @@ impl ServerConfig {
                 ),
             });
         }
-        let zenoh_cfg = args
-            .zenoh_cfg
-            .iter()
-            .map(|entry| match entry.split_once(':') {
-                Some((key, value)) if !key.trim().is_empty() => Ok((key.trim().to_string(), value.to_string())),
-                _ => Err(ConfigError::Flag {
-                    flag: "zenoh-cfg",
-                    reason: format!("expected KEY:VALUE (VALUE in JSON5), got {entry:?}"),
-                }),
-            })
-            .collect::<Result<Vec<_>, _>>()?;
+        let zenoh_cfg = parse_zenoh_cfg(&args.zenoh_cfg)?;
         let limits = limits_of(args)?;
-        let listen = if args.listen.is_empty() && args.zenoh_config.is_none() {
+        // An embedded router or a peer listens on loopback by default; a client of
+        // existing routers listens on nothing unless told to, so that several client
+        // servers share a host.
+        let listen = if args.listen.is_empty() && args.zenoh_config.is_none() && args.mode != Some(ZenohMode::Client) {
             vec![DEFAULT_LISTEN.to_string()]
         } else {
             args.listen.clone()
@@ -238,7 +232,7 @@ impl ServerConfig {
         if let Some(mode) = self.mode {
             config.insert_json5("mode", &format!("\"{}\"", mode.as_str()))?;
         }
-        if !self.listen.is_empty() {
+        if !self.listen.is_empty() || (self.mode == Some(ZenohMode::Client) && self.zenoh_config.is_none()) {
             config.insert_json5("listen/endpoints", &serde_json::to_string(&self.listen)?)?;
         }
         if !self.connect.is_empty() {
@@ -246,6 +240,20 @@ impl ServerConfig {
         }
         Ok(config)
     }
+}
+
+/// `--zenoh-cfg` values as (key, JSON5 value) pairs, in order.
+pub fn parse_zenoh_cfg(entries: &[String]) -> Result<Vec<(String, String)>, ConfigError> {
+    entries
+        .iter()
+        .map(|entry| match entry.split_once(':') {
+            Some((key, value)) if !key.trim().is_empty() => Ok((key.trim().to_string(), value.to_string())),
+            _ => Err(ConfigError::Flag {
+                flag: "zenoh-cfg",
+                reason: format!("expected KEY:VALUE (VALUE in JSON5), got {entry:?}"),
+            }),
+        })
+        .collect()
 }
 
 /// The limits the flags set.
@@ -299,6 +307,18 @@ mod tests {
         let zenoh = config.zenoh_config().expect("zenoh config");
         let text = format!("{zenoh}");
         assert!(text.contains("router"));
+    }
+
+    #[test]
+    fn a_client_mode_server_listens_on_nothing_unless_told() {
+        let config =
+            ServerConfig::from_args(&args(&["--mode", "client", "--connect", "tcp/127.0.0.1:1"]), None).expect("valid");
+        assert!(config.listen.is_empty());
+        let zenoh = config.zenoh_config().expect("zenoh config");
+        assert_eq!(zenoh.get_json("listen/endpoints").expect("set"), "[]");
+        let told =
+            ServerConfig::from_args(&args(&["--mode", "client", "--listen", "tcp/127.0.0.1:2"]), None).expect("valid");
+        assert_eq!(told.listen, vec!["tcp/127.0.0.1:2".to_string()]);
     }
 
     #[test]

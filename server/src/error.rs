@@ -64,6 +64,29 @@ pub enum ServiceError {
         /// How long until a step is admitted again.
         retry_after: std::time::Duration,
     },
+    /// HTTP step in a cluster: another server owns the session.
+    #[error("server {owner} owns session {id:?} and answers its steps; this server is {this}")]
+    NotOwner {
+        /// The session.
+        id: String,
+        /// Its owner's zenoh id.
+        owner: String,
+        /// This server's zenoh id.
+        this: String,
+    },
+    /// A config write is persisted here but not confirmed by every live server in time.
+    #[error(
+        "the write is stored on this server and {acknowledged} other(s), but {missing} did not confirm it \
+         within {timeout_ms} ms; write it again"
+    )]
+    ReplicationIncomplete {
+        /// How many other servers confirmed it.
+        acknowledged: usize,
+        /// The live servers that did not, by zenoh id.
+        missing: String,
+        /// How long the write waited.
+        timeout_ms: u128,
+    },
     /// The service itself failed; the details are logged, not sent.
     #[error("internal error")]
     Internal(String),
@@ -82,6 +105,8 @@ impl ServiceError {
             ServiceError::StaleMeasurement { .. } => ErrorCode::StaleMeasurement,
             ServiceError::QuotaExceeded(_) => ErrorCode::QuotaExceeded,
             ServiceError::RateLimited { .. } => ErrorCode::RateLimited,
+            ServiceError::NotOwner { .. } => ErrorCode::NotOwner,
+            ServiceError::ReplicationIncomplete { .. } => ErrorCode::ReplicationIncomplete,
             ServiceError::Internal(_) => ErrorCode::Internal,
         }
     }
@@ -143,6 +168,8 @@ impl Refused {
             ErrorCode::Unauthorized => StatusCode::UNAUTHORIZED,
             ErrorCode::QuotaExceeded => StatusCode::FORBIDDEN,
             ErrorCode::RateLimited => StatusCode::TOO_MANY_REQUESTS,
+            ErrorCode::NotOwner => StatusCode::MISDIRECTED_REQUEST,
+            ErrorCode::ReplicationIncomplete => StatusCode::SERVICE_UNAVAILABLE,
             ErrorCode::Internal => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }

@@ -12,9 +12,14 @@
 //! | `DELETE /api/v1/sessions/{id}` | removes the session, from the store too |
 //! | `POST /api/v1/sessions/{id}/step` | Measurement → Command; 429 over the step rate |
 //! | `POST /api/v1/sessions/{id}/reset` | resets the controller state |
+//! | `GET /api/v1/cluster` | this server's zenoh id and the live servers, with the sessions each owns |
 //! | `GET /api/v1/openapi.json` | the OpenAPI spec, generated from the types |
 //!
 //! With an admin token, every `/api/v1` route needs `Authorization: Bearer <token>`.
+//!
+//! Config writes (PUT, PATCH, DELETE) go through the [`Cluster`], which acknowledges
+//! them once every live server holds them. A step is answered only by the session's
+//! owner; another server answers 421 `not_owner`, naming it.
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -30,8 +35,11 @@ use subtle::ConstantTimeEq;
 use tower_http::timeout::TimeoutLayer;
 use tower_http::trace::TraceLayer;
 use utoipa::OpenApi;
-use zmpc_proto::{Command, ErrorCode, ErrorReply, SessionInfo, SessionList, SessionStatus, limits::MAX_PAYLOAD_BYTES};
+use zmpc_proto::{
+    ClusterView, Command, ErrorCode, ErrorReply, SessionInfo, SessionList, SessionStatus, limits::MAX_PAYLOAD_BYTES,
+};
 
+use crate::cluster::Cluster;
 use crate::error::{Refused, ServiceError};
 use crate::metrics::{self, Transport};
 use crate::registry::Registry;
@@ -42,8 +50,8 @@ const REQUEST_TIMEOUT: Duration = Duration::from_secs(10);
 /// What every handler shares.
 #[derive(Debug, Clone)]
 pub struct AppState {
-    /// The sessions.
-    pub registry: Arc<Registry>,
+    /// The sessions and their replication.
+    pub cluster: Arc<Cluster>,
     /// The admin token, if one is required.
     pub admin_token: Option<Arc<str>>,
 }
@@ -94,6 +102,7 @@ pub fn router(state: AppState) -> Router {
         )
         .route("/sessions/{id}/step", post(step_session))
         .route("/sessions/{id}/reset", post(reset_session))
+        .route("/cluster", get(cluster_view))
         .route("/openapi.json", get(openapi))
         .route_layer(middleware::from_fn_with_state(state.clone(), require_token));
     Router::new()
@@ -145,13 +154,13 @@ async fn healthz() -> Json<serde_json::Value> {
 async fn metrics(State(state): State<AppState>) -> impl IntoResponse {
     (
         [(header::CONTENT_TYPE, metrics::CONTENT_TYPE)],
-        state.registry.metrics().render(),
+        state.cluster.registry().metrics().render(),
     )
 }
 
 #[utoipa::path(get, path = "/api/v1/sessions", responses((status = 200, body = SessionList)), security(("bearer" = [])))]
 async fn list_sessions(State(state): State<AppState>) -> Json<SessionList> {
-    Json(state.registry.list())
+    Json(state.cluster.registry().list())
 }
 
 #[utoipa::path(
@@ -167,7 +176,7 @@ async fn put_session(
     Path(id): Path<String>,
     Body(payload): Body,
 ) -> Result<(StatusCode, Json<SessionInfo>), Refused> {
-    let (info, created) = state.registry.configure(&id, &payload).await?;
+    let (info, created) = state.cluster.configure(&id, &payload).await?;
     Ok((if created { StatusCode::CREATED } else { StatusCode::OK }, Json(info)))
 }
 
@@ -185,7 +194,7 @@ async fn tune_session(
     Path(id): Path<String>,
     Body(payload): Body,
 ) -> Result<Json<SessionInfo>, Refused> {
-    Ok(Json(state.registry.tune(&id, &payload).await?))
+    Ok(Json(state.cluster.tune(&id, &payload).await?))
 }
 
 #[utoipa::path(
@@ -193,7 +202,7 @@ async fn tune_session(
     responses((status = 200, body = SessionStatus), (status = 404, body = ErrorReply)), security(("bearer" = []))
 )]
 async fn get_session(State(state): State<AppState>, Path(id): Path<String>) -> Result<Json<SessionStatus>, Refused> {
-    Ok(Json(state.registry.status(&id)?))
+    Ok(Json(state.cluster.registry().status(&id)?))
 }
 
 #[utoipa::path(
@@ -201,7 +210,7 @@ async fn get_session(State(state): State<AppState>, Path(id): Path<String>) -> R
     responses((status = 204, description = "Removed"), (status = 404, body = ErrorReply)), security(("bearer" = []))
 )]
 async fn delete_session(State(state): State<AppState>, Path(id): Path<String>) -> Result<StatusCode, Refused> {
-    state.registry.delete(&id).await?;
+    state.cluster.delete(&id).await?;
     Ok(StatusCode::NO_CONTENT)
 }
 
@@ -209,6 +218,7 @@ async fn delete_session(State(state): State<AppState>, Path(id): Path<String>) -
     post, path = "/api/v1/sessions/{id}/step", request_body = zmpc_proto::Measurement, params(("id" = String, Path)),
     responses((status = 200, body = Command), (status = 400, body = ErrorReply), (status = 404, body = ErrorReply),
                (status = 409, body = ErrorReply, description = "stale_measurement"), (status = 413, body = ErrorReply),
+               (status = 421, body = ErrorReply, description = "not_owner: another server of the cluster owns the session"),
                (status = 429, body = ErrorReply, description = "rate_limited")),
     security(("bearer" = []))
 )]
@@ -217,7 +227,17 @@ async fn step_session(
     Path(id): Path<String>,
     Body(payload): Body,
 ) -> Result<Json<Command>, Refused> {
-    Registry::step_on_pool(&state.registry, &id, payload.to_vec(), Transport::Http)
+    let registry = state.cluster.registry();
+    let membership = registry.membership();
+    if !membership.owns(&id) {
+        return Err(ServiceError::NotOwner {
+            owner: membership.owner_of(&id),
+            this: membership.self_id().to_string(),
+            id,
+        }
+        .into());
+    }
+    Registry::step_on_pool(registry, &id, payload.to_vec(), Transport::Http)
         .await
         .map(Json)
 }
@@ -227,8 +247,13 @@ async fn step_session(
     responses((status = 204, description = "Reset"), (status = 404, body = ErrorReply)), security(("bearer" = []))
 )]
 async fn reset_session(State(state): State<AppState>, Path(id): Path<String>) -> Result<StatusCode, Refused> {
-    state.registry.reset(&id)?;
+    state.cluster.registry().reset(&id)?;
     Ok(StatusCode::NO_CONTENT)
+}
+
+#[utoipa::path(get, path = "/api/v1/cluster", responses((status = 200, body = ClusterView)), security(("bearer" = [])))]
+async fn cluster_view(State(state): State<AppState>) -> Json<ClusterView> {
+    Json(state.cluster.view())
 }
 
 #[utoipa::path(get, path = "/api/v1/openapi.json", responses((status = 200, description = "This document")), security(("bearer" = [])))]
@@ -255,7 +280,7 @@ impl utoipa::Modify for BearerToken {
 #[derive(OpenApi)]
 #[openapi(
     info(title = "zmpc admin API", description = "MPC sessions: configuration, status, metrics and steps over HTTP."),
-    paths(healthz, metrics, list_sessions, put_session, tune_session, get_session, delete_session, step_session, reset_session, openapi),
+    paths(healthz, metrics, list_sessions, put_session, tune_session, get_session, delete_session, step_session, reset_session, cluster_view, openapi),
     modifiers(&BearerToken)
 )]
 #[derive(Debug)]
@@ -269,15 +294,18 @@ mod tests {
     use tower::ServiceExt;
 
     use crate::limits::Limits;
+    use crate::membership::Membership;
     use crate::metrics::Metrics;
     use crate::store::Store;
 
     fn app(dir: &std::path::Path, token: Option<&str>) -> Router {
         let store = Arc::new(Store::open(dir).expect("store"));
-        let registry =
-            Arc::new(Registry::restore(store, Arc::new(Metrics::default()), Limits::default()).expect("registry"));
+        let membership = Arc::new(Membership::new("7e57"));
+        let registry = Arc::new(
+            Registry::restore(store, Arc::new(Metrics::default()), Limits::default(), membership).expect("registry"),
+        );
         router(AppState {
-            registry,
+            cluster: Arc::new(Cluster::local(registry)),
             admin_token: token.map(Arc::from),
         })
     }

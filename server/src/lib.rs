@@ -6,7 +6,10 @@
 //! - [`registry`]: the sessions, one `zmpc_control::Controller` each, shared by every
 //!   interface; the seq rules.
 //! - [`store`]: the SQLite store of configurations, written before any reply.
-//! - [`bus`]: the Zenoh queryables, subscriber and liveliness token.
+//! - [`bus`]: the Zenoh queryables, subscriber and liveliness token; only a session's
+//!   owner answers it.
+//! - [`membership`]: the live servers and rendezvous ownership of sessions (no IO).
+//! - [`cluster`]: membership from liveliness, config replication, joining.
 //! - [`http`]: the axum admin API.
 //! - [`limits`]: the session quota, the memory budget and the per-session step rate.
 //! - [`metrics`]: counters for `GET /metrics`.
@@ -20,12 +23,14 @@
 //! the zenoh session before returning.
 
 pub mod bus;
+pub mod cluster;
 pub mod config;
 #[cfg(feature = "demo")]
 pub mod demo;
 pub mod error;
 pub mod http;
 pub mod limits;
+pub mod membership;
 pub mod metrics;
 pub mod registry;
 pub mod store;
@@ -36,7 +41,9 @@ use std::sync::Arc;
 
 use tokio_util::sync::CancellationToken;
 
+use cluster::Cluster;
 pub use config::{ServerArgs, ServerConfig};
+use membership::Membership;
 use metrics::Metrics;
 use registry::Registry;
 use store::Store;
@@ -73,6 +80,8 @@ pub struct RunningServer {
     zenoh: zenoh::Session,
     /// The zenoh interface.
     bus: bus::Bus,
+    /// The cluster's replication and membership.
+    cluster: Arc<Cluster>,
     /// Stops the HTTP server.
     http_stop: CancellationToken,
     /// The HTTP server task.
@@ -82,17 +91,11 @@ pub struct RunningServer {
 }
 
 impl RunningServer {
-    /// Opens the store and restores the sessions, opens zenoh, and starts the bus and
-    /// the HTTP API.
+    /// Opens the store and zenoh, restores the sessions, joins the cluster (aligning
+    /// the store with the live servers'), and starts the bus and the HTTP API.
     pub async fn start(config: &ServerConfig) -> Result<Self, ServerError> {
         let store = Arc::new(Store::open(&config.data_dir)?);
         tracing::info!(path = %store.path().display(), "store opened");
-        let registry = Arc::new(Registry::restore(
-            Arc::clone(&store),
-            Arc::new(Metrics::default()),
-            config.limits.clone(),
-        )?);
-
         let zenoh_config = config
             .zenoh_config()
             .map_err(|error| ServerError::Zenoh(error.to_string()))?;
@@ -100,7 +103,18 @@ impl RunningServer {
             .await
             .map_err(|error| ServerError::Zenoh(error.to_string()))?;
         let zenoh_id = zenoh.zid().to_string();
-        let bus = bus::start(zenoh.clone(), config.keys.clone(), Arc::clone(&registry))
+        let registry = Arc::new(Registry::restore(
+            Arc::clone(&store),
+            Arc::new(Metrics::default()),
+            config.limits.clone(),
+            Arc::new(Membership::new(zenoh_id.clone())),
+        )?);
+        let cluster = Arc::new(
+            Cluster::join(zenoh.clone(), config.keys.clone(), Arc::clone(&registry))
+                .await
+                .map_err(|error| ServerError::Zenoh(error.to_string()))?,
+        );
+        let bus = bus::start(zenoh.clone(), config.keys.clone(), Arc::clone(&cluster))
             .await
             .map_err(|error| ServerError::Zenoh(error.to_string()))?;
         tracing::info!(zenoh_id = %zenoh_id, listen = ?config.listen, prefix = config.keys.prefix(), "zenoh ready");
@@ -116,7 +130,7 @@ impl RunningServer {
             source,
         })?;
         let app = http::router(http::AppState {
-            registry: Arc::clone(&registry),
+            cluster: Arc::clone(&cluster),
             admin_token: config.admin_token.as_deref().map(Arc::from),
         });
         let http_stop = CancellationToken::new();
@@ -136,6 +150,7 @@ impl RunningServer {
             registry,
             zenoh,
             bus,
+            cluster,
             http_stop,
             http_task,
             store,
@@ -164,6 +179,10 @@ impl RunningServer {
         self.http_stop.cancel();
         if let Err(error) = self.http_task.await {
             tracing::error!(%error, "HTTP server task failed");
+        }
+        match Arc::try_unwrap(self.cluster) {
+            Ok(cluster) => cluster.leave().await,
+            Err(_) => tracing::warn!("the cluster is still referenced at shutdown"),
         }
         let store = Arc::clone(&self.store);
         match tokio::task::spawn_blocking(move || store.checkpoint()).await {

@@ -17,18 +17,20 @@ use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard, RwLock};
 
+use zenoh::time::{NTP64, Timestamp};
 use zmpc_control::{ConfigError, Controller, Refusal, SessionController};
 use zmpc_proto::{
-    Command, Measurement, SessionConfig, SessionInfo, SessionList, SessionListEntry, SessionStats, SessionStatus,
-    SessionTune, decode_json, limits::MAX_PAYLOAD_BYTES, validate_session_id,
+    ClusterServer, Command, ConfigRecord, Measurement, SessionConfig, SessionInfo, SessionList, SessionListEntry,
+    SessionStats, SessionStatus, SessionTune, decode_json, limits::MAX_PAYLOAD_BYTES, validate_session_id,
 };
 
 use hdrhistogram::Histogram;
 
 use crate::error::{Refused, ServiceError};
 use crate::limits::{Limits, RateClock, StepRate};
+use crate::membership::{Membership, owner_among};
 use crate::metrics::{Metrics, Transport};
-use crate::store::Store;
+use crate::store::{Store, StoredRecord};
 
 /// How many recent solve times each session keeps for its p50/p99.
 const SOLVE_TIME_WINDOW: usize = 1024;
@@ -151,6 +153,38 @@ pub struct Registry {
     limits: Limits,
     /// The clock of the step rates.
     clock: RateClock,
+    /// The live servers, for owners and the `server` of Commands.
+    membership: Arc<Membership>,
+}
+
+/// The stamp a write takes: `proposed` (a fresh HLC timestamp), or just after the
+/// stored record's stamp when that is not older, so that a write this server accepts
+/// always supersedes what it holds, as an HLC update would make it.
+fn later_stamp(proposed: Timestamp, stored: Option<&StoredRecord>) -> Timestamp {
+    match stored.and_then(|record| record.stamp.as_deref()).and_then(parse_stamp) {
+        Some(stored) if stored >= proposed => Timestamp::new(NTP64(stored.get_time().0 + 1), *proposed.get_id()),
+        _ => proposed,
+    }
+}
+
+/// Whether a tune from `a` to `b` keeps the controller's dimensions, as a tune does.
+fn same_model(a: &SessionConfig, b: &SessionConfig) -> bool {
+    a.plant == b.plant && a.ts == b.ts && a.np == b.np && a.nc == b.nc
+}
+
+/// A stored or received stamp; an unreadable one orders as the oldest.
+fn parse_stamp(text: &str) -> Option<Timestamp> {
+    text.parse().ok()
+}
+
+/// The record a write leaves for the other servers.
+fn record_of(id: &str, config: Option<SessionConfig>, stamp: Timestamp, tune: bool) -> ConfigRecord {
+    ConfigRecord {
+        id: id.to_string(),
+        config,
+        stamp: stamp.to_string(),
+        tune,
+    }
 }
 
 /// Builds the controller and its SessionInfo from a config.
@@ -189,7 +223,12 @@ impl Registry {
     /// that no longer validates is logged and skipped, never fatal. Stored sessions are
     /// restored even beyond `limits` (a lowered quota drops no acknowledged config);
     /// the quota then refuses new sessions until enough are deleted.
-    pub fn restore(store: Arc<Store>, metrics: Arc<Metrics>, limits: Limits) -> Result<Self, crate::store::StoreError> {
+    pub fn restore(
+        store: Arc<Store>,
+        metrics: Arc<Metrics>,
+        limits: Limits,
+        membership: Arc<Membership>,
+    ) -> Result<Self, crate::store::StoreError> {
         let mut sessions = BTreeMap::new();
         for (id, json) in store.load_all()? {
             let restored = decode_json::<SessionConfig>(json.as_bytes(), usize::MAX)
@@ -224,7 +263,13 @@ impl Registry {
             config_writes: tokio::sync::Mutex::new(()),
             limits,
             clock: RateClock::default(),
+            membership,
         })
+    }
+
+    /// The live servers, as this server sees them.
+    pub fn membership(&self) -> &Arc<Membership> {
+        &self.membership
     }
 
     /// Publishes how many sessions there are and the bytes they hold.
@@ -306,11 +351,17 @@ impl Registry {
         self.read().is_empty()
     }
 
-    /// Creates or replaces session `id` from a config payload. The config is validated
-    /// and checked against the quotas, then persisted, then swapped in (resetting the
-    /// controller state, but not the step rate). Returns the SessionInfo and whether
-    /// the session was created.
-    pub async fn configure(self: &Arc<Self>, id: &str, payload: &[u8]) -> Result<(SessionInfo, bool), ServiceError> {
+    /// Creates or replaces session `id` from a config payload, as a write stamped
+    /// `stamp`. The config is validated and checked against the quotas, then persisted,
+    /// then swapped in (resetting the controller state, but not the step rate). Returns
+    /// the SessionInfo, whether the session was created, and the record for the other
+    /// servers.
+    pub async fn configure(
+        self: &Arc<Self>,
+        id: &str,
+        payload: &[u8],
+        stamp: Timestamp,
+    ) -> Result<(SessionInfo, bool, ConfigRecord), ServiceError> {
         validate_session_id(id).map_err(ServiceError::BadSessionId)?;
         let config: SessionConfig =
             decode_json(payload, MAX_PAYLOAD_BYTES).map_err(|error| ServiceError::decode("config", error))?;
@@ -330,25 +381,35 @@ impl Registry {
             };
             let hosted = new_hosted(controller, info, step_rate);
             registry.check_footprint(&owned_id, hosted.footprint_bytes())?;
-            let json = serde_json::to_string(&hosted.lock()?.info.config)
-                .map_err(|error| ServiceError::Internal(error.to_string()))?;
-            registry
-                .store
-                .put(&owned_id, &json)
-                .map_err(|error| ServiceError::Internal(error.to_string()))?;
-            Ok::<_, ServiceError>(hosted)
+            let stamp = registry.persist(&owned_id, &hosted.lock()?.info.config, stamp)?;
+            Ok::<_, ServiceError>((hosted, stamp))
         })
         .await
         .map_err(|error| ServiceError::Internal(error.to_string()))??;
+        let (hosted, stamp) = hosted;
         let info = hosted.lock()?.info.clone();
-        let created = {
-            let mut sessions = self.write();
-            let created = sessions.insert(id.to_string(), hosted).is_none();
-            self.publish_population(&sessions);
-            created
-        };
+        let created = self.swap_in(id, hosted);
         tracing::info!(session = %id, created, "session configured");
-        Ok((info, created))
+        let record = record_of(id, Some(info.config.clone()), stamp, false);
+        Ok((info, created, record))
+    }
+
+    /// Writes `config` as session `id`'s with a stamp after the stored one's; returns
+    /// the stamp written. Blocks.
+    fn persist(&self, id: &str, config: &SessionConfig, stamp: Timestamp) -> Result<Timestamp, ServiceError> {
+        let internal = |error: crate::store::StoreError| ServiceError::Internal(error.to_string());
+        let stamp = later_stamp(stamp, self.store.record(id).map_err(internal)?.as_ref());
+        let json = serde_json::to_string(config).map_err(|error| ServiceError::Internal(error.to_string()))?;
+        self.store.put(id, &json, &stamp.to_string()).map_err(internal)?;
+        Ok(stamp)
+    }
+
+    /// Puts `hosted` in the map as session `id`; returns whether it is new.
+    fn swap_in(&self, id: &str, hosted: Arc<Hosted>) -> bool {
+        let mut sessions = self.write();
+        let created = sessions.insert(id.to_string(), hosted).is_none();
+        self.publish_population(&sessions);
+        created
     }
 
     /// Retunes session `id` from a SessionTune payload, between two steps: the tuned
@@ -356,8 +417,13 @@ impl Registry {
     /// controller takes over the running one's memory under the session's lock (so no
     /// step in between is lost). A tune naming `plant`, `ts`, `np` or `nc` is refused as
     /// `bad_config` naming that field; a refused tune leaves the session untouched.
-    /// Returns the new SessionInfo.
-    pub async fn tune(self: &Arc<Self>, id: &str, payload: &[u8]) -> Result<SessionInfo, ServiceError> {
+    /// Returns the new SessionInfo and the record for the other servers.
+    pub async fn tune(
+        self: &Arc<Self>,
+        id: &str,
+        payload: &[u8],
+        stamp: Timestamp,
+    ) -> Result<(SessionInfo, ConfigRecord), ServiceError> {
         let tune: SessionTune =
             decode_json(payload, MAX_PAYLOAD_BYTES).map_err(|error| match SessionTune::fixed_field(&error) {
                 Some(field) => ServiceError::BadConfig(ConfigError::field(
@@ -371,11 +437,9 @@ impl Registry {
         let config = hosted.lock()?.info.config.tuned(&tune);
         let registry = Arc::clone(self);
         let owned_id = id.to_string();
-        let (tuned, info) = tokio::task::spawn_blocking(move || {
+        let tuned = tokio::task::spawn_blocking(move || {
             let tuned = Controller::new(&config).map_err(ServiceError::BadConfig)?;
             let info = tuned.info(&owned_id);
-            let json =
-                serde_json::to_string(&info.config).map_err(|error| ServiceError::Internal(error.to_string()))?;
             // The budget is checked with the tuned controller's arrays in place of the
             // running one's, before anything is persisted.
             let retuned_footprint = {
@@ -384,15 +448,20 @@ impl Registry {
                     + tuned.footprint_bytes()
             };
             registry.check_footprint(&owned_id, retuned_footprint)?;
-            registry
-                .store
-                .put(&owned_id, &json)
-                .map_err(|error| ServiceError::Internal(error.to_string()))?;
-            Ok::<_, ServiceError>((tuned, info))
+            let stamp = registry.persist(&owned_id, &info.config, stamp)?;
+            Ok::<_, ServiceError>((tuned, info, stamp))
         })
         .await
         .map_err(|error| ServiceError::Internal(error.to_string()))??;
-        let hosted = self.hosted(id)?;
+        let (tuned, info, stamp) = tuned;
+        self.retune_hosted(&*self.hosted(id)?, tuned, &info)?;
+        tracing::info!(session = %id, "session retuned");
+        let record = record_of(id, Some(info.config.clone()), stamp, true);
+        Ok((info, record))
+    }
+
+    /// Hands `hosted`'s memory to the `tuned` controller under its lock.
+    fn retune_hosted(&self, hosted: &Hosted, tuned: Controller, info: &SessionInfo) -> Result<(), ServiceError> {
         {
             let mut state = hosted.lock()?;
             let heavy = is_heavy(&tuned);
@@ -407,28 +476,165 @@ impl Registry {
                 .store(footprint_of(&state.controller), Ordering::Relaxed);
         }
         self.publish_population(&self.read());
-        tracing::info!(session = %id, "session retuned");
-        Ok(info)
+        Ok(())
     }
 
-    /// Removes session `id`, from the store first.
-    pub async fn delete(&self, id: &str) -> Result<(), ServiceError> {
+    /// Removes session `id`, from the store first, leaving a tombstone stamped
+    /// `stamp`. Returns the record for the other servers.
+    pub async fn delete(self: &Arc<Self>, id: &str, stamp: Timestamp) -> Result<ConfigRecord, ServiceError> {
         self.hosted(id)?;
         let _writing = self.config_writes.lock().await;
-        let store = Arc::clone(&self.store);
+        let registry = Arc::clone(self);
         let owned_id = id.to_string();
-        tokio::task::spawn_blocking(move || store.delete(&owned_id))
+        let stamp = tokio::task::spawn_blocking(move || registry.bury(&owned_id, stamp))
             .await
-            .map_err(|error| ServiceError::Internal(error.to_string()))?
-            .map_err(|error| ServiceError::Internal(error.to_string()))?;
-        let mut sessions = self.write();
-        let removed = sessions.remove(id).is_some();
-        self.publish_population(&sessions);
-        if removed {
-            Ok(())
+            .map_err(|error| ServiceError::Internal(error.to_string()))??;
+        if self.remove(id) {
+            Ok(record_of(id, None, stamp, false))
         } else {
             Err(ServiceError::UnknownSession(id.to_string()))
         }
+    }
+
+    /// Deletes `id` from the store with a tombstone after the stored stamp; returns the
+    /// tombstone's stamp. Blocks.
+    fn bury(&self, id: &str, stamp: Timestamp) -> Result<Timestamp, ServiceError> {
+        let internal = |error: crate::store::StoreError| ServiceError::Internal(error.to_string());
+        let stamp = later_stamp(stamp, self.store.record(id).map_err(internal)?.as_ref());
+        self.store.delete(id, &stamp.to_string()).map_err(internal)?;
+        Ok(stamp)
+    }
+
+    /// Takes session `id` out of the map; returns whether it was there.
+    fn remove(&self, id: &str) -> bool {
+        let mut sessions = self.write();
+        let removed = sessions.remove(id).is_some();
+        self.publish_population(&sessions);
+        removed
+    }
+
+    /// Applies another server's write if it is newer than what this server holds (the
+    /// last writer wins, by HLC stamp; deletes leave tombstones): a config replaces the
+    /// session (a tune hands over the controller's memory when the dimensions allow), a
+    /// delete removes it. Quotas are not checked: the server that accepted the write
+    /// checked its own, and refusing here would lose an acknowledged config. Returns
+    /// whether the record was newer.
+    pub async fn apply(self: &Arc<Self>, record: ConfigRecord) -> Result<bool, ServiceError> {
+        validate_session_id(&record.id).map_err(ServiceError::BadSessionId)?;
+        let stamp = parse_stamp(&record.stamp).ok_or_else(|| {
+            ServiceError::BadConfig(ConfigError::field("stamp", "not a zenoh timestamp <ntp64>/<id>"))
+        })?;
+        let _writing = self.config_writes.lock().await;
+        let registry = Arc::clone(self);
+        tokio::task::spawn_blocking(move || registry.apply_blocking(&record, stamp))
+            .await
+            .map_err(|error| ServiceError::Internal(error.to_string()))?
+    }
+
+    fn apply_blocking(&self, record: &ConfigRecord, stamp: Timestamp) -> Result<bool, ServiceError> {
+        let internal = |error: crate::store::StoreError| ServiceError::Internal(error.to_string());
+        let stored = self.store.record(&record.id).map_err(internal)?;
+        if stored
+            .as_ref()
+            .and_then(|stored| stored.stamp.as_deref())
+            .and_then(parse_stamp)
+            .is_some_and(|stored| stored >= stamp)
+        {
+            return Ok(false);
+        }
+        let id = record.id.as_str();
+        let Some(config) = &record.config else {
+            self.store.delete(id, &record.stamp).map_err(internal)?;
+            self.remove(id);
+            tracing::info!(session = %id, "session deleted by another server");
+            return Ok(true);
+        };
+        let running = self.read().get(id).cloned();
+        if let (true, Some(hosted)) = (record.tune, &running) {
+            let tuned = Controller::new(config).map_err(ServiceError::BadConfig)?;
+            let info = tuned.info(id);
+            let running_config = hosted.lock()?.info.config.clone();
+            if same_model(&running_config, &info.config) {
+                let json = serde_json::to_string(config).map_err(|error| ServiceError::Internal(error.to_string()))?;
+                self.store.put(id, &json, &record.stamp).map_err(internal)?;
+                self.retune_hosted(hosted, tuned, &info)?;
+                tracing::info!(session = %id, "session retuned by another server");
+                return Ok(true);
+            }
+        }
+        let (controller, info) = build(id, config)?;
+        let step_rate = self.limits.step_rate(info.config.ts);
+        let step_rate = match &running {
+            Some(previous) => step_rate.carrying(&previous.step_rate),
+            None => step_rate,
+        };
+        let json = serde_json::to_string(&info.config).map_err(|error| ServiceError::Internal(error.to_string()))?;
+        self.store.put(id, &json, &record.stamp).map_err(internal)?;
+        self.swap_in(id, new_hosted(controller, info, step_rate));
+        tracing::info!(session = %id, "session configured by another server");
+        Ok(true)
+    }
+
+    /// Every record this server holds, configs and tombstones, for a joining server.
+    pub fn records(&self) -> Result<Vec<ConfigRecord>, ServiceError> {
+        let records = self
+            .store
+            .records()
+            .map_err(|error| ServiceError::Internal(error.to_string()))?;
+        Ok(records
+            .into_iter()
+            .filter_map(|record| {
+                let config = match record.config {
+                    Some(json) => Some(decode_json::<SessionConfig>(json.as_bytes(), usize::MAX).ok()?),
+                    None => None,
+                };
+                Some(ConfigRecord {
+                    id: record.id,
+                    config,
+                    // A record from before stamps orders as the oldest.
+                    stamp: record.stamp.unwrap_or_else(|| "0/1".to_string()),
+                    tune: false,
+                })
+            })
+            .collect())
+    }
+
+    /// After the live set changed from `previous`: marks the sessions this server now
+    /// owns and did not as taken over, so that each resumes from its edge's next
+    /// Measurement as after a gap. Returns how many.
+    pub fn take_over_from(&self, previous: &[String]) -> usize {
+        let live = self.membership.live();
+        let me = self.membership.self_id();
+        let gained: Vec<Arc<Hosted>> = self
+            .read()
+            .iter()
+            .filter(|(id, _)| owner_among(&live, id) == Some(me) && owner_among(previous, id) != Some(me))
+            .map(|(_, hosted)| Arc::clone(hosted))
+            .collect();
+        for hosted in &gained {
+            if let Ok(mut state) = hosted.lock() {
+                state.controller.take_over();
+            }
+        }
+        gained.len()
+    }
+
+    /// Every live server with how many of this server's sessions it owns.
+    pub fn owners(&self) -> Vec<ClusterServer> {
+        let live = self.membership.live();
+        let mut counts = vec![0; live.len()];
+        for id in self.read().keys() {
+            if let Some(slot) = owner_among(&live, id).and_then(|owner| live.iter().position(|s| s == owner)) {
+                counts[slot] += 1;
+            }
+        }
+        live.iter()
+            .zip(counts)
+            .map(|(id, sessions)| ClusterServer {
+                id: id.clone(),
+                sessions,
+            })
+            .collect()
     }
 
     /// The current config of session `id`, with all defaults filled in.
@@ -440,9 +646,12 @@ impl Registry {
     pub fn status(&self, id: &str) -> Result<SessionStatus, ServiceError> {
         let hosted = self.hosted(id)?;
         let state = hosted.lock()?;
+        let mut stats = state.stats();
+        stats.last_command = stats.last_command.map(|command| self.signed(command));
         Ok(SessionStatus {
             info: state.info.clone(),
-            stats: state.stats(),
+            stats,
+            owner: self.membership.owner_of(id),
         })
     }
 
@@ -541,9 +750,9 @@ impl Registry {
             });
         }
         let mut state = hosted.lock()?;
-        let command = match state.controller.answer(measurement) {
+        let mut command = match state.controller.answer(measurement) {
             // A repeated seq: the same Command again, nothing solved, nothing counted.
-            Ok(answer) if answer.replayed => return Ok(answer.command),
+            Ok(answer) if answer.replayed => return Ok(self.signed(answer.command)),
             Ok(answer) => answer.command,
             Err(refusal) => {
                 state.errors += 1;
@@ -558,6 +767,13 @@ impl Registry {
         state.record_solve(solve_ns);
         drop(state);
         self.metrics.record_step(transport, solve_ns);
+        command = self.signed(command);
         Ok(command)
+    }
+
+    /// `command` with this server's zenoh id as its `server`.
+    fn signed(&self, mut command: Command) -> Command {
+        command.server = Some(self.membership.self_id().to_string());
+        command
     }
 }
