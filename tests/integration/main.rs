@@ -7,6 +7,7 @@ mod auth;
 mod bad_input;
 mod bridge;
 mod closed_loop;
+mod cluster;
 mod config_round_trip;
 mod crash_restart;
 mod estimation;

@@ -143,6 +143,13 @@ pub fn deploy_file(file: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy").join(file)
 }
 
+/// A scenario file of `agent/scenarios/`.
+pub fn scenario_file(file: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../agent/scenarios")
+        .join(file)
+}
+
 /// The path of a binary built next to the test executable (`target/<profile>/NAME`).
 pub fn binary(name: &str) -> PathBuf {
     let exe = std::env::current_exe().expect("test executable");
@@ -243,8 +250,18 @@ impl ServerProcess {
     /// Starts the binary and waits (bounded) for its readiness line on stderr; the rest
     /// of stderr is drained in the background.
     pub async fn start(args: &[String]) -> Self {
+        Self::spawn("zmpc-server", args, "HTTP admin API ready").await
+    }
+
+    /// Starts a `zmpc-router` with `args`, ready once it logs so.
+    pub async fn router(args: &[String]) -> Self {
+        Self::spawn("zmpc-router", args, "router ready").await
+    }
+
+    /// Starts binary `name` with `args` and waits (bounded) for `ready` on its stderr.
+    async fn spawn(name: &str, args: &[String], ready: &str) -> Self {
         use tokio::io::AsyncBufReadExt;
-        let mut child = tokio::process::Command::new(binary("zmpc-server"))
+        let mut child = tokio::process::Command::new(binary(name))
             .args(args)
             .env("RUST_LOG", "info,zenoh=warn")
             .env("NO_COLOR", "1")
@@ -257,15 +274,25 @@ impl ServerProcess {
         let mut lines = tokio::io::BufReader::new(stderr).lines();
         within(30.0, async {
             while let Some(line) = lines.next_line().await.expect("stderr line") {
-                if line.contains("HTTP admin API ready") {
+                if line.contains(ready) {
                     return;
                 }
             }
-            panic!("the server exited before it was ready");
+            panic!("{name} exited before it was ready");
         })
         .await;
         tokio::spawn(async move { while let Ok(Some(_)) = lines.next_line().await {} });
         Self { child }
+    }
+
+    /// Sends `signal` (`STOP`, `CONT`, …) to the process with kill(1).
+    pub fn signal(&self, signal: &str) {
+        let pid = self.child.id().expect("a running process").to_string();
+        let status = std::process::Command::new("kill")
+            .args([format!("-{signal}"), pid])
+            .status()
+            .expect("kill runs");
+        assert!(status.success(), "kill -{signal} failed");
     }
 
     /// SIGKILL, and wait for the process to be gone.

@@ -32,33 +32,44 @@ def binaries():
         check=True,
         timeout=1800,
     )
-    return {"server": TARGET / "zmpc-server", "agent": TARGET / "zmpc-agent"}
+    return {
+        "server": TARGET / "zmpc-server",
+        "agent": TARGET / "zmpc-agent",
+        "router": TARGET / "zmpc-router",
+    }
 
 
-class Server:
-    def __init__(self, binary, data_dir, extra_args=(), transport="tcp"):
-        self.zenoh_port = free_port()
-        self.http_port = free_port()
-        self.endpoint = f"{transport}/127.0.0.1:{self.zenoh_port}"
+class Process:
+    """A binary of the workspace, ready once its stderr shows ``ready``; stopped with
+    SIGTERM."""
+
+    def __init__(self, command, ready_line):
         self.process = subprocess.Popen(
-            [str(binary), "--listen", self.endpoint, "--http", f"127.0.0.1:{self.http_port}", "--data-dir", str(data_dir), *extra_args],
+            [str(part) for part in command],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             env={**os.environ, "NO_COLOR": "1", "RUST_LOG": "info,zenoh=warn"},
             text=True,
         )
         ready = threading.Event()
+        self.ready_line = ""
 
         def drain():
             for line in self.process.stderr:
-                if "HTTP admin API ready" in line:
+                if ready_line in line and not ready.is_set():
+                    self.ready_line = line
                     ready.set()
             ready.set()
 
         threading.Thread(target=drain, daemon=True).start()
         if not ready.wait(30) or self.process.poll() is not None:
             self.stop()
-            raise RuntimeError("zmpc-server did not start")
+            raise RuntimeError(f"{command[0]} did not start")
+
+    def kill(self):
+        """SIGKILL, as ``kill -9``."""
+        self.process.kill()
+        self.process.wait(timeout=5)
 
     def stop(self):
         if self.process.poll() is None:
@@ -68,6 +79,15 @@ class Server:
             except subprocess.TimeoutExpired:
                 self.process.kill()
                 self.process.wait(timeout=5)
+
+
+class Server(Process):
+    def __init__(self, binary, data_dir, extra_args=(), transport="tcp"):
+        self.zenoh_port = free_port()
+        self.http_port = free_port()
+        self.endpoint = f"{transport}/127.0.0.1:{self.zenoh_port}"
+        command = [binary, "--listen", self.endpoint, "--http", f"127.0.0.1:{self.http_port}", "--data-dir", data_dir, *extra_args]
+        super().__init__(command, "HTTP admin API ready")
 
 
 @pytest.fixture

@@ -27,7 +27,8 @@ class Command:
     ``status`` is ``"unconstrained"``, ``"optimal"``, ``"iteration_limit"`` or
     ``"infeasible"``; whatever it is, ``u`` and ``u_plan`` are within the hard input bounds.
     ``state_estimate`` is the x-hat(k) a session with an estimator used, ``slack`` the
-    largest soft-bound violation the plan accepts (each ``None`` otherwise).
+    largest soft-bound violation the plan accepts (each ``None`` otherwise). ``server`` is
+    the zenoh id of the server that computed it.
     """
 
     seq: int
@@ -43,6 +44,7 @@ class Command:
     raw: Dict[str, Any] = field(repr=False, compare=False)
     state_estimate: Optional[List[float]] = None
     slack: Optional[float] = None
+    server: Optional[str] = None
 
     @classmethod
     def from_dict(cls, raw: Dict[str, Any]) -> "Command":
@@ -60,6 +62,7 @@ class Command:
             raw=raw,
             state_estimate=[float(x) for x in raw["state_estimate"]] if "state_estimate" in raw else None,
             slack=float(raw["slack"]) if "slack" in raw else None,
+            server=str(raw["server"]) if "server" in raw else None,
         )
 
 
