@@ -2,8 +2,8 @@
 //! service, with no other messaging and no consensus of their own.
 //!
 //! - **Membership.** Each server's liveliness token `P/server/{zid}` says it is alive;
-//!   a liveliness subscriber and a periodic liveliness query keep [`Membership`]'s live
-//!   set, from which every server computes each session's owner alike.
+//!   a liveliness subscriber and a periodic liveliness query keep the live set of
+//!   [`crate::membership::Membership`], from which every server computes each session's owner alike.
 //! - **Replication.** A config write (put, tune, delete) through any server is stamped
 //!   with that server's zenoh HLC timestamp, persisted there, then sent as a
 //!   [`ConfigRecord`] by a query to every other server's replication queryable
@@ -320,7 +320,9 @@ impl Cluster {
                     // the others, or for the deadline.
                     Err(_) => replies_open = false,
                 },
-                changed = changes.changed() => if changed.is_err() { replies_open = false; },
+                // The membership outlives every write, so its sender never closes; were
+                // it closed, only the deadline would be left to wait for.
+                changed = changes.changed() => if changed.is_err() { tokio::time::sleep_until(deadline).await; },
                 () = tokio::time::sleep_until(deadline) => {
                     tracing::warn!(session = %record.id, missing = ?missing, "a write was not confirmed by every live server");
                     return Err(ServiceError::ReplicationIncomplete {

@@ -206,6 +206,16 @@ pub async fn run(config: &ServerConfig, shutdown: impl Future<Output = ()>) -> R
     Ok(())
 }
 
+/// Logs to stderr, filtered by `RUST_LOG` (default `info,zenoh=warn`): the binaries'
+/// one tracing setup.
+pub fn init_tracing() {
+    use tracing_subscriber::EnvFilter;
+    tracing_subscriber::fmt()
+        .with_env_filter(EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info,zenoh=warn")))
+        .with_writer(std::io::stderr)
+        .init();
+}
+
 /// Resolves on SIGINT (ctrl-c) or SIGTERM.
 pub async fn shutdown_signal() {
     let interrupt = async {

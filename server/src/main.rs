@@ -1,15 +1,11 @@
 //! `zmpc-server`: parses flags, sets up tracing and runs the library.
 
 use clap::Parser;
-use tracing_subscriber::EnvFilter;
 use zmpc_server::{ServerArgs, ServerConfig};
 
 #[tokio::main(flavor = "multi_thread")]
 async fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info,zenoh=warn")))
-        .with_writer(std::io::stderr)
-        .init();
+    zmpc_server::init_tracing();
     let args = ServerArgs::parse();
     let config = ServerConfig::from_args(&args, std::env::var("ZMPC_ADMIN_TOKEN").ok())?;
     #[cfg(feature = "demo")]

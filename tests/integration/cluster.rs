@@ -17,7 +17,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use zmpc_proto::{ClusterView, Command, SessionStatus};
-use zmpc_tests::{ServerProcess, TempDir, binary, deploy_file, free_port, http, raw_get, within};
+use zmpc_tests::{ServerProcess, TempDir, binary, deploy_file, free_port, http, raw_get, read_agent_csv, within};
 
 /// The paper's Δu bound, in N per sample, and the truncated solver's overshoot of it.
 const DU_BOUND: f64 = 10.0;
@@ -431,30 +431,6 @@ async fn thirty_carts_on_three_servers_get_one_answer_each() {
     within(10.0, zenoh.close()).await.expect("close");
 }
 
-/// One row of an agent's CSV.
-struct Row {
-    theta: f64,
-    du: f64,
-    fallback: bool,
-}
-
-fn read_csv(text: &str) -> Vec<Row> {
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().expect("header").split(',').collect();
-    let column = |name: &str| header.iter().position(|h| *h == name).expect(name);
-    let (theta, du, status) = (column("theta"), column("du"), column("status"));
-    lines
-        .map(|line| {
-            let fields: Vec<&str> = line.split(',').collect();
-            Row {
-                theta: fields[theta].parse().expect("theta"),
-                du: fields[du].parse().expect("du"),
-                fallback: fields[status].starts_with("fallback"),
-            }
-        })
-        .collect()
-}
-
 /// For each streaming session that `lost` owned: the samples between the last Command
 /// `lost` sent at or before `at` and the first another server sent after it. Sessions
 /// never answered by `lost` before `at` are left out.
@@ -580,7 +556,7 @@ async fn failover_drill_thirty_agents_at_50_hz() {
     let mut rows = Vec::new();
     for cart in 0..30 {
         let text = std::fs::read_to_string(out.path().join(format!("drill-{cart}.csv"))).expect("csv");
-        let cart_rows = read_csv(&text);
+        let cart_rows = read_agent_csv(&text);
         assert_eq!(cart_rows.len(), 1750, "drill-{cart} ran to the end");
         rows.extend(cart_rows);
     }
@@ -589,7 +565,7 @@ async fn failover_drill_thirty_agents_at_50_hz() {
         .filter(|row| row.theta.abs() > zmpc_control::FALL_ANGLE)
         .count();
     let largest_theta = rows.iter().map(|row| row.theta.abs()).fold(0.0, f64::max);
-    let missed = rows.iter().filter(|row| row.fallback).count();
+    let missed = rows.iter().filter(|row| row.is_fallback()).count();
     let largest_jump = rows.iter().map(|row| row.du.abs()).fold(0.0, f64::max);
     let kill_gaps = handover_gaps(&log, &self_ids[killed], killed_at);
     let stop_gaps = handover_gaps(&log, &self_ids[stopped], stopped_at);

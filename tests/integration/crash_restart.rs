@@ -5,38 +5,13 @@
 
 use std::time::Duration;
 
-use zmpc_tests::{ServerProcess, TempDir, binary, free_port, server_process_args, within};
+use zmpc_tests::{AgentRow, ServerProcess, TempDir, binary, free_port, read_agent_csv, server_process_args, within};
 
 /// The paper's Δu bound, in N per sample.
 const DU_BOUND: f64 = 10.0;
 /// Hildreth's truncated solution may exceed a bound by its reported violation (about
 /// 1e-3 on this scenario, see docs/control.md).
 const DU_TOLERANCE: f64 = 0.01;
-
-struct Row {
-    k: usize,
-    theta: f64,
-    du: f64,
-    status: String,
-}
-
-fn read_csv(text: &str) -> Vec<Row> {
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().expect("header").split(',').collect();
-    let column = |name: &str| header.iter().position(|h| *h == name).expect(name);
-    let (k, theta, du, status) = (column("k"), column("theta"), column("du"), column("status"));
-    lines
-        .map(|line| {
-            let fields: Vec<&str> = line.split(',').collect();
-            Row {
-                k: fields[k].parse().expect("k"),
-                theta: fields[theta].parse().expect("theta"),
-                du: fields[du].parse().expect("du"),
-                status: fields[status].to_string(),
-            }
-        })
-        .collect()
-}
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn agent_rides_out_a_server_crash_and_resumes() {
@@ -78,7 +53,7 @@ async fn agent_rides_out_a_server_crash_and_resumes() {
     assert!(status.success(), "the agent ran to the end: {status}");
     drop(restarted);
 
-    let rows = read_csv(&std::fs::read_to_string(&csv).expect("agent CSV"));
+    let rows = read_agent_csv(&std::fs::read_to_string(&csv).expect("agent CSV"));
     assert_eq!(rows.len(), 150);
     for row in &rows {
         assert!(row.theta.abs() < 0.2, "k={}: |theta| = {}", row.k, row.theta.abs());
@@ -91,7 +66,7 @@ async fn agent_rides_out_a_server_crash_and_resumes() {
     }
     // The outage is the longest run of fallback samples (a lead policy also starts on
     // one sample of fallback, before its first Command).
-    let is_fallback = |row: &Row| row.status.starts_with("fallback");
+    let is_fallback = AgentRow::is_fallback;
     let (mut outage_start, mut outage_length, mut run_start) = (0, 0, 0);
     for (i, row) in rows.iter().enumerate() {
         if !is_fallback(row) {

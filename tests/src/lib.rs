@@ -143,6 +143,45 @@ pub fn deploy_file(file: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy").join(file)
 }
 
+/// One sample of a `zmpc-agent run --out` CSV: what the reliability tests read.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AgentRow {
+    /// The sample.
+    pub k: usize,
+    /// The angle θ, in rad.
+    pub theta: f64,
+    /// The force's change over the sample, in N.
+    pub du: f64,
+    /// Where the force came from: a solve status, or `fallback-…`.
+    pub status: String,
+}
+
+impl AgentRow {
+    /// Whether the force came from the edge's fallback rather than a Command.
+    pub fn is_fallback(&self) -> bool {
+        self.status.starts_with("fallback")
+    }
+}
+
+/// The rows of an agent's CSV, found by their column names.
+pub fn read_agent_csv(text: &str) -> Vec<AgentRow> {
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().expect("header").split(',').collect();
+    let column = |name: &str| header.iter().position(|h| *h == name).expect(name);
+    let (k, theta, du, status) = (column("k"), column("theta"), column("du"), column("status"));
+    lines
+        .map(|line| {
+            let fields: Vec<&str> = line.split(',').collect();
+            AgentRow {
+                k: fields[k].parse().expect("k"),
+                theta: fields[theta].parse().expect("theta"),
+                du: fields[du].parse().expect("du"),
+                status: fields[status].to_string(),
+            }
+        })
+        .collect()
+}
+
 /// A scenario file of `agent/scenarios/`.
 pub fn scenario_file(file: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))

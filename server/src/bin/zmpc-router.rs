@@ -5,7 +5,6 @@
 use std::path::PathBuf;
 
 use clap::Parser;
-use tracing_subscriber::EnvFilter;
 
 /// Command-line arguments of `zmpc-router`.
 #[derive(Debug, Parser)]
@@ -28,10 +27,7 @@ struct Args {
 
 #[tokio::main(flavor = "multi_thread")]
 async fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info,zenoh=warn")))
-        .with_writer(std::io::stderr)
-        .init();
+    zmpc_server::init_tracing();
     let args = Args::parse();
     let mut config = match &args.config {
         Some(path) => zenoh::Config::from_file(path).map_err(|error| anyhow::anyhow!("{}: {error}", path.display()))?,
