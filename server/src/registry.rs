@@ -777,3 +777,66 @@ impl Registry {
         command
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn registry(label: &str) -> (Arc<Registry>, std::path::PathBuf) {
+        let dir = std::env::temp_dir().join(format!("zmpc-registry-{label}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let store = Arc::new(Store::open(&dir).expect("store"));
+        let registry = Registry::restore(
+            store,
+            Arc::new(Metrics::default()),
+            Limits::default(),
+            Arc::new(Membership::new("7e57")),
+        )
+        .expect("registry");
+        (Arc::new(registry), dir)
+    }
+
+    fn record(config: Option<SessionConfig>, time: u64, id: u8) -> ConfigRecord {
+        let id = zenoh::time::TimestampId::try_from([id]).expect("id");
+        record_of("a", config, Timestamp::new(NTP64(time), id), false)
+    }
+
+    fn with_np(np: usize) -> Option<SessionConfig> {
+        Some(SessionConfig {
+            np,
+            ..SessionConfig::default()
+        })
+    }
+
+    #[tokio::test(flavor = "multi_thread")]
+    async fn the_last_writer_wins_and_tombstones_count_as_writes() {
+        let (registry, dir) = registry("lww");
+        assert!(registry.apply(record(with_np(12), 50, 1)).await.expect("applies"));
+        assert!(
+            !registry.apply(record(with_np(13), 30, 1)).await.expect("older"),
+            "an older write loses"
+        );
+        // Equal times order by the writer's id.
+        assert!(registry.apply(record(with_np(14), 50, 2)).await.expect("tie"));
+        assert!(!registry.apply(record(with_np(15), 50, 1)).await.expect("tie"));
+        assert_eq!(registry.config("a").expect("kept").np, 14);
+        assert!(!registry.apply(record(None, 40, 1)).await.expect("older delete"));
+        assert!(registry.contains("a"));
+        assert!(registry.apply(record(None, 60, 1)).await.expect("delete"));
+        assert!(!registry.contains("a"));
+        // The tombstone outranks a late, older put.
+        assert!(!registry.apply(record(with_np(16), 55, 3)).await.expect("late put"));
+        assert!(!registry.contains("a"));
+        let records = registry.records().expect("records");
+        assert_eq!(records.len(), 1);
+        assert!(records[0].config.is_none());
+        // A local write after the tombstone stamps later than it, even from a clock
+        // that lags.
+        let lagging = Timestamp::new(NTP64(10), zenoh::time::TimestampId::try_from([9]).expect("id"));
+        let (_, created, written) = registry.configure("a", b"{}", lagging).await.expect("configure");
+        assert!(created);
+        let written: Timestamp = written.stamp.parse().expect("stamp");
+        assert!(written.get_time().0 > 60);
+        std::fs::remove_dir_all(&dir).expect("clean up");
+    }
+}
