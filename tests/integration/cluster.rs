@@ -4,6 +4,7 @@
 //! - Configs written through any server, by HTTP or zenoh, are on every server; after
 //!   `kill -9` of two of the three the survivor has all 100 acknowledged ones; a server
 //!   that rejoins learns of the writes and deletes it missed.
+//! - Concurrent writes of one session through two servers leave the same one on all.
 //! - In steady state, 30 carts on 3 servers get exactly one reply to each step query
 //!   and one Command per streamed Measurement, from the owner every server names.
 //! - The failover drill: 30 `zmpc-agent` processes at 50 Hz while a server is killed
@@ -281,6 +282,38 @@ async fn acknowledged_configs_survive_two_of_three_servers_killed() {
     }
     mesh.await_members(2).await;
     within(10.0, zenoh.close()).await.expect("close");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn concurrent_writes_converge_on_every_server() {
+    let mesh = Mesh::start(3, &[]).await;
+    // 20 sessions, each written at once through two servers with different horizons.
+    let mut writes = Vec::new();
+    for i in 0..20 {
+        for (server, np) in [(i % 3, 10), ((i + 1) % 3, 11)] {
+            let (address, id) = (mesh.http[server], format!("race-{i}"));
+            writes.push(tokio::spawn(async move {
+                let body = serde_json::to_vec(&serde_json::json!({"np": np})).expect("json");
+                http(address, "PUT", &format!("/api/v1/sessions/{id}"), Some(&body), None)
+                    .await
+                    .0
+            }));
+        }
+    }
+    for write in writes {
+        let status = within(20.0, write).await.expect("write task");
+        assert!(status == 200 || status == 201, "a write was refused: {status}");
+    }
+    // Whichever write won, every server holds the same one.
+    for i in 0..20 {
+        let id = format!("race-{i}");
+        let mut horizons = Vec::new();
+        for index in 0..3 {
+            horizons.push(mesh.status(index, &id).await.expect("everywhere").info.config.np);
+        }
+        assert!(horizons.iter().all(|np| *np == horizons[0]), "{id}: {horizons:?}");
+        assert!(horizons[0] == 10 || horizons[0] == 11);
+    }
 }
 
 /// Counts every Command published on the prefix, by session and seq, with the server
