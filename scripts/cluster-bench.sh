@@ -1,17 +1,18 @@
 #!/usr/bin/env bash
 # The cluster's scale table of docs/benchmarks.md: 1, 2 and 3 zmpc-servers in client
 # mode behind one zmpc-router (deploy/cluster's configuration), each under the same
-# load from one zmpc-load process (CARTS carts at RATE Hz, streamed through the
-# router). Reports how the sessions spread (owners per server), the round trip, and
+# load from one zmpc-load process (CARTS carts at RATE Hz, streamed or by step query
+# through the router). Reports how the sessions spread (owners per server), the round trip, and
 # the servers' CPU per round trip, with ratios against the 1-server run of the same
 # invocation. Prints the markdown table on stdout.
 #
-#   scripts/cluster-bench.sh [CARTS] [RATE] [SECONDS]      (default 30 100 10)
+#   scripts/cluster-bench.sh [CARTS] [RATE] [SECONDS] [MODE]      (default 30 100 10 stream)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 carts="${1:-30}"
 rate="${2:-100}"
 seconds="${3:-10}"
+mode="${4:-stream}"
 work="$(mktemp -d)"
 pids=()
 cleanup() { for pid in "${pids[@]}"; do kill "$pid" 2>/dev/null || true; done; rm -rf "$work"; }
@@ -54,7 +55,7 @@ for servers in 1 2 3; do
     for pid in "${server_pids[@]}"; do before=$((before + $(ticks "$pid"))); done
     started=$(date +%s.%N)
     "$bin/zmpc-load" run --connect "tcp/127.0.0.1:$router_port" --sessions "$carts" --rate "$rate" \
-        --duration "$seconds" --mode stream --json < /dev/null | grep '^json ' | cut -c6- > "$work/run.json"
+        --duration "$seconds" --mode "$mode" --json < /dev/null | grep '^json ' | cut -c6- > "$work/run.json"
     ended=$(date +%s.%N)
     after=0
     for pid in "${server_pids[@]}"; do after=$((after + $(ticks "$pid"))); done

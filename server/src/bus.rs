@@ -11,10 +11,15 @@
 //! the oldest, since a late measurement is worth nothing to a cart that has already
 //! fallen back. Configuration queries, which write the store, are handled in tasks.
 //!
-//! In a cluster every server receives every query and measurement of the prefix, and
-//! only the session's owner ([`crate::membership`]) answers; the others drop them
-//! unanswered, before any decoding. The token is declared before the queryables, so
-//! that the servers that owned this one's sessions fall silent before it answers.
+//! In a cluster only a session's owner ([`crate::membership`]) answers it. The owner
+//! also declares a *complete* step queryable on each session it owns: zenoh routes a
+//! step query (with the default `BestMatching` target) to a complete queryable alone,
+//! so a session's queries reach its owner only. The wildcard queryables answer the
+//! rest: unknown sessions, and a session between its handover and its new owner's
+//! declaration. Measurements reach every server's wildcard subscriber, and the others
+//! drop them unanswered, before any decoding. The token is declared before the
+//! queryables, so that the servers that owned this one's sessions fall silent before
+//! it answers.
 
 use std::collections::{HashMap, VecDeque};
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
@@ -74,6 +79,12 @@ struct Context {
     stop: CancellationToken,
     /// The command publisher of each streaming session, and the worker of a heavy one.
     streams: Mutex<HashMap<String, SessionStream>>,
+    /// The complete step queryable of each session this server owns.
+    owned_steps: tokio::sync::Mutex<HashMap<String, Queryable<()>>>,
+    /// The ids of `owned_steps`, for the wildcard queryable's callback: zenoh hands a
+    /// query that reaches this server to every local queryable that matches it, so the
+    /// wildcard leaves those sessions to their own.
+    declared_steps: std::sync::RwLock<std::collections::HashSet<String>>,
 }
 
 /// What streaming needs for one session.
@@ -101,6 +112,8 @@ pub async fn start(zenoh: Session, keys: KeySpace, cluster: Arc<Cluster>) -> zen
         runtime: tokio::runtime::Handle::current(),
         stop: CancellationToken::new(),
         streams: Mutex::new(HashMap::new()),
+        owned_steps: tokio::sync::Mutex::new(HashMap::new()),
+        declared_steps: std::sync::RwLock::new(std::collections::HashSet::new()),
     });
     let config_queryable = zenoh.declare_queryable(keys.all_sessions(Channel::Config)).await?;
     serve_config(&context, config_queryable);
@@ -109,8 +122,10 @@ pub async fn start(zenoh: Session, keys: KeySpace, cluster: Arc<Cluster>) -> zen
     let ctx = Arc::clone(&context);
     let steps = zenoh
         .declare_queryable(keys.all_sessions(Channel::Step))
-        .callback(move |query| contained("step query", || on_step_query(&ctx, query)))
+        .callback(move |query| contained("step query", || on_step_query(&ctx, query, true)))
         .await?;
+    let ctx = Arc::clone(&context);
+    context.tasks.spawn(async move { declare_owned_steps(&ctx).await });
     let ctx = Arc::clone(&context);
     let measurements = zenoh
         .declare_subscriber(keys.all_sessions(Channel::Measurement))
@@ -160,6 +175,11 @@ impl Bus {
                 tracing::warn!(%error, "undeclaring a callback failed");
             }
         }
+        for (_, queryable) in ctx.owned_steps.lock().await.drain() {
+            if let Err(error) = queryable.undeclare().await {
+                tracing::warn!(%error, "undeclaring a session's step queryable failed");
+            }
+        }
         for stream in ctx.lock_streams().drain().map(|(_, stream)| stream) {
             if let Some(worker) = stream.worker {
                 worker.close();
@@ -174,6 +194,22 @@ impl Bus {
 }
 
 impl Context {
+    fn set_declared(&self, id: &str, declared: bool) {
+        let mut ids = self.declared_steps.write().unwrap_or_else(PoisonError::into_inner);
+        if declared {
+            ids.insert(id.to_string());
+        } else {
+            ids.remove(id);
+        }
+    }
+
+    fn has_own_step_queryable(&self, id: &str) -> bool {
+        self.declared_steps
+            .read()
+            .unwrap_or_else(PoisonError::into_inner)
+            .contains(id)
+    }
+
     fn lock_streams(&self) -> MutexGuard<'_, HashMap<String, SessionStream>> {
         self.streams.lock().unwrap_or_else(PoisonError::into_inner)
     }
@@ -348,15 +384,69 @@ fn publish_command(
     }
 }
 
+/// Keeps one complete step queryable declared for each session this server owns, as
+/// the live set and the sessions change, until `stop`.
+async fn declare_owned_steps(ctx: &Arc<Context>) {
+    let mut membership = ctx.registry.membership().watch();
+    let mut population = ctx.registry.watch_population();
+    loop {
+        let owned = ctx.registry.owned_ids();
+        let mut declared = ctx.owned_steps.lock().await;
+        let gone: Vec<String> = declared
+            .keys()
+            .filter(|id| owned.binary_search(id).is_err())
+            .cloned()
+            .collect();
+        for id in gone {
+            // Forgotten first: until the undeclaration completes both may answer (a
+            // repeated seq gets the same Command), rather than neither.
+            ctx.set_declared(&id, false);
+            if let Some(queryable) = declared.remove(&id)
+                && let Err(error) = queryable.undeclare().await
+            {
+                tracing::warn!(%error, session = %id, "undeclaring a step queryable failed");
+            }
+        }
+        for id in owned {
+            if declared.contains_key(&id) {
+                continue;
+            }
+            let ctx_for_query = Arc::clone(ctx);
+            let queryable = ctx
+                .zenoh
+                .declare_queryable(ctx.keys.session(&id, Channel::Step))
+                .complete(true)
+                .callback(move |query| contained("step query", || on_step_query(&ctx_for_query, query, false)))
+                .await;
+            match queryable {
+                Ok(queryable) => {
+                    ctx.set_declared(&id, true);
+                    declared.insert(id, queryable);
+                }
+                Err(error) => tracing::error!(%error, session = %id, "cannot declare a session's step queryable"),
+            }
+        }
+        drop(declared);
+        tokio::select! {
+            () = ctx.stop.cancelled() => break,
+            changed = membership.changed() => if changed.is_err() { break },
+            changed = population.changed() => if changed.is_err() { break },
+        }
+    }
+}
+
 /// A step query, on zenoh's receive thread: answered at once, unless the session is
-/// heavy, whose step runs in a task on the blocking pool.
-fn on_step_query(ctx: &Arc<Context>, query: Query) {
+/// heavy, whose step runs in a task on the blocking pool. Through the wildcard
+/// queryable (`gated`) only the owner answers; a session's own queryable answers
+/// whatever zenoh routes to it, which under `BestMatching` is every query of that
+/// session and nothing else.
+fn on_step_query(ctx: &Arc<Context>, query: Query, gated: bool) {
     if ctx.stop.is_cancelled() {
         return;
     }
     let arrived = Instant::now();
     let (id, payload) = session_and_payload(ctx, &query, Channel::Step);
-    if !ctx.registry.membership().owns(&id) {
+    if gated && (!ctx.registry.membership().owns(&id) || ctx.has_own_step_queryable(&id)) {
         return;
     }
     match ctx.registry.hosted(&id) {

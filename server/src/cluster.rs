@@ -3,7 +3,10 @@
 //!
 //! - **Membership.** Each server's liveliness token `P/server/{zid}` says it is alive;
 //!   a liveliness subscriber and a periodic liveliness query keep the live set of
-//!   [`crate::membership::Membership`], from which every server computes each session's owner alike.
+//!   [`crate::membership::Membership`], from which every server computes each
+//!   session's owner alike. In client mode a set fallen to this server alone is
+//!   confirmed by a liveliness query through a router (every 50 ms until one answers)
+//!   before the server owns anything again.
 //! - **Replication.** A config write (put, tune, delete) through any server is stamped
 //!   with that server's zenoh HLC timestamp, persisted there, then sent as a
 //!   [`ConfigRecord`] by a query to every other server's replication queryable
@@ -46,6 +49,9 @@ const ALIGN_TIMEOUT: Duration = Duration::from_secs(5);
 /// How often the live set is checked against a liveliness query, in case an event was
 /// missed (a token seen by query before its delete arrived, for instance).
 const RECONCILE_PERIOD: Duration = Duration::from_secs(2);
+
+/// How often while the live set awaits confirmation (a client that lost its router).
+const CONFIRM_PERIOD: Duration = Duration::from_millis(50);
 
 /// The largest record a server accepts: a config at the payload limit and its envelope.
 const MAX_RECORD_BYTES: usize = MAX_PAYLOAD_BYTES + 4096;
@@ -183,10 +189,18 @@ impl Cluster {
             registry.take_over_from(&[]);
         }
         tasks.spawn(async move {
+            let mut changes = registry.membership().watch();
             loop {
+                let period = if registry.membership().is_confirmed() {
+                    RECONCILE_PERIOD
+                } else {
+                    CONFIRM_PERIOD
+                };
                 tokio::select! {
                     () = stop.cancelled() => break,
-                    () = tokio::time::sleep(RECONCILE_PERIOD) => { reconcile(&zenoh, &keys, &registry).await; }
+                    () = tokio::time::sleep(period) => { reconcile(&zenoh, &keys, &registry).await; }
+                    // A change may have left the set awaiting confirmation.
+                    _ = changes.changed() => {}
                 }
             }
         });
@@ -371,6 +385,12 @@ fn membership_changed(registry: &Registry, previous: &[String]) {
 /// Sets the live set to the servers a liveliness query finds; returns how many others
 /// there are.
 async fn reconcile(zenoh: &Session, keys: &KeySpace, registry: &Registry) -> usize {
+    let membership = registry.membership();
+    let confirming = !membership.is_confirmed();
+    if confirming && zenoh.info().routers_zid().await.next().is_none() {
+        // No router: the query would be answered by this session alone.
+        return membership.live().len() - 1;
+    }
     let replies = match zenoh
         .liveliness()
         .get(keys.all_servers())
@@ -380,7 +400,7 @@ async fn reconcile(zenoh: &Session, keys: &KeySpace, registry: &Registry) -> usi
         Ok(replies) => replies,
         Err(error) => {
             tracing::warn!(%error, "cannot query the servers' liveliness");
-            return registry.membership().live().len() - 1;
+            return membership.live().len() - 1;
         }
     };
     let mut found = Vec::new();
@@ -388,12 +408,15 @@ async fn reconcile(zenoh: &Session, keys: &KeySpace, registry: &Registry) -> usi
         match reply.result() {
             Ok(sample) => found.extend(server_of(keys, sample.key_expr().as_str())),
             // No complete answer: keep the set the events built.
-            Err(_) => return registry.membership().live().len() - 1,
+            Err(_) => return membership.live().len() - 1,
         }
     }
-    let membership = registry.membership();
     if let Some(previous) = membership.set_live(found) {
         membership_changed(registry, &previous);
+    }
+    if confirming && !membership.is_confirmed() {
+        membership.confirm();
+        tracing::info!(servers = ?membership.live(), "cluster membership confirmed through a router");
     }
     membership.live().len() - 1
 }

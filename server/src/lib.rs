@@ -99,6 +99,7 @@ impl RunningServer {
         let zenoh_config = config
             .zenoh_config()
             .map_err(|error| ServerError::Zenoh(error.to_string()))?;
+        let client_mode = zenoh_config.get_json("mode").is_ok_and(|mode| mode.contains("client"));
         let zenoh = zenoh::open(zenoh_config)
             .await
             .map_err(|error| ServerError::Zenoh(error.to_string()))?;
@@ -107,7 +108,11 @@ impl RunningServer {
             Arc::clone(&store),
             Arc::new(Metrics::default()),
             config.limits.clone(),
-            Arc::new(Membership::new(zenoh_id.clone())),
+            Arc::new(if client_mode {
+                Membership::new(zenoh_id.clone()).confirming_isolation()
+            } else {
+                Membership::new(zenoh_id.clone())
+            }),
         )?);
         let cluster = Arc::new(
             Cluster::join(zenoh.clone(), config.keys.clone(), Arc::clone(&registry))

@@ -6,9 +6,13 @@
 //! sessions it now scores highest on; losing one moves only the sessions it owned. The
 //! score is FNV-1a over the server id, a separator and the session id, finished by the
 //! SplitMix64 mixer, so that it is the same on every build and platform. This server is
-//! always in its own live set: a server cut off from the others owns everything, and
-//! answers nobody, until it is connected again.
+//! always in its own live set. A server in client mode whose set falls to itself alone
+//! cannot tell the others' loss from its own, so it owns nothing until a liveliness
+//! query through a router confirms the set ([`Membership::confirm`]): a server that
+//! comes back from a pause answers nothing until it has seen the servers that took
+//! its sessions.
 
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, RwLock};
 
 use tokio::sync::watch;
@@ -22,6 +26,10 @@ pub struct Membership {
     live: RwLock<Arc<[String]>>,
     /// Counts changes of the live set, for those who wait on one.
     changes: watch::Sender<u64>,
+    /// Whether a set fallen to this server alone needs confirming (client mode).
+    confirms_isolation: bool,
+    /// False from the moment the set falls to this server alone until it is confirmed.
+    confirmed: AtomicBool,
 }
 
 /// The score of `server` for `session`: the highest score owns the session.
@@ -56,6 +64,30 @@ impl Membership {
             live: RwLock::new(Arc::from(vec![self_id.clone()])),
             self_id,
             changes: watch::Sender::new(0),
+            confirms_isolation: false,
+            confirmed: AtomicBool::new(true),
+        }
+    }
+
+    /// A membership that, when it falls to this server alone, owns nothing until
+    /// [`Membership::confirm`]: for a server in client mode, which is cut off from
+    /// every other when it loses its router.
+    #[must_use]
+    pub fn confirming_isolation(mut self) -> Self {
+        self.confirms_isolation = true;
+        self
+    }
+
+    /// Whether the live set can be trusted: false while a fall to this server alone
+    /// awaits confirmation.
+    pub fn is_confirmed(&self) -> bool {
+        self.confirmed.load(Ordering::Acquire)
+    }
+
+    /// Confirms the live set (a liveliness query through a router answered it).
+    pub fn confirm(&self) {
+        if !self.confirmed.swap(true, Ordering::AcqRel) {
+            self.changes.send_modify(|count| *count += 1);
         }
     }
 
@@ -75,8 +107,12 @@ impl Membership {
         owner_among(&live, id).unwrap_or(&self.self_id).to_string()
     }
 
-    /// Whether this server owns session `id`.
+    /// Whether this server owns session `id` (never while the live set awaits
+    /// confirmation).
     pub fn owns(&self, id: &str) -> bool {
+        if !self.is_confirmed() {
+            return false;
+        }
         let live = self.live.read().unwrap_or_else(std::sync::PoisonError::into_inner);
         owner_among(&live, id) == Some(self.self_id.as_str())
     }
@@ -92,8 +128,12 @@ impl Membership {
         if live.as_ref() == servers.as_slice() {
             return None;
         }
+        let alone = servers.len() == 1;
         let previous = std::mem::replace(&mut *live, Arc::from(servers));
         drop(live);
+        if self.confirms_isolation && alone && previous.len() > 1 {
+            self.confirmed.store(false, Ordering::Release);
+        }
         self.changes.send_modify(|count| *count += 1);
         Some(previous)
     }
@@ -179,5 +219,27 @@ mod tests {
         assert!(membership.owns("anything"));
         let owner = membership.owner_of("cart");
         assert_eq!(owner, "me");
+    }
+
+    #[test]
+    fn a_client_left_alone_owns_nothing_until_confirmed() {
+        let membership = Membership::new("me").confirming_isolation();
+        membership.join("other");
+        assert!(membership.is_confirmed());
+        membership.leave("other");
+        assert!(!membership.is_confirmed());
+        assert!(!membership.owns("anything"), "alone, unconfirmed");
+        // The others coming back do not confirm it: only a query through a router does.
+        membership.join("other");
+        assert!(!membership.is_confirmed());
+        membership.confirm();
+        assert!(membership.is_confirmed());
+        let owned = (0..100).filter(|i| membership.owns(&format!("cart-{i}"))).count();
+        assert!(owned > 0 && owned < 100);
+        // Without the check (router or peer mode), a server left alone owns everything.
+        let router = Membership::new("me");
+        router.join("other");
+        router.leave("other");
+        assert!(router.owns("anything"));
     }
 }

@@ -155,6 +155,8 @@ pub struct Registry {
     clock: RateClock,
     /// The live servers, for owners and the `server` of Commands.
     membership: Arc<Membership>,
+    /// Counts the changes of the set of sessions (created, deleted, retuned).
+    population: tokio::sync::watch::Sender<u64>,
 }
 
 /// The stamp a write takes: `proposed` (a fresh HLC timestamp), or just after the
@@ -264,6 +266,7 @@ impl Registry {
             limits,
             clock: RateClock::default(),
             membership,
+            population: tokio::sync::watch::Sender::new(0),
         })
     }
 
@@ -276,6 +279,23 @@ impl Registry {
     fn publish_population(&self, sessions: &BTreeMap<String, Arc<Hosted>>) {
         let footprint = sessions.values().map(|hosted| hosted.footprint_bytes()).sum();
         self.metrics.set_sessions(sessions.len(), footprint);
+        self.population.send_modify(|count| *count += 1);
+    }
+
+    /// A receiver that sees every change of the set of sessions.
+    pub fn watch_population(&self) -> tokio::sync::watch::Receiver<u64> {
+        self.population.subscribe()
+    }
+
+    /// The ids of the sessions this server owns, ordered.
+    pub fn owned_ids(&self) -> Vec<String> {
+        let live = self.membership.live();
+        let me = self.membership.self_id();
+        self.read()
+            .keys()
+            .filter(|id| owner_among(&live, id) == Some(me))
+            .cloned()
+            .collect()
     }
 
     /// Refuses a new session `id` when the server already hosts `--max-sessions`.

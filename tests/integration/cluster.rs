@@ -361,6 +361,28 @@ fn duplicates(log: &CommandLog) -> u32 {
     log.copies.values().map(|copies| copies.saturating_sub(1)).sum()
 }
 
+/// The duplicated Commands by the second sender and the whole second of arrival since
+/// `start`.
+fn duplicates_by_phase(log: &CommandLog, start: Instant) -> BTreeMap<(u64, String), u32> {
+    let mut phases = BTreeMap::new();
+    for arrivals in log.arrivals.values() {
+        let mut seen: HashMap<u64, &str> = HashMap::new();
+        for (seq, server, arrival) in arrivals {
+            if let Some(first) = seen.get(seq) {
+                let second = arrival.saturating_duration_since(start).as_secs();
+                let key = (
+                    second,
+                    format!("{}+{}", &first[..4.min(first.len())], &server[..4.min(server.len())]),
+                );
+                *phases.entry(key).or_default() += 1;
+            } else {
+                seen.insert(*seq, server);
+            }
+        }
+    }
+    phases
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn thirty_carts_on_three_servers_get_one_answer_each() {
     let mesh = Mesh::start(3, &["--step-rate-factor", "0"]).await;
@@ -509,6 +531,7 @@ async fn failover_drill_thirty_agents_at_50_hz() {
     let mut mesh = Mesh::start(3, &[]).await;
     let zenoh = client_of(&mesh).await;
     let (log, subscriber) = log_commands(&zenoh).await;
+    let started_at = Instant::now();
     let scenario = zmpc_tests::scenario_file("lab-cart-50hz.json");
     let out = TempDir::new("drill");
     let mut agents = Vec::new();
@@ -619,6 +642,14 @@ async fn failover_drill_thirty_agents_at_50_hz() {
     println!("SIGSTOP: samples missed per streaming session it owned {stop_gaps:?}");
     println!("after SIGCONT: {after_resume} Commands from the resumed server");
     println!("router kill -9: longest run of samples without a Command {router_silence}");
+    println!(
+        "events at {:.1} s (kill -9), {:.1} s (SIGSTOP), {:.1} s (SIGCONT), {:.1} s (router); duplicates by second and senders: {:?}",
+        (killed_at - started_at).as_secs_f64(),
+        (stopped_at - started_at).as_secs_f64(),
+        (resumed_at - started_at).as_secs_f64(),
+        (router_lost_at - started_at).as_secs_f64(),
+        duplicates_by_phase(&log, started_at)
+    );
 
     assert_eq!(falls, 0, "no cart falls");
     assert_eq!(duplicates(&log), 0, "no Command is sent twice");
