@@ -445,10 +445,19 @@ fn on_step_query(ctx: &Arc<Context>, query: Query, gated: bool) {
         return;
     }
     let arrived = Instant::now();
-    let (id, payload) = session_and_payload(ctx, &query, Channel::Step);
-    if gated && (!ctx.registry.membership().owns(&id) || ctx.has_own_step_queryable(&id)) {
-        return;
+    if gated {
+        // Decided on the key alone, before the payload is copied: with a complete
+        // queryable of its own, every query of an owned session reaches this callback
+        // too, and leaves it here.
+        let id = ctx
+            .keys
+            .session_id_of(query.key_expr().as_str(), Channel::Step)
+            .unwrap_or("");
+        if !ctx.registry.membership().owns(id) || ctx.has_own_step_queryable(id) {
+            return;
+        }
     }
+    let (id, payload) = session_and_payload(ctx, &query, Channel::Step);
     match ctx.registry.hosted(&id) {
         Ok(hosted) if hosted.is_heavy() => {
             let registry = Arc::clone(&ctx.registry);
