@@ -169,6 +169,11 @@ fn later_stamp(proposed: Timestamp, stored: Option<&StoredRecord>) -> Timestamp 
     }
 }
 
+/// A store failure, as the internal error it is to every interface.
+fn store_error(error: crate::store::StoreError) -> ServiceError {
+    ServiceError::Internal(error.to_string())
+}
+
 /// Whether a tune from `a` to `b` keeps the controller's dimensions, as a tune does.
 fn same_model(a: &SessionConfig, b: &SessionConfig) -> bool {
     a.plant == b.plant && a.ts == b.ts && a.np == b.np && a.nc == b.nc
@@ -417,11 +422,16 @@ impl Registry {
     /// Writes `config` as session `id`'s with a stamp after the stored one's; returns
     /// the stamp written. Blocks.
     fn persist(&self, id: &str, config: &SessionConfig, stamp: Timestamp) -> Result<Timestamp, ServiceError> {
-        let internal = |error: crate::store::StoreError| ServiceError::Internal(error.to_string());
-        let stamp = later_stamp(stamp, self.store.record(id).map_err(internal)?.as_ref());
-        let json = serde_json::to_string(config).map_err(|error| ServiceError::Internal(error.to_string()))?;
-        self.store.put(id, &json, &stamp.to_string()).map_err(internal)?;
+        let stamp = later_stamp(stamp, self.store.record(id).map_err(store_error)?.as_ref());
+        self.write_config(id, config, &stamp.to_string())?;
         Ok(stamp)
+    }
+
+    /// Writes `config` as session `id`'s with `stamp`, as it stands. Blocks.
+    fn write_config(&self, id: &str, config: &SessionConfig, stamp: &str) -> Result<(), ServiceError> {
+        let json = serde_json::to_string(config).map_err(|error| ServiceError::Internal(error.to_string()))?;
+        self.store.put(id, &json, stamp).map_err(store_error)?;
+        Ok(())
     }
 
     /// Puts `hosted` in the map as session `id`; returns whether it is new.
@@ -519,9 +529,8 @@ impl Registry {
     /// Deletes `id` from the store with a tombstone after the stored stamp; returns the
     /// tombstone's stamp. Blocks.
     fn bury(&self, id: &str, stamp: Timestamp) -> Result<Timestamp, ServiceError> {
-        let internal = |error: crate::store::StoreError| ServiceError::Internal(error.to_string());
-        let stamp = later_stamp(stamp, self.store.record(id).map_err(internal)?.as_ref());
-        self.store.delete(id, &stamp.to_string()).map_err(internal)?;
+        let stamp = later_stamp(stamp, self.store.record(id).map_err(store_error)?.as_ref());
+        self.store.delete(id, &stamp.to_string()).map_err(store_error)?;
         Ok(stamp)
     }
 
@@ -552,8 +561,7 @@ impl Registry {
     }
 
     fn apply_blocking(&self, record: &ConfigRecord, stamp: Timestamp) -> Result<bool, ServiceError> {
-        let internal = |error: crate::store::StoreError| ServiceError::Internal(error.to_string());
-        let stored = self.store.record(&record.id).map_err(internal)?;
+        let stored = self.store.record(&record.id).map_err(store_error)?;
         if stored
             .as_ref()
             .and_then(|stored| stored.stamp.as_deref())
@@ -564,23 +572,24 @@ impl Registry {
         }
         let id = record.id.as_str();
         let Some(config) = &record.config else {
-            self.store.delete(id, &record.stamp).map_err(internal)?;
+            self.store.delete(id, &record.stamp).map_err(store_error)?;
             self.remove(id);
             tracing::info!(session = %id, "session deleted by another server");
             return Ok(true);
         };
         let running = self.read().get(id).cloned();
-        if let (true, Some(hosted)) = (record.tune, &running) {
+        let retunable = match (&running, record.tune) {
+            // The lock is released before the retune takes it again.
+            (Some(hosted), true) => same_model(&hosted.lock()?.info.config, config),
+            _ => false,
+        };
+        if let (true, Some(hosted)) = (retunable, &running) {
             let tuned = Controller::new(config).map_err(ServiceError::BadConfig)?;
             let info = tuned.info(id);
-            let running_config = hosted.lock()?.info.config.clone();
-            if same_model(&running_config, &info.config) {
-                let json = serde_json::to_string(config).map_err(|error| ServiceError::Internal(error.to_string()))?;
-                self.store.put(id, &json, &record.stamp).map_err(internal)?;
-                self.retune_hosted(hosted, tuned, &info)?;
-                tracing::info!(session = %id, "session retuned by another server");
-                return Ok(true);
-            }
+            self.write_config(id, &info.config, &record.stamp)?;
+            self.retune_hosted(hosted, tuned, &info)?;
+            tracing::info!(session = %id, "session retuned by another server");
+            return Ok(true);
         }
         let (controller, info) = build(id, config)?;
         let step_rate = self.limits.step_rate(info.config.ts);
@@ -588,8 +597,7 @@ impl Registry {
             Some(previous) => step_rate.carrying(&previous.step_rate),
             None => step_rate,
         };
-        let json = serde_json::to_string(&info.config).map_err(|error| ServiceError::Internal(error.to_string()))?;
-        self.store.put(id, &json, &record.stamp).map_err(internal)?;
+        self.write_config(id, &info.config, &record.stamp)?;
         self.swap_in(id, new_hosted(controller, info, step_rate));
         tracing::info!(session = %id, "session configured by another server");
         Ok(true)
