@@ -9,6 +9,8 @@
 //! - [`limits`]: documented bounds that stop one message from exhausting memory or CPU.
 //! - [`message`]: Measurement, Command, SessionInfo, ErrorReply and the admin views.
 //! - [`keys`]: the Zenoh key space and session-id rules.
+//! - [`recording`]: the config events and plant samples of a recording, the topics and
+//!   JSON schemas of its MCAP channels, and the dashboard's live events.
 //! - [`transport`]: zenoh transport settings both ends must share (low-latency mode).
 //! - [`decode`]: the one place where bytes become typed values, with errors that name
 //!   the offending field.
@@ -22,6 +24,7 @@ pub mod decode;
 pub mod keys;
 pub mod limits;
 pub mod message;
+pub mod recording;
 pub mod scenario;
 mod shape;
 pub mod transport;
@@ -37,6 +40,7 @@ pub use message::{
     IntoInputValues, Measurement, ReferenceValue, SeqOrder, SessionInfo, SessionList, SessionListEntry, SessionStats,
     SessionStatus, SolveStatus,
 };
+pub use recording::{ConfigChange, ConfigEvent, LivePoint, LiveUpdate, PlantSample};
 pub use scenario::{Disturbance, MeasurementModel, Scenario, SetPointChange};
 
 /// Version of the message schema. Bumped on any incompatible change.

@@ -34,3 +34,6 @@ pub const MAX_SUBSTEPS: usize = 10_000;
 /// Largest message accepted from the network, in bytes. Larger payloads are rejected
 /// before they are parsed.
 pub const MAX_PAYLOAD_BYTES: usize = 64 * 1024;
+/// Most samples one event of a session's live view carries (`GET …/live`, ten events a
+/// second): a faster session's samples are decimated to this many, evenly.
+pub const MAX_LIVE_POINTS: usize = 25;

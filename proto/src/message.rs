@@ -2,6 +2,8 @@
 //!
 //! See `docs/protocol.md` for the key space and examples.
 
+use std::collections::BTreeMap;
+
 use serde::{Deserialize, Serialize};
 
 use crate::config::SessionConfig;
@@ -183,6 +185,20 @@ pub enum ReferenceValue {
     List(Vec<f64>),
     /// The preview r(k+1..k+np): np lists of p, one per sample.
     Rows(Vec<Vec<f64>>),
+}
+
+impl ReferenceValue {
+    /// The reference of the first sample it gives, one value per output, for a session
+    /// with `outputs` outputs: the set-points, or the preview's first sample. Empty when
+    /// the shape does not fit `outputs` (a refused Measurement's).
+    pub fn leading(&self, outputs: usize) -> &[f64] {
+        match self {
+            ReferenceValue::SetPoint(value) => std::slice::from_ref(value),
+            ReferenceValue::List(values) if outputs == 1 => values.get(..1).unwrap_or(&[]),
+            ReferenceValue::List(values) => values,
+            ReferenceValue::Rows(rows) => rows.first().map_or(&[], Vec::as_slice),
+        }
+    }
 }
 
 impl From<f64> for ReferenceValue {
@@ -660,6 +676,15 @@ pub struct SessionStats {
     pub solve_ns_p50: Option<u64>,
     /// 99th percentile of the solve time over the recent steps, in ns.
     pub solve_ns_p99: Option<u64>,
+    /// Measurements refused, by error code (codes never seen are left out).
+    #[serde(default)]
+    pub errors_by_code: BTreeMap<String, u64>,
+    /// Steps answered, by solve status (statuses never seen are left out).
+    #[serde(default)]
+    pub statuses: BTreeMap<String, u64>,
+    /// Seconds since the last step was answered, if one was.
+    #[serde(default)]
+    pub last_step_age_s: Option<f64>,
 }
 
 /// `GET /api/v1/sessions/{id}`: the SessionInfo plus live statistics.
@@ -685,6 +710,24 @@ pub struct SessionListEntry {
     pub steps: u64,
     /// Measurements refused.
     pub errors: u64,
+    /// Measurements refused, by error code (codes never seen are left out).
+    #[serde(default)]
+    pub errors_by_code: BTreeMap<String, u64>,
+    /// Steps answered, by solve status (statuses never seen are left out).
+    #[serde(default)]
+    pub statuses: BTreeMap<String, u64>,
+    /// Seconds since the last step was answered, if one was.
+    #[serde(default)]
+    pub last_step_age_s: Option<f64>,
+    /// The spectral radius of the unconstrained closed loop A − B·K_mpc, if computed.
+    #[serde(default)]
+    pub spectral_radius: Option<f64>,
+    /// The configuration's warnings.
+    #[serde(default)]
+    pub warnings: Vec<String>,
+    /// The zenoh id of the server that answers the session's steps.
+    #[serde(default)]
+    pub owner: String,
 }
 
 /// `GET /api/v1/sessions`.
