@@ -9,6 +9,7 @@ use zmpc_proto::KeySpace;
 use crate::limits::{
     DEFAULT_MAX_SESSIONS, DEFAULT_SESSION_MEMORY_MIB, DEFAULT_STEP_BURST, DEFAULT_STEP_RATE_FACTOR, Limits,
 };
+use crate::recorder::{DEFAULT_RECORDING_SECONDS, MAX_RECORDING_SECONDS};
 
 /// The zenoh mode of the server's session.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -94,6 +95,11 @@ pub struct ServerArgs {
     /// Steps a session may take back to back beyond its average rate.
     #[arg(long = "step-burst", value_name = "N", default_value_t = DEFAULT_STEP_BURST)]
     pub step_burst: u32,
+    /// Seconds of each session's last samples kept for the dashboard and
+    /// `GET /api/v1/sessions/{id}/recording` (at most 16 MiB a session, counted in
+    /// --session-memory-mib); 0 records nothing.
+    #[arg(long = "recording-seconds", value_name = "S", default_value_t = DEFAULT_RECORDING_SECONDS)]
+    pub recording_seconds: f64,
     /// Run the demo: this server plus an edge agent running the paper's constrained
     /// scenario against it over Zenoh TCP, then stop.
     #[cfg(feature = "demo")]
@@ -279,11 +285,19 @@ fn limits_of(args: &ServerArgs) -> Result<Limits, ConfigError> {
             reason: format!("{factor} is not a finite factor ≥ 0 (0 lifts the limit)"),
         });
     }
+    let seconds = args.recording_seconds;
+    if !seconds.is_finite() || !(0.0..=MAX_RECORDING_SECONDS).contains(&seconds) {
+        return Err(ConfigError::Flag {
+            flag: "recording-seconds",
+            reason: format!("{seconds} is not a span in [0, {MAX_RECORDING_SECONDS}] s"),
+        });
+    }
     Ok(Limits {
         max_sessions: args.max_sessions,
         session_memory_bytes,
         step_rate_factor: (factor > 0.0).then_some(factor),
         step_burst: args.step_burst,
+        recording_seconds: seconds,
     })
 }
 
@@ -388,6 +402,7 @@ mod tests {
             session_memory_bytes: 64 << 20,
             step_rate_factor: Some(2.5),
             step_burst: 7,
+            recording_seconds: DEFAULT_RECORDING_SECONDS,
         };
         assert_eq!(config.limits, expected);
         let lifted = ServerConfig::from_args(&args(&["--step-rate-factor", "0"]), None).expect("valid");

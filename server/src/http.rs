@@ -12,10 +12,15 @@
 //! | `DELETE /api/v1/sessions/{id}` | removes the session, from the store too |
 //! | `POST /api/v1/sessions/{id}/step` | Measurement → Command; 429 over the step rate |
 //! | `POST /api/v1/sessions/{id}/reset` | resets the controller state |
+//! | `GET /api/v1/sessions/{id}/live` | Server-Sent Events: the session's samples, ten events a second |
+//! | `GET /api/v1/sessions/{id}/recording` | the session's last samples, `?format=mcap` (default) or `csv` |
 //! | `GET /api/v1/cluster` | this server's zenoh id and the live servers, with the sessions each owns |
 //! | `GET /api/v1/openapi.json` | the OpenAPI spec, generated from the types |
 //!
-//! With an admin token, every `/api/v1` route needs `Authorization: Bearer <token>`.
+//! The dashboard's pages (`crate::dashboard`) are served beside them.
+//!
+//! With an admin token, every `/api/v1` route needs `Authorization: Bearer <token>`, or
+//! the dashboard's login cookie; a write by cookie also needs `X-Zmpc-Dashboard: 1`.
 //!
 //! Config writes (PUT, PATCH, DELETE) go through the [`Cluster`], which acknowledges
 //! them once every live server holds them. A step is answered only by the session's
@@ -31,7 +36,6 @@ use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
-use subtle::ConstantTimeEq;
 use tower_http::timeout::TimeoutLayer;
 use tower_http::trace::TraceLayer;
 use utoipa::OpenApi;
@@ -40,6 +44,7 @@ use zmpc_proto::{
 };
 
 use crate::cluster::Cluster;
+use crate::dashboard::{self, DASHBOARD_HEADER, LiveViews, Presented};
 use crate::error::{Refused, ServiceError};
 use crate::metrics::{self, Transport};
 use crate::registry::Registry;
@@ -54,6 +59,8 @@ pub struct AppState {
     pub cluster: Arc<Cluster>,
     /// The admin token, if one is required.
     pub admin_token: Option<Arc<str>>,
+    /// The dashboard's open live views.
+    pub live_views: LiveViews,
 }
 
 /// A request body, read whole; an oversized one is refused as `payload_too_large`. The
@@ -102,10 +109,17 @@ pub fn router(state: AppState) -> Router {
         )
         .route("/sessions/{id}/step", post(step_session))
         .route("/sessions/{id}/reset", post(reset_session))
+        .route("/sessions/{id}/live", get(dashboard::live))
+        .route("/sessions/{id}/recording", get(dashboard::recording))
         .route("/cluster", get(cluster_view))
         .route("/openapi.json", get(openapi))
         .route_layer(middleware::from_fn_with_state(state.clone(), require_token));
     Router::new()
+        .route("/", get(dashboard::index))
+        .route("/sessions/{id}", get(dashboard::session_page))
+        .route("/assets/{file}", get(dashboard::asset))
+        .route("/login", get(dashboard::login_page).post(dashboard::login))
+        .route("/logout", post(dashboard::logout))
         .route("/healthz", get(healthz))
         .route("/metrics", get(metrics))
         .nest("/api/v1", api)
@@ -121,13 +135,19 @@ pub fn router(state: AppState) -> Router {
 
 async fn require_token(State(state): State<AppState>, request: Request, next: Next) -> Response {
     if let Some(token) = &state.admin_token {
-        let presented = request
-            .headers()
-            .get(header::AUTHORIZATION)
-            .and_then(|value| value.to_str().ok())
-            .and_then(|value| value.strip_prefix("Bearer "));
         // Constant-time comparison; the token itself is never logged.
-        let authorised = presented.is_some_and(|given| bool::from(given.as_bytes().ct_eq(token.as_bytes())));
+        let authorised = match dashboard::presented(request.headers(), token) {
+            Some(Presented::Header) => true,
+            // A write by cookie must come from the dashboard's own script.
+            Some(Presented::Cookie) => {
+                request.method() == axum::http::Method::GET
+                    || request
+                        .headers()
+                        .get(DASHBOARD_HEADER)
+                        .is_some_and(|value| value == "1")
+            }
+            None => false,
+        };
         if !authorised {
             let reply = ErrorReply::new(
                 None,
@@ -307,6 +327,7 @@ mod tests {
         router(AppState {
             cluster: Arc::new(Cluster::local(registry)),
             admin_token: token.map(Arc::from),
+            live_views: LiveViews::new(tokio_util::sync::CancellationToken::new()),
         })
     }
 

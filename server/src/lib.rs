@@ -25,6 +25,7 @@
 pub mod bus;
 pub mod cluster;
 pub mod config;
+pub mod dashboard;
 #[cfg(feature = "demo")]
 pub mod demo;
 pub mod error;
@@ -32,6 +33,7 @@ pub mod http;
 pub mod limits;
 pub mod membership;
 pub mod metrics;
+pub mod recorder;
 pub mod registry;
 pub mod store;
 
@@ -134,11 +136,12 @@ impl RunningServer {
             address: config.http,
             source,
         })?;
+        let http_stop = CancellationToken::new();
         let app = http::router(http::AppState {
             cluster: Arc::clone(&cluster),
             admin_token: config.admin_token.as_deref().map(Arc::from),
+            live_views: dashboard::LiveViews::new(http_stop.clone()),
         });
-        let http_stop = CancellationToken::new();
         let stop = http_stop.clone();
         let http_task = tokio::spawn(async move {
             if let Err(error) = axum::serve(listener, app)

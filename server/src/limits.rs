@@ -31,6 +31,9 @@ pub struct Limits {
     pub step_rate_factor: Option<f64>,
     /// Steps a session may take back to back beyond its average rate.
     pub step_burst: u32,
+    /// The span of each session's recording, in seconds (0: none); see
+    /// `crate::recorder` for its memory.
+    pub recording_seconds: f64,
 }
 
 impl Default for Limits {
@@ -40,6 +43,7 @@ impl Default for Limits {
             session_memory_bytes: DEFAULT_SESSION_MEMORY_MIB << 20,
             step_rate_factor: Some(DEFAULT_STEP_RATE_FACTOR),
             step_burst: DEFAULT_STEP_BURST,
+            recording_seconds: crate::recorder::DEFAULT_RECORDING_SECONDS,
         }
     }
 }

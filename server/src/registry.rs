@@ -20,9 +20,12 @@ use std::sync::{Arc, Mutex, MutexGuard, RwLock};
 use zenoh::time::{NTP64, Timestamp};
 use zmpc_control::{ConfigError, Controller, Refusal, SessionController};
 use zmpc_proto::{
-    ClusterServer, Command, ConfigRecord, Measurement, SessionConfig, SessionInfo, SessionList, SessionListEntry,
-    SessionStats, SessionStatus, SessionTune, decode_json, limits::MAX_PAYLOAD_BYTES, validate_session_id,
+    ClusterServer, Command, ConfigChange, ConfigRecord, ErrorCode, LivePoint, LiveUpdate, Measurement, SessionConfig,
+    SessionInfo, SessionList, SessionListEntry, SessionStats, SessionStatus, SessionTune, SolveStatus, decode_json,
+    limits::{MAX_LIVE_POINTS, MAX_PAYLOAD_BYTES},
+    validate_session_id,
 };
+use zmpc_recording::Recording;
 
 use hdrhistogram::Histogram;
 
@@ -30,6 +33,7 @@ use crate::error::{Refused, ServiceError};
 use crate::limits::{Limits, RateClock, StepRate};
 use crate::membership::{Membership, owner_among};
 use crate::metrics::{Metrics, Transport};
+use crate::recorder::{Recorder, unix_ns};
 use crate::store::{Store, StoredRecord};
 
 /// How many recent solve times each session keeps for its p50/p99.
@@ -86,22 +90,53 @@ struct HostedState {
     steps: u64,
     /// Measurements refused.
     errors: u64,
+    /// Measurements refused, by the position of their code in `ErrorCode::ALL`.
+    errors_by_code: [u64; ErrorCode::ALL.len()],
+    /// Steps answered, by the position of their status in `SolveStatus::ALL`.
+    statuses: [u64; SolveStatus::ALL.len()],
+    /// When the last step was answered, in Unix ns.
+    last_step_ns: Option<u64>,
     /// Ring of recent solve times, in ns.
     solve_ns: Vec<u64>,
     /// Next write position in `solve_ns` once it is full.
     solve_ns_next: usize,
+    /// The recording of the last samples.
+    recorder: Recorder,
 }
 
 impl HostedState {
-    fn new(controller: SessionController, info: SessionInfo) -> Self {
+    fn new(controller: SessionController, info: SessionInfo, recorder: Recorder) -> Self {
         Self {
             controller,
             info,
             steps: 0,
             errors: 0,
+            errors_by_code: [0; ErrorCode::ALL.len()],
+            statuses: [0; SolveStatus::ALL.len()],
+            last_step_ns: None,
             solve_ns: Vec::with_capacity(SOLVE_TIME_WINDOW),
             solve_ns_next: 0,
+            recorder,
         }
+    }
+
+    fn count_error(&mut self, code: ErrorCode) {
+        self.errors += 1;
+        if let Some(slot) = ErrorCode::ALL.iter().position(|known| *known == code) {
+            self.errors_by_code[slot] += 1;
+        }
+    }
+
+    fn errors_by_code(&self) -> BTreeMap<String, u64> {
+        nonzero(ErrorCode::ALL.iter().map(|code| code.as_str()), &self.errors_by_code)
+    }
+
+    fn statuses(&self) -> BTreeMap<String, u64> {
+        nonzero(SolveStatus::ALL.iter().map(|status| status.as_str()), &self.statuses)
+    }
+
+    fn last_step_age_s(&self, now_ns: u64) -> Option<f64> {
+        self.last_step_ns.map(|at| now_ns.saturating_sub(at) as f64 * 1e-9)
     }
 
     fn record_solve(&mut self, solve_ns: u64) {
@@ -134,8 +169,20 @@ impl HostedState {
             last_command: self.controller.last_command().cloned(),
             solve_ns_p50: quantile(0.5),
             solve_ns_p99: quantile(0.99),
+            errors_by_code: self.errors_by_code(),
+            statuses: self.statuses(),
+            last_step_age_s: self.last_step_age_s(unix_ns()),
         }
     }
+}
+
+/// The counts that are not zero, by name.
+fn nonzero<'a>(names: impl Iterator<Item = &'a str>, counts: &[u64]) -> BTreeMap<String, u64> {
+    names
+        .zip(counts)
+        .filter(|(_, count)| **count > 0)
+        .map(|(name, count)| (name.to_string(), *count))
+        .collect()
 }
 
 /// Every session of this server.
@@ -202,12 +249,17 @@ fn build(id: &str, config: &SessionConfig) -> Result<(SessionController, Session
     Ok((controller, info))
 }
 
-fn new_hosted(controller: SessionController, info: SessionInfo, step_rate: StepRate) -> Arc<Hosted> {
+fn new_hosted(
+    controller: SessionController,
+    info: SessionInfo,
+    step_rate: StepRate,
+    recorder: Recorder,
+) -> Arc<Hosted> {
     Arc::new(Hosted {
         heavy: AtomicBool::new(is_heavy(controller.controller())),
-        footprint_bytes: AtomicUsize::new(footprint_of(&controller)),
+        footprint_bytes: AtomicUsize::new(footprint_of(&controller, recorder.footprint_bytes())),
         step_rate,
-        state: Mutex::new(HostedState::new(controller, info)),
+        state: Mutex::new(HostedState::new(controller, info, recorder)),
     })
 }
 
@@ -215,9 +267,10 @@ fn is_heavy(controller: &Controller) -> bool {
     controller.worst_case_work() > HEAVY_STEP_WORK
 }
 
-/// The bytes a session holds, as the memory budget counts them.
-fn footprint_of(controller: &SessionController) -> usize {
-    controller.footprint_bytes() + HOSTED_OVERHEAD_BYTES
+/// The bytes a session holds, as the memory budget counts them: its controller, its
+/// recording's most and the server's records.
+fn footprint_of(controller: &SessionController, recording_bytes: usize) -> usize {
+    controller.footprint_bytes() + recording_bytes + HOSTED_OVERHEAD_BYTES
 }
 
 /// Mebibytes, for messages.
@@ -244,7 +297,12 @@ impl Registry {
             match restored {
                 Ok((controller, info)) => {
                     let step_rate = limits.step_rate(info.config.ts);
-                    sessions.insert(id, new_hosted(controller, info, step_rate));
+                    let recorder = Recorder::new(
+                        limits.recording_seconds,
+                        controller.controller(),
+                        ConfigChange::Configure,
+                    );
+                    sessions.insert(id, new_hosted(controller, info, step_rate, recorder));
                 }
                 Err(error) => tracing::error!(session = %id, %error, "stored session could not be restored; skipped"),
             }
@@ -399,12 +457,7 @@ impl Registry {
         // most one session over the budget is ever built, and then dropped.
         let hosted = tokio::task::spawn_blocking(move || {
             let (controller, info) = build(&owned_id, &config)?;
-            let step_rate = registry.limits.step_rate(info.config.ts);
-            let step_rate = match registry.read().get(&owned_id) {
-                Some(previous) => step_rate.carrying(&previous.step_rate),
-                None => step_rate,
-            };
-            let hosted = new_hosted(controller, info, step_rate);
+            let hosted = registry.replacement(&owned_id, controller, info);
             registry.check_footprint(&owned_id, hosted.footprint_bytes())?;
             let stamp = registry.persist(&owned_id, &hosted.lock()?.info.config, stamp)?;
             Ok::<_, ServiceError>((hosted, stamp))
@@ -417,6 +470,24 @@ impl Registry {
         tracing::info!(session = %id, created, "session configured");
         let record = record_of(id, Some(info.config.clone()), stamp, false);
         Ok((info, created, record))
+    }
+
+    /// The session that replaces `id` (or creates it) with `controller`, its step rate
+    /// carried over from the running session so that a replace does not refill the
+    /// rate's bucket. Its recording starts empty; [`Registry::swap_in`] carries the
+    /// running one's over.
+    fn replacement(&self, id: &str, controller: SessionController, info: SessionInfo) -> Arc<Hosted> {
+        let step_rate = self.limits.step_rate(info.config.ts);
+        let step_rate = match self.read().get(id) {
+            Some(previous) => step_rate.carrying(&previous.step_rate),
+            None => step_rate,
+        };
+        let recorder = Recorder::new(
+            self.limits.recording_seconds,
+            controller.controller(),
+            ConfigChange::Configure,
+        );
+        new_hosted(controller, info, step_rate, recorder)
     }
 
     /// Writes `config` as session `id`'s with a stamp after the stored one's; returns
@@ -434,12 +505,21 @@ impl Registry {
         Ok(())
     }
 
-    /// Puts `hosted` in the map as session `id`; returns whether it is new.
+    /// Puts `hosted` in the map as session `id`, with the replaced session's recording
+    /// (taken between two of its steps); returns whether it is new.
     fn swap_in(&self, id: &str, hosted: Arc<Hosted>) -> bool {
         let mut sessions = self.write();
-        let created = sessions.insert(id.to_string(), hosted).is_none();
+        let previous = sessions.insert(id.to_string(), Arc::clone(&hosted));
+        if let Some(previous) = &previous
+            && let (Ok(mut old), Ok(mut new)) = (previous.lock(), hosted.lock())
+        {
+            let new = &mut *new;
+            std::mem::swap(&mut new.recorder, &mut old.recorder);
+            new.recorder
+                .reconfigure(new.controller.controller(), ConfigChange::Configure);
+        }
         self.publish_population(&sessions);
-        created
+        previous.is_none()
     }
 
     /// Retunes session `id` from a SessionTune payload, between two steps: the tuned
@@ -470,12 +550,13 @@ impl Registry {
         let tuned = tokio::task::spawn_blocking(move || {
             let tuned = Controller::new(&config).map_err(ServiceError::BadConfig)?;
             let info = tuned.info(&owned_id);
-            // The budget is checked with the tuned controller's arrays in place of the
-            // running one's, before anything is persisted.
+            // The budget is checked with the tuned controller's arrays and recording in
+            // place of the running one's, before anything is persisted.
             let retuned_footprint = {
                 let state = hosted.lock()?;
-                footprint_of(&state.controller) - state.controller.controller().footprint_bytes()
+                footprint_of(&state.controller, 0) - state.controller.controller().footprint_bytes()
                     + tuned.footprint_bytes()
+                    + Recorder::footprint_for(registry.limits.recording_seconds, &tuned)
             };
             registry.check_footprint(&owned_id, retuned_footprint)?;
             let stamp = registry.persist(&owned_id, &info.config, stamp)?;
@@ -500,10 +581,15 @@ impl Registry {
                 .retune(tuned)
                 .map_err(|_| ServiceError::Internal("the tuned controller has other dimensions".to_string()))?;
             state.info = info.clone();
+            let state = &mut *state;
+            state
+                .recorder
+                .reconfigure(state.controller.controller(), ConfigChange::Tune);
             hosted.heavy.store(heavy, Ordering::Relaxed);
-            hosted
-                .footprint_bytes
-                .store(footprint_of(&state.controller), Ordering::Relaxed);
+            hosted.footprint_bytes.store(
+                footprint_of(&state.controller, state.recorder.footprint_bytes()),
+                Ordering::Relaxed,
+            );
         }
         self.publish_population(&self.read());
         Ok(())
@@ -592,13 +678,8 @@ impl Registry {
             return Ok(true);
         }
         let (controller, info) = build(id, config)?;
-        let step_rate = self.limits.step_rate(info.config.ts);
-        let step_rate = match &running {
-            Some(previous) => step_rate.carrying(&previous.step_rate),
-            None => step_rate,
-        };
         self.write_config(id, &info.config, &record.stamp)?;
-        self.swap_in(id, new_hosted(controller, info, step_rate));
+        self.swap_in(id, self.replacement(id, controller, info));
         tracing::info!(session = %id, "session configured by another server");
         Ok(true)
     }
@@ -642,6 +723,8 @@ impl Registry {
         for hosted in &gained {
             if let Ok(mut state) = hosted.lock() {
                 state.controller.take_over();
+                let config = state.info.config.clone();
+                state.recorder.log_change(ConfigChange::TakeOver, config);
             }
         }
         gained.len()
@@ -685,6 +768,7 @@ impl Registry {
 
     /// Every session with its counters, ordered by id.
     pub fn list(&self) -> SessionList {
+        let now_ns = unix_ns();
         let sessions: Vec<(String, Arc<Hosted>)> = self
             .read()
             .iter()
@@ -692,9 +776,19 @@ impl Registry {
             .collect();
         let sessions = sessions
             .into_iter()
-            .map(|(id, hosted)| {
-                let (steps, errors) = hosted.lock().map_or((0, 0), |state| (state.steps, state.errors));
-                SessionListEntry { id, steps, errors }
+            .filter_map(|(id, hosted)| {
+                let state = hosted.lock().ok()?;
+                Some(SessionListEntry {
+                    steps: state.steps,
+                    errors: state.errors,
+                    errors_by_code: state.errors_by_code(),
+                    statuses: state.statuses(),
+                    last_step_age_s: state.last_step_age_s(now_ns),
+                    spectral_radius: state.info.spectral_radius,
+                    warnings: state.info.warnings.clone(),
+                    owner: self.membership.owner_of(&id),
+                    id,
+                })
             })
             .collect();
         SessionList { sessions }
@@ -706,6 +800,8 @@ impl Registry {
         let hosted = self.hosted(id)?;
         let mut state = hosted.lock()?;
         state.controller.reset();
+        let config = state.info.config.clone();
+        state.recorder.log_change(ConfigChange::Reset, config);
         Ok(())
     }
 
@@ -730,10 +826,20 @@ impl Registry {
 
     /// Decodes a Measurement payload and steps `hosted`.
     fn step_payload(&self, hosted: &Hosted, payload: &[u8], transport: Transport) -> Result<Command, Refused> {
-        let measurement: Measurement = decode_json(payload, MAX_PAYLOAD_BYTES)
-            .map_err(|error| self.refused(None, ServiceError::decode("Measurement", error)))?;
-        self.step_hosted(hosted, &measurement, transport)
-            .map_err(|error| self.refused(Some(measurement.seq), error))
+        let received_ns = unix_ns();
+        let measurement: Measurement = match decode_json(payload, MAX_PAYLOAD_BYTES) {
+            Ok(measurement) => measurement,
+            Err(error) => {
+                let error = ServiceError::decode("Measurement", error);
+                if let Ok(mut state) = hosted.lock() {
+                    state.count_error(error.code());
+                }
+                return Err(self.refused(None, error));
+            }
+        };
+        let seq = measurement.seq;
+        self.step_hosted(hosted, measurement, received_ns, transport)
+            .map_err(|error| self.refused(Some(seq), error))
     }
 
     /// Decodes a Measurement payload and steps session `id`, on the right pool: inline
@@ -760,43 +866,105 @@ impl Registry {
             })
     }
 
-    /// Steps `hosted` with a decoded Measurement, applying the seq rules: a repeat of
-    /// the last seq gets the same Command, an older seq is stale, and after a gap in seq
-    /// the step takes Δx = 0. A refused Measurement leaves the controller untouched.
-    pub fn step_hosted(
+    /// Steps `hosted` with a decoded Measurement received at `received_ns`, applying
+    /// the seq rules: a repeat of the last seq gets the same Command, an older seq is
+    /// stale, and after a gap in seq the step takes Δx = 0. A refused Measurement leaves
+    /// the controller untouched. An answered one goes into the session's recording,
+    /// with its Command.
+    fn step_hosted(
         &self,
         hosted: &Hosted,
-        measurement: &Measurement,
+        measurement: Measurement,
+        received_ns: u64,
         transport: Transport,
     ) -> Result<Command, ServiceError> {
         if let Err(over) = hosted.step_rate.admit(self.clock.now_ns()) {
-            hosted.lock()?.errors += 1;
-            return Err(ServiceError::RateLimited {
+            let error = ServiceError::RateLimited {
                 per_second: hosted.step_rate.per_second().unwrap_or(f64::INFINITY),
                 burst: self.limits.step_burst,
                 retry_after: over.retry_after,
-            });
+            };
+            hosted.lock()?.count_error(error.code());
+            return Err(error);
         }
         let mut state = hosted.lock()?;
-        let mut command = match state.controller.answer(measurement) {
+        let command = match state.controller.answer(&measurement) {
             // A repeated seq: the same Command again, nothing solved, nothing counted.
             Ok(answer) if answer.replayed => return Ok(self.signed(answer.command)),
-            Ok(answer) => answer.command,
+            Ok(answer) => self.signed(answer.command),
             Err(refusal) => {
-                state.errors += 1;
-                return Err(match refusal {
+                let error = match refusal {
                     Refusal::Stale { seq, last } => ServiceError::StaleMeasurement { seq, last },
                     Refusal::Step(error) => ServiceError::BadMeasurement(error),
-                });
+                };
+                state.count_error(error.code());
+                return Err(error);
             }
         };
         let solve_ns = command.solve_ns;
         state.steps += 1;
         state.record_solve(solve_ns);
+        if let Some(slot) = SolveStatus::ALL.iter().position(|status| *status == command.status) {
+            state.statuses[slot] += 1;
+        }
+        let sent_ns = unix_ns();
+        state.last_step_ns = Some(sent_ns);
+        state.recorder.push(measurement, received_ns, command.clone(), sent_ns);
         drop(state);
         self.metrics.record_step(transport, solve_ns);
-        command = self.signed(command);
         Ok(command)
+    }
+
+    /// The recording of session `id`: its last samples and the configuration changes
+    /// among them. The samples are shared under the session's lock and copied after.
+    pub fn recording(&self, id: &str) -> Result<Recording, ServiceError> {
+        let snapshot = self.hosted(id)?.lock()?.recorder.snapshot();
+        Ok(snapshot.recording())
+    }
+
+    /// The live view of session `id` from sample index `from` on (0 at first): the
+    /// samples since, decimated to [`MAX_LIVE_POINTS`], with the counters; and the index
+    /// to ask from next.
+    pub fn live(&self, id: &str, from: u64) -> Result<(LiveUpdate, u64), ServiceError> {
+        let hosted = self.hosted(id)?;
+        let (steps, errors, samples, next, c) = {
+            let state = hosted.lock()?;
+            let (samples, next) = state.recorder.since(from, MAX_LIVE_POINTS);
+            let c = state.controller.controller().output_matrix().clone();
+            (state.steps, state.errors, samples, next, c)
+        };
+        let points = samples
+            .iter()
+            .filter_map(|step| {
+                let command = step.command.as_ref()?;
+                let measurement = &step.measurement;
+                let x = command
+                    .state_estimate
+                    .clone()
+                    .unwrap_or_else(|| measurement.state.clone());
+                let y = (0..c.nrows())
+                    .map(|i| (0..c.ncols().min(x.len())).map(|j| c[(i, j)] * x[j]).sum())
+                    .collect();
+                Some(LivePoint {
+                    seq: measurement.seq,
+                    at_ms: step.received_ns as f64 * 1e-6,
+                    y,
+                    r: measurement.reference.leading(c.nrows()).to_vec(),
+                    x,
+                    u: command.u.clone(),
+                    du: command.du.clone(),
+                    solve_us: command.solve_ns as f64 * 1e-3,
+                    status: command.status,
+                })
+            })
+            .collect();
+        let update = LiveUpdate {
+            steps,
+            errors,
+            now_ms: unix_ns() as f64 * 1e-6,
+            points,
+        };
+        Ok((update, next))
     }
 
     /// `command` with this server's zenoh id as its `server`.
