@@ -20,7 +20,8 @@ use tokio::sync::{Notify, mpsc};
 use tokio::time::Instant;
 use zmpc_client::{Client, ClientError, EdgePolicy, LinkMode, MAX_LEAD, Policy, SessionLink, StreamReply};
 use zmpc_control::{ReferenceSchedule, SimulatedPlant};
-use zmpc_proto::{Command, Measurement, Scenario, SessionConfig, SessionInfo};
+use zmpc_proto::{Command, ConfigChange, ConfigEvent, Measurement, PlantSample, Scenario, SessionConfig, SessionInfo};
+use zmpc_recording::{McapWriter, unix_ns};
 
 use crate::plant::{ExecBridge, Plant, PlantError};
 use crate::scenario::{self, ScenarioError};
@@ -71,6 +72,9 @@ pub struct AgentOptions {
     pub policy: Policy,
     /// Notified once connected and configured, as the first sample is taken.
     pub loop_started: Option<Arc<Notify>>,
+    /// Where to record the run as MCAP (`--record`): the Measurements sent, the
+    /// Commands received and, for a simulated plant, its true state.
+    pub record: Option<PathBuf>,
 }
 
 impl AgentOptions {
@@ -92,6 +96,7 @@ impl AgentOptions {
             plant: PlantSpec::Simulated,
             policy: Policy::TwoStage,
             loop_started: None,
+            record: None,
         }
     }
 }
@@ -111,6 +116,14 @@ pub enum AgentError {
     /// The simulated plant's configuration is invalid.
     #[error("plant: {0}")]
     PlantConfig(#[from] zmpc_control::ConfigError),
+    /// The recording could not be written.
+    #[error("recording {path}: {reason}")]
+    Record {
+        /// The file.
+        path: PathBuf,
+        /// What went wrong.
+        reason: String,
+    },
 }
 
 /// The outcome of a run.
@@ -237,6 +250,63 @@ fn catch_up(plant: &mut Plant, u: &[f64], since: &mut Instant, until: Instant, t
     *since = (*since).max(until);
 }
 
+/// The run's recording at the edge, when one is asked for: each message logged at the
+/// edge's clock when it was sent or received.
+struct EdgeRecorder {
+    path: PathBuf,
+    writer: Option<McapWriter<std::io::BufWriter<std::fs::File>>>,
+}
+
+impl EdgeRecorder {
+    fn open(path: Option<&PathBuf>) -> Result<Self, AgentError> {
+        let Some(path) = path else {
+            return Ok(Self {
+                path: PathBuf::new(),
+                writer: None,
+            });
+        };
+        let file = std::fs::File::create(path).map_err(|error| record_error(path, &error))?;
+        let writer = McapWriter::new(std::io::BufWriter::new(file)).map_err(|error| record_error(path, &error))?;
+        Ok(Self {
+            path: path.clone(),
+            writer: Some(writer),
+        })
+    }
+
+    /// Logs with `write`, if recording.
+    fn log(
+        &mut self,
+        write: impl FnOnce(
+            &mut McapWriter<std::io::BufWriter<std::fs::File>>,
+            u64,
+        ) -> Result<(), zmpc_recording::RecordingError>,
+    ) -> Result<(), AgentError> {
+        match &mut self.writer {
+            Some(writer) => write(writer, unix_ns()).map_err(|error| record_error(&self.path, &error)),
+            None => Ok(()),
+        }
+    }
+
+    fn finish(self) -> Result<(), AgentError> {
+        let Self { path, writer } = self;
+        let Some(writer) = writer else {
+            return Ok(());
+        };
+        let out = writer.finish().map_err(|error| record_error(&path, &error))?;
+        out.into_inner()
+            .map_err(|error| record_error(&path, error.error()))?
+            .sync_all()
+            .map_err(|error| record_error(&path, &error))
+    }
+}
+
+fn record_error(path: &std::path::Path, error: &dyn std::fmt::Display) -> AgentError {
+    AgentError::Record {
+        path: path.to_path_buf(),
+        reason: error.to_string(),
+    }
+}
+
 /// Runs the scenario against the server and returns the trajectory.
 ///
 /// Each sample the agent measures the plant and hands the state to its [`EdgePolicy`],
@@ -269,6 +339,12 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
     for warning in &info.warnings {
         tracing::warn!(session = %options.session_id, %warning, "configuration warning");
     }
+    let mut recorder = EdgeRecorder::open(options.record.as_ref())?;
+    let configured = ConfigEvent {
+        change: ConfigChange::Configure,
+        config: info.config.clone(),
+    };
+    recorder.log(|writer, at_ns| writer.config(at_ns, &configured))?;
     let mut policy = EdgePolicy::new(
         options.policy,
         &info,
@@ -362,6 +438,7 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
             sent_at.pop_front();
         }
         sent_at.push_back((seq, Instant::now()));
+        recorder.log(|writer, at_ns| writer.measurement(at_ns, &action.measurement))?;
         send(&link, &reply_sender, action.measurement).await;
         let mut pending_deadline = action.deadline.map(|_| Instant::now() + deadline);
         // Without real time, the sample waits at most the deadline for its own Command.
@@ -380,6 +457,7 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
             tokio::select! {
                 Some(command) = replies.recv() => {
                     let now = Instant::now();
+                    recorder.log(|writer, at_ns| writer.command(at_ns, &command))?;
                     if partial_periods {
                         catch_up(&mut plant, &disturbed(policy.force(), t), &mut held_since, now, ts);
                     }
@@ -416,6 +494,16 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
         } else {
             plant.apply(&disturbed(&u, t), ts).await?;
         }
+        if !bridged {
+            let sample = PlantSample {
+                seq,
+                t,
+                state: state.clone(),
+                u: u.clone(),
+                source: policy.source().as_str().to_string(),
+            };
+            recorder.log(|writer, at_ns| writer.plant(at_ns, &sample))?;
+        }
         let applied = policy.applied_command();
         samples.push(Sample {
             k,
@@ -437,6 +525,7 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
         }
     }
     plant.close().await;
+    recorder.finish()?;
     drop(replies);
     drop(link);
     client.close().await;

@@ -26,6 +26,26 @@ pub enum AgentCommand {
     Simulate(SimulateArgs),
     /// Runs the edge agent: a plant closed loop against the controller on a zmpc server.
     Run(Box<RunArgs>),
+    /// Re-runs a recording's Measurements through an offline controller, with the
+    /// recorded config or a new one, and reports where the forces differ.
+    Replay(ReplayArgs),
+}
+
+/// Arguments of `zmpc-agent replay`.
+#[derive(Debug, clap::Args)]
+pub struct ReplayArgs {
+    /// The recording: from `GET /api/v1/sessions/{id}/recording` or `run --record`.
+    #[arg(value_name = "FILE.mcap")]
+    pub file: PathBuf,
+    /// A controller configuration JSON file to replay with instead of the recorded one.
+    #[arg(long, value_name = "NEW.json")]
+    pub config: Option<PathBuf>,
+    /// Where to write `seq,u_recorded,u_replayed,difference`, a row per sample.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// The largest |Δu| not counted as a difference.
+    #[arg(long, default_value_t = 1e-9)]
+    pub tolerance: f64,
 }
 
 /// Arguments of `zmpc-agent run`.
@@ -92,6 +112,10 @@ pub struct RunArgs {
     /// A directory to write SVG figures into.
     #[arg(long)]
     pub plot: Option<PathBuf>,
+    /// Where to record the run as MCAP: the Measurements sent, the Commands received,
+    /// and the plant's true state when it is simulated (docs/recording.md).
+    #[arg(long, value_name = "FILE.mcap")]
+    pub record: Option<PathBuf>,
 }
 
 impl RunArgs {
@@ -124,16 +148,7 @@ impl RunArgs {
                 seed: self.seed,
             });
         }
-        let config = match &self.config {
-            Some(path) => {
-                let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
-                Some(
-                    zmpc_proto::decode_json(&bytes, usize::MAX)
-                        .with_context(|| format!("config {}", path.display()))?,
-                )
-            }
-            None => None,
-        };
+        let config = self.config.as_deref().map(read_config).transpose()?;
         let plant = match self.plant.as_str() {
             "sim" => PlantSpec::Simulated,
             other => match other.strip_prefix("exec:") {
@@ -165,6 +180,7 @@ impl RunArgs {
             plant,
             policy: self.policy,
             loop_started: None,
+            record: self.record.clone(),
         })
     }
 }
@@ -188,6 +204,7 @@ pub struct SimulateArgs {
 pub fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         AgentCommand::Simulate(args) => run_simulate(&args),
+        AgentCommand::Replay(args) => run_replay(&args),
         AgentCommand::Run(args) => {
             let options = args.options()?;
             let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
@@ -203,6 +220,34 @@ pub fn main() -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+/// `zmpc-agent replay`: prints what differs and writes the comparison if asked.
+pub fn run_replay(args: &ReplayArgs) -> anyhow::Result<()> {
+    let bytes = std::fs::read(&args.file).with_context(|| format!("cannot read {}", args.file.display()))?;
+    let recording = zmpc_recording::Recording::from_mcap(&bytes).with_context(|| format!("{}", args.file.display()))?;
+    let config = args.config.as_deref().map(read_config).transpose()?;
+    let report = crate::replay::replay(&recording, config.as_ref(), args.tolerance)?;
+    println!("recording          {}", args.file.display());
+    println!(
+        "config             {}",
+        args.config
+            .as_ref()
+            .map_or("recorded".to_string(), |path| path.display().to_string())
+    );
+    println!("{report}");
+    if let Some(out) = &args.out {
+        let file = std::fs::File::create(out).with_context(|| format!("cannot create {}", out.display()))?;
+        report.write_csv(std::io::BufWriter::new(file))?;
+        println!("comparison         {}", out.display());
+    }
+    Ok(())
+}
+
+/// A SessionConfig JSON file.
+fn read_config(path: &Path) -> anyhow::Result<zmpc_proto::SessionConfig> {
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    zmpc_proto::decode_json(&bytes, usize::MAX).with_context(|| format!("config {}", path.display()))
 }
 
 /// Says where the outputs of a run went.

@@ -9,6 +9,8 @@
 //!   [`Sample`]s, and its [`Summary`].
 //! - `output`: the trajectory CSV
 //!   (`k,t,r,x,xdot,theta,thetadot,u,du,cost,status,iterations`) and the SVG figures.
+//! - `replay`: [`replay()`], a recording's Measurements through an offline controller,
+//!   compared with its Commands ([`ReplayReport`]).
 //! - [`cli`]: the `zmpc-agent` command line; `src/main.rs` only calls it.
 //!
 //! Invariant: every wire or file format comes from `zmpc-proto`, every number from
@@ -19,10 +21,12 @@ mod agent;
 pub mod cli;
 mod output;
 mod plant;
+mod replay;
 pub mod scenario;
 mod simulate;
 
 pub use agent::{AgentError, AgentOptions, AgentReport, PlantSpec, quantile_us, round_trip_histogram, run};
 pub use output::{OutputError, PlotError, WrittenOutputs, write_csv, write_figures, write_outputs};
 pub use plant::PlantError;
+pub use replay::{ReplayError, ReplayReport, ReplayedSample, replay};
 pub use simulate::{Sample, SimulateError, Summary, Trajectory, simulate, state_names};

@@ -4,64 +4,36 @@ use std::io::{self, Write};
 use std::path::{Path, PathBuf};
 
 use plotters::prelude::*;
+use zmpc_recording::{TableRow, write_table};
 
 use crate::simulate::{Sample, Trajectory};
 
-/// Writes the trajectory as CSV with the header
-/// `k,t,r,<state names>,u,du,cost,status,iterations` (for the cart-pendulum:
-/// `k,t,r,x,xdot,theta,thetadot,u,du,cost,status,iterations`); with several inputs or
-/// outputs, `k,t,r0…,y0…,<state names>,u0…,du0…,cost,status,iterations`, one column per
-/// reference, output, state, input and input move. Numbers are written in
-/// the shortest form that reads back to the identical f64. `cost` is empty, and
-/// `status` is `fallback_plan`, `fallback_law` or `fallback_hold`, for a sample whose force came from a
-/// fallback. For a session with an estimator, columns `xhat0…` follow the state columns:
-/// the x̂(k) the controller used (empty for a fallback's sample), while the state columns
-/// keep the true state.
-pub fn write_csv(trajectory: &Trajectory, mut out: impl Write) -> io::Result<()> {
-    let first = trajectory.samples.first();
-    let (inputs, outputs) = first.map_or((1, 1), |sample| (sample.u.len(), sample.r.len()));
-    let siso = inputs == 1 && outputs == 1;
-    let numbered = |name: &str, count: usize| (0..count).map(|i| format!("{name}{i}")).collect::<Vec<_>>().join(",");
-    let n_states = trajectory.state_names.len();
-    let estimated = trajectory.samples.iter().any(|sample| sample.state_estimate.is_some());
-    let mut states = trajectory.state_names.join(",");
-    if estimated {
-        states = format!("{states},{}", numbered("xhat", n_states));
-    }
-    if siso {
-        writeln!(out, "k,t,r,{states},u,du,cost,status,iterations")?;
-    } else {
-        writeln!(
-            out,
-            "k,t,{},{},{states},{},{},cost,status,iterations",
-            numbered("r", outputs),
-            numbered("y", outputs),
-            numbered("u", inputs),
-            numbered("du", inputs)
-        )?;
-    }
-    for sample in &trajectory.samples {
-        write!(out, "{},{}", sample.k, sample.t)?;
-        let columns: [&[f64]; 2] = [&sample.r, if siso { &[] } else { &sample.y }];
-        for value in columns.into_iter().flatten().chain(&sample.state) {
-            write!(out, ",{value}")?;
-        }
-        if estimated {
-            match &sample.state_estimate {
-                Some(estimate) => estimate.iter().try_for_each(|value| write!(out, ",{value}"))?,
-                None => (0..n_states).try_for_each(|_| write!(out, ","))?,
-            }
-        }
-        for value in sample.u.iter().chain(&sample.du) {
-            write!(out, ",{value}")?;
-        }
-        write!(out, ",")?;
-        if let Some(cost) = sample.cost {
-            write!(out, "{cost}")?;
-        }
-        writeln!(out, ",{},{}", sample.source, sample.iterations)?;
-    }
-    out.flush()
+/// Writes the trajectory as CSV, with the columns of [`zmpc_recording::write_table`]
+/// (for the cart-pendulum: `k,t,r,x,xdot,theta,thetadot,u,du,cost,status,iterations`).
+/// `cost` is empty, and `status` is `fallback_plan`, `fallback_law` or `fallback_hold`,
+/// for a sample whose force came from a fallback. For a session with an estimator,
+/// columns `xhat0…` follow the state columns: the x̂(k) the controller used (empty for a
+/// fallback's sample), while the state columns keep the true state.
+pub fn write_csv(trajectory: &Trajectory, out: impl Write) -> io::Result<()> {
+    let rows: Vec<TableRow<'_>> = trajectory
+        .samples
+        .iter()
+        .map(|sample| TableRow {
+            k: sample.k as u64,
+            t: sample.t,
+            r: &sample.r,
+            y: &sample.y,
+            state: &sample.state,
+            state_estimate: sample.state_estimate.as_deref(),
+            u: &sample.u,
+            du: &sample.du,
+            cost: sample.cost,
+            status: sample.source.as_str(),
+            iterations: sample.iterations,
+            times: None,
+        })
+        .collect();
+    write_table(&rows, &trajectory.state_names, out)
 }
 
 /// Why the outputs of a run could not be written.

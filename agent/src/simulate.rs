@@ -11,7 +11,9 @@ use zmpc_client::Source;
 use zmpc_control::{
     ConfigError, Controller, ReferenceSchedule, Refusal, SessionController, SimulatedPlant, SolveStatus,
 };
-use zmpc_proto::{Measurement, Plant, Scenario};
+use zmpc_proto::{Measurement, Scenario};
+
+pub use zmpc_recording::{OutputMap, state_names};
 
 use crate::scenario::{self, ScenarioError};
 
@@ -126,38 +128,6 @@ pub fn simulate(scenario: &Scenario) -> Result<Trajectory, SimulateError> {
         state_names: state_names(&config.plant),
         samples,
     })
-}
-
-/// y = C·x of a session's outputs.
-#[derive(Debug, Clone)]
-pub struct OutputMap {
-    rows: Vec<Vec<f64>>,
-}
-
-impl OutputMap {
-    /// The outputs of a plant.
-    pub fn new(plant: &Plant) -> Result<Self, ConfigError> {
-        let model = zmpc_control::plant::linear_model(plant)?;
-        Ok(Self {
-            rows: model.c.row_iter().map(|row| row.iter().copied().collect()).collect(),
-        })
-    }
-
-    /// y = C·x.
-    pub fn of(&self, state: &[f64]) -> Vec<f64> {
-        self.rows
-            .iter()
-            .map(|row| row.iter().zip(state).map(|(c, x)| c * x).sum())
-            .collect()
-    }
-}
-
-/// The CSV names of the state columns of a plant.
-pub fn state_names(plant: &Plant) -> Vec<String> {
-    match plant {
-        Plant::CartPendulum(_) => ["x", "xdot", "theta", "thetadot"].map(String::from).to_vec(),
-        Plant::StateSpace(_) => (0..plant.n_states()).map(|i| format!("x{i}")).collect(),
-    }
 }
 
 /// Figures of merit of a run, as printed by the CLI.
