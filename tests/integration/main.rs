@@ -16,6 +16,7 @@ mod limits;
 mod load;
 mod model_vs_proxy;
 mod persistence;
+mod recording;
 mod session_handle;
 mod step_paths;
 mod tls;

@@ -211,24 +211,75 @@ pub async fn http(
     body: Option<&[u8]>,
     token: Option<&str>,
 ) -> (u16, Vec<u8>) {
+    let authorization = token.map(|token| ("Authorization", format!("Bearer {token}")));
+    let reply = http_with(address, method, path, body, authorization.as_slice()).await;
+    (reply.status, reply.body)
+}
+
+/// What [`http_with`] got back.
+#[derive(Debug, Clone)]
+pub struct HttpReply {
+    /// The status code.
+    pub status: u16,
+    /// The headers, names lowercase.
+    pub headers: Vec<(String, String)>,
+    /// The body.
+    pub body: Vec<u8>,
+}
+
+impl HttpReply {
+    /// The first value of header `name` (lowercase).
+    pub fn header(&self, name: &str) -> Option<&str> {
+        self.headers
+            .iter()
+            .find(|(key, _)| key == name)
+            .map(|(_, value)| value.as_str())
+    }
+}
+
+/// One HTTP request with the given headers, redirects not followed (ureq, on the
+/// blocking pool, within 10 s).
+pub async fn http_with(
+    address: SocketAddr,
+    method: &str,
+    path: &str,
+    body: Option<&[u8]>,
+    headers: &[(&str, String)],
+) -> HttpReply {
     let mut request = ureq::http::Request::builder()
         .method(method)
-        .uri(format!("http://{address}{path}"))
-        .header("Content-Type", "application/json");
-    if let Some(token) = token {
-        request = request.header("Authorization", format!("Bearer {token}"));
+        .uri(format!("http://{address}{path}"));
+    if !headers
+        .iter()
+        .any(|(name, _)| name.eq_ignore_ascii_case("content-type"))
+    {
+        request = request.header("Content-Type", "application/json");
+    }
+    for (name, value) in headers {
+        request = request.header(*name, value);
     }
     let request = request.body(body.unwrap_or_default().to_vec()).expect("request");
     let exchange = tokio::task::spawn_blocking(move || {
         let agent: ureq::Agent = ureq::Agent::config_builder()
             .http_status_as_error(false)
+            .max_redirects(0)
             .timeout_global(Some(Duration::from_secs(10)))
             .build()
             .into();
         let mut response = agent.run(request)?;
         let status = response.status().as_u16();
+        let headers = response
+            .headers()
+            .iter()
+            .map(|(name, value)| {
+                (
+                    name.as_str().to_string(),
+                    value.to_str().unwrap_or_default().to_string(),
+                )
+            })
+            .collect();
         let body = response.body_mut().with_config().limit(64 << 20).read_to_vec()?;
-        Ok::<_, ureq::Error>((status, body))
+        Ok::<_, ureq::Error>(HttpReply { status, headers, body })
     });
     within(12.0, exchange).await.expect("http task").expect("http exchange")
 }
