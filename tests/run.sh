@@ -32,6 +32,10 @@ cargo build --workspace --release --locked --all-targets
 echo "== cargo tests (release profile)"
 cargo test --workspace --release --locked
 
+echo "== the dashboard in a real browser (Debian's Chromium, headless, driven by playwright-core)"
+(cd tests/browser && npm ci --no-audit --no-fund --silent)
+(cd tests/browser && npm test)
+
 echo "== Python client against the real server (pytest)"
 status=0
 .venv/bin/python -m pytest client/python/tests -q -p no:cacheprovider || status=$?

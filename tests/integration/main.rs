@@ -12,6 +12,7 @@ mod config_round_trip;
 mod crash_restart;
 mod estimation;
 mod fallback;
+mod grafana;
 mod limits;
 mod load;
 mod model_vs_proxy;
