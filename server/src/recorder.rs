@@ -262,6 +262,28 @@ mod tests {
     }
 
     #[test]
+    fn the_bounds_of_docs_recording_md() {
+        let config = |json: &str| Controller::new(&serde_json::from_str(json).expect("config")).expect("controller");
+        let paper = config("{}");
+        let lab = config(r#"{"ts": 0.02, "np": 100, "nc": 5}"#);
+        let largest = config(
+            r#"{"np": 300, "nc": 100, "ts": 0.01, "rw": 1.0,
+                "constraints": {"u": [-40, 40], "du": [-10, 10], "states": [{"index": 2, "min": -0.2, "max": 0.2}]}}"#,
+        );
+        let per_sample = |controller: &Controller| worst_step_bytes(controller);
+        let ring = |controller: &Controller| Recorder::footprint_for(60.0, controller);
+        // The paper's: about 1.2 KB a sample, 0.7 MB for 600.
+        assert!((1000..1400).contains(&per_sample(&paper)), "{}", per_sample(&paper));
+        assert!((600_000..840_000).contains(&ring(&paper)), "{}", ring(&paper));
+        // The 50 Hz lab cart: about 2.5 KB, 7.5 MB for 3000.
+        assert!((2000..3000).contains(&per_sample(&lab)), "{}", per_sample(&lab));
+        assert!((6_000_000..9_000_000).contains(&ring(&lab)), "{}", ring(&lab));
+        // The largest: capped at 16 MiB.
+        assert!((10_000..20_000).contains(&per_sample(&largest)), "{}", per_sample(&largest));
+        assert!(ring(&largest) <= MAX_RECORDING_BYTES && ring(&largest) > MAX_RECORDING_BYTES - per_sample(&largest));
+    }
+
+    #[test]
     fn no_span_is_no_ring() {
         let mut recorder = Recorder::new(0.0, &controller(), ConfigChange::Configure);
         step(&mut recorder, 1);

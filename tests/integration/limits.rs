@@ -30,6 +30,10 @@ async fn quotas_and_step_rates_are_refused_with_their_codes() {
             "1",
             "--session-memory-mib",
             "8",
+            // The controllers alone: the large sessions below would need up to 16 MiB
+            // of recording each on top (server/src/recorder.rs), checked on its own.
+            "--recording-seconds",
+            "0",
         ],
         None,
     );
