@@ -37,8 +37,8 @@ pub use decode::{DecodeError, decode_json};
 pub use keys::{Channel, KeyError, KeySpace, validate_session_id};
 pub use message::{
     ClusterServer, ClusterView, Command, ConfigAck, ConfigRecord, ErrorBody, ErrorCode, ErrorReply, Gains,
-    IntoInputValues, Measurement, ReferenceValue, SeqOrder, SessionInfo, SessionList, SessionListEntry, SessionStats,
-    SessionStatus, SolveStatus,
+    IntoInputValues, Measurement, ReferenceValue, SeqOrder, SessionActivity, SessionInfo, SessionList,
+    SessionListEntry, SessionStats, SessionStatus, SolveStatus,
 };
 pub use recording::{ConfigChange, ConfigEvent, LivePoint, LiveUpdate, PlantSample};
 pub use scenario::{Disturbance, MeasurementModel, Scenario, SetPointChange};

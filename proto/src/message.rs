@@ -676,6 +676,15 @@ pub struct SessionStats {
     pub solve_ns_p50: Option<u64>,
     /// 99th percentile of the solve time over the recent steps, in ns.
     pub solve_ns_p99: Option<u64>,
+    /// What the session's steps came to, by code and status.
+    #[serde(flatten)]
+    pub activity: SessionActivity,
+}
+
+/// A session's steps by outcome, in its statistics and in the session list.
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct SessionActivity {
     /// Measurements refused, by error code (codes never seen are left out).
     #[serde(default)]
     pub errors_by_code: BTreeMap<String, u64>,
@@ -710,15 +719,9 @@ pub struct SessionListEntry {
     pub steps: u64,
     /// Measurements refused.
     pub errors: u64,
-    /// Measurements refused, by error code (codes never seen are left out).
-    #[serde(default)]
-    pub errors_by_code: BTreeMap<String, u64>,
-    /// Steps answered, by solve status (statuses never seen are left out).
-    #[serde(default)]
-    pub statuses: BTreeMap<String, u64>,
-    /// Seconds since the last step was answered, if one was.
-    #[serde(default)]
-    pub last_step_age_s: Option<f64>,
+    /// What the session's steps came to, by code and status.
+    #[serde(flatten)]
+    pub activity: SessionActivity,
     /// The spectral radius of the unconstrained closed loop A − B·K_mpc, if computed.
     #[serde(default)]
     pub spectral_radius: Option<f64>,

@@ -279,7 +279,11 @@ mod tests {
         assert!((2000..3000).contains(&per_sample(&lab)), "{}", per_sample(&lab));
         assert!((6_000_000..9_000_000).contains(&ring(&lab)), "{}", ring(&lab));
         // The largest: capped at 16 MiB.
-        assert!((10_000..20_000).contains(&per_sample(&largest)), "{}", per_sample(&largest));
+        assert!(
+            (10_000..20_000).contains(&per_sample(&largest)),
+            "{}",
+            per_sample(&largest)
+        );
         assert!(ring(&largest) <= MAX_RECORDING_BYTES && ring(&largest) > MAX_RECORDING_BYTES - per_sample(&largest));
     }
 

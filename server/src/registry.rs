@@ -20,8 +20,9 @@ use std::sync::{Arc, Mutex, MutexGuard, RwLock};
 use zenoh::time::{NTP64, Timestamp};
 use zmpc_control::{ConfigError, Controller, Refusal, SessionController};
 use zmpc_proto::{
-    ClusterServer, Command, ConfigChange, ConfigRecord, ErrorCode, LivePoint, LiveUpdate, Measurement, SessionConfig,
-    SessionInfo, SessionList, SessionListEntry, SessionStats, SessionStatus, SessionTune, SolveStatus, decode_json,
+    ClusterServer, Command, ConfigChange, ConfigRecord, ErrorCode, LivePoint, LiveUpdate, Measurement, SessionActivity,
+    SessionConfig, SessionInfo, SessionList, SessionListEntry, SessionStats, SessionStatus, SessionTune, SolveStatus,
+    decode_json,
     limits::{MAX_LIVE_POINTS, MAX_PAYLOAD_BYTES},
     validate_session_id,
 };
@@ -127,16 +128,12 @@ impl HostedState {
         }
     }
 
-    fn errors_by_code(&self) -> BTreeMap<String, u64> {
-        nonzero(ErrorCode::ALL.iter().map(|code| code.as_str()), &self.errors_by_code)
-    }
-
-    fn statuses(&self) -> BTreeMap<String, u64> {
-        nonzero(SolveStatus::ALL.iter().map(|status| status.as_str()), &self.statuses)
-    }
-
-    fn last_step_age_s(&self, now_ns: u64) -> Option<f64> {
-        self.last_step_ns.map(|at| now_ns.saturating_sub(at) as f64 * 1e-9)
+    fn activity(&self, now_ns: u64) -> SessionActivity {
+        SessionActivity {
+            errors_by_code: nonzero(ErrorCode::ALL.iter().map(|code| code.as_str()), &self.errors_by_code),
+            statuses: nonzero(SolveStatus::ALL.iter().map(|status| status.as_str()), &self.statuses),
+            last_step_age_s: self.last_step_ns.map(|at| now_ns.saturating_sub(at) as f64 * 1e-9),
+        }
     }
 
     fn record_solve(&mut self, solve_ns: u64) {
@@ -169,9 +166,7 @@ impl HostedState {
             last_command: self.controller.last_command().cloned(),
             solve_ns_p50: quantile(0.5),
             solve_ns_p99: quantile(0.99),
-            errors_by_code: self.errors_by_code(),
-            statuses: self.statuses(),
-            last_step_age_s: self.last_step_age_s(unix_ns()),
+            activity: self.activity(unix_ns()),
         }
     }
 }
@@ -781,9 +776,7 @@ impl Registry {
                 Some(SessionListEntry {
                     steps: state.steps,
                     errors: state.errors,
-                    errors_by_code: state.errors_by_code(),
-                    statuses: state.statuses(),
-                    last_step_age_s: state.last_step_age_s(now_ns),
+                    activity: state.activity(now_ns),
                     spectral_radius: state.info.spectral_radius,
                     warnings: state.info.warnings.clone(),
                     owner: self.membership.owner_of(&id),
