@@ -998,6 +998,41 @@ mod tests {
     }
 
     #[tokio::test(flavor = "multi_thread")]
+    async fn a_recording_counts_in_the_memory_budget() {
+        let open = |label: &str, recording_seconds: f64| {
+            let dir = std::env::temp_dir().join(format!("zmpc-registry-{label}-{}", std::process::id()));
+            let _ = std::fs::remove_dir_all(&dir);
+            let limits = Limits {
+                session_memory_bytes: 1 << 20,
+                recording_seconds,
+                ..Limits::default()
+            };
+            let store = Arc::new(Store::open(&dir).expect("store"));
+            let membership = Arc::new(Membership::new("7e57"));
+            let registry =
+                Registry::restore(store, Arc::new(Metrics::default()), limits, membership).expect("registry");
+            (Arc::new(registry), dir)
+        };
+        let stamp = || Timestamp::new(NTP64(1), zenoh::time::TimestampId::try_from([1]).expect("id"));
+        // With 60 s recordings, one paper session (about 0.68 MB) fits in 1 MiB, a
+        // second does not.
+        let (recorded, dir) = open("budget-recorded", 60.0);
+        recorded.configure("a", b"{}", stamp()).await.expect("the first fits");
+        let refused = recorded
+            .configure("b", b"{}", stamp())
+            .await
+            .expect_err("the second does not");
+        assert_eq!(refused.code(), ErrorCode::QuotaExceeded);
+        std::fs::remove_dir_all(&dir).expect("clean up");
+        // Without, both fit.
+        let (unrecorded, dir) = open("budget-unrecorded", 0.0);
+        for id in ["a", "b"] {
+            unrecorded.configure(id, b"{}", stamp()).await.expect("fits");
+        }
+        std::fs::remove_dir_all(&dir).expect("clean up");
+    }
+
+    #[tokio::test(flavor = "multi_thread")]
     async fn the_last_writer_wins_and_tombstones_count_as_writes() {
         let (registry, dir) = registry("lww");
         assert!(registry.apply(record(with_np(12), 50, 1)).await.expect("applies"));

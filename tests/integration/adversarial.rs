@@ -544,6 +544,10 @@ async fn flooding_tenants_are_refused_and_a_clean_cart_keeps_its_forces() {
             &MAX_SESSIONS.to_string(),
             "--session-memory-mib",
             &MEMORY_MIB.to_string(),
+            // The controllers' footprints alone: a recording's bound counts in the
+            // budget too (the registry's own test), and would change the counts below.
+            "--recording-seconds",
+            "0",
         ]
         .map(String::from),
     );
