@@ -34,11 +34,12 @@ use zenoh::pubsub::{Publisher, Subscriber};
 use zenoh::query::{Query, Queryable};
 use zenoh::sample::Sample;
 use zenoh::{Session, Wait};
-use zmpc_proto::{Channel, Command, KeySpace};
+use zmpc_proto::{Channel, KeySpace};
 
 use crate::cluster::Cluster;
 use crate::error::Refused;
 use crate::metrics::Transport;
+use crate::recorder::Answer;
 use crate::registry::{self, Registry};
 
 /// Measurements a heavy session's stream worker buffers before dropping the oldest.
@@ -336,9 +337,9 @@ async fn handle_config(ctx: &Context, query: Query) {
 
 /// The bytes a step outcome is answered with: the Command, or the coded error (logged
 /// here, where it is answered).
-fn step_reply(interface: &'static str, id: &str, outcome: Result<Command, Refused>) -> Result<Vec<u8>, Vec<u8>> {
+fn step_reply(interface: &'static str, id: &str, outcome: Result<Answer, Refused>) -> Result<Vec<u8>, Vec<u8>> {
     match outcome {
-        Ok(command) => Ok(encode(&command)),
+        Ok(answer) => Ok(encode(answer.command())),
         Err(refused) => {
             refused.log(interface, id);
             Err(encode(&refused.reply()))
@@ -351,13 +352,7 @@ fn step_reply(interface: &'static str, id: &str, outcome: Result<Command, Refuse
 // and the heavy sessions' tasks.
 
 /// Answers a step query with `outcome` and records how long the server held it.
-fn answer_step_query(
-    registry: &Registry,
-    query: &Query,
-    id: &str,
-    outcome: Result<Command, Refused>,
-    arrived: Instant,
-) {
+fn answer_step_query(registry: &Registry, query: &Query, id: &str, outcome: Result<Answer, Refused>, arrived: Instant) {
     let reply = match step_reply("zenoh step", id, outcome) {
         Ok(bytes) => query.reply(query.key_expr().clone(), bytes).wait(),
         Err(bytes) => query.reply_err(bytes).wait(),
@@ -373,7 +368,7 @@ fn publish_command(
     registry: &Registry,
     publisher: &Publisher<'static>,
     id: &str,
-    outcome: Result<Command, Refused>,
+    outcome: Result<Answer, Refused>,
     arrived: Instant,
 ) {
     let bytes = step_reply("zenoh stream", id, outcome).unwrap_or_else(|error_bytes| error_bytes);

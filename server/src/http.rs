@@ -47,6 +47,7 @@ use crate::cluster::Cluster;
 use crate::dashboard::{self, DASHBOARD_HEADER, LiveViews, Presented};
 use crate::error::{Refused, ServiceError};
 use crate::metrics::{self, Transport};
+use crate::recorder::Answer;
 use crate::registry::Registry;
 
 /// How long one request may take before it is answered 408.
@@ -246,7 +247,7 @@ async fn step_session(
     State(state): State<AppState>,
     Path(id): Path<String>,
     Body(payload): Body,
-) -> Result<Json<Command>, Refused> {
+) -> Result<Json<Answer>, Refused> {
     let registry = state.cluster.registry();
     let membership = registry.membership();
     if !membership.owns(&id) {

@@ -38,7 +38,69 @@ fn worst_step_bytes(controller: &Controller) -> usize {
     let measurement = f64s(2 * n + config.np * p + m);
     let rows = controller.qp().n_constraints();
     let command = f64s(2 * m + config.nc * m + n) + 2 * rows * std::mem::size_of::<u32>() + 64;
-    std::mem::size_of::<RecordedStep>() + 16 + measurement + command + std::mem::size_of::<usize>()
+    std::mem::size_of::<Logged>() + 16 + measurement + command + std::mem::size_of::<usize>()
+}
+
+/// One answered sample as the ring holds it, shared with the reply that sends its
+/// Command, so that recording a step copies nothing.
+#[derive(Debug)]
+pub struct Logged {
+    measurement: Measurement,
+    received_ns: u64,
+    command: Command,
+    sent_ns: u64,
+}
+
+impl Logged {
+    /// The Measurement answered.
+    pub fn measurement(&self) -> &Measurement {
+        &self.measurement
+    }
+
+    /// When it arrived, in Unix ns.
+    pub fn received_ns(&self) -> u64 {
+        self.received_ns
+    }
+
+    /// The Command sent.
+    pub fn command(&self) -> &Command {
+        &self.command
+    }
+
+    fn to_recorded(&self) -> RecordedStep {
+        RecordedStep {
+            measurement: self.measurement.clone(),
+            received_ns: self.received_ns,
+            command: Some(self.command.clone()),
+            sent_ns: self.sent_ns,
+        }
+    }
+}
+
+/// The Command a step answers with: shared with the session's recording, or its own
+/// when the step is not recorded (a repeated seq, or no recording).
+#[derive(Debug, Clone)]
+pub enum Answer {
+    /// In the ring.
+    Logged(Arc<Logged>),
+    /// Not recorded.
+    Alone(Command),
+}
+
+impl Answer {
+    /// The Command.
+    pub fn command(&self) -> &Command {
+        match self {
+            Answer::Logged(logged) => &logged.command,
+            Answer::Alone(command) => command,
+        }
+    }
+}
+
+impl serde::Serialize for Answer {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        self.command().serialize(serializer)
+    }
 }
 
 /// A session's ring.
@@ -51,7 +113,7 @@ pub struct Recorder {
     /// The worst-case bytes of one sample.
     step_bytes: usize,
     /// The samples, oldest first.
-    steps: VecDeque<Arc<RecordedStep>>,
+    steps: VecDeque<Arc<Logged>>,
     /// How many samples were ever pushed: the index the next one takes.
     pushed: u64,
     /// The configuration changes, oldest first; the first is in effect at the oldest
@@ -120,10 +182,10 @@ impl Recorder {
         self.configs.back().map(|change| &change.message.config)
     }
 
-    /// Logs an answered sample.
-    pub fn push(&mut self, measurement: Measurement, received_ns: u64, command: Command, sent_ns: u64) {
+    /// Logs an answered sample; returns its Command, shared with the ring.
+    pub fn push(&mut self, measurement: Measurement, received_ns: u64, command: Command, sent_ns: u64) -> Answer {
         if self.capacity == 0 {
-            return;
+            return Answer::Alone(command);
         }
         if self.steps.len() == self.capacity {
             self.steps.pop_front();
@@ -136,13 +198,15 @@ impl Recorder {
             Some(change) => received_ns.max(change.at_ns),
             None => received_ns,
         };
-        self.steps.push_back(Arc::new(RecordedStep {
+        let logged = Arc::new(Logged {
             measurement,
             received_ns,
-            command: Some(command),
+            command,
             sent_ns,
-        }));
+        });
+        self.steps.push_back(Arc::clone(&logged));
         self.pushed += 1;
+        Answer::Logged(logged)
     }
 
     /// Drops the changes older than the oldest sample, but the one in effect at it.
@@ -157,7 +221,7 @@ impl Recorder {
 
     /// The samples from index `from` on (indices count every sample ever pushed), at
     /// most `most` of them, evenly spread; and the index after the newest.
-    pub fn since(&self, from: u64, most: usize) -> (Vec<Arc<RecordedStep>>, u64) {
+    pub fn since(&self, from: u64, most: usize) -> (Vec<Arc<Logged>>, u64) {
         let oldest = self.pushed - self.steps.len() as u64;
         let skip = usize::try_from(from.saturating_sub(oldest)).unwrap_or(usize::MAX);
         let fresh = self.steps.len().saturating_sub(skip);
@@ -189,7 +253,7 @@ impl Recorder {
 /// A ring's contents at one moment.
 #[derive(Debug)]
 pub struct Snapshot {
-    steps: Vec<Arc<RecordedStep>>,
+    steps: Vec<Arc<Logged>>,
     configs: Vec<Stamped<ConfigEvent>>,
     config: Option<SessionConfig>,
 }
@@ -211,7 +275,7 @@ impl Snapshot {
         }
         Recording {
             configs,
-            steps: self.steps.iter().map(|step| (**step).clone()).collect(),
+            steps: self.steps.iter().map(|step| step.to_recorded()).collect(),
             ..Recording::default()
         }
     }

@@ -34,7 +34,7 @@ use crate::error::{Refused, ServiceError};
 use crate::limits::{Limits, RateClock, StepRate};
 use crate::membership::{Membership, owner_among};
 use crate::metrics::{Metrics, Transport};
-use crate::recorder::{Recorder, unix_ns};
+use crate::recorder::{Answer, Recorder, unix_ns};
 use crate::store::{Store, StoredRecord};
 
 /// How many recent solve times each session keeps for its p50/p99.
@@ -812,13 +812,13 @@ impl Registry {
         found: Result<Arc<Hosted>, ServiceError>,
         payload: &[u8],
         transport: Transport,
-    ) -> Result<Command, Refused> {
+    ) -> Result<Answer, Refused> {
         let hosted = found.map_err(|error| self.refused(None, error))?;
         self.step_payload(&hosted, payload, transport)
     }
 
     /// Decodes a Measurement payload and steps `hosted`.
-    fn step_payload(&self, hosted: &Hosted, payload: &[u8], transport: Transport) -> Result<Command, Refused> {
+    fn step_payload(&self, hosted: &Hosted, payload: &[u8], transport: Transport) -> Result<Answer, Refused> {
         let received_ns = unix_ns();
         let measurement: Measurement = match decode_json(payload, MAX_PAYLOAD_BYTES) {
             Ok(measurement) => measurement,
@@ -843,7 +843,7 @@ impl Registry {
         id: &str,
         payload: Vec<u8>,
         transport: Transport,
-    ) -> Result<Command, Refused> {
+    ) -> Result<Answer, Refused> {
         let hosted = match registry.hosted(id) {
             Ok(hosted) if hosted.is_heavy() => hosted,
             found => return registry.step_found(found, &payload, transport),
@@ -870,7 +870,7 @@ impl Registry {
         measurement: Measurement,
         received_ns: u64,
         transport: Transport,
-    ) -> Result<Command, ServiceError> {
+    ) -> Result<Answer, ServiceError> {
         if let Err(over) = hosted.step_rate.admit(self.clock.now_ns()) {
             let error = ServiceError::RateLimited {
                 per_second: hosted.step_rate.per_second().unwrap_or(f64::INFINITY),
@@ -883,7 +883,7 @@ impl Registry {
         let mut state = hosted.lock()?;
         let command = match state.controller.answer(&measurement) {
             // A repeated seq: the same Command again, nothing solved, nothing counted.
-            Ok(answer) if answer.replayed => return Ok(self.signed(answer.command)),
+            Ok(answer) if answer.replayed => return Ok(Answer::Alone(self.signed(answer.command))),
             Ok(answer) => self.signed(answer.command),
             Err(refusal) => {
                 let error = match refusal {
@@ -902,10 +902,10 @@ impl Registry {
         }
         let sent_ns = unix_ns();
         state.last_step_ns = Some(sent_ns);
-        state.recorder.push(measurement, received_ns, command.clone(), sent_ns);
+        let answer = state.recorder.push(measurement, received_ns, command, sent_ns);
         drop(state);
         self.metrics.record_step(transport, solve_ns);
-        Ok(command)
+        Ok(answer)
     }
 
     /// The recording of session `id`: its last samples and the configuration changes
@@ -928,9 +928,8 @@ impl Registry {
         };
         let points = samples
             .iter()
-            .filter_map(|step| {
-                let command = step.command.as_ref()?;
-                let measurement = &step.measurement;
+            .map(|step| {
+                let (command, measurement) = (step.command(), step.measurement());
                 let x = command
                     .state_estimate
                     .clone()
@@ -938,9 +937,9 @@ impl Registry {
                 let y = (0..c.nrows())
                     .map(|i| (0..c.ncols().min(x.len())).map(|j| c[(i, j)] * x[j]).sum())
                     .collect();
-                Some(LivePoint {
+                LivePoint {
                     seq: measurement.seq,
-                    at_ms: step.received_ns as f64 * 1e-6,
+                    at_ms: step.received_ns() as f64 * 1e-6,
                     y,
                     r: measurement.reference.leading(c.nrows()).to_vec(),
                     x,
@@ -948,7 +947,7 @@ impl Registry {
                     du: command.du.clone(),
                     solve_us: command.solve_ns as f64 * 1e-3,
                     status: command.status,
-                })
+                }
             })
             .collect();
         let update = LiveUpdate {
