@@ -117,7 +117,8 @@ pub struct Recorder {
     /// How many samples were ever pushed: the index the next one takes.
     pushed: u64,
     /// The configuration changes, oldest first; the first is in effect at the oldest
-    /// sample.
+    /// sample. Never empty: a ring starts with its session's change, and pruning keeps
+    /// at least one.
     configs: VecDeque<Stamped<ConfigEvent>>,
 }
 
@@ -175,11 +176,6 @@ impl Recorder {
             at_ns: unix_ns(),
             message: ConfigEvent { change, config },
         });
-    }
-
-    /// The configuration in effect now.
-    fn current_config(&self) -> Option<&SessionConfig> {
-        self.configs.back().map(|change| &change.message.config)
     }
 
     /// Logs an answered sample; returns its Command, shared with the ring.
@@ -245,7 +241,6 @@ impl Recorder {
         Snapshot {
             steps: self.steps.iter().cloned().collect(),
             configs: self.configs.iter().cloned().collect(),
-            config: self.current_config().cloned(),
         }
     }
 }
@@ -255,26 +250,13 @@ impl Recorder {
 pub struct Snapshot {
     steps: Vec<Arc<Logged>>,
     configs: Vec<Stamped<ConfigEvent>>,
-    config: Option<SessionConfig>,
 }
 
 impl Snapshot {
     /// The session's recording.
     pub fn recording(self) -> Recording {
-        let mut configs = self.configs;
-        if configs.is_empty()
-            && let Some(config) = self.config
-        {
-            configs.push(Stamped {
-                at_ns: 0,
-                message: ConfigEvent {
-                    change: ConfigChange::Configure,
-                    config,
-                },
-            });
-        }
         Recording {
-            configs,
+            configs: self.configs,
             steps: self.steps.iter().map(|step| step.to_recorded()).collect(),
             ..Recording::default()
         }
