@@ -68,24 +68,16 @@ for round in $(seq "$rounds"); do
 import json, sys
 work, round_, open_ = sys.argv[1], sys.argv[2], int(sys.argv[3])
 run = json.load(open(f"{work}/run-{round_}.json"))["server"]
-def histogram(path):
-    values = {}
-    for line in open(path):
-        name, value = line.rsplit(" ", 1)
-        values[name] = float(value)
-    return values
-before, after = histogram(f"{work}/before-{round_}.txt"), histogram(f"{work}/after-{round_}.txt")
-delta = {name: after[name] - before.get(name, 0.0) for name in after}
-count = delta["zmpc_step_handling_seconds_count"]
-mean_us = 1e6 * delta["zmpc_step_handling_seconds_sum"] / max(count, 1)
-under_50 = delta['zmpc_step_handling_seconds_bucket{le="5e-05"}']
+sys.path.insert(0, "scripts")
+from handling import handling
+mean_us, over_50 = handling(f"{work}/before-{round_}.txt", f"{work}/after-{round_}.txt")
 try:
     events = int(open(f"{work}/events-{round_}.txt").read().split()[0])
 except (FileNotFoundError, IndexError):
     events = 0
 rt = run["round_trip_us"]
 print(f"| {round_} | {open_} | {rt['p50']:.0f} | {rt['p99']:.0f} | {run['deadline_misses']} / {run['sent']} "
-      f"| {run['server_cpu_percent']:.1f} | {mean_us:.1f} | {100 * (count - under_50) / max(count, 1):.2f} % | {events} |")
+      f"| {run['server_cpu_percent']:.1f} | {mean_us:.1f} | {over_50:.2f} % | {events} |")
 PY
 done
 cat "$work/rounds.md"

@@ -45,13 +45,9 @@ for round in $(seq "$rounds"); do
 import json, sys
 work, round_, span = sys.argv[1], sys.argv[2], int(sys.argv[3])
 run = json.load(open(f"{work}/run.json"))["server"]
-def histogram(path):
-    return {name: float(value) for name, value in (line.rsplit(" ", 1) for line in open(path))}
-before, after = histogram(f"{work}/before.txt"), histogram(f"{work}/after.txt")
-delta = {name: after[name] - before.get(name, 0.0) for name in after}
-count = delta["zmpc_step_handling_seconds_count"]
-mean_us = 1e6 * delta["zmpc_step_handling_seconds_sum"] / max(count, 1)
-over = 100 * (count - delta['zmpc_step_handling_seconds_bucket{le="5e-05"}']) / max(count, 1)
+sys.path.insert(0, "scripts")
+from handling import handling
+mean_us, over = handling(f"{work}/before.txt", f"{work}/after.txt")
 rt = run["round_trip_us"]
 label = "off" if span == 0 else f"{span} s"
 print(f"| {round_} | {label} | {rt['p50']:.0f} | {rt['p99']:.0f} | {run['deadline_misses']} / {run['sent']} "
