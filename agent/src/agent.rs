@@ -250,46 +250,39 @@ fn catch_up(plant: &mut Plant, u: &[f64], since: &mut Instant, until: Instant, t
     *since = (*since).max(until);
 }
 
-/// The run's recording at the edge, when one is asked for: each message logged at the
-/// edge's clock when it was sent or received.
-struct EdgeRecorder {
-    path: PathBuf,
-    writer: Option<McapWriter<std::io::BufWriter<std::fs::File>>>,
-}
+/// The file an edge recording goes to.
+type EdgeWriter = McapWriter<std::io::BufWriter<std::fs::File>>;
+
+/// The run's recording at the edge, when one is asked for (its file and writer): each
+/// message logged at the edge's clock when it was sent or received.
+struct EdgeRecorder(Option<(PathBuf, EdgeWriter)>);
 
 impl EdgeRecorder {
     fn open(path: Option<&PathBuf>) -> Result<Self, AgentError> {
-        let Some(path) = path else {
-            return Ok(Self {
-                path: PathBuf::new(),
-                writer: None,
-            });
-        };
-        let file = std::fs::File::create(path).map_err(|error| record_error(path, &error))?;
-        let writer = McapWriter::new(std::io::BufWriter::new(file)).map_err(|error| record_error(path, &error))?;
-        Ok(Self {
-            path: path.clone(),
-            writer: Some(writer),
-        })
+        let recording = path
+            .map(|path| {
+                let file = std::fs::File::create(path).map_err(|error| record_error(path, &error))?;
+                let writer =
+                    McapWriter::new(std::io::BufWriter::new(file)).map_err(|error| record_error(path, &error))?;
+                Ok::<_, AgentError>((path.clone(), writer))
+            })
+            .transpose()?;
+        Ok(Self(recording))
     }
 
     /// Logs with `write`, if recording.
     fn log(
         &mut self,
-        write: impl FnOnce(
-            &mut McapWriter<std::io::BufWriter<std::fs::File>>,
-            u64,
-        ) -> Result<(), zmpc_recording::RecordingError>,
+        write: impl FnOnce(&mut EdgeWriter, u64) -> Result<(), zmpc_recording::RecordingError>,
     ) -> Result<(), AgentError> {
-        match &mut self.writer {
-            Some(writer) => write(writer, unix_ns()).map_err(|error| record_error(&self.path, &error)),
+        match &mut self.0 {
+            Some((path, writer)) => write(writer, unix_ns()).map_err(|error| record_error(path, &error)),
             None => Ok(()),
         }
     }
 
     fn finish(self) -> Result<(), AgentError> {
-        let Self { path, writer } = self;
-        let Some(writer) = writer else {
+        let Some((path, writer)) = self.0 else {
             return Ok(());
         };
         let out = writer.finish().map_err(|error| record_error(&path, &error))?;
