@@ -647,6 +647,13 @@ impl Controller {
         }
 
         let solution = self.qp.solve(&work.g, &work.b, &mut work.delta_u);
+        // Inputs that are finite but huge (a state of 1e300) overflow g, and the solver's
+        // ΔU with them; projecting such a ΔU onto the bounds would hide the overflow
+        // behind a bound-hugging force, so the step is refused before anything is derived.
+        if !(solution.violation.is_finite() && work.delta_u.iter().all(|value| value.is_finite())) {
+            self.qp.discard_last_solve();
+            return Err(StepError::NonFiniteResult);
+        }
         let (moves_solved, slacks) = work.delta_u.split_at(moves);
 
         // J of eq. (16) at the returned ΔU: ‖Rs − F·x_aug − Φ·ΔU‖²_Q̄ + ‖ΔU‖²_R̄.
@@ -668,14 +675,16 @@ impl Controller {
             tracking + effort
         } else {
             // Expanded: ‖e‖²_Q̄ + gᵀΔU + ΔUᵀ(ΦᵀQ̄Φ + R̄)ΔU with e = Rs − F·x_aug. J is a
-            // sum of squares; the clamp only removes rounding below zero.
+            // sum of squares; the clamp only removes rounding below zero, and keeps a NaN
+            // (from terms that overflowed) for the check below, where `max` would drop it.
             let terms = &self.set_point;
             let set_point_terms = (1..p).fold(set_point_error(terms, set_points, &work.x_aug, 0), |sum, output| {
                 sum + set_point_error(terms, set_points, &work.x_aug, output)
             });
             let error_squared = set_point_terms + quadratic_form(&terms.FtQF, &work.x_aug);
-            (error_squared + dot(&work.g[..moves], moves_solved) + quadratic_form(&terms.hessian, moves_solved))
-                .max(0.0)
+            let expanded =
+                error_squared + dot(&work.g[..moves], moves_solved) + quadratic_form(&terms.hessian, moves_solved);
+            if expanded < 0.0 { 0.0 } else { expanded }
         };
         // The soft bounds' price, ρ₁·ε + ρ₂·ε² each, and the largest slack.
         let (cost, slack) = if self.n_soft == 0 {
@@ -699,8 +708,7 @@ impl Controller {
             self.u_bounds.as_deref(),
             self.du_bounds.as_deref(),
         );
-        if !(cost.is_finite() && slack.is_none_or(f64::is_finite) && work.u_plan.iter().all(|value| value.is_finite()))
-        {
+        if !(cost.is_finite() && work.u_plan.iter().all(|value| value.is_finite())) {
             self.qp.discard_last_solve();
             return Err(StepError::NonFiniteResult);
         }

@@ -52,6 +52,8 @@ fn all_finite(command: &Command) -> bool {
         .chain(&command.u)
         .chain(&command.du)
         .chain(&command.u_plan)
+        .chain(command.state_estimate.iter().flatten())
+        .chain(&command.slack)
         .all(|value| value.is_finite())
 }
 
@@ -147,5 +149,25 @@ proptest! {
                 }
             }
         }
+    }
+}
+
+/// Found by CI's property run: a finite state of −1e300 with a set-point near 1e305
+/// overflows g and the solver's ΔU to ±∞. Clamped to the bounds that ΔU once left as a
+/// force of −10 N with a violation of ∞; the step refuses it, and the controller keeps its
+/// memory.
+#[test]
+fn an_overflowing_solve_is_refused_not_clamped_to_a_bound() {
+    for mut controller in controllers() {
+        let solver = format!("{:?}", controller.config().solver.kind);
+        let result = controller
+            .step(
+                &[0.0, 0.0, -1e300, -1e300],
+                Reference::SetPoint(8.769284613924752e304),
+                None,
+            )
+            .map(|output| (output.u.to_vec(), output.violation));
+        assert_eq!(result, Err(zmpc_control::StepError::NonFiniteResult), "{solver}");
+        assert_eq!(controller.previous_u(), &[0.0], "{solver}");
     }
 }
