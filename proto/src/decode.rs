@@ -32,6 +32,12 @@ pub fn decode_json<T: DeserializeOwned>(bytes: &[u8], limit: usize) -> Result<T,
             limit,
         });
     }
+    // The path is tracked only for a payload that fails: tracking it costs half again
+    // the decode of every valid one (docs/benchmarks.md), and a failing payload decodes
+    // the same way twice.
+    if let Ok(value) = serde_json::from_slice(bytes) {
+        return Ok(value);
+    }
     let mut deserializer = serde_json::Deserializer::from_slice(bytes);
     let value: T = serde_path_to_error::deserialize(&mut deserializer).map_err(|error| DecodeError::Invalid {
         path: error.path().to_string(),
