@@ -49,6 +49,10 @@ fn score(server: &str, session: &str) -> u64 {
 
 /// The owner of `session` among `servers`: the highest score, ties to the lower id.
 pub fn owner_among<'a>(servers: &'a [String], session: &str) -> Option<&'a str> {
+    // A server alone owns every session, and every step asks: no hashing for it.
+    if let [alone] = servers {
+        return Some(alone);
+    }
     servers
         .iter()
         .map(|server| (score(server, session), std::cmp::Reverse(server.as_str())))
