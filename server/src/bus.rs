@@ -353,11 +353,13 @@ fn step_reply(interface: &'static str, id: &str, outcome: Result<Answer, Refused
 
 /// Answers a step query with `outcome` and records how long the server held it.
 fn answer_step_query(registry: &Registry, query: &Query, id: &str, outcome: Result<Answer, Refused>, arrived: Instant) {
-    let reply = match step_reply("zenoh step", id, outcome) {
+    let reply = step_reply("zenoh step", id, outcome);
+    let sending = Instant::now();
+    let reply = match reply {
         Ok(bytes) => query.reply(query.key_expr().clone(), bytes).wait(),
         Err(bytes) => query.reply_err(bytes).wait(),
     };
-    registry.metrics().record_handling(arrived.elapsed());
+    registry.metrics().record_handling(arrived.elapsed(), sending.elapsed());
     if let Err(error) = reply {
         tracing::debug!(%error, session = %id, "could not send a step reply");
     }
@@ -372,8 +374,9 @@ fn publish_command(
     arrived: Instant,
 ) {
     let bytes = step_reply("zenoh stream", id, outcome).unwrap_or_else(|error_bytes| error_bytes);
+    let sending = Instant::now();
     let sent = publisher.put(bytes).wait();
-    registry.metrics().record_handling(arrived.elapsed());
+    registry.metrics().record_handling(arrived.elapsed(), sending.elapsed());
     if let Err(error) = sent {
         tracing::debug!(%error, session = %id, "could not publish a command");
     }

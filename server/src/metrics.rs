@@ -102,6 +102,8 @@ pub struct Metrics {
     /// Zenoh step handling times: from the message's arrival in the server's callback
     /// to its reply handed to zenoh (decode, step, encode, send).
     handling: Histogram,
+    /// The send within it: zenoh's reply or put of the encoded Command.
+    sending: Histogram,
     /// Sessions currently configured.
     sessions: AtomicU64,
     /// The bytes they hold by estimate, as the memory budget counts them.
@@ -115,10 +117,12 @@ impl Metrics {
         self.solve.record(solve_ns);
     }
 
-    /// Records how long the server held one zenoh step, arrival to reply sent.
-    pub fn record_handling(&self, handling: std::time::Duration) {
-        self.handling
-            .record(u64::try_from(handling.as_nanos()).unwrap_or(u64::MAX));
+    /// Records how long the server held one zenoh step, arrival to reply sent, and how
+    /// much of it was zenoh's sending of the reply.
+    pub fn record_handling(&self, handling: std::time::Duration, sending: std::time::Duration) {
+        let ns = |duration: std::time::Duration| u64::try_from(duration.as_nanos()).unwrap_or(u64::MAX);
+        self.handling.record(ns(handling));
+        self.sending.record(ns(sending));
     }
 
     /// Counts one error reply.
@@ -172,6 +176,11 @@ impl Collector for Metrics {
             "zmpc_step_handling_seconds",
             "Time the server holds one zenoh step, from its arrival in the callback to its reply handed to zenoh.",
         )?;
+        self.sending.encode(
+            &mut encoder,
+            "zmpc_step_send_seconds",
+            "Time of zenoh's reply or put of a step's Command, the last part of its handling.",
+        )?;
         encoder
             .encode_descriptor("zmpc_sessions", "Sessions configured.", None, MetricType::Gauge)?
             .encode_gauge(&(load(&self.sessions) as i64))?;
@@ -205,10 +214,16 @@ mod tests {
         assert!(text.contains("zmpc_solve_seconds_count 2\n"));
         assert!(text.contains("zmpc_sessions 2\n"));
         assert!(text.contains("zmpc_session_memory_bytes 40000\n"), "{text}");
-        metrics.record_handling(std::time::Duration::from_micros(30));
+        metrics.record_handling(
+            std::time::Duration::from_micros(30),
+            std::time::Duration::from_micros(12),
+        );
         let text = metrics.render();
         assert!(text.contains("zmpc_step_handling_seconds_bucket{le=\"2e-05\"} 0\n"));
         assert!(text.contains("zmpc_step_handling_seconds_bucket{le=\"5e-05\"} 1\n"));
         assert!(text.contains("zmpc_step_handling_seconds_sum 0.00003\n"), "{text}");
+        assert!(text.contains("zmpc_step_send_seconds_bucket{le=\"1e-05\"} 0\n"));
+        assert!(text.contains("zmpc_step_send_seconds_bucket{le=\"2e-05\"} 1\n"));
+        assert!(text.contains("zmpc_step_send_seconds_sum 0.000012\n"), "{text}");
     }
 }
