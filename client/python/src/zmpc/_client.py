@@ -5,9 +5,10 @@ from __future__ import annotations
 import collections
 import json
 import os
+import queue
 import threading
 import time
-from typing import Any, Callable, Deque, Dict, Iterable, List, Optional, Sequence, Union
+from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence, Tuple, Union
 
 import zenoh
 
@@ -36,6 +37,10 @@ def _check(state: Optional[Sequence[float]], reference: Optional[Reference], mea
         raise TypeError("give either state (the full state) or measured (for a session with an estimator)")
 
 
+# One encoder for every message: `json.dumps` with options builds a new one per call.
+_ENCODER = json.JSONEncoder(allow_nan=False, separators=(",", ":"))
+
+
 def _measurement(
     seq: int,
     state: Optional[Sequence[float]],
@@ -55,7 +60,16 @@ def _measurement(
         message["u_applied"] = _numbers(u_applied)
     if t is not None:
         message["t"] = float(t)
-    return json.dumps(message, allow_nan=False).encode()
+    return _ENCODER.encode(message).encode()
+
+
+def _decode_command(payload: bytes) -> Union[Command, ZmpcError]:
+    """A Command, or the coded error a server published instead."""
+    try:
+        value = json.loads(payload)
+        return ZmpcError.from_payload(payload) if "error" in value else Command.from_dict(value)
+    except (ValueError, KeyError, TypeError):
+        return ZmpcError("bad_reply", "undecodable command")
 
 
 class Client:
@@ -109,6 +123,10 @@ class Client:
         self.timeout = float(timeout)
         self._session = zenoh.open(config)
         self._last_seq: Dict[str, int] = {}
+        # A declared querier per (step key, timeout): a get through one skips the key's
+        # resolution that every `session.get` repeats (docs/benchmarks.md).
+        self._queriers: "collections.OrderedDict[Tuple[str, float], zenoh.Querier]" = collections.OrderedDict()
+        self._queriers_lock = threading.Lock()
 
     def __enter__(self) -> "Client":
         return self
@@ -118,16 +136,41 @@ class Client:
 
     def close(self) -> None:
         """Closes the zenoh session."""
+        with self._queriers_lock:
+            for querier in self._queriers.values():
+                querier.undeclare()
+            self._queriers.clear()
         self._session.close()
 
     def _key(self, session_id: str, channel: str) -> str:
         return f"{self.prefix}/session/{session_id}/{channel}"
 
-    def _query(self, key: str, payload: Optional[bytes], timeout: Optional[float]) -> Any:
+    # Steps of this many (session, timeout) pairs keep their querier; more, the least
+    # recently used is undeclared.
+    _QUERIERS = 64
+
+    def _querier(self, key: str, seconds: float) -> "zenoh.Querier":
+        with self._queriers_lock:
+            querier = self._queriers.get((key, seconds))
+            if querier is not None:
+                self._queriers.move_to_end((key, seconds))
+                return querier
+            querier = self._session.declare_querier(
+                key, timeout=seconds, consolidation=zenoh.ConsolidationMode.NONE
+            )
+            self._queriers[(key, seconds)] = querier
+            if len(self._queriers) > self._QUERIERS:
+                self._queriers.popitem(last=False)[1].undeclare()
+            return querier
+
+    def _query(self, key: str, payload: Optional[bytes], timeout: Optional[float], repeated: bool = False) -> Any:
         seconds = self.timeout if timeout is None else float(timeout)
-        replies = self._session.get(
-            key, payload=payload, timeout=seconds, consolidation=zenoh.ConsolidationMode.NONE
-        )
+        if repeated:
+            replies = self._querier(key, seconds).get(payload=payload)
+        else:
+            replies = self._session.get(
+                key, payload=payload, timeout=seconds, consolidation=zenoh.ConsolidationMode.NONE
+            )
         for reply in replies:
             if reply.ok is not None:
                 return json.loads(reply.ok.payload.to_bytes())
@@ -141,7 +184,7 @@ class Client:
         """Creates or replaces a session. Every field of ``config`` is optional (the
         paper's defaults). Returns the SessionInfo: the full config, the gains, the
         closed-loop spectral radius and warnings."""
-        payload = json.dumps(config, allow_nan=False).encode()
+        payload = _ENCODER.encode(config).encode()
         info = SessionInfo.from_dict(self._query(self._key(session_id, "config"), payload, timeout))
         self._last_seq.pop(session_id, None)
         return info
@@ -152,7 +195,7 @@ class Client:
         The controller keeps its memory (x(k-1), u(k-1), the seq), so seq numbering goes
         on. Returns the new SessionInfo, with the gains recomputed. A tune naming
         ``plant``, ``ts``, ``np`` or ``nc`` raises ZmpcError ``bad_config``."""
-        payload = json.dumps(partial, allow_nan=False).encode()
+        payload = _ENCODER.encode(partial).encode()
         return SessionInfo.from_dict(self._query(self._key(session_id, "tune"), payload, timeout))
 
     def get_config(self, session_id: str, timeout: Optional[float] = None) -> Dict[str, Any]:
@@ -186,7 +229,7 @@ class Client:
         """
         _check(state, reference, measured)
         payload = _measurement(self._next_seq(session_id, seq), state, reference, u_applied, t, measured)
-        return Command.from_dict(self._query(self._key(session_id, "step"), payload, timeout))
+        return Command.from_dict(self._query(self._key(session_id, "step"), payload, timeout, repeated=True))
 
     def stream(self, session_id: str, callback: Optional[Callable[[Union[Command, ZmpcError]], None]] = None) -> "Stream":
         """The streaming path of a session: publish Measurements with :meth:`Stream.send`,
@@ -206,14 +249,22 @@ class Stream:
         self._client = client
         self._session_id = session_id
         self._callback = callback
-        self._replies: Deque[Union[Command, ZmpcError]] = collections.deque(maxlen=self._QUEUE_LIMIT)
-        self._ready = threading.Condition()
+        # The payloads of Commands not yet received, decoded by `recv`.
+        self._replies: "queue.SimpleQueue[bytes]" = queue.SimpleQueue()
         session = client._session
         # Not express, as in the Rust client and for the server's Commands: zenoh batches
         # only under back-pressure, so a lone Measurement still leaves at once
         # (docs/benchmarks.md).
         self._publisher = session.declare_publisher(client._key(session_id, "measurement"))
-        self._subscriber = session.declare_subscriber(client._key(session_id, "command"), self._on_sample)
+        key = client._key(session_id, "command")
+        if callback is None:
+            # On zenoh's receive thread itself, not a Python thread it hands samples to:
+            # one thread wake-up fewer per Command, as with zenoh's own channels. It
+            # only queues the bytes.
+            handler = zenoh.handlers.Callback(self._on_payload, indirect=False)
+            self._subscriber = session.declare_subscriber(key, handler)
+        else:
+            self._subscriber = session.declare_subscriber(key, self._on_sample)
 
     def __enter__(self) -> "Stream":
         return self
@@ -221,21 +272,18 @@ class Stream:
     def __exit__(self, *_exc: Any) -> None:
         self.close()
 
+    def _on_payload(self, sample: "zenoh.Sample") -> None:
+        replies = self._replies
+        replies.put(sample.payload.to_bytes())
+        if replies.qsize() > self._QUEUE_LIMIT:
+            try:
+                replies.get_nowait()  # the oldest
+            except queue.Empty:
+                pass
+
     def _on_sample(self, sample: "zenoh.Sample") -> None:
-        # Runs on a zenoh thread: decode, hand over, return.
-        try:
-            value = json.loads(sample.payload.to_bytes())
-            reply: Union[Command, ZmpcError] = (
-                ZmpcError.from_payload(sample.payload.to_bytes()) if "error" in value else Command.from_dict(value)
-            )
-        except (ValueError, KeyError, TypeError):
-            reply = ZmpcError("bad_reply", "undecodable command")
-        if self._callback is not None:
-            self._callback(reply)
-            return
-        with self._ready:
-            self._replies.append(reply)  # the deque drops the oldest when full
-            self._ready.notify()
+        # Runs on a thread zenoh starts: decode, hand over, return.
+        self._callback(_decode_command(sample.payload.to_bytes()))
 
     def send(
         self,
@@ -262,19 +310,17 @@ class Stream:
         seconds = self._client.timeout if timeout is None else float(timeout)
         deadline = time.monotonic() + seconds
         expected = self._client._last_seq.get(self._session_id)
-        with self._ready:
-            while True:
-                while self._replies:
-                    reply = self._replies.popleft()
-                    seq = reply.seq if isinstance(reply, (Command, ZmpcError)) else None
-                    if expected is not None and seq is not None and seq < expected:
-                        continue
-                    if isinstance(reply, ZmpcError):
-                        raise reply
-                    return reply
-                remaining = deadline - time.monotonic()
-                if remaining <= 0 or not self._ready.wait(remaining):
-                    raise ZmpcTimeout(f"no command for session {self._session_id} within {seconds} s")
+        while True:
+            try:
+                payload = self._replies.get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                raise ZmpcTimeout(f"no command for session {self._session_id} within {seconds} s") from None
+            reply = _decode_command(payload)
+            if expected is not None and reply.seq is not None and reply.seq < expected:
+                continue
+            if isinstance(reply, ZmpcError):
+                raise reply
+            return reply
 
     def close(self) -> None:
         """Undeclares the publisher and the subscriber."""

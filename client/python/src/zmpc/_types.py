@@ -48,7 +48,10 @@ class Command:
 
     @classmethod
     def from_dict(cls, raw: Dict[str, Any]) -> "Command":
-        return cls(
+        # One Command per step: its fields are set at once, where the frozen dataclass's
+        # __init__ sets them one by one through object.__setattr__ (half the time).
+        command = object.__new__(cls)
+        command.__dict__.update(
             seq=int(raw["seq"]),
             u=numbers(raw["u"]),
             du=numbers(raw["du"]),
@@ -64,6 +67,7 @@ class Command:
             slack=float(raw["slack"]) if "slack" in raw else None,
             server=str(raw["server"]) if "server" in raw else None,
         )
+        return command
 
 
 @dataclass(frozen=True)
