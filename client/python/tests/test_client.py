@@ -86,6 +86,53 @@ def test_stream_delivers_to_a_callback(server):
     assert isinstance(received[0], Command) and received[0].seq == seq
 
 
+def test_recv_returns_the_newest_command_of_those_queued(server):
+    with Client(server.endpoint) as client:
+        client.configure("py-queued", {})
+        with client.stream("py-queued") as stream:
+            for _ in range(10):
+                last = stream.send([0.0, 0.0, 0.01, 0.0], 0.0)
+            # Let every Command arrive before receiving: the older ones wait in the queue.
+            deadline = time.monotonic() + 5
+            while stream._replies.qsize() < 10 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert stream._replies.qsize() == 10
+            assert stream.recv(timeout=5).seq == last == 10
+            with pytest.raises(ZmpcTimeout):
+                stream.recv(timeout=0.2)
+
+
+def test_a_non_finite_number_is_refused_before_anything_is_sent(server):
+    with Client(server.endpoint) as client:
+        client.configure("py-nan", {})
+        refused = (([0.0, float("nan"), 0.0, 0.0], 0.0), ([0.0] * 4, float("inf")),
+                   ([0.0] * 4, [[0.0]] * 19 + [[float("-inf")]]))
+        for seq, (state, reference) in enumerate(refused, start=5):
+            with pytest.raises(ValueError, match="not finite"):
+                client.step("py-nan", state, reference, seq=seq)
+        with client.stream("py-nan") as stream:
+            with pytest.raises(ValueError, match="not finite"):
+                stream.send([0.0] * 4, 0.0, seq=8, u_applied=float("nan"))
+            with pytest.raises(ZmpcTimeout):
+                stream.recv(timeout=0.3)
+        # Nothing reached the server: had seq 5 to 8, seq 1 would be stale.
+        assert client.step("py-nan", [0.0, 0.0, 0.01, 0.0], 0.0, seq=1).seq == 1
+
+
+def test_steps_of_more_sessions_than_queriers_kept(server):
+    with Client(server.endpoint) as client:
+        client._QUERIERS = 2
+        for session in ("py-q-a", "py-q-b", "py-q-c"):
+            client.configure(session, {})
+        for round_ in range(1, 4):
+            for session in ("py-q-a", "py-q-b", "py-q-c"):
+                assert client.step(session, [0.0, 0.0, 0.01, 0.0], 0.0).seq == round_
+                assert len(client._queriers) <= 2
+        # Another timeout is another querier, with the same session's seq.
+        assert client.step("py-q-a", [0.0, 0.0, 0.01, 0.0], 0.0, timeout=2.5).seq == 4
+        assert ("zmpc/session/py-q-a/step", 2.5) in client._queriers
+
+
 def error_code_of(call):
     with pytest.raises(ZmpcError) as raised:
         call()

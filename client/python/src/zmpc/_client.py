@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import collections
 import json
+import math
 import os
 import queue
 import threading
 import time
 from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence, Tuple, Union
 
+import orjson
 import zenoh
 
 from ._errors import ZmpcError, ZmpcTimeout
@@ -24,10 +26,18 @@ Reference = Union[float, Sequence[float], Sequence[Sequence[float]]]
 several outputs, p set-points held, or np lists of p."""
 
 
-def _numbers(value: Any) -> Any:
+def _floats(values: Iterable[float], name: str) -> List[float]:
+    numbers = [float(value) for value in values]
+    if not all(map(math.isfinite, numbers)):
+        raise ValueError(f"{name} holds a number that is not finite: {numbers}")
+    return numbers
+
+
+def _numbers(value: Any, name: str) -> Any:
+    """A number, or lists (of lists) of them, as finite floats of the same shape."""
     if isinstance(value, (int, float)):
-        return float(value)
-    return [_numbers(item) for item in value]
+        return _floats((value,), name)[0]
+    return [_numbers(item, name) for item in value]
 
 
 def _check(state: Optional[Sequence[float]], reference: Optional[Reference], measured: Optional[Sequence[float]]) -> None:
@@ -35,10 +45,6 @@ def _check(state: Optional[Sequence[float]], reference: Optional[Reference], mea
         raise TypeError("reference is required")
     if (state is None) == (measured is None):
         raise TypeError("give either state (the full state) or measured (for a session with an estimator)")
-
-
-# One encoder for every message: `json.dumps` with options builds a new one per call.
-_ENCODER = json.JSONEncoder(allow_nan=False, separators=(",", ":"))
 
 
 def _measurement(
@@ -49,24 +55,25 @@ def _measurement(
     t: Optional[float],
     measured: Optional[Sequence[float]] = None,
 ) -> bytes:
-    _check(state, reference, measured)
+    """The Measurement's JSON. Every number is checked finite here, since orjson, which
+    encodes the hot path in a fraction of the json module's time, writes NaN as null."""
     message: Dict[str, Any] = {"seq": int(seq)}
     if state is not None:
-        message["state"] = [float(x) for x in state]
+        message["state"] = _floats(state, "state")
     else:
-        message["measured"] = [float(x) for x in measured]
-    message["reference"] = _numbers(reference)
+        message["measured"] = _floats(measured, "measured")
+    message["reference"] = _numbers(reference, "reference")
     if u_applied is not None:
-        message["u_applied"] = _numbers(u_applied)
+        message["u_applied"] = _numbers(u_applied, "u_applied")
     if t is not None:
-        message["t"] = float(t)
-    return _ENCODER.encode(message).encode()
+        message["t"] = _floats((t,), "t")[0]
+    return orjson.dumps(message)
 
 
 def _decode_command(payload: bytes) -> Union[Command, ZmpcError]:
     """A Command, or the coded error a server published instead."""
     try:
-        value = json.loads(payload)
+        value = orjson.loads(payload)
         return ZmpcError.from_payload(payload) if "error" in value else Command.from_dict(value)
     except (ValueError, KeyError, TypeError):
         return ZmpcError("bad_reply", "undecodable command")
@@ -173,7 +180,7 @@ class Client:
             )
         for reply in replies:
             if reply.ok is not None:
-                return json.loads(reply.ok.payload.to_bytes())
+                return orjson.loads(reply.ok.payload.to_bytes())
             payload = reply.err.payload.to_bytes()
             if payload == _ZENOH_TIMEOUT:
                 break
@@ -184,7 +191,7 @@ class Client:
         """Creates or replaces a session. Every field of ``config`` is optional (the
         paper's defaults). Returns the SessionInfo: the full config, the gains, the
         closed-loop spectral radius and warnings."""
-        payload = _ENCODER.encode(config).encode()
+        payload = json.dumps(config, allow_nan=False).encode()
         info = SessionInfo.from_dict(self._query(self._key(session_id, "config"), payload, timeout))
         self._last_seq.pop(session_id, None)
         return info
@@ -195,7 +202,7 @@ class Client:
         The controller keeps its memory (x(k-1), u(k-1), the seq), so seq numbering goes
         on. Returns the new SessionInfo, with the gains recomputed. A tune naming
         ``plant``, ``ts``, ``np`` or ``nc`` raises ZmpcError ``bad_config``."""
-        payload = _ENCODER.encode(partial).encode()
+        payload = json.dumps(partial, allow_nan=False).encode()
         return SessionInfo.from_dict(self._query(self._key(session_id, "tune"), payload, timeout))
 
     def get_config(self, session_id: str, timeout: Optional[float] = None) -> Dict[str, Any]:

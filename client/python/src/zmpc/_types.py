@@ -13,7 +13,9 @@ and previews of several."""
 def numbers(value: Any) -> Numbers:
     """A wire number, or a list (of lists) of them, as floats of the same shape."""
     if isinstance(value, list):
-        return [numbers(item) for item in value]
+        if value and isinstance(value[0], list):
+            return [numbers(item) for item in value]
+        return [float(item) for item in value]
     return float(value)
 
 
