@@ -46,6 +46,7 @@ import urllib.request
 from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
+import orjson
 import zenoh
 
 import zmpc
@@ -296,8 +297,9 @@ def python_work(workload: Workload) -> List[List[str]]:
                           "violation": 0.0, "solve_ns": 1000, "server": "0123456789abcdef0123456789abcdef"}).encode()
     decoded = json.loads(command)
     parts = [
-        ("encode the Measurement (dict, JSON)", lambda: _measurement(12, state, reference, None, None)),
-        ("decode the Command's JSON", lambda: json.loads(command)),
+        ("encode the Measurement (dict, orjson)", lambda: _measurement(12, state, reference, None, None)),
+        ("decode the Command's JSON, json module", lambda: json.loads(command)),
+        ("decode the Command's JSON, orjson (the client's)", lambda: orjson.loads(command)),
         ("build the Command object", lambda: zmpc.Command.from_dict(decoded)),
         ("decode and build (`recv`'s work)", lambda: _decode_command(command)),
     ]
