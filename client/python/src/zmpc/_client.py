@@ -130,8 +130,9 @@ class Client:
         self.timeout = float(timeout)
         self._session = zenoh.open(config)
         self._last_seq: Dict[str, int] = {}
-        # A declared querier per (step key, timeout): a get through one skips the key's
-        # resolution that every `session.get` repeats (docs/benchmarks.md).
+        # A declared querier per (step key, timeout), zenoh's way to send repeated gets
+        # to one key; from Python it is within the noise of `session.get`
+        # (docs/benchmarks.md, "The Python client").
         self._queriers: "collections.OrderedDict[Tuple[str, float], zenoh.Querier]" = collections.OrderedDict()
         self._queriers_lock = threading.Lock()
 
