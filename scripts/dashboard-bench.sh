@@ -16,17 +16,7 @@ carts="${1:-100}"
 rate="${2:-100}"
 seconds="${3:-20}"
 rounds="${4:-4}"
-work="$(mktemp -d)"
-pids=()
-cleanup() {
-    for pid in "${pids[@]}"; do pkill -P "$pid" 2>/dev/null || true; kill "$pid" 2>/dev/null || true; done
-    rm -rf "$work"
-}
-trap cleanup EXIT
-
-cargo build --workspace --release --locked >&2
-bin=target/release
-port() { python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])'; }
+source scripts/bench-prelude.sh
 zenoh_port=$(port)
 http_port=$(port)
 api="http://127.0.0.1:$http_port/api/v1"

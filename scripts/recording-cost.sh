@@ -12,14 +12,7 @@ carts="${1:-100}"
 rate="${2:-100}"
 seconds="${3:-20}"
 rounds="${4:-6}"
-work="$(mktemp -d)"
-pids=()
-cleanup() { for pid in "${pids[@]}"; do kill "$pid" 2>/dev/null || true; done; rm -rf "$work"; }
-trap cleanup EXIT
-
-cargo build --workspace --release --locked >&2
-bin=target/release
-port() { python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])'; }
+source scripts/bench-prelude.sh
 declare -A zenoh http server
 for span in 0 60; do
     zenoh[$span]=$(port)
