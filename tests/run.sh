@@ -19,10 +19,16 @@ fi
 .venv/bin/pip install --quiet --disable-pip-version-check -r tests/reference/requirements.txt
 .venv/bin/pip install --quiet --disable-pip-version-check "./client/python[test]"
 
-echo "== the committed reference numbers are what the numpy derivations give"
-.venv/bin/python tests/reference/derive_reference.py --check
-.venv/bin/python tests/reference/derive_mimo.py --check
-.venv/bin/python tests/reference/derive_estimation.py --check
+echo "== the committed reference numbers are what the numpy derivations give (tests/reference/README.md)"
+for derivation in derive_reference derive_mimo derive_estimation; do
+    .venv/bin/python "tests/reference/$derivation.py" --check
+    # Inputs a few ulps off, as another CPU's rounding is, still pass; a real change fails.
+    .venv/bin/python "tests/reference/$derivation.py" --check --perturb 1e-15
+    if .venv/bin/python "tests/reference/$derivation.py" --check --perturb 1e-7 >/dev/null 2>&1; then
+        echo "$derivation.py --check passes inputs changed by 1e-7: its tolerances are too loose" >&2
+        exit 1
+    fi
+done
 
 echo "== build every target once (release profile; the process tests start the binaries)"
 # --all-targets unifies the features of dev-dependencies into the binaries' build, so the

@@ -3,6 +3,7 @@
 
 Run:  python tests/reference/derive_estimation.py            (rewrites estimation_reference.json)
       python tests/reference/derive_estimation.py --check    (fails if the file is stale)
+      python tests/reference/derive_estimation.py --check --perturb 1e-15   (README.md: the tolerances)
 
 Nothing here is shared with the Rust code. Each quantity is derived a different way:
 - the Kalman gain from scipy's solve_discrete_are on the filter's dual (A_e^T, C_e^T),
@@ -24,6 +25,7 @@ from scipy.signal import cont2discrete
 
 import derive_reference as paper
 from derive_mimo import augmented, prediction
+from reproducibility import through, write_or_check
 
 HERE = pathlib.Path(__file__).resolve().parent
 OUT = HERE / "estimation_reference.json"
@@ -175,9 +177,24 @@ def derive():
     }
 
 
+def tolerances():
+    """--check's tolerances (reproducibility.py): each filter's covariance P, its gain
+    L = P C^T S^-1 and its error radius come through the Riccati equation, whose
+    solution's entries span 1e-11 to 1e-2 (P's condition number stands for the
+    equation's); the closed loop is driven by the default filter's gain and by QPs with
+    E; the soft cases' QPs are solved through E as well (quadprog)."""
+    Am, Bm = discrete_cart()
+    table = []
+    for name, measurement in (("defaults", DEFAULT_MEASUREMENT), ("noisy_sensor", NOISY_MEASUREMENT)):
+        P = kalman(Am, Bm, measurement)[2]
+        table += [(f"estimators/{name}/{key}", through(P)) for key in ("covariance", "gain", "error_radius")]
+    qp = through(Mpc(Am, Bm).E)
+    loop = max(table[0][1], qp)
+    return table + [("closed_loop/rows/*", loop), ("soft/cases/*", qp)]
+
+
 def main():
-    # quadprog's and scipy's last digits vary by a few ulps between runs.
-    paper.write_or_check(OUT, derive(), tolerance=1e-9)
+    write_or_check(OUT, derive(), tolerances())
 
 
 if __name__ == "__main__":

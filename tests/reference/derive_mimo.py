@@ -3,6 +3,7 @@
 
 Run:  python tests/reference/derive_mimo.py            (rewrites mimo_reference.json)
       python tests/reference/derive_mimo.py --check    (fails if the file is stale)
+      python tests/reference/derive_mimo.py --check --perturb 1e-15   (README.md: the tolerances)
 
 Nothing here is shared with the Rust code. Each quantity is derived a different way:
 - the augmented model by its block definition (Wang 2009, eq. 1.38) with numpy blocks;
@@ -20,14 +21,15 @@ import numpy as np
 from scipy.signal import cont2discrete
 
 import derive_reference as paper
+from reproducibility import perturbed, through, write_or_check
 
 HERE = pathlib.Path(__file__).resolve().parent
 OUT = HERE / "mimo_reference.json"
 
 # The 2x2 plant, discrete with ts = 0.1: an unstable mode (|lambda| = 1.14) coupling
 # both inputs and both outputs.
-COUPLED_A = np.array([[1.1, 0.2, 0.0], [0.0, 0.8, 0.1], [0.3, 0.0, 0.7]])
-COUPLED_B = np.array([[0.5, 0.1], [0.0, 0.4], [0.2, 0.6]])
+COUPLED_A = perturbed([[1.1, 0.2, 0.0], [0.0, 0.8, 0.1], [0.3, 0.0, 0.7]])
+COUPLED_B = perturbed([[0.5, 0.1], [0.0, 0.4], [0.2, 0.6]])
 COUPLED_C = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 COUPLED = {
     "plant": {"state_space": {"a": COUPLED_A.tolist(), "b": COUPLED_B.tolist(), "c": COUPLED_C.tolist(),
@@ -134,8 +136,21 @@ def derive():
     }
 
 
+def tolerances():
+    """--check's tolerances (reproducibility.py): each plant's gains and closed loop come
+    through solves with its Hessian H = Phi^T Q Phi + R; the rest (F, Phi, the radii,
+    the config) is DIRECT. The closed loop's spectral radius stays DIRECT although it
+    is an eigenvalue of A - B K_mpc: the direction in which the ill-conditioned H lets
+    K_mpc err barely moves it (with --perturb 1e-15: 3e-14, against 1e-10 in K_mpc)."""
+    table = []
+    for name, (mpc, _) in (("coupled", coupled()), ("cart_x_theta", cart())):
+        solved = through(mpc.H)
+        table += [(f"{name}/{key}", solved) for key in ("ky", "kmpc", "closed_loop/*")]
+    return table
+
+
 def main():
-    paper.write_or_check(OUT, derive())
+    write_or_check(OUT, derive(), tolerances())
 
 
 if __name__ == "__main__":

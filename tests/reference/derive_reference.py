@@ -3,6 +3,7 @@
 
 Run:  python tests/reference/derive_reference.py            (rewrites paper_reference.json)
       python tests/reference/derive_reference.py --check    (fails if the file is stale)
+      python tests/reference/derive_reference.py --check --perturb 1e-15   (README.md: the tolerances)
 
 Nothing here is shared with the Rust code. Each quantity is derived a different way:
 - A, B of eq. (7) by solving the linearised mass-matrix equations (5)-(6) numerically,
@@ -15,18 +16,18 @@ Nothing here is shared with the Rust code. Each quantity is derived a different 
 - the closed loop with its own RK4 of the nonlinear model (5)-(6).
 The Rust tests read paper_reference.json and compare within stated tolerances.
 """
-import json
 import pathlib
-import sys
 
 import numpy as np
 from scipy.signal import cont2discrete
+
+from reproducibility import MODEL, perturbed, through, write_or_check
 
 HERE = pathlib.Path(__file__).resolve().parent
 OUT = HERE / "paper_reference.json"
 
 # Table I.
-M, m, l, I, f, C, g = 4.0, 0.36, 0.42, 0.08433, 6.5, 0.00652, 9.81
+M, m, l, I, f, C, g = perturbed([4.0, 0.36, 0.42, 0.08433, 6.5, 0.00652, 9.81])
 TS, NP, NC, RW = 0.1, 20, 3, 0.001
 
 
@@ -249,32 +250,19 @@ def derive():
     }
 
 
+def tolerances():
+    """--check's tolerances (reproducibility.py): the gains, the spectral radii, both
+    steps and the closed loops come through solves with E = 2 (Phi^T Phi + rw I), the
+    models are MODEL, the rest is DIRECT."""
+    solved = through(Mpc().E)
+    return [(key, MODEL) for key in ("a_continuous", "b_continuous", "am", "bm")] + [
+        (pattern, solved)
+        for pattern in ("ky", "kmpc", "spectral_radius/*", "one_step/*", "bounded_step/delta_u", "trajectories/*")
+    ]
+
+
 def main():
-    # Compared numerically: libraries may differ in the last bit across versions.
-    write_or_check(OUT, derive())
-
-
-def close(a, b, tolerance=1e-12):
-    if isinstance(a, dict):
-        return a.keys() == b.keys() and all(close(a[k], b[k], tolerance) for k in a)
-    if isinstance(a, list):
-        return len(a) == len(b) and all(close(x, y, tolerance) for x, y in zip(a, b))
-    if isinstance(a, float) or isinstance(b, float):
-        return abs(a - b) <= tolerance * max(1.0, abs(a), abs(b))
-    return a == b
-
-
-def write_or_check(out, derived, tolerance=1e-12):
-    """Writes the derived numbers to `out`, or with --check fails if it holds others."""
-    text = json.dumps(derived, indent=1) + "\n"
-    if "--check" in sys.argv:
-        stored = json.loads(out.read_text()) if out.exists() else None
-        if stored is None or not close(stored, json.loads(text), tolerance):
-            sys.exit(f"{out} is stale: rerun {sys.argv[0]}")
-        print(f"{out.name} is up to date")
-        return
-    out.write_text(text)
-    print(f"wrote {out}")
+    write_or_check(OUT, derive(), tolerances())
 
 
 if __name__ == "__main__":
