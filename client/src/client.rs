@@ -22,7 +22,7 @@ use zenoh::query::{ConsolidationMode, Querier, Reply};
 use zenoh::sample::Sample;
 use zmpc_proto::{
     Channel, Command, DecodeError, ErrorReply, IntoInputValues, KeyError, KeySpace, Measurement, ReferenceValue,
-    SessionConfig, SessionInfo, SessionTune, decode_json, limits::MAX_PAYLOAD_BYTES, validate_session_id,
+    SessionConfig, SessionInfo, SessionTune, decode_json, encode_json, limits::MAX_PAYLOAD_BYTES, validate_session_id,
 };
 
 /// How long a call waits for its reply unless told otherwise, as in the Python client.
@@ -62,12 +62,6 @@ impl ClientError {
     fn zenoh(error: impl std::fmt::Display) -> Self {
         ClientError::Zenoh(error.to_string())
     }
-}
-
-fn encode<T: serde::Serialize>(value: &T) -> Vec<u8> {
-    // Serialising these plain structs cannot fail; an empty payload would be refused by
-    // the server as undecodable rather than misread.
-    serde_json::to_vec(value).unwrap_or_default()
 }
 
 /// Turns on the low-latency transport mode ([`zmpc_proto::transport::LOW_LATENCY`]);
@@ -303,7 +297,7 @@ impl Client {
     /// Creates or replaces session `id`; returns its SessionInfo (gains, warnings).
     pub async fn configure(&self, id: &str, config: &SessionConfig) -> Result<SessionInfo, ClientError> {
         validate_session_id(id)?;
-        self.query(self.keys.session(id, Channel::Config), Some(encode(config)))
+        self.query(self.keys.session(id, Channel::Config), Some(encode_json(config)))
             .await
     }
 
@@ -312,7 +306,7 @@ impl Client {
     /// u(k−1), the seq). Returns the new SessionInfo, with its gains recomputed.
     pub async fn tune(&self, id: &str, tune: &SessionTune) -> Result<SessionInfo, ClientError> {
         validate_session_id(id)?;
-        self.query(self.keys.session(id, Channel::Tune), Some(encode(tune)))
+        self.query(self.keys.session(id, Channel::Tune), Some(encode_json(tune)))
             .await
     }
 
@@ -325,7 +319,7 @@ impl Client {
     /// One solve step by query, with a Measurement numbered by the caller.
     pub async fn step(&self, id: &str, measurement: &Measurement) -> Result<Command, ClientError> {
         validate_session_id(id)?;
-        self.query(self.keys.session(id, Channel::Step), Some(encode(measurement)))
+        self.query(self.keys.session(id, Channel::Step), Some(encode_json(measurement)))
             .await
     }
 
@@ -659,7 +653,7 @@ impl Stepper {
         let replies = self
             .querier
             .get()
-            .payload(encode(measurement))
+            .payload(encode_json(measurement))
             .await
             .map_err(ClientError::zenoh)?;
         let reply = tokio::time::timeout(self.timeout, replies.recv_async())
@@ -773,7 +767,7 @@ impl CommandStream {
     /// Publishes a Measurement.
     pub async fn send(&self, measurement: &Measurement) -> Result<(), ClientError> {
         self.publisher
-            .put(encode(measurement))
+            .put(encode_json(measurement))
             .await
             .map_err(ClientError::zenoh)
     }

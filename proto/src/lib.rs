@@ -13,7 +13,7 @@
 //!   JSON schemas of its MCAP channels, and the dashboard's live events.
 //! - [`transport`]: zenoh transport settings both ends must share (low-latency mode).
 //! - [`decode`]: the one place where bytes become typed values, with errors that name
-//!   the offending field.
+//!   the offending field; [`encode`], the one place where typed values become bytes.
 //!
 //! Invariant: this crate is the only one that knows the serialized form of any type.
 //! It has no numerics and does no IO. Every type here is a compatibility promise.
@@ -21,6 +21,7 @@
 pub mod bridge;
 pub mod config;
 pub mod decode;
+pub mod encode;
 pub mod keys;
 pub mod limits;
 pub mod message;
@@ -34,6 +35,7 @@ pub use config::{
     Plant, SessionConfig, SessionTune, SoftPenalty, SolverKind, SolverSettings, StateBound, StateSpace, Weights,
 };
 pub use decode::{DecodeError, decode_json};
+pub use encode::{encode_json, encode_json_into};
 pub use keys::{Channel, KeyError, KeySpace, validate_session_id};
 pub use message::{
     ClusterServer, ClusterView, Command, ConfigAck, ConfigRecord, ErrorBody, ErrorCode, ErrorReply, Gains,

@@ -33,7 +33,9 @@ use zenoh::Wait;
 use zenoh::query::{ConsolidationMode, Query, QueryTarget, Queryable};
 use zenoh::sample::{Locality, SampleKind};
 use zenoh::time::{Timestamp, TimestampId};
-use zmpc_proto::{ClusterView, ConfigAck, ConfigRecord, KeySpace, SessionInfo, decode_json, limits::MAX_PAYLOAD_BYTES};
+use zmpc_proto::{
+    ClusterView, ConfigAck, ConfigRecord, KeySpace, SessionInfo, decode_json, encode_json, limits::MAX_PAYLOAD_BYTES,
+};
 
 use crate::error::ServiceError;
 use crate::registry::Registry;
@@ -84,10 +86,6 @@ struct Mesh {
     tasks: TaskTracker,
     /// Stops the reconciliation loop.
     stop: CancellationToken,
-}
-
-fn encode<T: serde::Serialize>(value: &T) -> Vec<u8> {
-    serde_json::to_vec(value).unwrap_or_default()
 }
 
 fn zenoh_error(error: impl std::fmt::Display) -> ServiceError {
@@ -297,7 +295,7 @@ impl Cluster {
         let replies = mesh
             .zenoh
             .get(mesh.keys.replication(&record.id))
-            .payload(encode(record))
+            .payload(encode_json(record))
             .target(QueryTarget::All)
             .consolidation(ConsolidationMode::None)
             .allowed_destination(Locality::Remote)
@@ -436,11 +434,11 @@ async fn answer_replication(registry: &Arc<Registry>, self_id: &str, query: Quer
             let ack = ConfigAck {
                 server: self_id.to_string(),
             };
-            query.reply(query.key_expr().clone(), encode(&ack)).wait()
+            query.reply(query.key_expr().clone(), encode_json(&ack)).wait()
         }
         Err(error) => {
             tracing::error!(%error, "a replicated write could not be applied");
-            query.reply_err(encode(&error.reply(None))).wait()
+            query.reply_err(encode_json(&error.reply(None))).wait()
         }
     };
     if let Err(error) = sent {
@@ -463,7 +461,7 @@ async fn answer_records(registry: &Arc<Registry>, query: Query) {
         }
     };
     for record in &records {
-        if let Err(error) = query.reply(query.key_expr().clone(), encode(record)).await {
+        if let Err(error) = query.reply(query.key_expr().clone(), encode_json(record)).await {
             tracing::debug!(%error, "could not send a record to a joining server");
             return;
         }

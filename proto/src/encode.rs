@@ -1,0 +1,40 @@
+//! Encoding typed values into bytes: the one writer of the wire format, beside
+//! [`crate::decode_json`], its one reader.
+
+use serde::Serialize;
+
+/// Encodes `value` as compact JSON. Serialising the protocol's messages cannot fail
+/// (string keys, finite or null numbers); should a caller's type fail, the payload is
+/// empty, which every peer refuses as undecodable rather than misreading it.
+pub fn encode_json<T: Serialize + ?Sized>(value: &T) -> Vec<u8> {
+    serde_json::to_vec(value).unwrap_or_default()
+}
+
+/// Encodes `value` as compact JSON onto the end of `buffer`; on the same (impossible)
+/// failure `buffer` is left as it was.
+pub fn encode_json_into<T: Serialize + ?Sized>(buffer: &mut Vec<u8>, value: &T) {
+    let before = buffer.len();
+    if serde_json::to_writer(&mut *buffer, value).is_err() {
+        buffer.truncate(before);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{Measurement, decode_json};
+
+    #[test]
+    fn what_is_encoded_decodes_to_the_same_message() {
+        let measurement = Measurement::new(7, vec![0.1, -0.2, 0.03, 1e-300], 1.0);
+        let bytes = encode_json(&measurement);
+        assert_eq!(
+            decode_json::<Measurement>(&bytes, usize::MAX).expect("decodes"),
+            measurement
+        );
+        let mut buffer = b"prefix".to_vec();
+        encode_json_into(&mut buffer, &measurement);
+        assert_eq!(&buffer[..6], b"prefix");
+        assert_eq!(&buffer[6..], &bytes[..]);
+    }
+}
