@@ -34,13 +34,12 @@ use zenoh::pubsub::{Publisher, Subscriber};
 use zenoh::query::{Query, Queryable};
 use zenoh::sample::Sample;
 use zenoh::{Session, Wait};
-use zmpc_proto::{Channel, KeySpace};
+use zmpc_proto::{Channel, KeySpace, encode_json};
 
 use crate::cluster::Cluster;
 use crate::error::Refused;
 use crate::metrics::Transport;
-use crate::recorder::Answer;
-use crate::registry::{self, Registry};
+use crate::registry::{self, EncodedCommand, Registry};
 
 /// Measurements a heavy session's stream worker buffers before dropping the oldest.
 const STREAM_QUEUE: usize = 8;
@@ -281,12 +280,6 @@ impl Context {
     }
 }
 
-fn encode<T: serde::Serialize>(value: &T) -> Vec<u8> {
-    // Serialising these plain structs cannot fail; an empty payload would be refused by
-    // every client as undecodable rather than misread.
-    serde_json::to_vec(value).unwrap_or_default()
-}
-
 /// The session id a query's key names on `channel` (empty if none: the registry refuses
 /// it with a coded error), and the query's payload.
 fn session_and_payload(ctx: &Context, query: &Query, channel: Channel) -> (String, Vec<u8>) {
@@ -315,11 +308,14 @@ async fn handle_config(ctx: &Context, query: Query) {
         return;
     }
     let result = if tuning {
-        ctx.cluster.tune(id, &payload).await.map(|info| encode(&info))
+        ctx.cluster.tune(id, &payload).await.map(|info| encode_json(&info))
     } else if payload.is_empty() {
-        ctx.registry.config(id).map(|config| encode(&config))
+        ctx.registry.config(id).map(|config| encode_json(&config))
     } else {
-        ctx.cluster.configure(id, &payload).await.map(|(info, _)| encode(&info))
+        ctx.cluster
+            .configure(id, &payload)
+            .await
+            .map(|(info, _)| encode_json(&info))
     };
     let reply = match result {
         Ok(bytes) => query.reply(query.key_expr().clone(), bytes).await,
@@ -327,7 +323,7 @@ async fn handle_config(ctx: &Context, query: Query) {
             ctx.registry.metrics().record_error(error.code());
             let refused = Refused::from(error);
             refused.log(if tuning { "zenoh tune" } else { "zenoh config" }, id);
-            query.reply_err(encode(&refused.reply())).await
+            query.reply_err(encode_json(&refused.reply())).await
         }
     };
     if let Err(error) = reply {
@@ -337,12 +333,12 @@ async fn handle_config(ctx: &Context, query: Query) {
 
 /// The bytes a step outcome is answered with: the Command, or the coded error (logged
 /// here, where it is answered).
-fn step_reply(interface: &'static str, id: &str, outcome: Result<Answer, Refused>) -> Result<Vec<u8>, Vec<u8>> {
+fn step_reply(interface: &'static str, id: &str, outcome: Result<EncodedCommand, Refused>) -> Result<Vec<u8>, Vec<u8>> {
     match outcome {
-        Ok(answer) => Ok(encode(answer.command())),
+        Ok(encoded) => Ok(encoded.into_bytes()),
         Err(refused) => {
             refused.log(interface, id);
-            Err(encode(&refused.reply()))
+            Err(encode_json(&refused.reply()))
         }
     }
 }
@@ -352,7 +348,13 @@ fn step_reply(interface: &'static str, id: &str, outcome: Result<Answer, Refused
 // and the heavy sessions' tasks.
 
 /// Answers a step query with `outcome` and records how long the server held it.
-fn answer_step_query(registry: &Registry, query: &Query, id: &str, outcome: Result<Answer, Refused>, arrived: Instant) {
+fn answer_step_query(
+    registry: &Registry,
+    query: &Query,
+    id: &str,
+    outcome: Result<EncodedCommand, Refused>,
+    arrived: Instant,
+) {
     let reply = step_reply("zenoh step", id, outcome);
     let sending = Instant::now();
     let reply = match reply {
@@ -370,7 +372,7 @@ fn publish_command(
     registry: &Registry,
     publisher: &Publisher<'static>,
     id: &str,
-    outcome: Result<Answer, Refused>,
+    outcome: Result<EncodedCommand, Refused>,
     arrived: Instant,
 ) {
     let bytes = step_reply("zenoh stream", id, outcome).unwrap_or_else(|error_bytes| error_bytes);
@@ -492,7 +494,7 @@ fn on_measurement(ctx: &Arc<Context>, sample: Sample) {
             ctx.forget_stream(id);
             ctx.registry.metrics().record_error(error.code());
             let key = ctx.keys.session(id, Channel::Command);
-            if let Err(error) = ctx.zenoh.put(key, encode(&error.reply(None))).wait() {
+            if let Err(error) = ctx.zenoh.put(key, encode_json(&error.reply(None))).wait() {
                 tracing::debug!(%error, session = %id, "could not publish");
             }
             return;

@@ -47,7 +47,6 @@ use crate::cluster::Cluster;
 use crate::dashboard::{self, DASHBOARD_HEADER, LiveViews, Presented};
 use crate::error::{Refused, ServiceError};
 use crate::metrics::{self, Transport};
-use crate::recorder::Answer;
 use crate::registry::Registry;
 
 /// How long one request may take before it is answered 408.
@@ -247,7 +246,7 @@ async fn step_session(
     State(state): State<AppState>,
     Path(id): Path<String>,
     Body(payload): Body,
-) -> Result<Json<Answer>, Refused> {
+) -> Result<impl IntoResponse, Refused> {
     let registry = state.cluster.registry();
     let membership = registry.membership();
     if !membership.owns(&id) {
@@ -260,7 +259,7 @@ async fn step_session(
     }
     Registry::step_on_pool(registry, &id, payload.to_vec(), Transport::Http)
         .await
-        .map(Json)
+        .map(|encoded| ([(header::CONTENT_TYPE, "application/json")], encoded.into_bytes()))
 }
 
 #[utoipa::path(

@@ -1,18 +1,24 @@
-//! The recording of each session: a ring of its last answered samples (Measurement,
-//! Command, arrival and send times) and the configuration changes among them.
+//! The recording of each session: a ring of its last answered samples (the Measurement
+//! as it arrived, the Command as it was sent, both as their wire bytes, and the arrival
+//! and send times) and the configuration changes among them.
 //!
 //! Memory: a ring holds at most `--recording-seconds` worth of samples (60 s by
-//! default, ⌈seconds / ts⌉), and at most [`MAX_RECORDING_BYTES`] by the worst-case size
-//! of one sample for the session's dimensions; it takes that room only as samples
-//! arrive. The worst case counts in the session's footprint, so the session memory
-//! budget (`--session-memory-mib`) bounds the rings too. A ring outlives a replace
-//! (PUT), resized to the new config, and ends with its session.
+//! default, ⌈seconds / ts⌉), in an arena of bytes sized for that many samples of the
+//! session's dimensions with a set-point reference ([`sample_bytes`]), at most
+//! [`MAX_RECORDING_BYTES`]. Larger samples (a preview reference, padded JSON) take more
+//! of the arena, so the ring then holds fewer of them. The arena and the index are
+//! allocated and written through when the ring is made, so that recording a step
+//! neither allocates nor page-faults: it copies the two payloads into the arena,
+//! dropping the oldest samples to make room. The arena counts in the session's
+//! footprint, so the session memory budget (`--session-memory-mib`) bounds the rings
+//! too. A ring outlives a replace (PUT), resized to the new config, and ends with its
+//! session. Reading it (the live view, a download) decodes the samples it returns.
 
 use std::collections::VecDeque;
-use std::sync::Arc;
+use std::ops::Range;
 
 use zmpc_control::Controller;
-use zmpc_proto::{Command, ConfigChange, ConfigEvent, Measurement, SessionConfig};
+use zmpc_proto::{Command, ConfigChange, ConfigEvent, Measurement, SessionConfig, decode_json};
 pub use zmpc_recording::unix_ns;
 use zmpc_recording::{RecordedStep, Recording, Stamped};
 
@@ -22,84 +28,84 @@ pub const DEFAULT_RECORDING_SECONDS: f64 = 60.0;
 /// The longest `--recording-seconds` accepted (an hour).
 pub const MAX_RECORDING_SECONDS: f64 = 3600.0;
 
-/// The most bytes one session's ring may hold, by worst-case sample size.
+/// The most bytes one session's ring may hold.
 pub const MAX_RECORDING_BYTES: usize = 16 << 20;
 
 /// The most configuration changes a ring keeps; the oldest go first.
 const MAX_CONFIG_EVENTS: usize = 256;
 
-/// The most bytes one recorded sample of `controller`'s session takes: the step and its
-/// `Arc`, every vector at twice its largest length (a decoded vector may have grown
-/// by doubling), the server id and the ring's slot.
-fn worst_step_bytes(controller: &Controller) -> usize {
-    let config = controller.config();
+/// The most bytes one number takes in the JSON: ryu's longest shortest form of an f64
+/// (`-2.2250738585072014e-308`) and its comma.
+const NUMBER_BYTES: usize = 25;
+
+/// The most bytes one active-constraint index takes (a u32 and its comma).
+const INDEX_BYTES: usize = 11;
+
+/// The keys, brackets and flags of one Measurement and one Command, and the server's
+/// id (64 hex digits at most).
+const FIXED_SAMPLE_BYTES: usize = 512;
+
+/// The bytes one sample of `controller`'s session takes at most with a set-point
+/// reference: every number at its longest, the constraint rows for `active`, and its
+/// slot in the index.
+fn sample_bytes(controller: &Controller) -> usize {
     let (n, m, p) = (controller.n_states(), controller.n_inputs(), controller.n_outputs());
-    let f64s = |count: usize| 2 * count * std::mem::size_of::<f64>();
-    let measurement = f64s(2 * n + config.np * p + m);
+    let nc = controller.config().nc;
+    // seq, t and lead; the state (or the measured states, at most n); the set-points;
+    // u_applied.
+    let measurement = 3 + n + p + m;
+    // seq, cost, iterations, violation, solve_ns and slack; u and du; the plan; the
+    // state estimate.
+    let command = 6 + 2 * m + nc * m + n;
     let rows = controller.qp().n_constraints();
-    let command = f64s(2 * m + config.nc * m + n) + 2 * rows * std::mem::size_of::<u32>() + 64;
-    std::mem::size_of::<Logged>() + 16 + measurement + command + std::mem::size_of::<usize>()
+    FIXED_SAMPLE_BYTES + NUMBER_BYTES * (measurement + command) + INDEX_BYTES * rows + std::mem::size_of::<Slot>()
 }
 
-/// One answered sample as the ring holds it, shared with the reply that sends its
-/// Command, so that recording a step copies nothing.
-#[derive(Debug)]
-pub struct Logged {
-    measurement: Measurement,
+/// Where one sample lies in the arena, and its times.
+#[derive(Debug, Clone, Copy)]
+struct Slot {
+    start: usize,
+    measurement_len: u32,
+    command_len: u32,
     received_ns: u64,
-    command: Command,
     sent_ns: u64,
 }
 
-impl Logged {
-    /// The Measurement answered.
-    pub fn measurement(&self) -> &Measurement {
-        &self.measurement
+impl Slot {
+    fn end(&self) -> usize {
+        self.start + self.measurement_len as usize + self.command_len as usize
     }
 
-    /// When it arrived, in Unix ns.
-    pub fn received_ns(&self) -> u64 {
-        self.received_ns
+    fn measurement(&self) -> Range<usize> {
+        self.start..self.start + self.measurement_len as usize
     }
 
-    /// The Command sent.
-    pub fn command(&self) -> &Command {
-        &self.command
+    fn command(&self) -> Range<usize> {
+        self.start + self.measurement_len as usize..self.end()
     }
 
-    fn to_recorded(&self) -> RecordedStep {
-        RecordedStep {
-            measurement: self.measurement.clone(),
-            received_ns: self.received_ns,
-            command: Some(self.command.clone()),
-            sent_ns: self.sent_ns,
+    /// The sample, decoded from `arena`; `None` (logged) should its bytes not decode,
+    /// which they always do, being a payload that decoded and a Command this server
+    /// encoded.
+    fn decode(&self, arena: &[u8]) -> Option<RecordedStep> {
+        let measurement = decode_json::<Measurement>(&arena[self.measurement()], usize::MAX);
+        let command = decode_json::<Command>(&arena[self.command()], usize::MAX);
+        match (measurement, command) {
+            (Ok(measurement), Ok(command)) => Some(RecordedStep {
+                measurement,
+                received_ns: self.received_ns,
+                command: Some(command),
+                sent_ns: self.sent_ns,
+            }),
+            (measurement, command) => {
+                tracing::error!(
+                    ?measurement,
+                    ?command,
+                    "a recorded sample did not decode; it is left out"
+                );
+                None
+            }
         }
-    }
-}
-
-/// The Command a step answers with: shared with the session's recording, or its own
-/// when the step is not recorded (a repeated seq, or no recording).
-#[derive(Debug, Clone)]
-pub enum Answer {
-    /// In the ring.
-    Logged(Arc<Logged>),
-    /// Not recorded.
-    Alone(Command),
-}
-
-impl Answer {
-    /// The Command.
-    pub fn command(&self) -> &Command {
-        match self {
-            Answer::Logged(logged) => &logged.command,
-            Answer::Alone(command) => command,
-        }
-    }
-}
-
-impl serde::Serialize for Answer {
-    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
-        self.command().serialize(serializer)
     }
 }
 
@@ -110,10 +116,11 @@ pub struct Recorder {
     seconds: f64,
     /// The most samples the ring holds.
     capacity: usize,
-    /// The worst-case bytes of one sample.
-    step_bytes: usize,
+    /// The samples' bytes, each sample's Measurement then its Command, contiguous; the
+    /// samples follow each other around the arena, wrapping to its start.
+    arena: Vec<u8>,
     /// The samples, oldest first.
-    steps: VecDeque<Arc<Logged>>,
+    slots: VecDeque<Slot>,
     /// How many samples were ever pushed: the index the next one takes.
     pushed: u64,
     /// The configuration changes, oldest first; the first is in effect at the oldest
@@ -128,8 +135,8 @@ impl Recorder {
         let mut recorder = Self {
             seconds,
             capacity: 0,
-            step_bytes: 0,
-            steps: VecDeque::new(),
+            arena: Vec::new(),
+            slots: VecDeque::new(),
             pushed: 0,
             configs: VecDeque::new(),
         };
@@ -137,33 +144,47 @@ impl Recorder {
         recorder
     }
 
-    /// The most bytes the ring may hold.
+    /// The bytes the ring holds: its arena and its index.
     pub fn footprint_bytes(&self) -> usize {
-        self.capacity * self.step_bytes
+        self.arena.len() + self.capacity * std::mem::size_of::<Slot>()
     }
 
     /// The footprint a ring of `seconds` would have for `controller`'s session.
     pub fn footprint_for(seconds: f64, controller: &Controller) -> usize {
-        let (capacity, step_bytes) = Self::capacity_for(seconds, controller);
-        capacity * step_bytes
+        let (capacity, arena_bytes) = Self::size_for(seconds, controller);
+        arena_bytes + capacity * std::mem::size_of::<Slot>()
     }
 
-    fn capacity_for(seconds: f64, controller: &Controller) -> (usize, usize) {
-        let step_bytes = worst_step_bytes(controller);
+    /// The most samples, and the arena's bytes, of a ring of `seconds` for
+    /// `controller`'s session.
+    fn size_for(seconds: f64, controller: &Controller) -> (usize, usize) {
+        let per_sample = sample_bytes(controller);
         let wanted = (seconds / controller.config().ts).ceil();
         // `as` saturates: a NaN or negative span is no ring.
-        let capacity = (wanted as usize).min(MAX_RECORDING_BYTES / step_bytes);
-        (capacity, step_bytes)
+        let capacity = (wanted as usize).min(MAX_RECORDING_BYTES / per_sample);
+        (capacity, capacity * (per_sample - std::mem::size_of::<Slot>()))
     }
 
-    /// Follows the session to `controller` after `change`: resizes the ring to its
-    /// dimensions (dropping the oldest samples if it shrinks) and logs the change.
+    /// Follows the session to `controller` after `change`: sizes the ring for its
+    /// dimensions (keeping the newest samples that fit) and logs the change.
     pub fn reconfigure(&mut self, controller: &Controller, change: ConfigChange) {
-        (self.capacity, self.step_bytes) = Self::capacity_for(self.seconds, controller);
-        while self.steps.len() > self.capacity {
-            self.steps.pop_front();
+        let (capacity, arena_bytes) = Self::size_for(self.seconds, controller);
+        if (capacity, arena_bytes) != (self.capacity, self.arena.len()) {
+            let old_arena = std::mem::replace(&mut self.arena, written_through(arena_bytes));
+            let old_slots = std::mem::replace(&mut self.slots, written_through_index(capacity));
+            self.capacity = capacity;
+            // Pushed again oldest first, so that the newest stay; `pushed` counts on.
+            let pushed = self.pushed;
+            for slot in old_slots {
+                self.push(
+                    &old_arena[slot.measurement()],
+                    slot.received_ns,
+                    &old_arena[slot.command()],
+                    slot.sent_ns,
+                );
+            }
+            self.pushed = pushed;
         }
-        self.steps.shrink_to(self.capacity);
         self.log_change(change, controller.config().clone());
     }
 
@@ -178,15 +199,22 @@ impl Recorder {
         });
     }
 
-    /// Logs an answered sample; returns its Command, shared with the ring.
-    pub fn push(&mut self, measurement: Measurement, received_ns: u64, command: Command, sent_ns: u64) -> Answer {
-        if self.capacity == 0 {
-            return Answer::Alone(command);
+    /// Logs an answered sample: the Measurement's payload as it arrived and the Command
+    /// as encoded for sending. Copies them into the arena, dropping the oldest samples
+    /// to make room; allocates nothing. A sample larger than the whole arena (a padded
+    /// payload far over the session's dimensions) is not recorded.
+    pub fn push(&mut self, measurement: &[u8], received_ns: u64, command: &[u8], sent_ns: u64) {
+        let need = measurement.len() + command.len();
+        let (Ok(measurement_len), Ok(command_len)) = (u32::try_from(measurement.len()), u32::try_from(command.len()))
+        else {
+            return;
+        };
+        if self.capacity == 0 || need > self.arena.len() {
+            return;
         }
-        if self.steps.len() == self.capacity {
-            self.steps.pop_front();
-            self.forget_changes_before_oldest();
-        }
+        let start = self.make_room(need);
+        self.arena[start..start + measurement.len()].copy_from_slice(measurement);
+        self.arena[start + measurement.len()..start + need].copy_from_slice(command);
         // A sample that arrived while a change was applied, and was answered after it,
         // is logged at the change's time, so that the log's order is the order of the
         // session's steps and changes.
@@ -194,20 +222,47 @@ impl Recorder {
             Some(change) => received_ns.max(change.at_ns),
             None => received_ns,
         };
-        let logged = Arc::new(Logged {
-            measurement,
+        self.slots.push_back(Slot {
+            start,
+            measurement_len,
+            command_len,
             received_ns,
-            command,
             sent_ns,
         });
-        self.steps.push_back(Arc::clone(&logged));
         self.pushed += 1;
-        Answer::Logged(logged)
+    }
+
+    /// Drops the oldest samples until `need` contiguous bytes are free after the
+    /// newest (or, wrapping, at the arena's start) and a slot is free; returns where
+    /// they start. `need` is at most the arena's length.
+    fn make_room(&mut self, need: usize) -> usize {
+        loop {
+            let (Some(oldest), Some(newest)) = (self.slots.front(), self.slots.back()) else {
+                return 0;
+            };
+            if self.slots.len() < self.capacity {
+                let (head, tail) = (oldest.start, newest.end());
+                if newest.start >= oldest.start {
+                    // Unwrapped: the samples fill [head, tail).
+                    if self.arena.len() - tail >= need {
+                        return tail;
+                    }
+                    if head >= need {
+                        return 0;
+                    }
+                } else if head - tail >= need {
+                    // Wrapped: the samples fill [head, end) and [0, tail).
+                    return tail;
+                }
+            }
+            self.slots.pop_front();
+            self.forget_changes_before_oldest();
+        }
     }
 
     /// Drops the changes older than the oldest sample, but the one in effect at it.
     fn forget_changes_before_oldest(&mut self) {
-        let Some(oldest) = self.steps.front().map(|step| step.received_ns) else {
+        let Some(oldest) = self.slots.front().map(|slot| slot.received_ns) else {
             return;
         };
         while self.configs.len() > 1 && self.configs[1].at_ns <= oldest {
@@ -216,39 +271,72 @@ impl Recorder {
     }
 
     /// The samples from index `from` on (indices count every sample ever pushed), at
-    /// most `most` of them, evenly spread; and the index after the newest.
-    pub fn since(&self, from: u64, most: usize) -> (Vec<Arc<Logged>>, u64) {
-        let oldest = self.pushed - self.steps.len() as u64;
+    /// most `most` of them, evenly spread, decoded; and the index after the newest.
+    pub fn since(&self, from: u64, most: usize) -> (Vec<RecordedStep>, u64) {
+        let oldest = self.pushed - self.slots.len() as u64;
         let skip = usize::try_from(from.saturating_sub(oldest)).unwrap_or(usize::MAX);
-        let fresh = self.steps.len().saturating_sub(skip);
+        let fresh = self.slots.len().saturating_sub(skip);
         let stride = fresh.div_ceil(most.max(1)).max(1);
         // The newest sample is always among them, so that a plot ends where the session is.
-        let picked = (0..fresh)
+        let mut picked: Vec<RecordedStep> = (0..fresh)
             .rev()
             .step_by(stride)
             .take(most)
-            .map(|offset| Arc::clone(&self.steps[skip + offset]))
-            .collect::<Vec<_>>()
-            .into_iter()
-            .rev()
+            .filter_map(|offset| self.slots[skip + offset].decode(&self.arena))
             .collect();
+        picked.reverse();
         (picked, self.pushed)
     }
 
-    /// What the recording holds: the samples shared, the changes copied. Cheap enough
-    /// to take under the session's lock; [`Snapshot::recording`] copies the rest.
+    /// What the recording holds: the samples' bytes and the changes copied. Cheap
+    /// enough to take under the session's lock (one copy of the bytes in use);
+    /// [`Snapshot::recording`] decodes them after.
     pub fn snapshot(&self) -> Snapshot {
+        let mut bytes = Vec::with_capacity(self.slots.iter().map(|slot| slot.end() - slot.start).sum());
+        let slots = self
+            .slots
+            .iter()
+            .map(|slot| {
+                let start = bytes.len();
+                bytes.extend_from_slice(&self.arena[slot.start..slot.end()]);
+                Slot { start, ..*slot }
+            })
+            .collect();
         Snapshot {
-            steps: self.steps.iter().cloned().collect(),
+            bytes,
+            slots,
             configs: self.configs.iter().cloned().collect(),
         }
     }
 }
 
+/// An arena of `len` bytes, every page written, so that filling it later does not
+/// fault pages in on the step's thread.
+fn written_through(len: usize) -> Vec<u8> {
+    // A non-zero fill: a zeroed allocation may map untouched pages lazily.
+    vec![0xA5; len]
+}
+
+/// An empty index with room for `capacity` slots, every page of it written.
+fn written_through_index(capacity: usize) -> VecDeque<Slot> {
+    let blank = Slot {
+        start: 0,
+        measurement_len: 0,
+        command_len: 0,
+        received_ns: 0,
+        sent_ns: 0,
+    };
+    let mut slots = VecDeque::with_capacity(capacity);
+    slots.extend(std::iter::repeat_n(blank, capacity));
+    slots.clear();
+    slots
+}
+
 /// A ring's contents at one moment.
 #[derive(Debug)]
 pub struct Snapshot {
-    steps: Vec<Arc<Logged>>,
+    bytes: Vec<u8>,
+    slots: Vec<Slot>,
     configs: Vec<Stamped<ConfigEvent>>,
 }
 
@@ -257,7 +345,7 @@ impl Snapshot {
     pub fn recording(self) -> Recording {
         Recording {
             configs: self.configs,
-            steps: self.steps.iter().map(|step| step.to_recorded()).collect(),
+            steps: self.slots.iter().filter_map(|slot| slot.decode(&self.bytes)).collect(),
             ..Recording::default()
         }
     }
@@ -267,6 +355,7 @@ impl Snapshot {
 mod tests {
     use super::*;
     use zmpc_control::SessionController;
+    use zmpc_proto::encode_json;
 
     fn controller() -> Controller {
         Controller::new(&SessionConfig::default()).expect("paper's controller")
@@ -276,7 +365,12 @@ mod tests {
         let mut session = SessionController::new(controller()).expect("session");
         let measurement = Measurement::new(seq, vec![0.0, 0.0, 0.01, 0.0], 0.0);
         let command = session.answer(&measurement).expect("answer").command;
-        recorder.push(measurement, seq * 10, command, seq * 10 + 1);
+        recorder.push(
+            &encode_json(&measurement),
+            seq * 10,
+            &encode_json(&command),
+            seq * 10 + 1,
+        );
     }
 
     #[test]
@@ -292,6 +386,8 @@ mod tests {
         let recording = recorder.snapshot().recording();
         assert_eq!(recording.steps.len(), 600);
         assert_eq!(recording.steps[0].measurement.seq, 400);
+        assert_eq!(recording.steps[0].sent_ns, 4001);
+        assert_eq!(recording.steps[599].command.as_ref().expect("command").seq, 999);
         assert_eq!(recording.configs.len(), 1, "the configure in effect stays");
         let (live, next) = recorder.since(990, 25);
         assert_eq!(next, 1000);
@@ -307,6 +403,79 @@ mod tests {
         assert!(recorder.since(1000, 25).0.is_empty());
     }
 
+    /// Samples of every size, wrapping around the arena many times: the ring always
+    /// holds the newest samples, oldest first, each with its own bytes, and as many as
+    /// fit. Checked against a model that keeps every sample.
+    #[test]
+    fn the_arena_wraps_and_keeps_the_newest_samples_whole() {
+        let mut recorder = Recorder::new(60.0, &controller(), ConfigChange::Configure);
+        let arena = recorder.arena.len();
+        let mut sizes = Vec::new();
+        for seq in 0..3_000u64 {
+            // Sizes from 2 bytes to a tenth of the arena, pseudo-randomly.
+            let size = 2 + (seq.wrapping_mul(2_654_435_761) % (arena as u64 / 10)) as usize;
+            let byte = (seq % 251) as u8;
+            let measurement = vec![byte; size / 2];
+            let command = vec![byte.wrapping_add(1); size - size / 2];
+            recorder.push(&measurement, seq, &command, seq + 1);
+            sizes.push(size);
+            let held = recorder.slots.len();
+            assert!(held >= 1 && held <= recorder.capacity);
+            assert!(recorder.slots.iter().map(|slot| slot.end() - slot.start).sum::<usize>() <= arena);
+            // The samples held are the newest, in order, and nothing older would fit too.
+            let first = seq + 1 - held as u64;
+            for (slot, index) in recorder.slots.iter().zip(first..) {
+                assert_eq!(slot.sent_ns, index + 1);
+                assert_eq!(slot.end() - slot.start, sizes[index as usize]);
+                let b = (index % 251) as u8;
+                assert!(recorder.arena[slot.measurement()].iter().all(|v| *v == b));
+                assert!(recorder.arena[slot.command()].iter().all(|v| *v == b.wrapping_add(1)));
+            }
+            // What is left free is less than the next older sample needed: the tail
+            // wasted at a wrap and the gap before the oldest are each under the
+            // largest sample.
+            if first > 0 && held < recorder.capacity {
+                let with_one_more: usize = sizes[first as usize - 1..].iter().sum();
+                let largest = 2 + arena / 10;
+                assert!(
+                    with_one_more + 2 * largest > arena,
+                    "seq {seq}: {held} samples held in an arena of {arena}"
+                );
+            }
+        }
+        assert_eq!(recorder.pushed, 3_000);
+    }
+
+    #[test]
+    fn a_sample_larger_than_the_arena_is_not_recorded() {
+        let mut recorder = Recorder::new(60.0, &controller(), ConfigChange::Configure);
+        step(&mut recorder, 1);
+        let huge = vec![b' '; recorder.arena.len()];
+        recorder.push(&huge, 2, b"{}", 3);
+        let recording = recorder.snapshot().recording();
+        assert_eq!(recording.steps.len(), 1);
+        assert_eq!(recording.steps[0].measurement.seq, 1);
+    }
+
+    #[test]
+    fn a_resized_ring_keeps_its_newest_samples() {
+        let mut recorder = Recorder::new(60.0, &controller(), ConfigChange::Configure);
+        for seq in 0..1000 {
+            step(&mut recorder, seq);
+        }
+        let smaller = Controller::new(&SessionConfig {
+            ts: 0.2,
+            ..SessionConfig::default()
+        })
+        .expect("controller");
+        recorder.reconfigure(&smaller, ConfigChange::Configure);
+        assert_eq!(recorder.capacity, 300);
+        let recording = recorder.snapshot().recording();
+        let seqs: Vec<u64> = recording.steps.iter().map(|s| s.measurement.seq).collect();
+        assert_eq!(seqs, (700..1000).collect::<Vec<_>>());
+        assert_eq!(recorder.since(0, 1).1, 1000, "indices count on");
+    }
+
     #[test]
     fn the_bounds_of_docs_recording_md() {
         let config = |json: &str| Controller::new(&serde_json::from_str(json).expect("config")).expect("controller");
@@ -316,21 +485,27 @@ mod tests {
             r#"{"np": 300, "nc": 100, "ts": 0.01, "rw": 1.0,
                 "constraints": {"u": [-40, 40], "du": [-10, 10], "states": [{"index": 2, "min": -0.2, "max": 0.2}]}}"#,
         );
-        let per_sample = |controller: &Controller| worst_step_bytes(controller);
         let ring = |controller: &Controller| Recorder::footprint_for(60.0, controller);
         // The paper's: about 1.2 KB a sample, 0.7 MB for 600.
-        assert!((1000..1400).contains(&per_sample(&paper)), "{}", per_sample(&paper));
+        assert!((1000..1400).contains(&sample_bytes(&paper)), "{}", sample_bytes(&paper));
         assert!((600_000..840_000).contains(&ring(&paper)), "{}", ring(&paper));
-        // The 50 Hz lab cart: about 2.5 KB, 7.5 MB for 3000.
-        assert!((2000..3000).contains(&per_sample(&lab)), "{}", per_sample(&lab));
-        assert!((6_000_000..9_000_000).contains(&ring(&lab)), "{}", ring(&lab));
+        // The 50 Hz lab cart: about 1.3 KB, 3.9 MB for 3000.
+        assert!((1100..1500).contains(&sample_bytes(&lab)), "{}", sample_bytes(&lab));
+        assert!((3_300_000..4_500_000).contains(&ring(&lab)), "{}", ring(&lab));
         // The largest: capped at 16 MiB.
         assert!(
-            (10_000..20_000).contains(&per_sample(&largest)),
+            (10_000..20_000).contains(&sample_bytes(&largest)),
             "{}",
-            per_sample(&largest)
+            sample_bytes(&largest)
         );
-        assert!(ring(&largest) <= MAX_RECORDING_BYTES && ring(&largest) > MAX_RECORDING_BYTES - per_sample(&largest));
+        assert!(ring(&largest) <= MAX_RECORDING_BYTES && ring(&largest) > MAX_RECORDING_BYTES - sample_bytes(&largest));
+        // A real sample of the paper's fits its share of the arena several times over.
+        let mut session = SessionController::new(controller()).expect("session");
+        let measurement = Measurement::new(1, vec![0.123_456_789, -1.0e-7, 0.5, 3.0], 1.0);
+        let mut command = session.answer(&measurement).expect("answer").command;
+        command.server = Some("f".repeat(32));
+        let real = encode_json(&measurement).len() + encode_json(&command).len();
+        assert!(3 * real < sample_bytes(&paper), "{real} bytes a sample");
     }
 
     #[test]

@@ -22,7 +22,7 @@ use zmpc_control::{ConfigError, Controller, Refusal, SessionController};
 use zmpc_proto::{
     ClusterServer, Command, ConfigChange, ConfigRecord, ErrorCode, LivePoint, LiveUpdate, Measurement, SessionActivity,
     SessionConfig, SessionInfo, SessionList, SessionListEntry, SessionStats, SessionStatus, SessionTune, SolveStatus,
-    decode_json,
+    decode_json, encode_json,
     limits::{MAX_LIVE_POINTS, MAX_PAYLOAD_BYTES},
     validate_session_id,
 };
@@ -34,7 +34,7 @@ use crate::error::{Refused, ServiceError};
 use crate::limits::{Limits, RateClock, StepRate};
 use crate::membership::{Membership, owner_among};
 use crate::metrics::{Metrics, Transport};
-use crate::recorder::{Answer, Recorder, unix_ns};
+use crate::recorder::{Recorder, unix_ns};
 use crate::store::{Store, StoredRecord};
 
 /// How many recent solve times each session keeps for its p50/p99.
@@ -47,6 +47,18 @@ const HEAVY_STEP_WORK: usize = 200_000;
 /// What the server keeps for a session besides its controller: the ring of solve
 /// times, the SessionInfo, the map entry and the locks.
 const HOSTED_OVERHEAD_BYTES: usize = SOLVE_TIME_WINDOW * std::mem::size_of::<u64>() + 4096;
+
+/// A step's reply: its Command, encoded once as the wire carries it, and recorded as
+/// such.
+#[derive(Debug, Clone)]
+pub struct EncodedCommand(Vec<u8>);
+
+impl EncodedCommand {
+    /// The JSON bytes.
+    pub fn into_bytes(self) -> Vec<u8> {
+        self.0
+    }
+}
 
 /// One MPC session hosted by this server: its controller behind the seq rules, and
 /// what goes with it.
@@ -812,13 +824,13 @@ impl Registry {
         found: Result<Arc<Hosted>, ServiceError>,
         payload: &[u8],
         transport: Transport,
-    ) -> Result<Answer, Refused> {
+    ) -> Result<EncodedCommand, Refused> {
         let hosted = found.map_err(|error| self.refused(None, error))?;
         self.step_payload(&hosted, payload, transport)
     }
 
     /// Decodes a Measurement payload and steps `hosted`.
-    fn step_payload(&self, hosted: &Hosted, payload: &[u8], transport: Transport) -> Result<Answer, Refused> {
+    fn step_payload(&self, hosted: &Hosted, payload: &[u8], transport: Transport) -> Result<EncodedCommand, Refused> {
         let received_ns = unix_ns();
         let measurement: Measurement = match decode_json(payload, MAX_PAYLOAD_BYTES) {
             Ok(measurement) => measurement,
@@ -831,7 +843,7 @@ impl Registry {
             }
         };
         let seq = measurement.seq;
-        self.step_hosted(hosted, measurement, received_ns, transport)
+        self.step_hosted(hosted, &measurement, payload, received_ns, transport)
             .map_err(|error| self.refused(Some(seq), error))
     }
 
@@ -843,7 +855,7 @@ impl Registry {
         id: &str,
         payload: Vec<u8>,
         transport: Transport,
-    ) -> Result<Answer, Refused> {
+    ) -> Result<EncodedCommand, Refused> {
         let hosted = match registry.hosted(id) {
             Ok(hosted) if hosted.is_heavy() => hosted,
             found => return registry.step_found(found, &payload, transport),
@@ -859,18 +871,19 @@ impl Registry {
             })
     }
 
-    /// Steps `hosted` with a decoded Measurement received at `received_ns`, applying
-    /// the seq rules: a repeat of the last seq gets the same Command, an older seq is
-    /// stale, and after a gap in seq the step takes Δx = 0. A refused Measurement leaves
-    /// the controller untouched. An answered one goes into the session's recording,
-    /// with its Command.
+    /// Steps `hosted` with a Measurement received at `received_ns` (decoded from
+    /// `payload`), applying the seq rules: a repeat of the last seq gets the same
+    /// Command, an older seq is stale, and after a gap in seq the step takes Δx = 0. A
+    /// refused Measurement leaves the controller untouched. An answered one goes into
+    /// the session's recording as its payload, with the Command as it is sent.
     fn step_hosted(
         &self,
         hosted: &Hosted,
-        measurement: Measurement,
+        measurement: &Measurement,
+        payload: &[u8],
         received_ns: u64,
         transport: Transport,
-    ) -> Result<Answer, ServiceError> {
+    ) -> Result<EncodedCommand, ServiceError> {
         if let Err(over) = hosted.step_rate.admit(self.clock.now_ns()) {
             let error = ServiceError::RateLimited {
                 per_second: hosted.step_rate.per_second().unwrap_or(f64::INFINITY),
@@ -881,9 +894,9 @@ impl Registry {
             return Err(error);
         }
         let mut state = hosted.lock()?;
-        let command = match state.controller.answer(&measurement) {
+        let command = match state.controller.answer(measurement) {
             // A repeated seq: the same Command again, nothing solved, nothing counted.
-            Ok(answer) if answer.replayed => return Ok(Answer::Alone(self.signed(answer.command))),
+            Ok(answer) if answer.replayed => return Ok(EncodedCommand(encode_json(&self.signed(answer.command)))),
             Ok(answer) => self.signed(answer.command),
             Err(refusal) => {
                 let error = match refusal {
@@ -900,12 +913,13 @@ impl Registry {
         if let Some(slot) = SolveStatus::ALL.iter().position(|status| *status == command.status) {
             state.statuses[slot] += 1;
         }
+        let encoded = encode_json(&command);
         let sent_ns = unix_ns();
         state.last_step_ns = Some(sent_ns);
-        let answer = state.recorder.push(measurement, received_ns, command, sent_ns);
+        state.recorder.push(payload, received_ns, &encoded, sent_ns);
         drop(state);
         self.metrics.record_step(transport, solve_ns);
-        Ok(answer)
+        Ok(EncodedCommand(encoded))
     }
 
     /// The recording of session `id`: its last samples and the configuration changes
@@ -928,8 +942,8 @@ impl Registry {
         };
         let points = samples
             .iter()
-            .map(|step| {
-                let (command, measurement) = (step.command(), step.measurement());
+            .filter_map(|step| {
+                let (command, measurement) = (step.command.as_ref()?, &step.measurement);
                 let x = command
                     .state_estimate
                     .clone()
@@ -937,9 +951,9 @@ impl Registry {
                 let y = (0..c.nrows())
                     .map(|i| (0..c.ncols().min(x.len())).map(|j| c[(i, j)] * x[j]).sum())
                     .collect();
-                LivePoint {
+                Some(LivePoint {
                     seq: measurement.seq,
-                    at_ms: step.received_ns() as f64 * 1e-6,
+                    at_ms: step.received_ns as f64 * 1e-6,
                     y,
                     r: measurement.reference.leading(c.nrows()).to_vec(),
                     x,
@@ -947,7 +961,7 @@ impl Registry {
                     du: command.du.clone(),
                     solve_us: command.solve_ns as f64 * 1e-3,
                     status: command.status,
-                }
+                })
             })
             .collect();
         let update = LiveUpdate {
