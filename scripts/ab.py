@@ -51,6 +51,7 @@ def build(commit, with_loader):
     if all((binaries / name).exists() for name in wanted):
         return binaries
     TARGET.mkdir(parents=True, exist_ok=True)
+    git("worktree", "prune")  # a run that was interrupted leaves its worktree behind
     tree = pathlib.Path(tempfile.mkdtemp(prefix=f"ab-{commit[:12]}-", dir=TARGET))
     git("worktree", "add", "--detach", str(tree), commit)
     try:
