@@ -36,7 +36,13 @@ echo "== build every target once (release profile; the process tests start the b
 cargo build --workspace --release --locked --all-targets
 
 echo "== cargo tests (release profile)"
-cargo test --workspace --release --locked
+# The failover drill bounds how many samples a cart misses when a server is killed
+# (3 at 50 Hz): a latency of the cluster, which a heavy test beside it on the 2 cores
+# would measure instead. It runs on its own after the rest.
+drill=cluster::failover_drill_thirty_agents_at_50_hz
+cargo test --workspace --release --locked -- --skip "$drill"
+echo "== the failover drill, alone"
+cargo test --release --locked -p zmpc-tests --test integration -- --exact "$drill"
 
 echo "== the dashboard in a real browser (Debian's Chromium, headless, driven by playwright-core)"
 (cd tests/browser && npm ci --no-audit --no-fund --silent)
