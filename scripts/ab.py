@@ -76,6 +76,8 @@ def build(commit, with_loader):
         for name in (name for name in wanted if name != "step-bench"):
             shutil.copy2(TARGET / "build" / "release" / name, staging / name)
         shutil.copy2(executable[-1], staging / "step-bench")
+        # A commit built before as BASE alone has no loader: its directory is replaced.
+        shutil.rmtree(binaries, ignore_errors=True)
         staging.rename(binaries)
     finally:
         git("worktree", "remove", "--force", str(tree))
