@@ -10,15 +10,6 @@ pub fn encode_json<T: Serialize + ?Sized>(value: &T) -> Vec<u8> {
     serde_json::to_vec(value).unwrap_or_default()
 }
 
-/// Encodes `value` as compact JSON onto the end of `buffer`; on the same (impossible)
-/// failure `buffer` is left as it was.
-pub fn encode_json_into<T: Serialize + ?Sized>(buffer: &mut Vec<u8>, value: &T) {
-    let before = buffer.len();
-    if serde_json::to_writer(&mut *buffer, value).is_err() {
-        buffer.truncate(before);
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -32,9 +23,5 @@ mod tests {
             decode_json::<Measurement>(&bytes, usize::MAX).expect("decodes"),
             measurement
         );
-        let mut buffer = b"prefix".to_vec();
-        encode_json_into(&mut buffer, &measurement);
-        assert_eq!(&buffer[..6], b"prefix");
-        assert_eq!(&buffer[6..], &bytes[..]);
     }
 }

@@ -35,7 +35,7 @@ pub use config::{
     Plant, SessionConfig, SessionTune, SoftPenalty, SolverKind, SolverSettings, StateBound, StateSpace, Weights,
 };
 pub use decode::{DecodeError, decode_json};
-pub use encode::{encode_json, encode_json_into};
+pub use encode::encode_json;
 pub use keys::{Channel, KeyError, KeySpace, validate_session_id};
 pub use message::{
     ClusterServer, ClusterView, Command, ConfigAck, ConfigRecord, ErrorBody, ErrorCode, ErrorReply, Gains,
