@@ -184,13 +184,14 @@ def tolerances():
     equation's); the closed loop is driven by the default filter's gain and by QPs with
     E; the soft cases' QPs are solved through E as well (quadprog)."""
     Am, Bm = discrete_cart()
-    table = []
-    for name, measurement in (("defaults", DEFAULT_MEASUREMENT), ("noisy_sensor", NOISY_MEASUREMENT)):
-        P = kalman(Am, Bm, measurement)[2]
-        table += [(f"estimators/{name}/{key}", through(P)) for key in ("covariance", "gain", "error_radius")]
+    filters = {name: through(kalman(Am, Bm, measurement)[2])
+               for name, measurement in (("defaults", DEFAULT_MEASUREMENT), ("noisy_sensor", NOISY_MEASUREMENT))}
     qp = through(Mpc(Am, Bm).E)
-    loop = max(table[0][1], qp)
-    return table + [("closed_loop/rows/*", loop), ("soft/cases/*", qp)]
+    return [(f"estimators/{name}/{key}", tolerance) for name, tolerance in filters.items()
+            for key in ("covariance", "gain", "error_radius")] + [
+        ("closed_loop/rows/*", max(filters["defaults"], qp)),
+        ("soft/cases/*", qp),
+    ]
 
 
 def main():
