@@ -20,7 +20,6 @@ import argparse
 import json
 import os
 import pathlib
-import re
 import shutil
 import socket
 import statistics
