@@ -8,6 +8,7 @@
 //! | `P/session/{id}/measurement` | subscriber: Measurement; the server publishes on `command` |
 //! | `P/session/{id}/command` | publication: Command or ErrorReply |
 //! | `P/server/{zenoh id}` | liveliness token held while a server runs |
+//! | `P/owner/{id}/{zenoh id}` | liveliness token held while a server answers session `id` |
 
 /// Why a session id or prefix is refused.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -111,6 +112,24 @@ impl KeySpace {
         format!("{}/server/*", self.prefix)
     }
 
+    /// `P/owner/{id}/{zid}`: the liveliness token server `zenoh_id` holds while it
+    /// answers session `id`. The id must already be valid.
+    pub fn owner_token(&self, id: &str, zenoh_id: &str) -> String {
+        format!("{}/owner/{id}/{zenoh_id}", self.prefix)
+    }
+
+    /// `P/owner/*/*`: every server's claim on every session.
+    pub fn all_owner_tokens(&self) -> String {
+        format!("{}/owner/*/*", self.prefix)
+    }
+
+    /// The session and the server an owner token's key names; `None` for another shape.
+    pub fn owner_token_of<'k>(&self, key: &'k str) -> Option<(&'k str, &'k str)> {
+        let rest = key.strip_prefix(&self.prefix)?.strip_prefix("/owner/")?;
+        let (id, server) = rest.split_once('/')?;
+        (!id.is_empty() && !server.is_empty() && !server.contains('/')).then_some((id, server))
+    }
+
     /// The key a server replicates a config write of session `id` on (a query to every
     /// other server, answered by a [`crate::ConfigAck`]).
     pub fn replication(&self, id: &str) -> String {
@@ -150,6 +169,17 @@ mod tests {
         assert_eq!(keys.replication("cart-1"), "zmpc/cluster/replicate/cart-1");
         assert_eq!(keys.all_replication(), "zmpc/cluster/replicate/*");
         assert_eq!(keys.config_records(), "zmpc/cluster/records");
+        assert_eq!(keys.owner_token("cart-1", "4f2a"), "zmpc/owner/cart-1/4f2a");
+        assert_eq!(keys.all_owner_tokens(), "zmpc/owner/*/*");
+        assert_eq!(keys.owner_token_of("zmpc/owner/cart-1/4f2a"), Some(("cart-1", "4f2a")));
+        for other in [
+            "zmpc/owner/cart-1",
+            "zmpc/owner//4f2a",
+            "zmpc/owner/a/b/c",
+            "zmpc/server/4f2a",
+        ] {
+            assert_eq!(keys.owner_token_of(other), None, "{other}");
+        }
         assert_eq!(
             keys.session_id_of("zmpc/session/cart-1/config", Channel::Config),
             Some("cart-1")
