@@ -36,13 +36,14 @@ echo "== build every target once (release profile; the process tests start the b
 cargo build --workspace --release --locked --all-targets
 
 echo "== cargo tests (release profile)"
-# The failover drill bounds how many samples a cart misses when a server is killed
-# (3 at 50 Hz): a latency of the cluster, which a heavy test beside it on the 2 cores
-# would measure instead. It runs on its own after the rest.
-drill=cluster::failover_drill_thirty_agents_at_50_hz
-cargo test --workspace --release --locked -- --skip "$drill"
-echo "== the failover drill, alone"
-cargo test --release --locked -p zmpc-tests --test integration -- --exact "$drill"
+# The failover drills bound how many samples a cart misses when a server is killed
+# (at 50 Hz, 3 on an idle machine and 6 with one core busy): a latency of the cluster,
+# which the other tests beside them on the 2 cores would measure instead. They run on
+# their own after the rest, one after the other.
+drills=(cluster::failover_drill_thirty_agents_at_50_hz cluster::failover_drill_with_one_core_busy)
+cargo test --workspace --release --locked -- --skip "${drills[0]}" --skip "${drills[1]}"
+echo "== the failover drills, alone"
+cargo test --release --locked -p zmpc-tests --test integration -- --exact --test-threads 1 "${drills[@]}"
 
 echo "== the dashboard in a real browser (Debian's Chromium, headless, driven by playwright-core)"
 (cd tests/browser && npm ci --no-audit --no-fund --silent)

@@ -11,17 +11,23 @@
 //! the oldest, since a late measurement is worth nothing to a cart that has already
 //! fallen back. Configuration queries, which write the store, are handled in tasks.
 //!
-//! In a cluster only a session's owner ([`crate::membership`]) answers it. The owner
-//! also declares a *complete* step queryable on each session it owns: zenoh routes a
-//! step query (with the default `BestMatching` target) to a complete queryable alone,
-//! so a session's queries reach its owner only. The wildcard queryables answer the
-//! rest: unknown sessions, and a session between its handover and its new owner's
-//! declaration. Measurements reach every server's wildcard subscriber, and the others
-//! drop them unanswered, before any decoding. The token is declared before the
-//! queryables, so that the servers that owned this one's sessions fall silent before
-//! it answers.
+//! A session is answered by the one server that claims it ([`crate::claims`]): its
+//! owner by the live set ([`crate::membership`]), once no other server holds it. For
+//! each session it claims, a server declares the session's liveliness token, then a
+//! subscriber on its `measurement` key and a *complete* queryable on its `step` key;
+//! it undeclares them, token last, when it gives the session up. Zenoh routes a
+//! Measurement to the subscribers that match its key alone, and a step query (with the
+//! default `BestMatching` target) to a complete queryable alone, so each server
+//! receives only the traffic of the sessions it answers, whatever the size of the
+//! fleet. The wildcard step queryable of every server answers the rest: an unknown
+//! session or a malformed id gets its coded error from the server the live set names
+//! for it. A Measurement to an unknown session reaches no server (no subscriber matches
+//! it, so the sender's zenoh does not even send it). A config write is answered only
+//! once the owner's declarations for it exist ([`Registry::await_served`]), so that a
+//! cart streaming right after it loses nothing.
 
-use std::collections::{HashMap, VecDeque};
+use std::collections::{BTreeSet, HashMap, VecDeque};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::time::{Duration, Instant};
 
@@ -36,6 +42,7 @@ use zenoh::sample::Sample;
 use zenoh::{Session, Wait};
 use zmpc_proto::{Channel, KeySpace, encode_json};
 
+use crate::claims::{Claims, Move, next_move};
 use crate::cluster::Cluster;
 use crate::error::Refused;
 use crate::metrics::Transport;
@@ -52,10 +59,10 @@ const DRAIN_TIMEOUT: Duration = Duration::from_secs(5);
 pub struct Bus {
     /// What the callbacks and tasks share.
     context: Arc<Context>,
-    /// The measurement subscriber (a callback).
-    measurements: Subscriber<()>,
-    /// The step queryable (a callback).
+    /// The wildcard step queryable (a callback), for unknown sessions.
     steps: Queryable<()>,
+    /// Follows every server's claims.
+    claims_follower: Subscriber<()>,
     /// The server's liveliness token, held until the server stops serving.
     token: LivelinessToken,
 }
@@ -79,12 +86,23 @@ struct Context {
     stop: CancellationToken,
     /// The command publisher of each streaming session, and the worker of a heavy one.
     streams: Mutex<HashMap<String, SessionStream>>,
-    /// The complete step queryable of each session this server owns.
-    owned_steps: tokio::sync::Mutex<HashMap<String, Queryable<()>>>,
-    /// The ids of `owned_steps`, for the wildcard queryable's callback: zenoh hands a
-    /// query that reaches this server to every local queryable that matches it, so the
-    /// wildcard leaves those sessions to their own.
-    declared_steps: std::sync::RwLock<std::collections::HashSet<String>>,
+    /// Every server's claims.
+    claims: Arc<Claims>,
+    /// What this server declares for each session it claims.
+    claimed: tokio::sync::Mutex<HashMap<String, ClaimedSession>>,
+}
+
+/// What a server declares for a session it answers, in the order of declaration.
+#[derive(Debug)]
+struct ClaimedSession {
+    /// Whether its callbacks answer: cleared first when the session is given up.
+    answering: Arc<AtomicBool>,
+    /// `P/owner/{id}/{zid}`, held while the others are declared.
+    token: LivelinessToken,
+    /// The complete step queryable.
+    steps: Queryable<()>,
+    /// The measurement subscriber.
+    measurements: Subscriber<()>,
 }
 
 /// What streaming needs for one session.
@@ -103,6 +121,8 @@ pub async fn start(zenoh: Session, keys: KeySpace, cluster: Arc<Cluster>) -> zen
         .liveliness()
         .declare_token(keys.server_token(&zenoh.zid().to_string()))
         .await?;
+    let claims = Arc::new(Claims::new(cluster.registry().membership().self_id()));
+    let claims_follower = claims.follow(&zenoh, &keys).await?;
     let context = Arc::new(Context {
         zenoh: zenoh.clone(),
         keys: keys.clone(),
@@ -112,9 +132,11 @@ pub async fn start(zenoh: Session, keys: KeySpace, cluster: Arc<Cluster>) -> zen
         runtime: tokio::runtime::Handle::current(),
         stop: CancellationToken::new(),
         streams: Mutex::new(HashMap::new()),
-        owned_steps: tokio::sync::Mutex::new(HashMap::new()),
-        declared_steps: std::sync::RwLock::new(std::collections::HashSet::new()),
+        claims,
+        claimed: tokio::sync::Mutex::new(HashMap::new()),
     });
+    // Config writes from now on wait for the declarations they need.
+    context.registry.mark_served(Some(0));
     let config_queryable = zenoh.declare_queryable(keys.all_sessions(Channel::Config)).await?;
     serve_config(&context, config_queryable);
     let tune_queryable = zenoh.declare_queryable(keys.all_sessions(Channel::Tune)).await?;
@@ -122,19 +144,14 @@ pub async fn start(zenoh: Session, keys: KeySpace, cluster: Arc<Cluster>) -> zen
     let ctx = Arc::clone(&context);
     let steps = zenoh
         .declare_queryable(keys.all_sessions(Channel::Step))
-        .callback(move |query| contained("step query", || on_step_query(&ctx, query, true)))
+        .callback(move |query| contained("step query", || on_unclaimed_step_query(&ctx, &query)))
         .await?;
     let ctx = Arc::clone(&context);
-    context.tasks.spawn(async move { declare_owned_steps(&ctx).await });
-    let ctx = Arc::clone(&context);
-    let measurements = zenoh
-        .declare_subscriber(keys.all_sessions(Channel::Measurement))
-        .callback(move |sample| contained("measurement", || on_measurement(&ctx, sample)))
-        .await?;
+    context.tasks.spawn(async move { serve_claims(&ctx).await });
     Ok(Bus {
         context,
-        measurements,
         steps,
+        claims_follower,
         token,
     })
 }
@@ -165,20 +182,21 @@ fn serve_config(context: &Arc<Context>, queryable: Queryable<FifoChannelHandler<
 }
 
 impl Bus {
-    /// Stops taking work, undeclares the callbacks, then waits (bounded) for in-flight
-    /// replies; the liveliness token goes last.
+    /// Stops taking work, gives up every session and undeclares the callbacks, then
+    /// waits (bounded) for in-flight replies; the liveliness token goes last.
     pub async fn stop(self) {
         let ctx = self.context;
         ctx.stop.cancel();
-        for result in [self.measurements.undeclare().await, self.steps.undeclare().await] {
-            if let Err(error) = result {
-                tracing::warn!(%error, "undeclaring a callback failed");
-            }
+        ctx.registry.mark_served(None);
+        if let Err(error) = self.steps.undeclare().await {
+            tracing::warn!(%error, "undeclaring the step queryable failed");
         }
-        for (_, queryable) in ctx.owned_steps.lock().await.drain() {
-            if let Err(error) = queryable.undeclare().await {
-                tracing::warn!(%error, "undeclaring a session's step queryable failed");
-            }
+        let claimed: Vec<(String, ClaimedSession)> = ctx.claimed.lock().await.drain().collect();
+        for (id, session) in claimed {
+            ctx.release(&id, session).await;
+        }
+        if let Err(error) = self.claims_follower.undeclare().await {
+            tracing::warn!(%error, "undeclaring the claims' subscriber failed");
         }
         for stream in ctx.lock_streams().drain().map(|(_, stream)| stream) {
             if let Some(worker) = stream.worker {
@@ -194,20 +212,58 @@ impl Bus {
 }
 
 impl Context {
-    fn set_declared(&self, id: &str, declared: bool) {
-        let mut ids = self.declared_steps.write().unwrap_or_else(PoisonError::into_inner);
-        if declared {
-            ids.insert(id.to_string());
-        } else {
-            ids.remove(id);
-        }
+    /// Claims session `id`: its token, then its step queryable and measurement
+    /// subscriber. A declaration that fails drops the ones before it.
+    async fn claim(self: &Arc<Self>, id: &str) -> zenoh::Result<ClaimedSession> {
+        let me = self.registry.membership().self_id();
+        let token = self
+            .zenoh
+            .liveliness()
+            .declare_token(self.keys.owner_token(id, me))
+            .await?;
+        let answering = Arc::new(AtomicBool::new(true));
+        let (ctx, flag, session) = (Arc::clone(self), Arc::clone(&answering), id.to_string());
+        let steps = self
+            .zenoh
+            .declare_queryable(self.keys.session(id, Channel::Step))
+            .complete(true)
+            .callback(move |query| {
+                if flag.load(Ordering::Acquire) {
+                    contained("step query", || on_step_query(&ctx, &session, query));
+                }
+            })
+            .await?;
+        let (ctx, flag, session) = (Arc::clone(self), Arc::clone(&answering), id.to_string());
+        let measurements = self
+            .zenoh
+            .declare_subscriber(self.keys.session(id, Channel::Measurement))
+            .callback(move |sample| {
+                if flag.load(Ordering::Acquire) {
+                    contained("measurement", || on_measurement(&ctx, &session, &sample));
+                }
+            })
+            .await?;
+        Ok(ClaimedSession {
+            answering,
+            token,
+            steps,
+            measurements,
+        })
     }
 
-    fn has_own_step_queryable(&self, id: &str) -> bool {
-        self.declared_steps
-            .read()
-            .unwrap_or_else(PoisonError::into_inner)
-            .contains(id)
+    /// Gives session `id` up: its callbacks stop answering at once, then go, and its
+    /// token goes last, so that whoever claims it next starts after this server stopped.
+    async fn release(&self, id: &str, session: ClaimedSession) {
+        session.answering.store(false, Ordering::Release);
+        let undeclared = [
+            session.measurements.undeclare().await,
+            session.steps.undeclare().await,
+            session.token.undeclare().await,
+        ];
+        for error in undeclared.into_iter().filter_map(Result::err) {
+            tracing::warn!(%error, session = %id, "undeclaring a session's keys failed");
+        }
+        self.forget_stream(id);
     }
 
     fn lock_streams(&self) -> MutexGuard<'_, HashMap<String, SessionStream>> {
@@ -288,11 +344,15 @@ fn session_and_payload(ctx: &Context, query: &Query, channel: Channel) -> (Strin
         .session_id_of(query.key_expr().as_str(), channel)
         .unwrap_or("")
         .to_string();
-    let payload = query
+    (id, payload_of(query))
+}
+
+/// A query's payload, empty if it has none.
+fn payload_of(query: &Query) -> Vec<u8> {
+    query
         .payload()
         .map(|bytes| bytes.to_bytes().into_owned())
-        .unwrap_or_default();
-    (id, payload)
+        .unwrap_or_default()
 }
 
 /// Answers a query on `config` (get with no payload, set with one) or `tune`.
@@ -384,83 +444,97 @@ fn publish_command(
     }
 }
 
-/// Keeps one complete step queryable declared for each session this server owns, as
-/// the live set and the sessions change, until `stop`.
-async fn declare_owned_steps(ctx: &Arc<Context>) {
+/// Claims and gives up sessions as the live set, the sessions and the other servers'
+/// claims change (see [`crate::claims`]), until `stop`. After each pass, config writes
+/// that waited for it are answered.
+async fn serve_claims(ctx: &Arc<Context>) {
     let mut membership = ctx.registry.membership().watch();
     let mut population = ctx.registry.watch_population();
+    let mut claims = ctx.claims.watch();
+    let me = ctx.registry.membership().self_id().to_string();
     loop {
-        let owned = ctx.registry.owned_ids();
-        let mut declared = ctx.owned_steps.lock().await;
-        let gone: Vec<String> = declared
-            .keys()
-            .filter(|id| owned.binary_search(id).is_err())
-            .cloned()
-            .collect();
-        for id in gone {
-            // Forgotten first: until the undeclaration completes both may answer (a
-            // repeated seq gets the same Command), rather than neither.
-            ctx.set_declared(&id, false);
-            if let Some(queryable) = declared.remove(&id)
-                && let Err(error) = queryable.undeclare().await
-            {
-                tracing::warn!(%error, session = %id, "undeclaring a step queryable failed");
-            }
-        }
-        for id in owned {
-            if declared.contains_key(&id) {
-                continue;
-            }
-            let ctx_for_query = Arc::clone(ctx);
-            let queryable = ctx
-                .zenoh
-                .declare_queryable(ctx.keys.session(&id, Channel::Step))
-                .complete(true)
-                .callback(move |query| contained("step query", || on_step_query(&ctx_for_query, query, false)))
-                .await;
-            match queryable {
-                Ok(queryable) => {
-                    ctx.set_declared(&id, true);
-                    declared.insert(id, queryable);
+        // Marked seen before the state is read, so that no change goes unhandled.
+        let generation = *population.borrow_and_update();
+        membership.borrow_and_update();
+        claims.borrow_and_update();
+        let owned: BTreeSet<String> = ctx.registry.owned_ids().into_iter().collect();
+        let mut claimed = ctx.claimed.lock().await;
+        let candidates: BTreeSet<String> = claimed.keys().chain(&owned).cloned().collect();
+        let mut waiting = 0_usize;
+        for id in candidates {
+            let holds = claimed.contains_key(&id);
+            match next_move(&me, owned.contains(&id), holds, &ctx.claims.others(&id)) {
+                Move::Claim => match ctx.claim(&id).await {
+                    Ok(session) => {
+                        claimed.insert(id, session);
+                    }
+                    Err(error) => tracing::error!(%error, session = %id, "cannot declare a session's keys"),
+                },
+                Move::Release => {
+                    if let Some(session) = claimed.remove(&id) {
+                        ctx.release(&id, session).await;
+                    }
                 }
-                Err(error) => tracing::error!(%error, session = %id, "cannot declare a session's step queryable"),
+                Move::Wait => waiting += 1,
+                Move::Stay => {}
             }
         }
-        drop(declared);
+        let answering = claimed.len();
+        drop(claimed);
+        ctx.registry.metrics().set_claimed(answering);
+        if waiting > 0 {
+            tracing::info!(
+                sessions = waiting,
+                "waiting for other servers to give up sessions this one owns"
+            );
+        }
+        ctx.registry.mark_served(Some(generation));
         tokio::select! {
             () = ctx.stop.cancelled() => break,
             changed = membership.changed() => if changed.is_err() { break },
             changed = population.changed() => if changed.is_err() { break },
+            changed = claims.changed() => if changed.is_err() { break },
         }
     }
 }
 
-/// A step query, on zenoh's receive thread: answered at once, unless the session is
-/// heavy, whose step runs in a task on the blocking pool. Through the wildcard
-/// queryable (`gated`) only the owner answers; a session's own queryable answers
-/// whatever zenoh routes to it, which under `BestMatching` is every query of that
-/// session and nothing else.
-fn on_step_query(ctx: &Arc<Context>, query: Query, gated: bool) {
+/// A step query on the wildcard queryable, on zenoh's receive thread. Zenoh hands a
+/// query that reaches this server to every local queryable that matches it, so the
+/// sessions this server hosts are left to their own queryable (of whichever server
+/// claims them); an unknown session or a malformed id is refused here, by the server
+/// the live set names for it.
+fn on_unclaimed_step_query(ctx: &Arc<Context>, query: &Query) {
     if ctx.stop.is_cancelled() {
         return;
     }
     let arrived = Instant::now();
-    if gated {
-        // Decided on the key alone, before the payload is copied: with a complete
-        // queryable of its own, every query of an owned session reaches this callback
-        // too, and leaves it here.
-        let id = ctx
-            .keys
-            .session_id_of(query.key_expr().as_str(), Channel::Step)
-            .unwrap_or("");
-        if !ctx.registry.membership().owns(id) || ctx.has_own_step_queryable(id) {
-            return;
-        }
+    let id = ctx
+        .keys
+        .session_id_of(query.key_expr().as_str(), Channel::Step)
+        .unwrap_or("");
+    let Err(error) = ctx.registry.hosted(id) else {
+        return;
+    };
+    if !ctx.registry.membership().owns(id) {
+        return;
     }
-    let (id, payload) = session_and_payload(ctx, &query, Channel::Step);
-    match ctx.registry.hosted(&id) {
+    let outcome = ctx.registry.step_found(Err(error), &[], Transport::Query);
+    answer_step_query(&ctx.registry, query, id, outcome, arrived);
+}
+
+/// A step query of a session this server claims, on zenoh's receive thread: answered
+/// at once, unless the session is heavy, whose step runs in a task on the blocking
+/// pool.
+fn on_step_query(ctx: &Arc<Context>, id: &str, query: Query) {
+    if ctx.stop.is_cancelled() || !ctx.registry.membership().owns(id) {
+        return;
+    }
+    let arrived = Instant::now();
+    ctx.registry.metrics().record_received(Transport::Query);
+    let payload = payload_of(&query);
+    match ctx.registry.hosted(id) {
         Ok(hosted) if hosted.is_heavy() => {
-            let registry = Arc::clone(&ctx.registry);
+            let (registry, id) = (Arc::clone(&ctx.registry), id.to_string());
             let task = async move {
                 let outcome = Registry::step_on_pool(&registry, &id, payload, Transport::Query).await;
                 answer_step_query(&registry, &query, &id, outcome, arrived);
@@ -469,28 +543,24 @@ fn on_step_query(ctx: &Arc<Context>, query: Query, gated: bool) {
         }
         found => {
             let outcome = ctx.registry.step_found(found, &payload, Transport::Query);
-            answer_step_query(&ctx.registry, &query, &id, outcome, arrived);
+            answer_step_query(&ctx.registry, &query, id, outcome, arrived);
         }
     }
 }
 
-/// A streamed measurement, on zenoh's receive thread: an ordinary session is stepped
-/// and its Command published at once; a heavy one's goes to its worker.
-fn on_measurement(ctx: &Arc<Context>, sample: Sample) {
-    if ctx.stop.is_cancelled() {
+/// A streamed measurement of a session this server claims, on zenoh's receive thread:
+/// an ordinary session is stepped and its Command published at once; a heavy one's goes
+/// to its worker.
+fn on_measurement(ctx: &Arc<Context>, id: &str, sample: &Sample) {
+    if ctx.stop.is_cancelled() || !ctx.registry.membership().owns(id) {
         return;
     }
     let arrived = Instant::now();
-    let Some(id) = ctx.keys.session_id_of(sample.key_expr().as_str(), Channel::Measurement) else {
-        return;
-    };
-    if !ctx.registry.membership().owns(id) {
-        return;
-    }
+    ctx.registry.metrics().record_received(Transport::Stream);
     let hosted = match ctx.registry.hosted(id) {
         Ok(hosted) => hosted,
         Err(error) => {
-            // Unknown or malformed id: answer at once and forget any stream left over.
+            // Deleted a moment ago: answer at once and forget the stream left over.
             ctx.forget_stream(id);
             ctx.registry.metrics().record_error(error.code());
             let key = ctx.keys.session(id, Channel::Command);

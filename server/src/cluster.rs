@@ -261,6 +261,7 @@ impl Cluster {
     /// SessionInfo and whether the session was created.
     pub async fn configure(&self, id: &str, payload: &[u8]) -> Result<(SessionInfo, bool), ServiceError> {
         let (info, created, record) = self.registry.configure(id, payload, self.stamp()).await?;
+        self.registry.await_served().await;
         self.replicate(&record).await?;
         Ok((info, created))
     }
@@ -275,6 +276,7 @@ impl Cluster {
     /// Deletes session `id`, on every live server.
     pub async fn delete(&self, id: &str) -> Result<(), ServiceError> {
         let record = self.registry.delete(id, self.stamp()).await?;
+        self.registry.await_served().await;
         self.replicate(&record).await
     }
 
@@ -429,6 +431,8 @@ async fn answer_replication(registry: &Arc<Registry>, self_id: &str, query: Quer
         Ok(record) => registry.apply(record).await,
         Err(error) => Err(ServiceError::decode("ConfigRecord", error)),
     };
+    // Confirmed once this server, if it owns the session, subscribes to it.
+    registry.await_served().await;
     let sent = match outcome {
         Ok(_) => {
             let ack = ConfigAck {

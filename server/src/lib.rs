@@ -6,9 +6,11 @@
 //! - [`registry`]: the sessions, one `zmpc_control::Controller` each, shared by every
 //!   interface; the seq rules.
 //! - [`store`]: the SQLite store of configurations, written before any reply.
-//! - [`bus`]: the Zenoh queryables, subscriber and liveliness token; only a session's
-//!   owner answers it.
+//! - [`bus`]: the Zenoh queryables, subscribers and liveliness tokens; each session's
+//!   keys are declared by the one server that claims it.
 //! - [`membership`]: the live servers and rendezvous ownership of sessions (no IO).
+//! - [`claims`]: which server answers a session right now: liveliness tokens per
+//!   session, and the rule that makes a new owner wait for the old one.
 //! - [`cluster`]: membership from liveliness, config replication, joining.
 //! - [`http`]: the axum admin API.
 //! - [`limits`]: the session quota, the memory budget and the per-session step rate.
@@ -23,6 +25,7 @@
 //! the zenoh session before returning.
 
 pub mod bus;
+pub mod claims;
 pub mod cluster;
 pub mod config;
 pub mod dashboard;

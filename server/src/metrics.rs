@@ -95,6 +95,10 @@ fn load(counter: &AtomicU64) -> u64 {
 pub struct Metrics {
     /// Steps answered, by transport.
     steps: [AtomicU64; 3],
+    /// Step queries and Measurements that reached a session's own callbacks.
+    received: [AtomicU64; 2],
+    /// Sessions this server claims (answers).
+    claimed: AtomicU64,
     /// Errors replied, by code (in `ErrorCode::ALL` order).
     errors: [AtomicU64; ErrorCode::ALL.len()],
     /// Controller step times.
@@ -115,6 +119,19 @@ impl Metrics {
     pub fn record_step(&self, transport: Transport, solve_ns: u64) {
         self.steps[transport.index()].fetch_add(1, Ordering::Relaxed);
         self.solve.record(solve_ns);
+    }
+
+    /// Counts a step query (`Query`) or a Measurement (`Stream`) that reached the
+    /// callbacks of a session this server claims.
+    pub fn record_received(&self, transport: Transport) {
+        if let Some(counter) = self.received.get(transport.index()) {
+            counter.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
+    /// Sets the number of sessions this server claims.
+    pub fn set_claimed(&self, count: usize) {
+        self.claimed.store(count as u64, Ordering::Relaxed);
     }
 
     /// Records how long the server held one zenoh step, arrival to reply sent, and how
@@ -162,6 +179,17 @@ impl Collector for Metrics {
                 .encode_family(&[("transport", transport.label())])?
                 .encode_counter::<NoLabelSet, _, u64>(&load(&self.steps[transport.index()]), None)?;
         }
+        let mut received = encoder.encode_descriptor(
+            "zmpc_zenoh_received",
+            "Step queries and Measurements that reached this server, by transport: those of the sessions it claims.",
+            None,
+            MetricType::Counter,
+        )?;
+        for transport in [Transport::Query, Transport::Stream] {
+            received
+                .encode_family(&[("transport", transport.label())])?
+                .encode_counter::<NoLabelSet, _, u64>(&load(&self.received[transport.index()]), None)?;
+        }
         let mut errors =
             encoder.encode_descriptor("zmpc_errors", "Error replies, by code.", None, MetricType::Counter)?;
         for (code, counter) in ErrorCode::ALL.iter().zip(&self.errors) {
@@ -186,6 +214,14 @@ impl Collector for Metrics {
             .encode_gauge(&(load(&self.sessions) as i64))?;
         encoder
             .encode_descriptor(
+                "zmpc_sessions_claimed",
+                "Sessions this server claims and answers (in a cluster, those it owns).",
+                None,
+                MetricType::Gauge,
+            )?
+            .encode_gauge(&(load(&self.claimed) as i64))?;
+        encoder
+            .encode_descriptor(
                 "zmpc_session_memory_bytes",
                 "Bytes the sessions hold by estimate, as --session-memory-mib counts them.",
                 None,
@@ -206,7 +242,15 @@ mod tests {
         metrics.record_step(Transport::Stream, 30_000);
         metrics.record_error(ErrorCode::StaleMeasurement);
         metrics.set_sessions(2, 40_000);
+        metrics.set_claimed(1);
+        metrics.record_received(Transport::Stream);
         let text = metrics.render();
+        assert!(
+            text.contains("zmpc_zenoh_received_total{transport=\"stream\"} 1\n"),
+            "{text}"
+        );
+        assert!(text.contains("zmpc_zenoh_received_total{transport=\"query\"} 0\n"));
+        assert!(text.contains("zmpc_sessions_claimed 1\n"));
         assert!(text.contains("zmpc_steps_total{transport=\"query\"} 1\n"));
         assert!(text.contains("zmpc_errors_total{code=\"stale_measurement\"} 1\n"));
         assert!(text.contains("zmpc_solve_seconds_bucket{le=\"1e-06\"} 1\n"), "{text}");

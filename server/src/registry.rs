@@ -211,7 +211,13 @@ pub struct Registry {
     membership: Arc<Membership>,
     /// Counts the changes of the set of sessions (created, deleted, retuned).
     population: tokio::sync::watch::Sender<u64>,
+    /// The count of `population` whose sessions the bus has declared (or claims to wait
+    /// for); `None` without a bus.
+    served: tokio::sync::watch::Sender<Option<u64>>,
 }
+
+/// How long a config write waits for the bus to declare what it changed.
+const SERVE_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(2);
 
 /// The stamp a write takes: `proposed` (a fresh HLC timestamp), or just after the
 /// stored record's stamp when that is not older, so that a write this server accepts
@@ -337,6 +343,7 @@ impl Registry {
             clock: RateClock::default(),
             membership,
             population: tokio::sync::watch::Sender::new(0),
+            served: tokio::sync::watch::Sender::new(None),
         })
     }
 
@@ -357,8 +364,35 @@ impl Registry {
         self.population.subscribe()
     }
 
-    /// The ids of the sessions this server owns, ordered.
+    /// Records that the bus has declared what the sessions of population count
+    /// `generation` need (`None`: no bus declares anything).
+    pub fn mark_served(&self, generation: Option<u64>) {
+        self.served.send_if_modified(|served| {
+            let changed = *served != generation;
+            *served = generation;
+            changed
+        });
+    }
+
+    /// Waits (bounded) until the bus has declared what the sessions as they are now
+    /// need: so that a config write is answered only once the owner's subscriber and
+    /// queryable for a new session exist, and a cart streaming right after it loses
+    /// nothing. At once without a bus.
+    pub async fn await_served(&self) {
+        let target = *self.population.borrow();
+        let mut served = self.served.subscribe();
+        let done = served.wait_for(|served| served.is_none_or(|generation| generation >= target));
+        if tokio::time::timeout(SERVE_TIMEOUT, done).await.is_err() {
+            tracing::warn!("the bus did not declare a session's keys within {SERVE_TIMEOUT:?}");
+        }
+    }
+
+    /// The ids of the sessions this server owns, ordered; none while the live set
+    /// awaits confirmation.
     pub fn owned_ids(&self) -> Vec<String> {
+        if !self.membership.is_confirmed() {
+            return Vec::new();
+        }
         let live = self.membership.live();
         let me = self.membership.self_id();
         self.read()

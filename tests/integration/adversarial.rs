@@ -4,7 +4,9 @@
 //! by query and by stream, again and again.
 //!
 //! - Every payload is answered with a coded Error (never `internal`), on the query's
-//!   reply or on the session's command key.
+//!   reply or on the session's command key, except the Measurements streamed to the
+//!   neighbour: no server subscribes to a session that does not exist, and none of
+//!   them is answered.
 //! - The attacked session keeps its config and its step count, the neighbour id gets no
 //!   session, and the server keeps running.
 //! - Every clean run's forces are bit for bit those of the same run before the attack.
@@ -348,11 +350,12 @@ async fn ten_thousand_hostile_payloads_leave_a_clean_session_untouched() {
                     .put(target.key(), payload)
                     .congestion_control(CongestionControl::Block);
                 within(5.0, put).await.expect("put");
-                streamed
-                    .get_mut(id)
-                    .expect("a streamed id")
-                    .sent_one(&mut stream_codes)
-                    .await;
+                let stream = streamed.get_mut(id).expect("a streamed id");
+                if id == NEIGHBOUR {
+                    stream.sent += 1;
+                } else {
+                    stream.sent_one(&mut stream_codes).await;
+                }
             }
             Target::Step(_) | Target::Config(_) => {
                 if queries.len() >= IN_FLIGHT {
@@ -380,6 +383,7 @@ async fn ten_thousand_hostile_payloads_leave_a_clean_session_untouched() {
         let (target, code) = joined.expect("joins");
         *codes.entry((target, code)).or_default() += 1;
     }
+    let unanswerable = streamed.remove(NEIGHBOUR).expect("the neighbour's stream");
     for target in streamed.values_mut() {
         target.collect(&mut stream_codes).await;
     }
@@ -387,9 +391,16 @@ async fn ten_thousand_hostile_payloads_leave_a_clean_session_untouched() {
     let runs = within(300.0, clean).await.expect("clean runs");
     let rss_after = resident_kib(pid);
 
-    // Every payload got a coded, expected Error.
+    // Every payload got a coded, expected Error, but those streamed to no session, which
+    // reached no server (the clean runs took long enough for any stray answer to come).
     let answered: usize = codes.values().sum::<usize>() + stream_codes.values().sum::<usize>();
-    assert_eq!(answered, PAYLOADS);
+    assert_eq!(answered + unanswerable.sent, PAYLOADS);
+    assert!(unanswerable.sent > 0);
+    let stray = unanswerable.commands.try_recv().expect("subscriber open");
+    assert!(
+        stray.is_none(),
+        "a Measurement to a session that does not exist was answered"
+    );
     for ((target, code), count) in &codes {
         println!("{target:?}: {count} × {code}");
         assert!(EXPECTED_CODES.contains(&code.as_str()), "{target:?} got {code}");

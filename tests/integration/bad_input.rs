@@ -97,16 +97,22 @@ async fn bad_inputs_get_coded_errors_and_change_nothing() {
             "bad_measurement",
         ),
         ("zmpc/session/clean/measurement", b"{".to_vec(), "bad_request"),
-        (
-            "zmpc/session/ghost/measurement",
-            measurement(1, "[0, 0, 0, 0]"),
-            "unknown_session",
-        ),
     ] {
         within(5.0, zenoh.put(key, payload)).await.expect("put");
         let sample = within(5.0, commands.recv_async()).await.expect("an error is published");
         assert_eq!(error_code(&sample.payload().to_bytes()), code, "{key}");
     }
+    // Only the server that answers a session subscribes to its Measurements: one to a
+    // session that does not exist reaches no server, and nothing is published (its step
+    // query is refused, above).
+    within(
+        5.0,
+        zenoh.put("zmpc/session/ghost/measurement", measurement(1, "[0, 0, 0, 0]")),
+    )
+    .await
+    .expect("put");
+    let silence = tokio::time::timeout(Duration::from_millis(500), commands.recv_async()).await;
+    assert!(silence.is_err(), "a Measurement to an unknown session was answered");
 
     // HTTP: the same codes, with statuses.
     let http_table: Vec<(&str, &str, Vec<u8>, u16, &str)> = vec![

@@ -5,12 +5,14 @@
 //!   `kill -9` of two of the three the survivor has all 100 acknowledged ones; a server
 //!   that rejoins learns of the writes and deletes it missed.
 //! - Concurrent writes of one session through two servers leave the same one on all.
-//! - In steady state, 30 carts on 3 servers get exactly one reply to each step query
-//!   and one Command per streamed Measurement, from the owner every server names.
+//! - In steady state, with one core busy, 30 carts on 3 servers get exactly one reply
+//!   to each step query and one Command per streamed Measurement, from the owner every
+//!   server names; each server receives its own sessions' messages and no other.
 //! - The failover drill: 30 `zmpc-agent` processes at 50 Hz while a server is killed
 //!   with `kill -9`, another stopped with SIGSTOP for 3 s, and a router killed: no cart
-//!   falls, no Command is sent twice, and no force jumps beyond the Δu bound. The
-//!   figures are printed (docs/reliability.md, "Cluster").
+//!   falls, no Command is sent twice, and no force jumps beyond the Δu bound; once on
+//!   an idle machine and once with one core busy. The figures are printed
+//!   (docs/reliability.md, "Cluster").
 
 use std::collections::{BTreeMap, HashMap};
 use std::net::SocketAddr;
@@ -18,7 +20,9 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use zmpc_proto::{ClusterView, Command, SessionStatus};
-use zmpc_tests::{ServerProcess, TempDir, binary, deploy_file, free_port, http, raw_get, read_agent_csv, within};
+use zmpc_tests::{
+    CpuHog, ServerProcess, TempDir, binary, deploy_file, free_port, http, raw_get, read_agent_csv, within,
+};
 
 /// The paper's Δu bound, in N per sample, and the truncated solver's overshoot of it.
 const DU_BOUND: f64 = 10.0;
@@ -148,6 +152,19 @@ impl Mesh {
             "PUT {id} on server {index}: {status} {}",
             String::from_utf8_lossy(&reply)
         );
+    }
+
+    /// Counter `name` with labels `labels` (as written in the exposition) of server `index`.
+    async fn counter(&self, index: usize, name: &str, labels: &str) -> u64 {
+        let (status, body) = http(self.http[index], "GET", "/metrics", None, None).await;
+        assert_eq!(status, 200);
+        let text = String::from_utf8(body).expect("utf-8");
+        let series = format!("{name}{labels} ");
+        text.lines()
+            .find_map(|line| line.strip_prefix(&series))
+            .unwrap_or_else(|| panic!("no {series} in /metrics"))
+            .parse()
+            .expect("a count")
     }
 
     async fn status(&self, index: usize, id: &str) -> Option<SessionStatus> {
@@ -385,6 +402,9 @@ fn duplicates_by_phase(log: &CommandLog, start: Instant) -> BTreeMap<(u64, Strin
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn thirty_carts_on_three_servers_get_one_answer_each() {
+    // One core busy with other work: a server whose events run late must still never
+    // answer beside another.
+    let _hog = CpuHog::start();
     let mesh = Mesh::start(3, &["--step-rate-factor", "0"]).await;
     for cart in 0..30 {
         mesh.put(cart % 3, &format!("cart-{cart}"), &serde_json::json!({}))
@@ -404,6 +424,10 @@ async fn thirty_carts_on_three_servers_get_one_answer_each() {
         owners.insert(id, named[0].clone());
     }
     let view = mesh.view(0).await;
+    let mut self_ids = Vec::new();
+    for index in 0..3 {
+        self_ids.push(mesh.view(index).await.self_id);
+    }
     for server in &view.servers {
         let owned = owners.values().filter(|owner| **owner == server.id).count();
         assert_eq!(server.sessions, owned);
@@ -483,6 +507,32 @@ async fn thirty_carts_on_three_servers_get_one_answer_each() {
     assert_eq!(streamed, 15 * steps as usize);
     assert_eq!(duplicates(&log), 0);
     assert_eq!(extra_replies, 0);
+    // Each server received the Measurements and step queries of its own sessions, and
+    // not one of the others'.
+    for server in &view.servers {
+        let index = self_ids
+            .iter()
+            .position(|id| *id == server.id)
+            .expect("a server of the mesh");
+        let owned_carts: Vec<usize> = (0..30)
+            .filter(|cart| owners[&format!("cart-{cart}")] == server.id)
+            .collect();
+        let streaming = owned_carts.iter().filter(|cart| *cart % 2 == 1).count() as u64;
+        let querying = owned_carts.len() as u64 - streaming;
+        let stream = mesh
+            .counter(index, "zmpc_zenoh_received_total", "{transport=\"stream\"}")
+            .await;
+        let query = mesh
+            .counter(index, "zmpc_zenoh_received_total", "{transport=\"query\"}")
+            .await;
+        println!(
+            "server {}: owns {} carts; received {stream} Measurements and {query} step queries",
+            server.id,
+            owned_carts.len()
+        );
+        assert_eq!(stream, streaming * steps, "Measurements received by {}", server.id);
+        assert_eq!(query, querying * steps, "step queries received by {}", server.id);
+    }
     within(10.0, zenoh.close()).await.expect("close");
 }
 
@@ -528,6 +578,39 @@ fn longest_silence(log: &CommandLog, from: Instant, to: Instant) -> u64 {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn failover_drill_thirty_agents_at_50_hz() {
+    failover_drill(Load::Idle).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn failover_drill_with_one_core_busy() {
+    failover_drill(Load::OneCoreBusy).await;
+}
+
+/// What else runs on the machine during a drill.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Load {
+    /// Nothing but the drill.
+    Idle,
+    /// A busy loop pinned to one of the cores ([`CpuHog`]).
+    OneCoreBusy,
+}
+
+impl Load {
+    /// The samples a streaming cart may miss when its server is killed: the router
+    /// sees the socket close at once, and the handover is then the token deletions
+    /// reaching the new owner, its declarations, and the agents' zenoh learning them, a
+    /// few messages through the router that take one or two samples on an idle
+    /// machine and twice that with one core taken (4–5 measured).
+    fn kill_gap_bound(self) -> u64 {
+        match self {
+            Load::Idle => 3,
+            Load::OneCoreBusy => 6,
+        }
+    }
+}
+
+async fn failover_drill(load: Load) {
+    let _hog = (load == Load::OneCoreBusy).then(CpuHog::start);
     let mut mesh = Mesh::start(3, &[]).await;
     let zenoh = client_of(&mesh).await;
     let (log, subscriber) = log_commands(&zenoh).await;
@@ -633,7 +716,7 @@ async fn failover_drill_thirty_agents_at_50_hz() {
         .count();
     let router_silence = longest_silence(&log, router_lost_at, finished_at);
     println!(
-        "drill: {} samples of 30 carts; falls {falls} (largest |θ| {largest_theta:.3} rad); samples on the \
+        "drill ({load:?}): {} samples of 30 carts; falls {falls} (largest |θ| {largest_theta:.3} rad); samples on the \
          fallback {missed}; duplicate Commands {}; largest |Δu| {largest_jump:.3} N",
         rows.len(),
         duplicates(&log)
@@ -655,9 +738,10 @@ async fn failover_drill_thirty_agents_at_50_hz() {
     assert_eq!(duplicates(&log), 0, "no Command is sent twice");
     assert!(largest_jump <= DU_BOUND + DU_TOLERANCE, "force jump {largest_jump}");
     assert!(!kill_gaps.is_empty(), "the killed server owned streaming sessions");
+    let bound = load.kill_gap_bound();
     assert!(
-        kill_gaps.iter().all(|(_, gap)| *gap <= 3),
-        "new owners answer within 3 samples of kill -9: {kill_gaps:?}"
+        kill_gaps.iter().all(|(_, gap)| *gap <= bound),
+        "new owners answer within {bound} samples of kill -9 ({load:?}): {kill_gaps:?}"
     );
     assert!(
         stop_gaps.iter().all(|(_, gap)| *gap <= 100),

@@ -391,3 +391,28 @@ impl ServerProcess {
         within(10.0, self.child.wait()).await.expect("exit status");
     }
 }
+
+/// A process that keeps one core busy, pinned to CPU 0 (`taskset`), for as long as it
+/// is held: the other work that shares a CI machine with the tests.
+#[derive(Debug)]
+pub struct CpuHog(std::process::Child);
+
+impl CpuHog {
+    /// Starts the busy loop.
+    pub fn start() -> Self {
+        let child = std::process::Command::new("taskset")
+            .args(["-c", "0", "sh", "-c", "while :; do :; done"])
+            .stdin(std::process::Stdio::null())
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .expect("taskset runs a busy loop");
+        Self(child)
+    }
+}
+
+impl Drop for CpuHog {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
