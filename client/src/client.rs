@@ -34,6 +34,10 @@ pub const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7447";
 /// How long a client keeps trying to open its session, in ms.
 pub const CONNECT_TIMEOUT_MS: u64 = 10_000;
 
+/// How long [`Client::stream`] waits for a server to subscribe to the session's
+/// Measurements before it hands the stream over anyway.
+pub const SUBSCRIBER_WAIT: Duration = Duration::from_secs(1);
+
 /// Why a client call failed. A timeout is kept apart from every other failure: it is
 /// where an edge agent falls back.
 #[derive(Debug, thiserror::Error)]
@@ -372,6 +376,7 @@ impl Client {
             .declare_publisher(self.keys.session(id, Channel::Measurement))
             .await
             .map_err(ClientError::zenoh)?;
+        await_subscriber(&publisher, id).await?;
         Ok(CommandStream { publisher, subscriber })
     }
 
@@ -389,6 +394,36 @@ impl Client {
             tracing::warn!(%error, "closing the zenoh session failed");
         }
     }
+}
+
+/// Waits (at most [`SUBSCRIBER_WAIT`]) until zenoh knows of a subscriber to
+/// `publisher`'s key: a publisher sends nothing while it knows of none, and the server
+/// that answers a session subscribes to that session's Measurements alone, so the first
+/// Measurements of a fresh stream would be dropped at the source until its zenoh has
+/// heard of that subscriber. Past the wait (no server hosts the session, or none answers
+/// it at the moment) it logs so and returns.
+async fn await_subscriber(publisher: &Publisher<'static>, id: &str) -> Result<(), ClientError> {
+    let listener = publisher.matching_listener().await.map_err(ClientError::zenoh)?;
+    let matched = async {
+        if publisher.matching_status().await.is_ok_and(|status| status.matching()) {
+            return;
+        }
+        while let Ok(status) = listener.recv_async().await {
+            if status.matching() {
+                return;
+            }
+        }
+    };
+    if tokio::time::timeout(SUBSCRIBER_WAIT, matched).await.is_err() {
+        tracing::warn!(
+            session = id,
+            "no server subscribes to the session's Measurements yet (is it configured?); streaming anyway"
+        );
+    }
+    if let Err(error) = listener.undeclare().await {
+        tracing::debug!(%error, "undeclaring a matching listener failed");
+    }
+    Ok(())
 }
 
 /// One MPC session on the server, as the Python client sees it: Measurements are

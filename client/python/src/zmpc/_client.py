@@ -9,6 +9,7 @@ import os
 import queue
 import threading
 import time
+import warnings
 from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence, Tuple, Union
 
 import orjson
@@ -252,6 +253,8 @@ class Stream:
     """Measurements out on ``P/session/{id}/measurement``, Commands in on ``.../command``."""
 
     _QUEUE_LIMIT = 256
+    # How long a new stream waits for a server to subscribe to its Measurements.
+    _SUBSCRIBER_WAIT = 1.0
 
     def __init__(self, client: Client, session_id: str, callback: Optional[Callable[[Union[Command, ZmpcError]], None]]):
         self._client = client
@@ -273,6 +276,30 @@ class Stream:
             self._subscriber = session.declare_subscriber(key, handler)
         else:
             self._subscriber = session.declare_subscriber(key, self._on_sample)
+        self._await_subscriber()
+
+    def _await_subscriber(self) -> None:
+        """Waits (at most ``_SUBSCRIBER_WAIT``) until zenoh knows of a subscriber to the
+        Measurements: a publisher sends nothing while it knows of none, and only the
+        server that answers a session subscribes to it, so the first Measurements of a
+        fresh stream would otherwise be dropped at the source. As the Rust client does."""
+        matched = threading.Event()
+
+        def on_status(status: "zenoh.MatchingStatus") -> None:
+            if status.matching:
+                matched.set()
+
+        listener = self._publisher.declare_matching_listener(on_status)
+        try:
+            if not self._publisher.matching_status.matching and not matched.wait(self._SUBSCRIBER_WAIT):
+                warnings.warn(
+                    f"no server subscribes to session {self._session_id!r}'s Measurements yet "
+                    "(is it configured?); streaming anyway",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
+        finally:
+            listener.undeclare()
 
     def __enter__(self) -> "Stream":
         return self
