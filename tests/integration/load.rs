@@ -20,6 +20,7 @@ fn options(endpoint: &str, mode: Mode, echo: bool, low_latency: bool) -> LoadOpt
         server_pid: Some(std::process::id()),
         low_latency,
         config: None,
+        deadline: None,
     }
 }
 

@@ -84,6 +84,10 @@ pub struct LoadArgs {
     /// (any plant, several inputs and outputs too); its `ts` sets the rate.
     #[arg(long)]
     pub config: Option<std::path::PathBuf>,
+    /// How long a cart waits for each Command, in seconds, before it counts a deadline
+    /// miss and falls back [default: half the sample time].
+    #[arg(long)]
+    pub deadline: Option<f64>,
 }
 
 /// Arguments of `zmpc-load echo`.
@@ -117,6 +121,12 @@ impl LoadArgs {
             self.duration.is_finite() && self.duration > 0.0,
             "--duration must be positive"
         );
+        if let Some(deadline) = self.deadline {
+            anyhow::ensure!(
+                deadline.is_finite() && deadline > 0.0 && deadline <= 10.0,
+                "--deadline must be in (0, 10] s"
+            );
+        }
         let config = match &self.config {
             Some(path) => {
                 let text = std::fs::read(path).map_err(|error| anyhow::anyhow!("{}: {error}", path.display()))?;
@@ -138,6 +148,7 @@ impl LoadArgs {
             echo,
             server_pid: pid,
             low_latency: self.low_latency,
+            deadline: self.deadline.map(std::time::Duration::from_secs_f64),
         })
     }
 }

@@ -51,6 +51,8 @@ pub struct LoadOptions {
     /// The carts' session config instead of [`load_config`] at `rate_hz`: any plant,
     /// with several inputs and outputs too; its `ts` sets the rate.
     pub config: Option<SessionConfig>,
+    /// How long a cart waits for each Command; `None`: half the sample time.
+    pub deadline: Option<Duration>,
 }
 
 /// The controller configuration of the load carts at `rate_hz`.
@@ -211,7 +213,7 @@ struct CartStats {
 pub async fn run(options: &LoadOptions) -> Result<LoadReport, ClientError> {
     let config = options.config.clone().unwrap_or_else(|| load_config(options.rate_hz));
     let ts = config.ts;
-    let deadline = Duration::from_secs_f64(0.5 * ts);
+    let deadline = options.deadline.unwrap_or_else(|| Duration::from_secs_f64(0.5 * ts));
     let client = Client::builder()
         .endpoints(options.connect.iter().cloned())
         .prefix(options.prefix.as_str())
@@ -245,13 +247,18 @@ pub async fn run(options: &LoadOptions) -> Result<LoadReport, ClientError> {
         }
     }
 
+    // Every link first (a stream waits until its server's subscriber is known), so that
+    // the carts start on time and together.
+    let stepping = client.with_timeout(deadline);
+    let mut links = Vec::with_capacity(options.sessions);
+    for i in 0..infos.len() {
+        links.push(stepping.link(&format!("load-{i}"), options.mode).await?);
+    }
     let cpu_before = options.server_pid.and_then(process_cpu_seconds);
     let started = Instant::now();
     let end = started + options.duration;
     let mut carts = Vec::with_capacity(options.sessions);
-    let stepping = client.with_timeout(deadline);
-    for (i, info) in infos.iter().enumerate() {
-        let link = stepping.link(&format!("load-{i}"), options.mode).await?;
+    for (i, (info, link)) in infos.iter().zip(links).enumerate() {
         let phase = Duration::from_secs_f64(ts * i as f64 / options.sessions.max(1) as f64);
         let cart = Cart {
             link,
