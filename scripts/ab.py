@@ -90,14 +90,15 @@ def free_port():
 
 
 class Server:
-    """A zmpc-server on its own loopback ports and data directory."""
+    """A zmpc-server on its own loopback ports and data directory, with `flags` added,
+    started through `launcher` (e.g. `taskset -c 1`) if one is given."""
 
-    def __init__(self, binary, work, label):
+    def __init__(self, binary, work, label, flags=(), launcher=()):
         self.zenoh, self.http = free_port(), free_port()
         self.log = open(work / f"server-{label}.log", "w")
         self.process = subprocess.Popen(
-            [str(binary), "--listen", f"tcp/127.0.0.1:{self.zenoh}", "--http", f"127.0.0.1:{self.http}",
-             "--data-dir", str(work / f"data-{label}")],
+            [*launcher, str(binary), "--listen", f"tcp/127.0.0.1:{self.zenoh}", "--http", f"127.0.0.1:{self.http}",
+             "--data-dir", str(work / f"data-{label}"), *flags],
             stdin=subprocess.DEVNULL, stdout=self.log, stderr=self.log, env=dict(os.environ, RUST_LOG="warn"))
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline:
@@ -118,14 +119,15 @@ class Server:
         self.log.close()
 
 
-def load(loader, server, arguments, seconds):
-    """One zmpc-load run against `server`: its JSON report."""
+def load(loader, server, arguments, seconds, launcher=()):
+    """One zmpc-load run against `server` (started through `launcher` if given): its
+    JSON report."""
     run = subprocess.run(
-        [str(loader), "run", "--connect", f"tcp/127.0.0.1:{server.zenoh}", "--duration", str(seconds),
+        [*launcher, str(loader), "run", "--connect", f"tcp/127.0.0.1:{server.zenoh}", "--duration", str(seconds),
          "--server-pid", str(server.process.pid), "--json", *arguments],
         stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=seconds * 4 + 60)
     if run.returncode != 0:
-        sys.exit(f"zmpc-load failed: {run.stderr[-2000:]}")
+        sys.exit(f"zmpc-load {' '.join(arguments)} failed: {run.stderr[:3000]}")
     line = next(line for line in run.stdout.splitlines() if line.startswith("json "))
     return json.loads(line[5:])["server"]
 
