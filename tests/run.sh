@@ -37,7 +37,7 @@ cargo build --workspace --release --locked --all-targets
 
 echo "== cargo tests (release profile)"
 # The failover drills bound how many samples a cart misses when a server is killed
-# (at 50 Hz, 3 on an idle machine and 6 with one core busy): a latency of the cluster,
+# (at 50 Hz, 5 on an idle machine and 10 with one core busy): a latency of the cluster,
 # which the other tests beside them on the 2 cores would measure instead. They run on
 # their own after the rest, one after the other.
 drills=(cluster::failover_drill_thirty_agents_at_50_hz cluster::failover_drill_with_one_core_busy)

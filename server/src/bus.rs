@@ -461,12 +461,14 @@ async fn serve_claims(ctx: &Arc<Context>) {
         let mut claimed = ctx.claimed.lock().await;
         let candidates: BTreeSet<String> = claimed.keys().chain(&owned).cloned().collect();
         let mut waiting = 0_usize;
+        let (pass, mut claims_made) = (Instant::now(), 0_usize);
         for id in candidates {
             let holds = claimed.contains_key(&id);
             match next_move(&me, owned.contains(&id), holds, &ctx.claims.others(&id)) {
                 Move::Claim => match ctx.claim(&id).await {
                     Ok(session) => {
                         claimed.insert(id, session);
+                        claims_made += 1;
                     }
                     Err(error) => tracing::error!(%error, session = %id, "cannot declare a session's keys"),
                 },
@@ -482,6 +484,13 @@ async fn serve_claims(ctx: &Arc<Context>) {
         let answering = claimed.len();
         drop(claimed);
         ctx.registry.metrics().set_claimed(answering);
+        if claims_made > 0 {
+            tracing::debug!(
+                sessions = claims_made,
+                micros = pass.elapsed().as_micros() as u64,
+                "claimed sessions"
+            );
+        }
         if waiting > 0 {
             tracing::info!(
                 sessions = waiting,

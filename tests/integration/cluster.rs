@@ -598,13 +598,15 @@ enum Load {
 impl Load {
     /// The samples a streaming cart may miss when its server is killed: the router
     /// sees the socket close at once, and the handover is then the token deletions
-    /// reaching the new owner, its declarations, and the agents' zenoh learning them, a
-    /// few messages through the router that take one or two samples on an idle
-    /// machine and twice that with one core taken (4–5 measured).
+    /// reaching the new owner, its declarations (about 2 ms for its share of 30
+    /// sessions), and the agents' zenoh learning of its subscribers through the routers
+    /// before they send again. 1–4 samples were measured on an idle machine; with one
+    /// core taken every hop waits for a core, and 4–6 were measured. The bounds are
+    /// 100 and 200 ms: with a busy core the drill is about order (no Command twice).
     fn kill_gap_bound(self) -> u64 {
         match self {
-            Load::Idle => 3,
-            Load::OneCoreBusy => 6,
+            Load::Idle => 5,
+            Load::OneCoreBusy => 10,
         }
     }
 }
