@@ -99,8 +99,9 @@ fn server_of(keys: &KeySpace, key: &str) -> Option<String> {
 }
 
 impl Cluster {
-    /// A server without zenoh: writes are stamped by the system clock and replicate
-    /// nowhere.
+    /// A server without zenoh, for the HTTP tests: writes are stamped by the system
+    /// clock and replicate nowhere.
+    #[cfg(test)]
     pub fn local(registry: Arc<Registry>) -> Self {
         Self {
             registry,

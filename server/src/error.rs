@@ -3,7 +3,7 @@
 use std::sync::Arc;
 
 use axum::Json;
-use axum::http::StatusCode;
+use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use zmpc_control::{ConfigError, StepError};
 use zmpc_proto::{DecodeError, ErrorCode, ErrorReply, KeyError};
@@ -87,6 +87,9 @@ pub enum ServiceError {
         /// How long the write waited.
         timeout_ms: u128,
     },
+    /// An admin route without the admin token.
+    #[error("this route needs Authorization: Bearer <admin token>")]
+    Unauthorized,
     /// The service itself failed; the details are logged, not sent.
     #[error("internal error")]
     Internal(String),
@@ -107,6 +110,7 @@ impl ServiceError {
             ServiceError::RateLimited { .. } => ErrorCode::RateLimited,
             ServiceError::NotOwner { .. } => ErrorCode::NotOwner,
             ServiceError::ReplicationIncomplete { .. } => ErrorCode::ReplicationIncomplete,
+            ServiceError::Unauthorized => ErrorCode::Unauthorized,
             ServiceError::Internal(_) => ErrorCode::Internal,
         }
     }
@@ -196,12 +200,17 @@ impl Refused {
 impl IntoResponse for Refused {
     fn into_response(self) -> Response {
         let mut response = (self.status(), Json(self.reply())).into_response();
-        if let ServiceError::RateLimited { retry_after, .. } = &self.error {
-            // Whole seconds, as HTTP has them; the message has the milliseconds.
-            let seconds = retry_after.as_secs() + u64::from(retry_after.subsec_nanos() > 0);
-            response
-                .headers_mut()
-                .insert(axum::http::header::RETRY_AFTER, axum::http::HeaderValue::from(seconds));
+        let headers = response.headers_mut();
+        match &self.error {
+            ServiceError::RateLimited { retry_after, .. } => {
+                // Whole seconds, as HTTP has them; the message has the milliseconds.
+                let seconds = retry_after.as_secs() + u64::from(retry_after.subsec_nanos() > 0);
+                headers.insert(header::RETRY_AFTER, HeaderValue::from(seconds));
+            }
+            ServiceError::Unauthorized => {
+                headers.insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+            }
+            _ => {}
         }
         response.extensions_mut().insert(Arc::new(self));
         response

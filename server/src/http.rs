@@ -17,10 +17,11 @@
 //! | `GET /api/v1/cluster` | this server's zenoh id and the live servers, with the sessions each owns |
 //! | `GET /api/v1/openapi.json` | the OpenAPI spec, generated from the types |
 //!
-//! The dashboard's pages (`crate::dashboard`) are served beside them.
+//! The dashboard's routes (`crate::dashboard::routes`) are merged beside them.
 //!
 //! With an admin token, every `/api/v1` route needs `Authorization: Bearer <token>`, or
-//! the dashboard's login cookie; a write by cookie also needs `X-Zmpc-Dashboard: 1`.
+//! the dashboard's login cookie; a write by cookie also needs `X-Zmpc-Dashboard: 1`
+//! (`crate::auth`).
 //!
 //! Config writes (PUT, PATCH, DELETE) go through the [`Cluster`], which acknowledges
 //! them once every live server holds them. A step is answered only by the session's
@@ -40,11 +41,12 @@ use tower_http::timeout::TimeoutLayer;
 use tower_http::trace::TraceLayer;
 use utoipa::OpenApi;
 use zmpc_proto::{
-    ClusterView, Command, ErrorCode, ErrorReply, SessionInfo, SessionList, SessionStatus, limits::MAX_PAYLOAD_BYTES,
+    ClusterView, Command, ErrorReply, SessionInfo, SessionList, SessionStatus, limits::MAX_PAYLOAD_BYTES,
 };
 
+use crate::auth::{AdminToken, require_token};
 use crate::cluster::Cluster;
-use crate::dashboard::{self, DASHBOARD_HEADER, LiveViews, Presented};
+use crate::dashboard::{self, DashboardState, LiveViews};
 use crate::error::{Refused, ServiceError};
 use crate::metrics::{self, Transport};
 use crate::registry::Registry;
@@ -52,15 +54,11 @@ use crate::registry::Registry;
 /// How long one request may take before it is answered 408.
 const REQUEST_TIMEOUT: Duration = Duration::from_secs(10);
 
-/// What every handler shares.
+/// What every handler of the API shares.
 #[derive(Debug, Clone)]
-pub struct AppState {
+struct AppState {
     /// The sessions and their replication.
-    pub cluster: Arc<Cluster>,
-    /// The admin token, if one is required.
-    pub admin_token: Option<Arc<str>>,
-    /// The dashboard's open live views.
-    pub live_views: LiveViews,
+    cluster: Arc<Cluster>,
 }
 
 /// A request body, read whole; an oversized one is refused as `payload_too_large`. The
@@ -96,8 +94,14 @@ async fn log_refusals(request: Request, next: Next) -> Response {
     response
 }
 
-/// The router. Tests call it with `oneshot` without a socket.
-pub fn router(state: AppState) -> Router {
+/// The router: the API and the dashboard, with the admin token `token`. Tests call it
+/// with `oneshot` without a socket.
+pub fn router(cluster: Arc<Cluster>, token: AdminToken, live_views: LiveViews) -> Router {
+    let dashboard = dashboard::routes(DashboardState {
+        registry: Arc::clone(cluster.registry()),
+        token: token.clone(),
+        live_views,
+    });
     let api = Router::new()
         .route("/sessions", get(list_sessions))
         .route(
@@ -109,20 +113,15 @@ pub fn router(state: AppState) -> Router {
         )
         .route("/sessions/{id}/step", post(step_session))
         .route("/sessions/{id}/reset", post(reset_session))
-        .route("/sessions/{id}/live", get(dashboard::live))
-        .route("/sessions/{id}/recording", get(dashboard::recording))
         .route("/cluster", get(cluster_view))
         .route("/openapi.json", get(openapi))
-        .route_layer(middleware::from_fn_with_state(state.clone(), require_token));
+        .route_layer(middleware::from_fn_with_state(token, require_token));
     Router::new()
-        .route("/", get(dashboard::index))
-        .route("/sessions/{id}", get(dashboard::session_page))
-        .route("/assets/{file}", get(dashboard::asset))
-        .route("/login", get(dashboard::login_page).post(dashboard::login))
-        .route("/logout", post(dashboard::logout))
         .route("/healthz", get(healthz))
         .route("/metrics", get(metrics))
         .nest("/api/v1", api)
+        .with_state(AppState { cluster })
+        .merge(dashboard)
         .layer(DefaultBodyLimit::max(MAX_PAYLOAD_BYTES))
         .layer(TimeoutLayer::with_status_code(
             StatusCode::REQUEST_TIMEOUT,
@@ -130,39 +129,6 @@ pub fn router(state: AppState) -> Router {
         ))
         .layer(middleware::from_fn(log_refusals))
         .layer(TraceLayer::new_for_http())
-        .with_state(state)
-}
-
-async fn require_token(State(state): State<AppState>, request: Request, next: Next) -> Response {
-    if let Some(token) = &state.admin_token {
-        // Constant-time comparison; the token itself is never logged.
-        let authorised = match dashboard::presented(request.headers(), token) {
-            Some(Presented::Header) => true,
-            // A write by cookie must come from the dashboard's own script.
-            Some(Presented::Cookie) => {
-                request.method() == axum::http::Method::GET
-                    || request
-                        .headers()
-                        .get(DASHBOARD_HEADER)
-                        .is_some_and(|value| value == "1")
-            }
-            None => false,
-        };
-        if !authorised {
-            let reply = ErrorReply::new(
-                None,
-                ErrorCode::Unauthorized,
-                "this route needs Authorization: Bearer <admin token>",
-            );
-            return (
-                StatusCode::UNAUTHORIZED,
-                [(header::WWW_AUTHENTICATE, "Bearer")],
-                Json(reply),
-            )
-                .into_response();
-        }
-    }
-    next.run(request).await
 }
 
 #[utoipa::path(get, path = "/healthz", responses((status = 200, description = "The server is alive")))]
@@ -324,11 +290,11 @@ mod tests {
         let registry = Arc::new(
             Registry::restore(store, Arc::new(Metrics::default()), Limits::default(), membership).expect("registry"),
         );
-        router(AppState {
-            cluster: Arc::new(Cluster::local(registry)),
-            admin_token: token.map(Arc::from),
-            live_views: LiveViews::new(tokio_util::sync::CancellationToken::new()),
-        })
+        router(
+            Arc::new(Cluster::local(registry)),
+            AdminToken::new(token),
+            LiveViews::new(tokio_util::sync::CancellationToken::new()),
+        )
     }
 
     async fn call(

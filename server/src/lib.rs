@@ -2,20 +2,28 @@
 //! embedded store.
 //!
 //! # Layout
-//! - [`config`]: flags and environment, validated into a `ServerConfig`.
-//! - [`registry`]: the sessions, one `zmpc_control::Controller` each, shared by every
-//!   interface; the seq rules.
-//! - [`store`]: the SQLite store of configurations, written before any reply.
-//! - [`bus`]: the Zenoh queryables, subscribers and liveliness tokens; each session's
+//! The modules are private; the crate's API is [`RunningServer`], [`run`],
+//! [`ServerArgs`] and [`ServerConfig`], [`shutdown_signal`], [`init_tracing`],
+//! [`parse_zenoh_cfg`] (for `zmpc-router`) and, with the feature `demo`, `run_demo`.
+//! - `config`: flags and environment, validated into a `ServerConfig`.
+//! - `registry`: the sessions, one `zmpc_control::Controller` each, shared by every
+//!   interface: the map and quotas, config writes, the cluster views, the step's hot
+//!   path, the admin views.
+//! - `recorder`: each session's recording, a preallocated ring of wire bytes.
+//! - `store`: the SQLite store of configurations, written before any reply.
+//! - `bus`: the Zenoh queryables, subscribers and liveliness tokens; each session's
 //!   keys are declared by the one server that claims it.
-//! - [`membership`]: the live servers and rendezvous ownership of sessions (no IO).
-//! - [`claims`]: which server answers a session right now: liveliness tokens per
+//! - `membership`: the live servers and rendezvous ownership of sessions (no IO).
+//! - `claims`: which server answers a session right now: liveliness tokens per
 //!   session, and the rule that makes a new owner wait for the old one.
-//! - [`cluster`]: membership from liveliness, config replication, joining.
-//! - [`http`]: the axum admin API.
-//! - [`limits`]: the session quota, the memory budget and the per-session step rate.
-//! - [`metrics`]: counters for `GET /metrics`.
-//! - [`error`]: `ServiceError`, each variant with its wire code, and `Refused`, an
+//! - `cluster`: membership from liveliness, config replication, joining.
+//! - `http`: the axum admin API, with the dashboard's routes merged in.
+//! - `dashboard`: the pages, the login, the live view and the recording download.
+//! - `auth`: the admin token, by header or cookie, and the middleware that guards
+//!   `/api/v1`.
+//! - `limits`: the session quota, the memory budget and the per-session step rate.
+//! - `metrics`: counters for `GET /metrics`.
+//! - `error`: `ServiceError`, each variant with its wire code, and `Refused`, an
 //!   error with the seq it is about, as every interface answers it.
 //! - `demo` (the default feature `demo`): the server plus an edge agent, for the
 //!   README's first command.
@@ -24,21 +32,26 @@
 //! server stops taking work, finishes in-flight replies, flushes the store and closes
 //! the zenoh session before returning.
 
-pub mod bus;
-pub mod claims;
-pub mod cluster;
-pub mod config;
-pub mod dashboard;
+mod auth;
+mod bus;
+mod claims;
+mod cluster;
+mod config;
+mod dashboard;
 #[cfg(feature = "demo")]
-pub mod demo;
-pub mod error;
-pub mod http;
-pub mod limits;
-pub mod membership;
-pub mod metrics;
-pub mod recorder;
-pub mod registry;
-pub mod store;
+mod demo;
+mod error;
+mod http;
+mod limits;
+mod membership;
+mod metrics;
+mod recorder;
+mod registry;
+mod store;
+
+#[cfg(test)]
+#[path = "../../control/tests/common/counting_allocator.rs"]
+mod counting_allocator;
 
 use std::future::Future;
 use std::net::SocketAddr;
@@ -47,7 +60,9 @@ use std::sync::Arc;
 use tokio_util::sync::CancellationToken;
 
 use cluster::Cluster;
-pub use config::{ServerArgs, ServerConfig};
+pub use config::{ServerArgs, ServerConfig, parse_zenoh_cfg};
+#[cfg(feature = "demo")]
+pub use demo::run as run_demo;
 use membership::Membership;
 use metrics::Metrics;
 use registry::Registry;
@@ -140,11 +155,11 @@ impl RunningServer {
             source,
         })?;
         let http_stop = CancellationToken::new();
-        let app = http::router(http::AppState {
-            cluster: Arc::clone(&cluster),
-            admin_token: config.admin_token.as_deref().map(Arc::from),
-            live_views: dashboard::LiveViews::new(http_stop.clone()),
-        });
+        let app = http::router(
+            Arc::clone(&cluster),
+            auth::AdminToken::new(config.admin_token.as_deref()),
+            dashboard::LiveViews::new(http_stop.clone()),
+        );
         let stop = http_stop.clone();
         let http_task = tokio::spawn(async move {
             if let Err(error) = axum::serve(listener, app)
@@ -178,9 +193,17 @@ impl RunningServer {
         &self.zenoh_id
     }
 
-    /// The sessions.
-    pub fn registry(&self) -> &Arc<Registry> {
-        &self.registry
+    /// Session `id`'s config, counters and owner, as `GET /api/v1/sessions/{id}`
+    /// answers them; `None` without such a session.
+    pub fn session_status(&self, id: &str) -> Option<zmpc_proto::SessionStatus> {
+        self.registry.status(id).ok()
+    }
+
+    /// Whether session `id`'s steps run on the blocking pool (its worst-case step is
+    /// heavy) rather than on zenoh's or an async worker's thread; `None` without such a
+    /// session.
+    pub fn steps_on_blocking_pool(&self, id: &str) -> Option<bool> {
+        self.registry.hosted(id).ok().map(|hosted| hosted.is_heavy())
     }
 
     /// Stops taking work, finishes in-flight replies, flushes the store and closes the

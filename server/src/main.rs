@@ -10,7 +10,7 @@ async fn main() -> anyhow::Result<()> {
     let config = ServerConfig::from_args(&args, std::env::var("ZMPC_ADMIN_TOKEN").ok())?;
     #[cfg(feature = "demo")]
     if args.demo {
-        return zmpc_server::demo::run(&config, &args.demo_out).await;
+        return zmpc_server::run_demo(&config, &args.demo_out).await;
     }
     zmpc_server::run(&config, zmpc_server::shutdown_signal()).await?;
     Ok(())

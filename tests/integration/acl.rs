@@ -142,7 +142,7 @@ async fn an_agent_drives_its_own_session_and_no_other() {
         "step",
     );
     // ...nor feed it measurements.
-    let steps_before = acl.server.registry().status("cart-2").expect("cart-2").stats.steps;
+    let steps_before = acl.server.session_status("cart-2").expect("cart-2").stats.steps;
     for seq in 2..12 {
         within(
             5.0,
@@ -194,7 +194,7 @@ async fn an_agent_drives_its_own_session_and_no_other() {
         via_query.u[0].abs() < 1000.0,
         "answered by the server, not by the impostor"
     );
-    let status = acl.server.registry().status("cart-2").expect("cart-2");
+    let status = acl.server.session_status("cart-2").expect("cart-2");
     assert_eq!(
         status.stats.steps,
         steps_before + 21,
@@ -284,7 +284,7 @@ async fn the_agent_process_runs_its_cart_with_its_credentials_and_not_another() 
     let other = within(120.0, run("cart-2")).await.expect("agent runs");
     assert!(!other.status.success(), "cart-1's credentials drove cart-2");
     assert!(
-        acl.server.registry().status("cart-2").is_err(),
+        acl.server.session_status("cart-2").is_none(),
         "no session cart-2 was created"
     );
     within(20.0, acl.server.shutdown()).await;

@@ -25,7 +25,7 @@ async fn paper_scenario_over_query_and_stream_matches_the_in_process_controller(
     for (mode, id) in [(Mode::Query, "paper-query"), (Mode::Stream, "paper-stream")] {
         let report = assert_matches_offline(&options(&server.endpoint, mode, id)).await;
         assert_eq!(report.round_trip_ns.len(), 150);
-        let status = server.server.registry().status(id).expect("session exists");
+        let status = server.server.session_status(id).expect("session exists");
         assert_eq!(status.stats.steps, 150);
         assert_eq!(status.stats.errors, 0);
     }

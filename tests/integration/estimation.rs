@@ -32,7 +32,7 @@ async fn the_agent_in_measured_mode_matches_the_in_process_session() {
             ..AgentOptions::new(vec![server.endpoint.clone()], id, lab_cart())
         };
         let report = assert_matches_offline(&options).await;
-        let configured = server.server.registry().status(id).expect("session exists");
+        let configured = server.server.session_status(id).expect("session exists");
         assert_eq!(configured.stats.errors, 0, "{id}");
         for sample in &report.trajectory.samples {
             let estimate = sample.state_estimate.as_ref().expect("the server's estimate");

@@ -49,8 +49,7 @@ async fn load_runs_carts_against_the_server_and_the_echo_peer() {
     }
     let status = server
         .server
-        .registry()
-        .status("load-3")
+        .session_status("load-3")
         .expect("the carts configured their sessions");
     assert!(status.stats.steps > 0);
     within(20.0, server.server.shutdown()).await;
@@ -120,7 +119,7 @@ async fn load_runs_a_two_input_two_output_session() {
         report.sent
     );
     assert_eq!((report.errors, report.falls), (0, 0));
-    let status = server.server.registry().status("load-1").expect("configured");
+    let status = server.server.session_status("load-1").expect("configured");
     assert_eq!(status.info.gains.ky.len(), 2);
     assert!(status.stats.steps > 0);
     within(20.0, server.server.shutdown()).await;

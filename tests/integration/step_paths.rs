@@ -56,8 +56,8 @@ async fn low_latency_and_ordinary_clients_of_a_low_latency_server_and_a_heavy_se
     for (mode, name) in [(Mode::Query, "query"), (Mode::Stream, "stream")] {
         let id = format!("heavy-{name}");
         run_matching_offline(&endpoint, &heavy, mode, &id, false).await;
-        let session = server.registry().hosted(&id).expect("configured");
-        assert!(session.is_heavy(), "{id} takes the blocking-pool path");
+        let heavy = server.steps_on_blocking_pool(&id).expect("configured");
+        assert!(heavy, "{id} takes the blocking-pool path");
     }
     within(20.0, server.shutdown()).await;
 }

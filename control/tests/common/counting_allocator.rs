@@ -1,6 +1,6 @@
 //! A global allocator that counts the allocations made by each thread, for the tests
 //! that check a hot path allocates nothing (`control/tests/no_alloc.rs`,
-//! `server/tests/recording_alloc.rs`, which include this file by path). Tests running
+//! `server/src/recorder.rs`'s tests, which include this file by path). Tests running
 //! on other threads do not disturb a thread's count.
 #![allow(unsafe_code)]
 

@@ -39,7 +39,7 @@ async fn main() -> anyhow::Result<()> {
             config
         }
     };
-    let mut values = zmpc_server::config::parse_zenoh_cfg(&args.zenoh_cfg)?;
+    let mut values = zmpc_server::parse_zenoh_cfg(&args.zenoh_cfg)?;
     values.push(("mode".to_string(), "\"router\"".to_string()));
     for (key, endpoints) in [("listen/endpoints", &args.listen), ("connect/endpoints", &args.connect)] {
         if !endpoints.is_empty() {

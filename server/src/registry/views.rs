@@ -1,0 +1,108 @@
+//! What the admin interfaces read of the sessions: a config, a status with live
+//! statistics, the list, a recording, and the samples of the dashboard's live view.
+
+use std::sync::Arc;
+
+use zmpc_proto::{ConfigChange, Plant, SessionConfig, SessionList, SessionListEntry, SessionStatus};
+use zmpc_recording::{RecordedStep, Recording};
+
+use crate::error::ServiceError;
+use crate::recorder::unix_ns;
+
+use super::Registry;
+use super::hosted::Hosted;
+
+/// A session's samples for the live view, and what goes with them.
+#[derive(Debug)]
+pub struct LiveSamples {
+    /// Steps answered so far.
+    pub steps: u64,
+    /// Measurements refused so far.
+    pub errors: u64,
+    /// The samples asked for, oldest first.
+    pub samples: Vec<RecordedStep>,
+    /// The index to ask from next.
+    pub next: u64,
+    /// The plant the session answers for, whose outputs the view plots.
+    pub plant: Plant,
+}
+
+impl Registry {
+    /// The current config of session `id`, with all defaults filled in.
+    pub fn config(&self, id: &str) -> Result<SessionConfig, ServiceError> {
+        Ok(self.hosted(id)?.lock()?.info.config.clone())
+    }
+
+    /// The SessionInfo of `id` with live statistics.
+    pub fn status(&self, id: &str) -> Result<SessionStatus, ServiceError> {
+        let hosted = self.hosted(id)?;
+        let state = hosted.lock()?;
+        let mut stats = state.stats();
+        stats.last_command = stats.last_command.map(|command| self.signed(command));
+        Ok(SessionStatus {
+            info: state.info.clone(),
+            stats,
+            owner: self.membership.owner_of(id),
+        })
+    }
+
+    /// Every session with its counters, ordered by id.
+    pub fn list(&self) -> SessionList {
+        let now_ns = unix_ns();
+        let sessions: Vec<(String, Arc<Hosted>)> = self
+            .read()
+            .iter()
+            .map(|(id, hosted)| (id.clone(), Arc::clone(hosted)))
+            .collect();
+        let sessions = sessions
+            .into_iter()
+            .filter_map(|(id, hosted)| {
+                let state = hosted.lock().ok()?;
+                Some(SessionListEntry {
+                    steps: state.steps,
+                    errors: state.errors,
+                    activity: state.activity(now_ns),
+                    spectral_radius: state.info.spectral_radius,
+                    warnings: state.info.warnings.clone(),
+                    owner: self.membership.owner_of(&id),
+                    id,
+                })
+            })
+            .collect();
+        SessionList { sessions }
+    }
+
+    /// Forgets the controller state of `id`: the next step takes Δx = 0, u(k−1) = 0, and
+    /// any seq is accepted.
+    pub fn reset(&self, id: &str) -> Result<(), ServiceError> {
+        let hosted = self.hosted(id)?;
+        let mut state = hosted.lock()?;
+        state.controller.reset();
+        let config = state.info.config.clone();
+        state.recorder.log_change(ConfigChange::Reset, config);
+        Ok(())
+    }
+
+    /// The recording of session `id`: its last samples and the configuration changes
+    /// among them. The samples are shared under the session's lock and copied after.
+    pub fn recording(&self, id: &str) -> Result<Recording, ServiceError> {
+        let snapshot = self.hosted(id)?.lock()?.recorder.snapshot();
+        Ok(snapshot.recording())
+    }
+
+    /// What the live view of session `id` reads from sample index `from` on (0 at
+    /// first), taken under the session's lock: the samples since, decimated to `most`,
+    /// the counters and the plant they were answered for.
+    pub fn live_samples(&self, id: &str, from: u64, most: usize) -> Result<LiveSamples, ServiceError> {
+        let hosted = self.hosted(id)?;
+        let state = hosted.lock()?;
+        let (samples, next) = state.recorder.since(from, most);
+        Ok(LiveSamples {
+            steps: state.steps,
+            errors: state.errors,
+            samples,
+            next,
+            plant: state.info.config.plant.clone(),
+        })
+    }
+}
