@@ -44,7 +44,7 @@ pub mod simulation;
 
 pub use active_set::ActiveSet;
 pub use analysis::Gains;
-pub use controller::{Controller, Memory, Reference, StepOutput};
+pub use controller::{Controller, Increment, Memory, Reference, StepOutput};
 pub use error::{ConfigError, StepError};
 pub use estimator::Estimator;
 pub use hildreth::Hildreth;

@@ -3,7 +3,7 @@
 //!
 //! - seq: a repeat of the last seq gets the same Command again; an older seq is
 //!   refused; a gap means the edge ran on a fallback, so the step estimates the
-//!   increment from the model ([`Controller::step_after_gap`]).
+//!   increment from the model ([`Increment::AcrossGap`]).
 //! - `lead`: the state is predicted forward first ([`crate::lead`]).
 //! - an estimator: a Measurement carries `measured` instead of `state`, and the step
 //!   uses the Kalman filter's x̂ ([`crate::estimator`]). The filter predicts through
@@ -17,7 +17,7 @@ use std::time::Instant;
 
 use zmpc_proto::{Command, Measurement, SeqOrder, limits::MAX_LEAD};
 
-use crate::controller::{Controller, Reference};
+use crate::controller::{Controller, Increment, Reference};
 use crate::error::{ConfigError, StepError};
 use crate::estimator::Estimator;
 use crate::lead::LeadPredictor;
@@ -187,12 +187,12 @@ impl SessionController {
         let state_estimate = estimates.then(|| state.to_vec());
         let reference = Reference::from_wire(&measurement.reference, self.controller.n_outputs());
         let resumed_mid_run = self.taking_over && order == SeqOrder::First && u_applied.is_some();
-        let output = self.controller.step_after_gap(
-            state,
-            reference,
-            u_applied,
-            order == SeqOrder::AfterGap || resumed_mid_run,
-        )?;
+        let increment = if order == SeqOrder::AfterGap || resumed_mid_run {
+            Increment::AcrossGap
+        } else {
+            Increment::FromPreviousSample
+        };
+        let output = self.controller.step_with(state, reference, u_applied, increment)?;
         let mut command = output.command(measurement.seq, started.elapsed().as_nanos() as u64);
         command.state_estimate = state_estimate;
         if let Some(estimator) = &mut self.estimator {

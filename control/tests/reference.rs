@@ -6,7 +6,7 @@ mod common;
 
 use common::{assert_close, numbers, row_major};
 use serde_json::Value;
-use zmpc_control::{Controller, Reference, SolveStatus};
+use zmpc_control::{Controller, Increment, Reference, SolveStatus};
 use zmpc_proto::{Constraints, SessionConfig, decode_json};
 
 fn reference() -> Value {
@@ -156,7 +156,12 @@ fn a_step_after_a_gap_recovers_the_increment_from_the_model() {
         .step(&[-0.4, 0.0, 0.05, 0.0], Reference::SetPoint(0.0), None)
         .expect("step");
     let after_gap = resumed
-        .step_after_gap(state.as_slice(), Reference::SetPoint(1.0), Some(&[u_previous]), true)
+        .step_with(
+            state.as_slice(),
+            Reference::SetPoint(1.0),
+            Some(&[u_previous]),
+            Increment::AcrossGap,
+        )
         .expect("step")
         .u[0];
     assert!(
