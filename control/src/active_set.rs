@@ -24,13 +24,15 @@
 //! each exactly as a factorisation from scratch would. Nothing is allocated per solve.
 #![allow(non_snake_case)]
 
-use crate::qp::{DualQp, QpSolution, SolveStatus, largest_violation, multiply};
+use crate::dual::{DualQp, DualSolution, QpSolution, multiply};
+use zmpc_proto::SolveStatus;
 
 /// The dual active-set solver with its buffers.
 #[derive(Debug, Clone)]
 pub struct ActiveSet {
-    /// The precomputed matrices.
-    dual: DualQp,
+    /// The precomputed matrices, and the last solve's multipliers λ (one per row) and
+    /// active set (the final working set, sorted).
+    solution: DualSolution,
     /// Largest number of working-set changes per solve.
     max_iterations: usize,
     /// The working set W, in the order added.
@@ -43,20 +45,12 @@ pub struct ActiveSet {
     warm: Vec<usize>,
     /// `warm` as it was before the last solve, for [`ActiveSet::discard_last_solve`].
     warm_before: Vec<usize>,
-    /// The full multiplier vector of the last solve.
-    lambda: Vec<f64>,
-    /// The active set of the last solve, sorted.
-    active: Vec<usize>,
     /// Cholesky factor of H_WW, lower triangle, row stride n.
     factor: Vec<f64>,
     /// Work buffer (n): right-hand sides and solutions with H_WW.
     r: Vec<f64>,
     /// Work buffer (n): the primal step direction z.
     z: Vec<f64>,
-    /// Work buffer (rows): K = b + M·E⁻¹·g.
-    K: Vec<f64>,
-    /// Work buffer (rows): M·x.
-    Mx: Vec<f64>,
 }
 
 impl ActiveSet {
@@ -65,36 +59,22 @@ impl ActiveSet {
         let n = dual.n_variables();
         let rows = dual.n_constraints();
         Self {
-            dual,
+            solution: DualSolution::new(dual, n + 1),
             max_iterations,
             working: Vec::with_capacity(n + 1),
             in_working: vec![false; rows],
             lambda_working: Vec::with_capacity(n + 1),
             warm: Vec::with_capacity(n + 1),
             warm_before: Vec::with_capacity(n + 1),
-            lambda: vec![0.0; rows],
-            active: Vec::with_capacity(n + 1),
             factor: vec![0.0; (n + 1) * (n + 1)],
             r: vec![0.0; n + 1],
             z: vec![0.0; n],
-            K: vec![0.0; rows],
-            Mx: vec![0.0; rows],
         }
     }
 
-    /// The precomputed matrices.
-    pub fn dual(&self) -> &DualQp {
-        &self.dual
-    }
-
-    /// The constraints in the final working set, sorted.
-    pub fn active_set(&self) -> &[usize] {
-        &self.active
-    }
-
-    /// The multipliers λ of the last solve, one per row.
-    pub fn multipliers(&self) -> &[f64] {
-        &self.lambda
+    /// The last solve's multipliers λ and active set, and the precomputed matrices.
+    pub fn solution(&self) -> &DualSolution {
+        &self.solution
     }
 
     /// Factorises H_WW; false if it is not positive definite (dependent rows).
@@ -106,8 +86,8 @@ impl ActiveSet {
     /// factor already; false if H_WW is not positive definite (dependent rows).
     fn factorise_from(&mut self, first: usize) -> bool {
         let q = self.working.len();
-        let stride = self.dual.n_variables() + 1;
-        let H = &self.dual.H;
+        let stride = self.solution.dual.n_variables() + 1;
+        let H = &self.solution.dual.H;
         for i in first..q {
             for j in 0..=i {
                 let mut sum = H[(self.working[i], self.working[j])];
@@ -130,7 +110,7 @@ impl ActiveSet {
     /// Solves H_WW·y = r in place (r holds the right-hand side on entry).
     fn solve_factorised(&mut self) {
         let q = self.working.len();
-        let stride = self.dual.n_variables() + 1;
+        let stride = self.solution.dual.n_variables() + 1;
         for i in 0..q {
             let mut sum = self.r[i];
             for k in 0..i {
@@ -150,7 +130,7 @@ impl ActiveSet {
     /// λ_W = −H_WW⁻¹·K_W for the current working set (which must be factorised).
     fn multipliers_of_working_set(&mut self) {
         for (j, &row) in self.working.iter().enumerate() {
-            self.r[j] = -self.K[row];
+            self.r[j] = -self.solution.K[row];
         }
         self.solve_factorised();
         self.lambda_working.clear();
@@ -172,9 +152,9 @@ impl ActiveSet {
     }
 
     fn warm_start(&mut self) {
-        let rows = self.dual.n_constraints();
+        let rows = self.solution.dual.n_constraints();
         self.working.clear();
-        let n = self.dual.n_variables();
+        let n = self.solution.dual.n_variables();
         self.working
             .extend(self.warm.iter().copied().filter(|&row| row < rows).take(n));
         loop {
@@ -208,47 +188,34 @@ impl ActiveSet {
     /// # Panics
     /// If a slice has the wrong length: that is a bug in the caller.
     pub fn solve(&mut self, g: &[f64], b: &[f64], x: &mut [f64]) -> QpSolution {
-        let n = self.dual.n_variables();
-        let rows = self.dual.n_constraints();
+        let n = self.solution.dual.n_variables();
+        let rows = self.solution.dual.n_constraints();
         assert!(g.len() == n && x.len() == n && b.len() == rows, "QP dimensions");
         self.warm_before.clear();
         self.warm_before.extend_from_slice(&self.warm);
-        self.lambda.fill(0.0);
-        self.active.clear();
-
         // The unconstrained optimum, returned when feasible (as Hildreth does).
-        multiply(&self.dual.E_inv, g, x);
-        x.iter_mut().for_each(|value| *value = 0.0 - *value);
-        multiply(&self.dual.M, x, &mut self.Mx);
-        if self.Mx.iter().zip(b).all(|(mx, bound)| mx <= bound) {
+        if let Some(unconstrained) = self.solution.start(g, b, x) {
             self.warm.clear();
-            return QpSolution {
-                status: SolveStatus::Unconstrained,
-                iterations: 0,
-                violation: 0.0,
-            };
-        }
-        for ((k, bound), mx) in self.K.iter_mut().zip(b).zip(&self.Mx) {
-            *k = bound - mx;
+            return unconstrained;
         }
 
         self.warm_start();
         for (j, &row) in self.working.iter().enumerate() {
             let lambda = self.lambda_working[j];
-            for (value, coefficient) in x.iter_mut().zip(self.dual.E_inv_Mt.column(row).as_slice()) {
+            for (value, coefficient) in x.iter_mut().zip(self.solution.dual.E_inv_Mt.column(row).as_slice()) {
                 *value -= coefficient * lambda;
             }
         }
 
         let mut iterations = 0;
         let status = 'outer: loop {
-            multiply(&self.dual.M, x, &mut self.Mx);
+            multiply(&self.solution.dual.M, x, &mut self.solution.Mx);
             for &row in &self.working {
                 self.in_working[row] = true;
             }
             let violated = (0..rows)
                 .filter(|&row| !self.in_working[row])
-                .map(|row| (row, self.Mx[row] - b[row]))
+                .map(|row| (row, self.solution.Mx[row] - b[row]))
                 .filter(|&(row, excess)| excess > 1e-9 * (1.0 + b[row].abs()))
                 .max_by(|a, b| a.1.total_cmp(&b.1));
             for &row in &self.working {
@@ -265,26 +232,30 @@ impl ActiveSet {
                 iterations += 1;
                 let q = self.working.len();
                 for (j, &row) in self.working.iter().enumerate() {
-                    self.r[j] = -self.dual.H[(row, p)];
+                    self.r[j] = -self.solution.dual.H[(row, p)];
                 }
                 self.solve_factorised();
-                let mut schur = self.dual.H[(p, p)];
+                let mut schur = self.solution.dual.H[(p, p)];
                 for (j, &row) in self.working.iter().enumerate() {
-                    schur += self.dual.H[(row, p)] * self.r[j];
+                    schur += self.solution.dual.H[(row, p)] * self.r[j];
                 }
                 // z = −E⁻¹·(m_p + M_Wᵀ·r)
-                for (value, coefficient) in self.z.iter_mut().zip(self.dual.E_inv_Mt.column(p).as_slice()) {
+                for (value, coefficient) in self.z.iter_mut().zip(self.solution.dual.E_inv_Mt.column(p).as_slice()) {
                     *value = -coefficient;
                 }
                 for (j, &row) in self.working.iter().enumerate() {
                     let scale = self.r[j];
-                    for (value, coefficient) in self.z.iter_mut().zip(self.dual.E_inv_Mt.column(row).as_slice()) {
+                    for (value, coefficient) in self
+                        .z
+                        .iter_mut()
+                        .zip(self.solution.dual.E_inv_Mt.column(row).as_slice())
+                    {
                         *value -= coefficient * scale;
                     }
                 }
                 // With n unknowns at most n rows are independent: when W is full, p is
                 // dependent on it whatever rounding makes of its Schur complement.
-                let independent = q < n && schur > 1e-12 * self.dual.H[(p, p)].max(f64::MIN_POSITIVE);
+                let independent = q < n && schur > 1e-12 * self.solution.dual.H[(p, p)].max(f64::MIN_POSITIVE);
                 // A step that is not a number (huge bounds overflow the excess) is no step.
                 let finite_or_none = |step: f64| if step.is_nan() { f64::INFINITY } else { step };
                 let full_step = finite_or_none(if independent { excess / schur } else { f64::INFINITY });
@@ -332,17 +303,16 @@ impl ActiveSet {
         };
 
         for (j, &row) in self.working.iter().enumerate() {
-            self.lambda[row] = self.lambda_working[j];
+            self.solution.lambda[row] = self.lambda_working[j];
         }
-        self.active.extend_from_slice(&self.working);
-        self.active.sort_unstable();
+        self.solution.active.extend_from_slice(&self.working);
+        self.solution.active.sort_unstable();
         self.warm.clear();
         self.warm.extend_from_slice(&self.working);
-        multiply(&self.dual.M, x, &mut self.Mx);
         QpSolution {
             status,
             iterations,
-            violation: largest_violation(&self.Mx, b),
+            violation: self.solution.violation(x, b),
         }
     }
 }
@@ -366,8 +336,8 @@ mod tests {
         let solution = qp.solve(&[-2.0, -4.0], &[1.0], &mut x);
         assert_eq!(solution.status, SolveStatus::Optimal);
         assert!(x[0].abs() < 1e-14 && (x[1] - 1.0).abs() < 1e-14, "{x:?}");
-        assert!((qp.multipliers()[0] - 2.0).abs() < 1e-14);
-        assert_eq!(qp.active_set(), &[0]);
+        assert!((qp.solution().multipliers()[0] - 2.0).abs() < 1e-14);
+        assert_eq!(qp.solution().active_set(), &[0]);
     }
 
     #[test]

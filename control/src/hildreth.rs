@@ -32,27 +32,21 @@
 
 use nalgebra::DMatrix;
 
-use crate::qp::{DualQp, QpSetupError, QpSolution, SolveStatus, multiply};
+use crate::dual::{DualQp, DualSolution, QpSetupError, QpSolution};
+use zmpc_proto::SolveStatus;
 
 /// A QP with fixed E and M, ready to be solved for many (g, b) by Hildreth's method.
 #[derive(Debug, Clone)]
 pub struct Hildreth {
-    /// The precomputed matrices shared with the other solvers.
-    dual: DualQp,
+    /// The precomputed matrices shared with the other solvers, and the last solve's
+    /// multipliers λ and active set.
+    solution: DualSolution,
     /// 1 / H_ii, or 0 for rows that x cannot move (their λ stays 0).
     H_diag_inv: Vec<f64>,
     /// Largest number of sweeps per solve.
     max_iterations: usize,
     /// The sweeps stop when ‖λ^{m+1} − λ^m‖² falls below this.
     tolerance: f64,
-    /// Work buffer: the multipliers λ.
-    lambda: Vec<f64>,
-    /// Work buffer: K = b + M·E⁻¹·g = b − M·x_unconstrained.
-    K: Vec<f64>,
-    /// Work buffer: M·x.
-    Mx: Vec<f64>,
-    /// Indices of the constraints with λ_i > 0 after the last solve.
-    active: Vec<usize>,
 }
 
 impl Hildreth {
@@ -82,30 +76,17 @@ impl Hildreth {
             })
             .collect();
         Self {
-            dual,
+            solution: DualSolution::new(dual, rows),
             H_diag_inv,
             max_iterations,
             tolerance,
-            lambda: vec![0.0; rows],
-            K: vec![0.0; rows],
-            Mx: vec![0.0; rows],
-            active: Vec::with_capacity(rows),
         }
     }
 
-    /// The precomputed matrices.
-    pub fn dual(&self) -> &DualQp {
-        &self.dual
-    }
-
-    /// The constraints with λ_i > 0 after the last solve, in increasing order.
-    pub fn active_set(&self) -> &[usize] {
-        &self.active
-    }
-
-    /// The multipliers λ of the last solve (all 0 when it was unconstrained).
-    pub fn multipliers(&self) -> &[f64] {
-        &self.lambda
+    /// The last solve's multipliers λ (all 0 when it was unconstrained) and active
+    /// set, and the precomputed matrices.
+    pub fn solution(&self) -> &DualSolution {
+        &self.solution
     }
 
     /// Solves for the linear term `g` (n) and right-hand side `b` (rows), writing the
@@ -114,29 +95,11 @@ impl Hildreth {
     /// # Panics
     /// If a slice has the wrong length: that is a bug in the caller, not an input error.
     pub fn solve(&mut self, g: &[f64], b: &[f64], x: &mut [f64]) -> QpSolution {
-        let n = self.dual.n_variables();
-        let rows = self.dual.n_constraints();
-        assert!(g.len() == n && x.len() == n && b.len() == rows, "QP dimensions");
-        self.active.clear();
-        self.lambda.fill(0.0);
-
-        // The unconstrained optimum x = −E⁻¹·g (eq. 17 in this scaling).
-        multiply(&self.dual.E_inv, g, x);
-        // `0.0 - v` rather than `-v`, so that a zero move is +0 and never prints as "-0".
-        x.iter_mut().for_each(|value| *value = 0.0 - *value);
-        multiply(&self.dual.M, x, &mut self.Mx);
-        if self.Mx.iter().zip(b).all(|(mx, bound)| mx <= bound) {
-            return QpSolution {
-                status: SolveStatus::Unconstrained,
-                iterations: 0,
-                violation: 0.0,
-            };
+        // The unconstrained optimum x = −E⁻¹·g (eq. 17 in this scaling), when feasible.
+        if let Some(unconstrained) = self.solution.start(g, b, x) {
+            return unconstrained;
         }
-
-        // K = b + M·E⁻¹·g = b − M·x_unconstrained.
-        for ((k, bound), mx) in self.K.iter_mut().zip(b).zip(&self.Mx) {
-            *k = bound - mx;
-        }
+        let rows = self.solution.dual.n_constraints();
         let mut iterations = 0;
         let mut converged = false;
         while iterations < self.max_iterations {
@@ -146,15 +109,15 @@ impl Hildreth {
                 if self.H_diag_inv[i] == 0.0 {
                     continue;
                 }
-                let column = self.dual.H.column(i);
-                let mut w = self.K[i];
-                for (h, lambda) in column.iter().zip(&self.lambda) {
+                let column = self.solution.dual.H.column(i);
+                let mut w = self.solution.K[i];
+                for (h, lambda) in column.iter().zip(&self.solution.lambda) {
                     w += h * lambda;
                 }
-                let previous = self.lambda[i];
+                let previous = self.solution.lambda[i];
                 w -= column[i] * previous;
                 let updated = f64::max(0.0, -w * self.H_diag_inv[i]);
-                self.lambda[i] = updated;
+                self.solution.lambda[i] = updated;
                 change += (updated - previous) * (updated - previous);
             }
             if change < self.tolerance {
@@ -164,20 +127,15 @@ impl Hildreth {
         }
 
         // Eq. (31): x = −E⁻¹·g − E⁻¹·Mᵀ·λ.
-        for (i, &lambda) in self.lambda.iter().enumerate() {
+        for (i, &lambda) in self.solution.lambda.iter().enumerate() {
             if lambda > 0.0 {
-                self.active.push(i);
-                for (value, coefficient) in x.iter_mut().zip(self.dual.E_inv_Mt.column(i).as_slice()) {
+                self.solution.active.push(i);
+                for (value, coefficient) in x.iter_mut().zip(self.solution.dual.E_inv_Mt.column(i).as_slice()) {
                     *value -= coefficient * lambda;
                 }
             }
         }
-        multiply(&self.dual.M, x, &mut self.Mx);
-        let violation = self
-            .Mx
-            .iter()
-            .zip(b)
-            .fold(0.0, |worst: f64, (mx, bound)| worst.max(mx - bound));
+        let violation = self.solution.violation(x, b);
         QpSolution {
             status: if converged {
                 SolveStatus::Optimal
@@ -198,7 +156,7 @@ mod tests {
         let mut qp = Hildreth::new(E, M, 1000, 1e-14).expect("valid QP");
         let mut x = vec![0.0; E.nrows()];
         let solution = qp.solve(g, b, &mut x);
-        (x, solution, qp.active_set().to_vec())
+        (x, solution, qp.solution().active_set().to_vec())
     }
 
     #[test]

@@ -6,8 +6,9 @@
 //! - [`discretise`]: zero-order-hold discretisation by the matrix exponential.
 //! - [`prediction`]: Wang's augmented incremental model (eq. 10–11) and the prediction
 //!   matrices F and Φ (eq. 15).
-//! - [`qp`]: the QP of every step, the matrices its solvers share, and the solver
-//!   chosen by configuration.
+//! - [`dual`]: the QP of every step in its dual form, the matrices its solvers share
+//!   and the solution type both return ([`DualSolution`]).
+//! - [`qp`]: the solver chosen by configuration ([`QpSolver`]).
 //! - [`hildreth`]: Hildreth's dual quadratic-programming method (eq. 30–37), the default.
 //! - [`active_set`]: an exact dual active-set method (Goldfarb–Idnani), warm-started.
 //! - [`controller`]: the receding-horizon controller built from a validated
@@ -32,6 +33,7 @@ pub mod active_set;
 pub mod analysis;
 pub mod controller;
 pub mod discretise;
+pub mod dual;
 pub mod error;
 pub mod estimator;
 pub mod hildreth;
@@ -45,9 +47,10 @@ pub mod simulation;
 pub use active_set::ActiveSet;
 pub use analysis::Gains;
 pub use controller::{Controller, Increment, Memory, Reference, StepOutput};
+pub use dual::{DualQp, DualSolution, QpSolution};
 pub use error::{ConfigError, StepError};
 pub use estimator::Estimator;
 pub use hildreth::Hildreth;
-pub use qp::{DualQp, QpSolution, QpSolver, SolveStatus};
+pub use qp::{QpSolver, SolveStatus};
 pub use session::{Answer, OtherDimensions, Refusal, SessionController};
 pub use simulation::{FALL_ANGLE, Noise, ReferenceSchedule, Sensor, SimulatedPlant};

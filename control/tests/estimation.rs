@@ -213,7 +213,7 @@ fn the_soft_solution_is_the_hard_one_above_the_multipliers() {
         }
         let rows = hard.qp().n_constraints();
         let angle_rows = rows - 2 * 20;
-        let multipliers: f64 = hard.qp().multipliers()[angle_rows..].iter().sum();
+        let multipliers: f64 = hard.qp().solution().multipliers()[angle_rows..].iter().sum();
         let above = SoftPenalty {
             linear: 1.01 * multipliers + 1e-6,
             quadratic: 10.0,

@@ -104,7 +104,7 @@ fn the_active_set_solves_the_larger_qp_exactly() {
             "k={k}: {status}"
         );
         let (g, b) = controller.last_qp_data();
-        let lambda = controller.qp().multipliers().to_vec();
+        let lambda = controller.qp().solution().multipliers().to_vec();
         let x = DVector::from_column_slice(&common::plan_moves(&plan, &previous_u));
         // Stationarity E·x + g + Mᵀλ = 0, primal and dual feasibility, complementarity.
         let stationarity =

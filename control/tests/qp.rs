@@ -87,7 +87,7 @@ fn random_qps_agree_with_clarabel_and_satisfy_kkt() {
         let solution = qp.solve(&g, &b, &mut x);
         assert_ne!(solution.status, SolveStatus::IterationLimit, "case {case}");
         constrained += usize::from(solution.status == SolveStatus::Optimal);
-        assert_kkt(&E, &M, &g, &b, &x, qp.multipliers(), 1e-7);
+        assert_kkt(&E, &M, &g, &b, &x, qp.solution().multipliers(), 1e-7);
 
         assert_solves_like_clarabel(case, &E, &M, &g, &b, &x);
     }
@@ -121,7 +121,7 @@ fn controller_qps_agree_with_clarabel() {
             let solver = clarabel.get_or_insert_with(|| ClarabelQp::new(&E, &M, g, b, true));
             let (x_reference, clarabel_status) = solver.solve(g, b);
             assert_eq!(clarabel_status, clarabel::solver::SolverStatus::Solved, "k={k}");
-            let lambda = controller.qp().multipliers().to_vec();
+            let lambda = controller.qp().solution().multipliers().to_vec();
             let kkt_tolerance = 1e-7 * (1.0 + b.iter().fold(0.0f64, |a, v| a.max(v.abs())));
             assert_kkt(&E, &M, g, b, &delta_u, &lambda, kkt_tolerance);
             let x_ref = DVector::from_column_slice(&x_reference);
@@ -167,7 +167,7 @@ fn active_set_is_exact_on_random_qps_and_detects_infeasibility() {
             solution.status
         );
         constrained += usize::from(solution.status == SolveStatus::Optimal);
-        assert_kkt(&E, &M, &g, &b, &x, qp.multipliers(), 1e-9);
+        assert_kkt(&E, &M, &g, &b, &x, qp.solution().multipliers(), 1e-9);
         assert_solves_like_clarabel(case, &E, &M, &g, &b, &x);
         // Warm-started from this active set, the same problem needs no change at all.
         let again = qp.solve(&g, &b, &mut x);
@@ -220,7 +220,7 @@ fn active_set_controller_solves_the_hard_bounded_qps_exactly() {
         if status == SolveStatus::Optimal {
             let delta_u = delta_u_of(&output);
             let (g, b) = controller.last_qp_data();
-            let lambda = controller.qp().multipliers().to_vec();
+            let lambda = controller.qp().solution().multipliers().to_vec();
             assert_kkt(
                 &E,
                 &M,

@@ -12,9 +12,9 @@ use zmpc_proto::{
 };
 
 use super::validate::{input_bounds, validate_bounds, validate_penalty};
+use crate::dual::multiply;
 use crate::error::ConfigError;
 use crate::prediction::{augment, prediction_matrices};
-use crate::qp::multiply;
 
 /// Prediction of one bounded state or output over the horizon.
 #[derive(Debug, Clone)]

@@ -7,7 +7,7 @@
 use nalgebra::DMatrix;
 
 use super::Reference;
-use crate::qp::multiply;
+use crate::dual::multiply;
 
 /// The set-point path, precomputed. For a reference held over the horizon,
 /// Rs = 1_np ⊗ r, the QP's linear term and the cost need no product with F or Φ:

@@ -46,11 +46,12 @@ use zmpc_proto::{SessionConfig, SolverKind};
 use crate::active_set::ActiveSet;
 use crate::analysis::{self, Gains};
 use crate::discretise::zero_order_hold;
+use crate::dual::{DualQp, QpSetupError};
 use crate::error::{ConfigError, StepError};
 use crate::hildreth::Hildreth;
 use crate::plant::linear_model;
 use crate::prediction::{AugmentedModel, augment, prediction_matrices};
-use crate::qp::{DualQp, QpSetupError, QpSolver, SolveStatus};
+use crate::qp::{QpSolver, SolveStatus};
 use constraints::{ConstraintRows, Constraints, project_plan};
 use cost::{SetPointTerms, linear_term, preview_cost};
 pub(crate) use validate::check_applied_input;
@@ -518,7 +519,7 @@ impl Controller {
             cost,
             status: solution.status,
             iterations: solution.iterations,
-            active: self.qp.active_set(),
+            active: self.qp.solution().active_set(),
             violation: solution.violation,
             slack,
         })

@@ -1,0 +1,192 @@
+//! The QP of every step in its dual form, and what both solvers share.
+//!
+//! ```text
+//! minimise ½·xᵀ·E·x + xᵀ·g   subject to   M·x ≤ b,     E symmetric positive definite
+//! ```
+//!
+//! E and M are fixed per controller; g and b change every step. [`DualQp`] holds what
+//! depends only on E and M: E⁻¹, the dual Hessian H = M·E⁻¹·Mᵀ and E⁻¹·Mᵀ.
+//! [`DualSolution`] is what a solver keeps of a solve: the multipliers λ and the
+//! active set, with the steps every dual method starts and ends with.
+#![allow(non_snake_case)]
+
+use nalgebra::{Cholesky, DMatrix};
+use zmpc_proto::SolveStatus;
+
+/// The outcome of one solve; the solution itself is written to `x`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct QpSolution {
+    /// How the solve ended.
+    pub status: SolveStatus,
+    /// Iterations performed: Hildreth sweeps, or active-set changes (0 when the
+    /// unconstrained optimum was feasible).
+    pub iterations: usize,
+    /// Largest constraint violation max(0, max_i (M·x − b)_i) of the returned x.
+    pub violation: f64,
+}
+
+/// Why a QP could not be set up.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum QpSetupError {
+    /// E is not symmetric positive definite (its Cholesky factorisation failed).
+    #[error("the Hessian is not positive definite")]
+    HessianNotPositiveDefinite,
+    /// E is not square, or M does not have as many columns as E.
+    #[error("the Hessian and the constraint matrix do not have matching dimensions")]
+    DimensionMismatch,
+}
+
+/// The matrices of a QP that do not depend on (g, b).
+#[derive(Debug, Clone)]
+pub struct DualQp {
+    /// E⁻¹ (n × n), for the unconstrained optimum −E⁻¹·g.
+    pub(crate) E_inv: DMatrix<f64>,
+    /// The constraint matrix M (rows × n).
+    pub(crate) M: DMatrix<f64>,
+    /// The dual Hessian H = M·E⁻¹·Mᵀ (rows × rows). Symmetric, so column i is row i.
+    pub(crate) H: DMatrix<f64>,
+    /// E⁻¹·Mᵀ (n × rows), to recover x from λ: x = −E⁻¹·g − E⁻¹·Mᵀ·λ (eq. 31).
+    pub(crate) E_inv_Mt: DMatrix<f64>,
+}
+
+impl DualQp {
+    /// Prepares the QP with Hessian `E` (n × n) and constraint matrix `M` (rows × n).
+    pub fn new(E: &DMatrix<f64>, M: &DMatrix<f64>) -> Result<Self, QpSetupError> {
+        let n = E.nrows();
+        if E.ncols() != n || M.ncols() != n {
+            return Err(QpSetupError::DimensionMismatch);
+        }
+        let E_inv = Cholesky::new(E.clone())
+            .ok_or(QpSetupError::HessianNotPositiveDefinite)?
+            .inverse();
+        let E_inv_Mt = &E_inv * M.transpose();
+        let H = M * &E_inv_Mt;
+        Ok(Self {
+            E_inv,
+            M: M.clone(),
+            H,
+            E_inv_Mt,
+        })
+    }
+
+    /// Number of unknowns n.
+    pub fn n_variables(&self) -> usize {
+        self.E_inv.nrows()
+    }
+
+    /// Number of constraint rows.
+    pub fn n_constraints(&self) -> usize {
+        self.M.nrows()
+    }
+
+    /// The constraint matrix M.
+    pub fn constraint_matrix(&self) -> &DMatrix<f64> {
+        &self.M
+    }
+
+    /// E⁻¹.
+    pub fn hessian_inverse(&self) -> &DMatrix<f64> {
+        &self.E_inv
+    }
+}
+
+/// What a dual solver keeps of its last solve, over the prepared matrices: the
+/// multipliers λ (one per row) and the active set, and its row buffers.
+#[derive(Debug, Clone)]
+pub struct DualSolution {
+    /// The precomputed matrices.
+    pub(crate) dual: DualQp,
+    /// The multipliers λ of the last solve (all 0 when it was unconstrained).
+    pub(crate) lambda: Vec<f64>,
+    /// The constraints active after the last solve, in increasing order.
+    pub(crate) active: Vec<usize>,
+    /// K = b + M·E⁻¹·g = b − M·x_unconstrained (rows).
+    pub(crate) K: Vec<f64>,
+    /// M·x (rows).
+    pub(crate) Mx: Vec<f64>,
+}
+
+impl DualSolution {
+    /// Buffers for `dual`, with room for `most_active` active rows.
+    pub(crate) fn new(dual: DualQp, most_active: usize) -> Self {
+        let rows = dual.n_constraints();
+        Self {
+            dual,
+            lambda: vec![0.0; rows],
+            active: Vec::with_capacity(most_active),
+            K: vec![0.0; rows],
+            Mx: vec![0.0; rows],
+        }
+    }
+
+    /// Starts a solve for (g, b): clears λ and the active set and writes the
+    /// unconstrained optimum x = −E⁻¹·g. Returns the solution when that x is feasible;
+    /// otherwise writes K = b − M·x for the dual iterations and returns `None`.
+    ///
+    /// # Panics
+    /// If a slice has the wrong length: that is a bug in the caller, not an input error.
+    pub(crate) fn start(&mut self, g: &[f64], b: &[f64], x: &mut [f64]) -> Option<QpSolution> {
+        let n = self.dual.n_variables();
+        let rows = self.dual.n_constraints();
+        assert!(g.len() == n && x.len() == n && b.len() == rows, "QP dimensions");
+        self.active.clear();
+        self.lambda.fill(0.0);
+        multiply(&self.dual.E_inv, g, x);
+        // `0.0 - v` rather than `-v`, so that a zero move is +0 and never prints as "-0".
+        x.iter_mut().for_each(|value| *value = 0.0 - *value);
+        multiply(&self.dual.M, x, &mut self.Mx);
+        if self.Mx.iter().zip(b).all(|(mx, bound)| mx <= bound) {
+            return Some(QpSolution {
+                status: SolveStatus::Unconstrained,
+                iterations: 0,
+                violation: 0.0,
+            });
+        }
+        for ((k, bound), mx) in self.K.iter_mut().zip(b).zip(&self.Mx) {
+            *k = bound - mx;
+        }
+        None
+    }
+
+    /// The largest violation max(0, max_i (M·x − b)_i) of the returned `x`.
+    pub(crate) fn violation(&mut self, x: &[f64], b: &[f64]) -> f64 {
+        multiply(&self.dual.M, x, &mut self.Mx);
+        self.Mx
+            .iter()
+            .zip(b)
+            .fold(0.0, |worst: f64, (mx, bound)| worst.max(mx - bound))
+    }
+
+    /// The precomputed matrices.
+    pub fn dual(&self) -> &DualQp {
+        &self.dual
+    }
+
+    /// The constraints with λ_i > 0 after the last solve, in increasing order.
+    pub fn active_set(&self) -> &[usize] {
+        &self.active
+    }
+
+    /// The multipliers λ of the last solve, one per row (all 0 when it was
+    /// unconstrained).
+    pub fn multipliers(&self) -> &[f64] {
+        &self.lambda
+    }
+}
+
+/// out = A·v for a column-major A, without allocating. Each column is a contiguous
+/// slice, so the inner loop vectorises; every entry still sums its terms in column
+/// order, so the result does not depend on how it is vectorised.
+pub(crate) fn multiply(a: &DMatrix<f64>, v: &[f64], out: &mut [f64]) {
+    debug_assert!(a.ncols() == v.len() && a.nrows() == out.len());
+    out.fill(0.0);
+    let (rows, data) = (a.nrows(), a.as_slice());
+    for (j, &scale) in v.iter().enumerate() {
+        if scale != 0.0 {
+            let column = &data[j * rows..(j + 1) * rows];
+            for (value, coefficient) in out.iter_mut().zip(column) {
+                *value += coefficient * scale;
+            }
+        }
+    }
+}
