@@ -9,6 +9,7 @@ use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader, Lines};
 use tokio::process::{Child, ChildStdin, ChildStdout};
 use zmpc_control::simulation::SimulatedPlant;
 use zmpc_proto::bridge::{ForceLine, StateLine};
+use zmpc_proto::{decode_json, encode_json, limits::MAX_PAYLOAD_BYTES};
 
 /// How long a bridge may take to report a state.
 const BRIDGE_TIMEOUT: Duration = Duration::from_secs(5);
@@ -148,10 +149,11 @@ impl ExecBridge {
             .map_err(|error| PlantError::Io(error.to_string()))?
             .ok_or_else(|| PlantError::Io("the bridge closed its stdout".to_string()))?;
         let shown = || line.chars().take(200).collect::<String>();
-        let parsed: StateLine = serde_json::from_str(&line).map_err(|error| PlantError::BadLine {
-            line: shown(),
-            reason: error.to_string(),
-        })?;
+        let parsed: StateLine =
+            decode_json(line.as_bytes(), MAX_PAYLOAD_BYTES).map_err(|error| PlantError::BadLine {
+                line: shown(),
+                reason: error.to_string(),
+            })?;
         if parsed.state.len() != self.n_states || parsed.state.iter().any(|value| !value.is_finite()) {
             return Err(PlantError::BadLine {
                 line: shown(),
@@ -166,8 +168,7 @@ impl ExecBridge {
             .stdin
             .as_mut()
             .ok_or_else(|| PlantError::Io("stdin closed".to_string()))?;
-        let mut line =
-            serde_json::to_vec(&ForceLine { u: u.to_vec() }).map_err(|error| PlantError::Io(error.to_string()))?;
+        let mut line = encode_json(&ForceLine { u: u.to_vec() });
         line.push(b'\n');
         stdin
             .write_all(&line)

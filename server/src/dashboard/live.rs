@@ -104,9 +104,9 @@ struct LiveView {
 }
 
 fn update_event(update: &LiveUpdate) -> Event {
-    match serde_json::to_string(update) {
-        Ok(json) => Event::default().event("update").data(json),
-        Err(error) => Event::default().event("end").data(error.to_string()),
+    match String::from_utf8(zmpc_proto::encode_json(update)) {
+        Ok(json) if !json.is_empty() => Event::default().event("update").data(json),
+        _ => Event::default().event("end").data("the update could not be encoded"),
     }
 }
 

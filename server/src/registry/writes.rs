@@ -122,7 +122,10 @@ impl Registry {
 
     /// Writes `config` as session `id`'s with `stamp`, as it stands. Blocks.
     fn write_config(&self, id: &str, config: &SessionConfig, stamp: &str) -> Result<(), ServiceError> {
-        let json = serde_json::to_string(config).map_err(|error| ServiceError::Internal(error.to_string()))?;
+        let json = String::from_utf8(zmpc_proto::encode_json(config))
+            .ok()
+            .filter(|json| !json.is_empty())
+            .ok_or_else(|| ServiceError::Internal("the config could not be encoded".to_string()))?;
         self.store.put(id, &json, stamp).map_err(store_error)?;
         Ok(())
     }

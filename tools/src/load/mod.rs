@@ -412,7 +412,7 @@ fn echo_command(seq: u64, nc: usize) -> Vec<u8> {
         // A zenoh id as the server writes it: 16 bytes in hex.
         server: Some("0123456789abcdef0123456789abcdef".to_string()),
     };
-    serde_json::to_vec(&command).unwrap_or_default()
+    zmpc_proto::encode_json(&command)
 }
 
 /// Command publishers the echo peer keeps, one per streaming session (the most carts a
