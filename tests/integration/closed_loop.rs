@@ -3,7 +3,7 @@
 
 use zmpc_agent::{AgentOptions, scenario};
 use zmpc_client::LinkMode as Mode;
-use zmpc_tests::{TempDir, assert_matches_offline, start_server, within};
+use zmpc_tests::{TempDir, assert_matches_offline, coupled_session, start_server, wire, within};
 
 fn options(endpoint: &str, mode: Mode, session_id: &str) -> AgentOptions {
     AgentOptions {
@@ -39,15 +39,12 @@ async fn paper_scenario_over_query_and_stream_matches_the_in_process_controller(
 async fn a_two_input_two_output_scenario_runs_through_the_agent() {
     let data = TempDir::new("closed-loop-mimo");
     let server = start_server(data.path(), None).await;
-    let scenario: zmpc_proto::Scenario = zmpc_proto::decode_json(
-        br#"{"session": {"plant": {"state_space": {"a": [[1.1, 0.2, 0.0], [0.0, 0.8, 0.1], [0.3, 0.0, 0.7]],
-               "b": [[0.5, 0.1], [0.0, 0.4], [0.2, 0.6]], "c": [[1, 0, 0], [0, 0, 1]], "discrete": true}},
-               "weights": {"outputs": [1, 2], "du": [0.05, 0.1]},
-               "constraints": {"u": [[-1.2, 1.2], [-1.5, 1.5]], "du": [-0.4, 0.4]}},
-             "steps": 80, "reference": [[0, [0, 0]], [1, [1.0, -0.5]]], "preview": true}"#,
-        usize::MAX,
-    )
-    .expect("scenario");
+    let scenario: zmpc_proto::Scenario = wire(&serde_json::json!({
+        "session": coupled_session(serde_json::json!({
+            "constraints": {"u": [[-1.2, 1.2], [-1.5, 1.5]], "du": [-0.4, 0.4]}
+        })),
+        "steps": 80, "reference": [[0, [0, 0]], [1, [1.0, -0.5]]], "preview": true
+    }));
     let options = AgentOptions {
         deadline: Some(std::time::Duration::from_millis(500)),
         ..AgentOptions::new(vec![server.endpoint.clone()], "mimo-agent", scenario)

@@ -3,7 +3,7 @@
 use std::time::Duration;
 
 use zmpc_client::LinkMode as Mode;
-use zmpc_tests::{TempDir, free_port, start_server, within};
+use zmpc_tests::{TempDir, coupled_session, free_port, start_server, wire, within};
 use zmpc_tools::load::{self, LoadOptions};
 
 fn options(endpoint: &str, mode: Mode, echo: bool, low_latency: bool) -> LoadOptions {
@@ -97,13 +97,9 @@ async fn load_runs_carts_against_the_server_and_the_echo_peer() {
 async fn load_runs_a_two_input_two_output_session() {
     let data = TempDir::new("load-mimo");
     let server = start_server(data.path(), None).await;
-    let config: zmpc_proto::SessionConfig = zmpc_proto::decode_json(
-        br#"{"plant": {"state_space": {"a": [[1.1, 0.2, 0.0], [0.0, 0.8, 0.1], [0.3, 0.0, 0.7]],
-             "b": [[0.5, 0.1], [0.0, 0.4], [0.2, 0.6]], "c": [[1, 0, 0], [0, 0, 1]], "discrete": true}},
-             "weights": {"outputs": [1, 2], "du": [0.05, 0.1]}, "constraints": {"u": [[-2, 2], [-2, 2]]}}"#,
-        usize::MAX,
-    )
-    .expect("config");
+    let config: zmpc_proto::SessionConfig = wire(&coupled_session(serde_json::json!({
+        "constraints": {"u": [[-2, 2], [-2, 2]]}
+    })));
     let options = LoadOptions {
         sessions: 2,
         config: Some(config),

@@ -3,50 +3,28 @@
 //! keeps the controller's memory and survives a restart, a tune naming the model's
 //! dimensions is refused, and a PUT resets.
 
-use std::time::Duration;
-
 use serde_json::{Value, json};
-use zmpc_client::Client;
 use zmpc_control::{Controller, SessionController};
 use zmpc_proto::{Measurement, SessionConfig, SessionTune, decode_json};
-use zmpc_server::RunningServer;
-use zmpc_tests::{TempDir, error_code, free_port, http, raw_get, server_config, within, zenoh_client};
+use zmpc_tests::{
+    TempDir, TestServer, coupled_session, error_code, free_port, http, raw_get, server_config, start_server, wire,
+    within, zenoh_client,
+};
 
 fn coupled() -> SessionConfig {
-    decode_json(
-        json!({
-            "plant": {"state_space": {"a": [[1.1, 0.2, 0.0], [0.0, 0.8, 0.1], [0.3, 0.0, 0.7]],
-                                      "b": [[0.5, 0.1], [0.0, 0.4], [0.2, 0.6]],
-                                      "c": [[1, 0, 0], [0, 0, 1]], "discrete": true}},
-            "weights": {"outputs": [1, 2], "du": [0.05, 0.1]},
-            "constraints": {"u": [[-1.2, 1.2], [-0.8, 0.8]], "du": [-0.4, 0.4],
-                            "states": [{"output": 1, "min": -0.3, "max": 0.3}]},
-            "solver": {"kind": "active_set"}
-        })
-        .to_string()
-        .as_bytes(),
-        usize::MAX,
-    )
-    .expect("config")
+    wire(&coupled_session(json!({
+        "constraints": {"u": [[-1.2, 1.2], [-0.8, 0.8]], "du": [-0.4, 0.4],
+                        "states": [{"output": 1, "min": -0.3, "max": 0.3}]},
+        "solver": {"kind": "active_set"}
+    })))
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_two_input_two_output_session_answers_as_the_controller_does() {
     let data = TempDir::new("mimo");
-    let port = free_port();
-    let server = within(20.0, RunningServer::start(&server_config(port, data.path(), &[], None)))
-        .await
-        .expect("starts");
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let client = within(
-        10.0,
-        Client::builder()
-            .endpoints([endpoint.as_str()])
-            .timeout(Duration::from_secs(5))
-            .connect(),
-    )
-    .await
-    .expect("connects");
+    let server = start_server(data.path(), None).await;
+    let endpoint = server.endpoint.clone();
+    let client = server.client().await;
     let config = coupled();
     let info = within(10.0, client.configure("mimo", &config))
         .await
@@ -106,7 +84,19 @@ async fn a_two_input_two_output_session_answers_as_the_controller_does() {
         assert_eq!(error_code(&refused), "bad_measurement", "{bad}");
     }
     client.close().await;
-    server.shutdown().await;
+    within(20.0, server.server.shutdown()).await;
+}
+
+/// `PATCH /api/v1/sessions/tuned` with `tune`: the status and the body.
+async fn patch(address: std::net::SocketAddr, tune: &Value) -> (u16, Vec<u8>) {
+    http(
+        address,
+        "PATCH",
+        "/api/v1/sessions/tuned",
+        Some(tune.to_string().as_bytes()),
+        None,
+    )
+    .await
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -114,18 +104,10 @@ async fn a_tune_keeps_the_memory_is_persisted_and_a_put_resets() {
     let data = TempDir::new("tune");
     let port = free_port();
     let config = server_config(port, data.path(), &[], None);
-    let server = within(20.0, RunningServer::start(&config)).await.expect("starts");
-    let address = server.http_addr();
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let client = within(
-        10.0,
-        Client::builder()
-            .endpoints([endpoint.as_str()])
-            .timeout(Duration::from_secs(5))
-            .connect(),
-    )
-    .await
-    .expect("connects");
+    let server = TestServer::start(port, &config).await;
+    let address = server.http;
+    let endpoint = server.endpoint.clone();
+    let client = server.client().await;
     let session_config = SessionConfig::default();
     let mut cart = client.session("tuned").expect("valid id");
     within(10.0, cart.configure(&session_config)).await.expect("configured");
@@ -148,14 +130,7 @@ async fn a_tune_keeps_the_memory_is_persisted_and_a_put_resets() {
         if let Some((_, via, tune)) = tunes.iter().find(|(at, _, _)| *at == k) {
             let parsed: SessionTune = serde_json::from_value(tune.clone()).expect("tune");
             let info = if *via == "http" {
-                let (status, body) = http(
-                    address,
-                    "PATCH",
-                    "/api/v1/sessions/tuned",
-                    Some(tune.to_string().as_bytes()),
-                    None,
-                )
-                .await;
+                let (status, body) = patch(address, tune).await;
                 assert_eq!(status, 200, "{}", String::from_utf8_lossy(&body));
                 serde_json::from_slice::<zmpc_proto::SessionInfo>(&body).expect("SessionInfo")
             } else {
@@ -178,14 +153,7 @@ async fn a_tune_keeps_the_memory_is_persisted_and_a_put_resets() {
 
     // A tune naming the model's dimensions is refused, naming the field; nothing changes.
     for (field, tune) in [("np", json!({"np": 30})), ("plant", json!({"plant": {}, "rw": 0.1}))] {
-        let (status, body) = http(
-            address,
-            "PATCH",
-            "/api/v1/sessions/tuned",
-            Some(tune.to_string().as_bytes()),
-            None,
-        )
-        .await;
+        let (status, body) = patch(address, &tune).await;
         assert_eq!((status, error_code(&body).as_str()), (400, "bad_config"), "{field}");
         assert!(String::from_utf8_lossy(&body).contains(field), "{field}");
     }
@@ -211,19 +179,19 @@ async fn a_tune_keeps_the_memory_is_persisted_and_a_put_resets() {
     // Persisted: a restarted server has the tuned config.
     let tuned_config = offline.controller().config().clone();
     client.close().await;
-    server.shutdown().await;
-    let server = within(20.0, RunningServer::start(&config)).await.expect("restarts");
-    let (status, body) = http(server.http_addr(), "GET", "/api/v1/sessions/tuned", None, None).await;
+    within(20.0, server.server.shutdown()).await;
+    let server = TestServer::start(port, &config).await;
+    let (status, body) = http(server.http, "GET", "/api/v1/sessions/tuned", None, None).await;
     assert_eq!(status, 200);
     let restored: Value = serde_json::from_slice(&body).expect("JSON");
     assert_eq!(restored["config"], serde_json::to_value(&tuned_config).expect("JSON"));
 
     // A PUT replaces the controller: any seq is accepted again, from Δx = 0.
-    let (status, _) = http(server.http_addr(), "PUT", "/api/v1/sessions/tuned", Some(b"{}"), None).await;
+    let (status, _) = http(server.http, "PUT", "/api/v1/sessions/tuned", Some(b"{}"), None).await;
     assert_eq!(status, 200);
     let step = json!({"seq": 1, "state": state, "reference": 1.0}).to_string();
     let (status, body) = http(
-        server.http_addr(),
+        server.http,
         "POST",
         "/api/v1/sessions/tuned/step",
         Some(step.as_bytes()),
@@ -238,5 +206,5 @@ async fn a_tune_keeps_the_memory_is_persisted_and_a_put_resets() {
         .u[0];
     let reset: Value = serde_json::from_slice(&body).expect("JSON");
     assert_eq!(reset["u"].as_f64(), Some(fresh));
-    server.shutdown().await;
+    within(20.0, server.server.shutdown()).await;
 }

@@ -127,15 +127,62 @@ pub fn server_config(zenoh_port: u16, data_dir: &Path, extra: &[&str], token: Op
 /// Starts a server in process.
 pub async fn start_server(data_dir: &Path, token: Option<&str>) -> TestServer {
     let port = free_port();
-    let config = server_config(port, data_dir, &[], token);
-    let server = within(20.0, RunningServer::start(&config))
-        .await
-        .expect("server starts");
-    TestServer {
-        endpoint: format!("tcp/127.0.0.1:{port}"),
-        http: server.http_addr(),
-        server,
+    TestServer::start(port, &server_config(port, data_dir, &[], token)).await
+}
+
+impl TestServer {
+    /// Starts a server in process with `config`, whose zenoh listens on `zenoh_port`.
+    pub async fn start(zenoh_port: u16, config: &ServerConfig) -> Self {
+        let server = within(20.0, RunningServer::start(config)).await.expect("server starts");
+        TestServer {
+            endpoint: format!("tcp/127.0.0.1:{zenoh_port}"),
+            http: server.http_addr(),
+            server,
+        }
     }
+
+    /// A Rust client connected to this server, with a 5 s timeout per request.
+    pub async fn client(&self) -> zmpc_client::Client {
+        within(
+            10.0,
+            zmpc_client::Client::builder()
+                .endpoints([self.endpoint.as_str()])
+                .timeout(Duration::from_secs(5))
+                .connect(),
+        )
+        .await
+        .expect("the client connects")
+    }
+}
+
+/// The coupled two-input, two-output plant of the multivariable tests: a discrete
+/// 3-state plant with one unstable mode (eigenvalue above 1), whose outputs are x0 and
+/// x2, as a session config's `plant`.
+pub fn coupled_plant() -> serde_json::Value {
+    serde_json::json!({"state_space": {
+        "a": [[1.1, 0.2, 0.0], [0.0, 0.8, 0.1], [0.3, 0.0, 0.7]],
+        "b": [[0.5, 0.1], [0.0, 0.4], [0.2, 0.6]],
+        "c": [[1, 0, 0], [0, 0, 1]],
+        "discrete": true
+    }})
+}
+
+/// A session config on [`coupled_plant`] with output weights [1, 2] and move weights
+/// [0.05, 0.1], and the fields of `more` (constraints, solver) beside them.
+pub fn coupled_session(more: serde_json::Value) -> serde_json::Value {
+    let mut session = serde_json::json!({
+        "plant": coupled_plant(),
+        "weights": {"outputs": [1, 2], "du": [0.05, 0.1]}
+    });
+    if let (Some(session), serde_json::Value::Object(more)) = (session.as_object_mut(), more) {
+        session.extend(more);
+    }
+    session
+}
+
+/// `value` decoded as the wire type `T`, as a server would decode it.
+pub fn wire<T: serde::de::DeserializeOwned>(value: &serde_json::Value) -> T {
+    zmpc_proto::decode_json(value.to_string().as_bytes(), usize::MAX).expect("a valid wire value")
 }
 
 /// A file of `deploy/`, which the tests run on as users would.
