@@ -12,6 +12,9 @@ cargo fmt --all -- --check
 echo "== clippy (every target, warnings are errors)"
 cargo clippy --workspace --all-targets --release --locked -- -D warnings
 
+echo "== API docs of every crate (warnings, broken links included, are errors)"
+RUSTDOCFLAGS="-D warnings" cargo doc --workspace --no-deps --release --locked
+
 echo "== Python environment: the reference derivations (numpy, scipy, quadprog) and the zmpc package"
 if [ ! -x .venv/bin/python ]; then
     python3 -m venv .venv

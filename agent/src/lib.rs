@@ -17,6 +17,7 @@
 //! `zmpc-control`, every decision about a late Command from `zmpc-client`. This crate
 //! orchestrates and does the IO.
 
+#![warn(missing_docs)]
 mod agent;
 pub mod cli;
 mod output;

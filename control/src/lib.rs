@@ -12,7 +12,8 @@
 //! - [`hildreth`]: Hildreth's dual quadratic-programming method (eq. 30–37), the default.
 //! - [`active_set`]: an exact dual active-set method (Goldfarb–Idnani), warm-started.
 //! - [`controller`]: the receding-horizon controller built from a validated
-//!   `SessionConfig`: constraints (eq. 18–25), cost (eq. 16), `Controller::step`.
+//!   `SessionConfig`: `Controller::step`, with the config's validation, the constraint
+//!   rows (eq. 18–25) and the cost (eq. 16) in submodules of their own.
 //! - [`analysis`]: unconstrained gains K_y, K_mpc and the closed-loop spectral radius.
 //! - [`simulation`]: the plant integrated by RK4 for offline closed-loop runs and the
 //!   edge, the reference schedule of a run, the fall angle, and a quantised, noisy
@@ -29,6 +30,7 @@
 //! performs no heap allocation. A solver outcome is a [`SolveStatus`] value, never an
 //! error; only malformed inputs are errors.
 
+#![warn(missing_docs)]
 pub mod active_set;
 pub mod analysis;
 pub mod controller;

@@ -521,7 +521,7 @@ impl Default for SoftPenalty {
 }
 
 impl StateBound {
-    /// min ≤ x[index] ≤ max, hard.
+    /// min ≤ `x[index]` ≤ max, hard.
     pub fn state(index: usize, min: f64, max: f64) -> Self {
         Self {
             target: BoundTarget::State(index),
@@ -531,7 +531,7 @@ impl StateBound {
         }
     }
 
-    /// min ≤ y[output] ≤ max, hard.
+    /// min ≤ `y[output]` ≤ max, hard.
     pub fn output(output: usize, min: f64, max: f64) -> Self {
         Self {
             target: BoundTarget::Output(output),

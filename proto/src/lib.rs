@@ -18,6 +18,7 @@
 //! Invariant: this crate is the only one that knows the serialized form of any type.
 //! It has no numerics and does no IO. Every type here is a compatibility promise.
 
+#![warn(missing_docs)]
 pub mod bridge;
 pub mod config;
 pub mod decode;

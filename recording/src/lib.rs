@@ -13,6 +13,7 @@
 //! Invariant: every message inside a file is the wire JSON of `zmpc-proto`; this crate
 //! adds the container and the table, no numerics beyond y = C·x.
 
+#![warn(missing_docs)]
 mod mcap_file;
 mod recording;
 mod table;

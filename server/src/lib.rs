@@ -32,6 +32,7 @@
 //! server stops taking work, finishes in-flight replies, flushes the store and closes
 //! the zenoh session before returning.
 
+#![warn(missing_docs)]
 mod auth;
 mod bus;
 mod claims;

@@ -10,5 +10,6 @@
 //! Both drive the edge through `zmpc_client::EdgePolicy` and the agent through
 //! `zmpc_agent`; `src/bin/*` only call their command lines.
 
+#![warn(missing_docs)]
 pub mod faults;
 pub mod load;

@@ -33,7 +33,7 @@
 //! the bounds they relax, so that Hildreth's first sweep settles ε ≥ 0 before the rows
 //! that depend on it. Only the first move is
 //! applied: u(k) = u(k−1) + Δu(k). Whatever the solver returns, the plan is projected
-//! onto the hard input bounds before it leaves ([`project_plan`]).
+//! onto the hard input bounds before it leaves (`constraints::project_plan`).
 #![allow(non_snake_case)]
 
 mod constraints;

@@ -4,7 +4,7 @@
 //!
 //! - UDP: each datagram, in each direction, is dropped with probability `loss`, or
 //!   delayed by `delay` plus jitter uniform in [−jitter/2, jitter/2], kept in order
-//!   (see [`InOrder`]); during an outage every datagram is dropped.
+//!   (see `InOrder`); during an outage every datagram is dropped.
 //! - TCP: bytes are delayed by `delay` plus jitter, kept in order; during an outage they
 //!   are held (a stall) and flow on after it; at each reset time every connection is
 //!   closed with a TCP reset.
@@ -67,7 +67,7 @@ impl FaultSpec {
 /// When the faults of a UDP proxy begin. Until it is armed, datagrams are delayed (with
 /// jitter) but never lost, so that a zenoh session can open and declare what it needs
 /// (zenoh sends its handshake and declarations over the same unreliable link, and a
-/// lost one leaves the session deaf: docs/faults.md); outage times count from the arming.
+/// lost one leaves the session deaf: docs/reliability.md); outage times count from the arming.
 #[derive(Debug, Clone, Default)]
 pub struct FaultClock(Arc<OnceLock<Instant>>);
 
