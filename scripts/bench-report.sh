@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
-# Regenerates docs/benchmarks.md: the in-process step benchmark (criterion, with
-# Clarabel on the identical QPs) and the networked round trips at N ∈ {1, 100, 1000}
-# sessions × {10, 100} Hz × {stream, query}, plus N ∈ {1, 100} at 100 Hz in the
-# low-latency mode (--low-latency on both ends), each against the server and, in the
-# same run, against a trivial zenoh echo peer (the baseline). The hand-written reading
-# of the figures, docs/benchmarks-analysis.md, is appended.
+# Regenerates docs/benchmarks.md, all of it, from one run: the first build from a fresh
+# clone (scripts/first-build.sh, run first, alone), the in-process step benchmark
+# (criterion, with Clarabel on the identical QPs) and the networked round trips at
+# N ∈ {1, 100, 1000} sessions × {10, 100} Hz × {stream, query}, plus N ∈ {1, 100} at
+# 100 Hz in the low-latency mode (--low-latency on both ends), each against the server
+# and, in the same run, against a trivial zenoh echo peer (the baseline). The reading of
+# the figures is docs/benchmarks-analysis.md, which the report links to.
 #
 #   scripts/bench-report.sh [SECONDS_PER_RUN]      (default 10)
 set -euo pipefail
@@ -13,6 +14,9 @@ seconds="${1:-10}"
 out=docs/benchmarks.md
 work="$(mktemp -d)"
 trap 'kill "${server_pid:-0}" 2>/dev/null || true; rm -rf "$work"' EXIT
+
+echo "== the first build, from a fresh clone" >&2
+scripts/first-build.sh > "$work/first-build.md"
 
 cargo build --workspace --release --locked --all-targets
 load=target/release/zmpc-load
@@ -89,9 +93,10 @@ done < <(runs)
     echo "| sessions | rate Hz | mode | transport | p50 µs | p90 µs | p99 µs | max µs | misses / samples | baseline p50 µs | baseline p99 µs | ratio p50 | ratio p99 | server handling mean µs | of which solve mean µs | server CPU % | server RSS MiB |"
     echo "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
     cat "$rows"
-    if [ -f docs/benchmarks-analysis.md ]; then
-        echo
-        cat docs/benchmarks-analysis.md
-    fi
+    echo
+    cat "$work/first-build.md"
+    echo
+    echo "What these figures say, and the figures of the other benchmark scripts (the A/B of two commits, the"
+    echo "server's CPU at saturation, the cluster, the dashboard, the recording, the Python client): [benchmarks-analysis.md](benchmarks-analysis.md)."
 } > "$out"
 echo "wrote $out" >&2

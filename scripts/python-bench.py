@@ -21,7 +21,7 @@ from GET /metrics around the paced zmpc rounds.
     scripts/python-bench.sh [--rounds 3] [--samples 2000] [--write]
 
 (the wrapper builds the binaries and a virtual environment with opengen; --write
-replaces the table between the python-bench markers in docs/benchmarks.md and
+replaces the table between the python-bench markers in
 docs/benchmarks-analysis.md).
 """
 
@@ -490,7 +490,7 @@ def main() -> None:
     text = "\n".join(lines)
     print(text)
     if args.write:
-        for doc in ("docs/benchmarks.md", "docs/benchmarks-analysis.md"):
+        for doc in ("docs/benchmarks-analysis.md",):
             path = ROOT / doc
             content = path.read_text()
             if BEGIN not in content:

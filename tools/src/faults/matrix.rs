@@ -1,5 +1,5 @@
 //! The fault matrix: every cell × every policy variant × N seeded runs, in simulated
-//! time, and its report (`docs/reliability.md`).
+//! time, and its report (`docs/reliability-matrix.md`).
 
 use std::fmt::Write as _;
 use std::sync::atomic::{AtomicUsize, Ordering};

@@ -30,7 +30,7 @@ use zmpc_agent::{AgentError, AgentOptions, Trajectory};
 /// ("Route data with unknown scope" in the server's log). Some go out with the first
 /// messages of the loop, so the faults wait until those are through; the model's
 /// losses start at t = 0, so the real runs see 0.5 s (of 10 s) fewer losses before the
-/// step. docs/faults.md has the whole story.
+/// step. docs/reliability.md has the whole story.
 pub const WARM_UP: Duration = Duration::from_millis(500);
 
 /// Why a real run could not be made.
