@@ -14,7 +14,7 @@ zmpc-load) drives them in interleaved rounds, the order alternating from round t
 
 It prints one markdown table: each figure's median over the rounds for BASE and HEAD,
 the ratio HEAD / BASE, and each side's spread (min–max over the rounds).
-docs/benchmarks.md says how to read it.
+docs/benchmarks-analysis.md says how to read it.
 """
 import argparse
 import json

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The cluster's scale table of docs/benchmarks.md: 1, 2 and 3 zmpc-servers in client
+# The cluster's scale table of docs/benchmarks-analysis.md: 1, 2 and 3 zmpc-servers in client
 # mode behind one zmpc-router (deploy/cluster's configuration), each under the same
 # load from one zmpc-load process (CARTS carts at RATE Hz, streamed or by step query
 # through the router). Reports how the sessions spread (owners per server), the

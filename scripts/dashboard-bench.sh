@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The dashboard's cost to the control path (docs/benchmarks.md): one zmpc-server under
+# The dashboard's cost to the control path (docs/benchmarks-analysis.md): one zmpc-server under
 # CARTS carts at RATE Hz (zmpc-load, stream mode), with no dashboard open and with three,
 # in alternating rounds of one invocation (none, three, none, three, …). A dashboard
 # here is the traffic the page makes (scripts/dashboard_load.py, one process for all):

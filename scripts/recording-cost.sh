@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# What the recording costs a step (docs/benchmarks.md): two zmpc-servers, one with
+# What the recording costs a step (docs/benchmarks-analysis.md): two zmpc-servers, one with
 # --recording-seconds 0 and one with the default 60 s, each in turn under CARTS carts
 # at RATE Hz (zmpc-load, stream mode), in alternating rounds of one invocation.
 # Reports the carts' round trip, the server's CPU and its own handling time of a step

@@ -154,7 +154,7 @@ impl ClientBuilder {
     }
 
     /// Zenoh's low-latency transport with QoS off, in effect when the server runs with
-    /// `--low-latency` too (docs/benchmarks.md says when it pays).
+    /// `--low-latency` too (docs/benchmarks-analysis.md says when it pays).
     #[must_use]
     pub fn low_latency(mut self, low_latency: bool) -> Self {
         self.low_latency = low_latency;
@@ -372,7 +372,7 @@ impl Client {
         let publisher = self
             .zenoh
             // Not `express`, as in the Python client and for the server's Commands:
-            // zenoh batches only under back-pressure (docs/benchmarks.md).
+            // zenoh batches only under back-pressure (docs/benchmarks-analysis.md).
             .declare_publisher(self.keys.session(id, Channel::Measurement))
             .await
             .map_err(ClientError::zenoh)?;

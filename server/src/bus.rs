@@ -4,7 +4,7 @@
 //! Steps are answered where they arrive. The step queryable and the measurement
 //! subscriber are zenoh callbacks: an ordinary session's step (about a microsecond) is
 //! decoded, solved, encoded and sent on zenoh's receive thread, with no hop through
-//! tokio, since every thread wake-up costs more than the solve (docs/benchmarks.md). A
+//! tokio, since every thread wake-up costs more than the solve (docs/benchmarks-analysis.md). A
 //! session whose worst-case step is heavy (large QPs) never runs there: its queries are
 //! handled in tasks on the blocking pool, and its streamed measurements go to one worker
 //! per session, which keeps their order and whose queue holds the newest few, dropping
@@ -287,7 +287,7 @@ impl Context {
                 stream.publisher
             }
             // Not `express`: zenoh batches only under back-pressure, so a lone Command
-            // still leaves at once, while many carts cost half the CPU (docs/benchmarks.md).
+            // still leaves at once, while many carts cost half the CPU (docs/benchmarks-analysis.md).
             None => Arc::new(
                 self.zenoh
                     .declare_publisher(self.keys.session(id, Channel::Command))

@@ -63,7 +63,7 @@ pub struct ServerArgs {
     /// Opt-in low-latency mode: zenoh's low-latency transport with QoS off, on every
     /// link whose other end asks for it too (`zmpc-agent --low-latency`); other links
     /// stay ordinary. Trades priorities and batching for one thread wake-up less per
-    /// message (docs/benchmarks.md).
+    /// message (docs/benchmarks-analysis.md).
     #[arg(long = "low-latency")]
     pub low_latency: bool,
     /// Key prefix of the service.

@@ -90,7 +90,7 @@ class Client:
         timeout: the default timeout of every call, in seconds.
         low_latency: zenoh's low-latency transport with QoS off, in effect when the
             server runs with ``--low-latency`` too (otherwise the link stays ordinary);
-            see docs/benchmarks.md for when it pays.
+            see docs/benchmarks-analysis.md for when it pays.
         zenoh_config: a zenoh configuration to start from: a JSON5 file's path or a
             ``zenoh.Config``, for TLS (``transport/link/tls/*``) or credentials, as
             ``zmpc-agent --zenoh-config`` takes (deploy/agent-cart-1-mtls.json5).
@@ -133,7 +133,7 @@ class Client:
         self._last_seq: Dict[str, int] = {}
         # A declared querier per (step key, timeout), zenoh's way to send repeated gets
         # to one key; from Python it is within the noise of `session.get`
-        # (docs/benchmarks.md, "The Python client").
+        # (docs/benchmarks-analysis.md, "The Python client").
         self._queriers: "collections.OrderedDict[Tuple[str, float], zenoh.Querier]" = collections.OrderedDict()
         self._queriers_lock = threading.Lock()
 
@@ -265,7 +265,7 @@ class Stream:
         session = client._session
         # Not express, as in the Rust client and for the server's Commands: zenoh batches
         # only under back-pressure, so a lone Measurement still leaves at once
-        # (docs/benchmarks.md).
+        # (docs/benchmarks-analysis.md).
         self._publisher = session.declare_publisher(client._key(session_id, "measurement"))
         key = client._key(session_id, "command")
         if callback is None:
