@@ -60,7 +60,7 @@ pub struct RunArgs {
     #[arg(long = "zenoh-config", value_name = "FILE")]
     pub zenoh_config: Option<PathBuf>,
     /// Opt-in low-latency mode: zenoh's low-latency transport with QoS off, in effect
-    /// when the server runs with --low-latency too (docs/benchmarks.md).
+    /// when the server runs with --low-latency too (docs/benchmarks-analysis.md).
     #[arg(long = "low-latency")]
     pub low_latency: bool,
     /// The session id to configure and drive, [A-Za-z0-9_-]{1,64}.

@@ -33,7 +33,7 @@ pub fn decode_json<T: DeserializeOwned>(bytes: &[u8], limit: usize) -> Result<T,
         });
     }
     // The path is tracked only for a payload that fails: tracking it costs half again
-    // the decode of every valid one (docs/benchmarks.md), and a failing payload decodes
+    // the decode of every valid one (docs/benchmarks-analysis.md), and a failing payload decodes
     // the same way twice.
     if let Ok(value) = serde_json::from_slice(bytes) {
         return Ok(value);

@@ -8,7 +8,7 @@
 /// ends of a link negotiate it when the link opens; if only one asks, the link quietly
 /// uses the ordinary transport, so a server in this mode still serves other clients.
 /// The price: no priorities, no batching of many small messages into one write, and a
-/// sender blocks on its socket write. See `docs/benchmarks.md`.
+/// sender blocks on its socket write. See `docs/benchmarks-analysis.md`.
 pub const LOW_LATENCY: [(&str, &str); 2] = [
     ("transport/unicast/lowlatency", "true"),
     ("transport/unicast/qos/enabled", "false"),
