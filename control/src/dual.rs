@@ -125,6 +125,7 @@ impl DualSolution {
     ///
     /// # Panics
     /// If a slice has the wrong length: that is a bug in the caller, not an input error.
+    #[inline]
     pub(crate) fn start(&mut self, g: &[f64], b: &[f64], x: &mut [f64]) -> Option<QpSolution> {
         let n = self.dual.n_variables();
         let rows = self.dual.n_constraints();
@@ -149,6 +150,7 @@ impl DualSolution {
     }
 
     /// The largest violation max(0, max_i (M·x − b)_i) of the returned `x`.
+    #[inline]
     pub(crate) fn violation(&mut self, x: &[f64], b: &[f64]) -> f64 {
         multiply(&self.dual.M, x, &mut self.Mx);
         self.Mx

@@ -170,6 +170,7 @@ impl Constraints {
     /// constant) for x_aug(k) = [Δx(k); y(k)] (`x_aug`, n + p), the measured `state` and
     /// u(k−1) (`previous_u`); `x_aug_bound` (n + 1) and `free` (np) are scratch.
     #[allow(clippy::too_many_arguments)]
+    #[inline]
     pub(super) fn fill_rhs(
         &self,
         b: &mut [f64],
@@ -223,6 +224,7 @@ impl Constraints {
 
     /// The soft bounds' price Σ ρ₁·ε + ρ₂·ε² at `slacks`, and the largest slack; `None`
     /// without soft bounds.
+    #[inline]
     pub(super) fn soft_price(&self, slacks: &[f64]) -> Option<(f64, f64)> {
         if self.n_soft == 0 {
             return None;
@@ -244,6 +246,7 @@ impl Constraints {
 /// with u_{−1} = u(k−1); the moves become u_i − u_{i−1}. A feasible plan is unchanged,
 /// bit for bit; an `infeasible` or truncated solve never reaches a cart outside its
 /// bounds.
+#[inline]
 pub(crate) fn project_plan(
     moves: &mut [f64],
     u_plan: &mut [f64],

@@ -82,6 +82,7 @@ impl SetPointTerms {
     /// ‖e‖²_Q̄ + gᵀΔU + ΔUᵀ(ΦᵀQ̄Φ + R̄)ΔU with e = Rs − F·x_aug. J is a sum of squares;
     /// the clamp only removes rounding below zero, and keeps a NaN (from terms that
     /// overflowed) for the caller's check, where `max` would drop it.
+    #[inline]
     pub(super) fn cost(&self, set_points: &[f64], x_aug: &[f64], g_moves: &[f64], moves_solved: &[f64]) -> f64 {
         let p = set_points.len();
         let set_point_terms = (1..p).fold(set_point_error(self, set_points, x_aug, 0), |sum, output| {
@@ -98,6 +99,7 @@ impl SetPointTerms {
 /// returns none and leaves Rs − F·x_aug in `tracking_error` (np·p), with F·x_aug in
 /// `free_response` (np·p).
 #[allow(clippy::too_many_arguments)]
+#[inline]
 pub(super) fn linear_term<'r>(
     reference: &'r Reference<'_>,
     F: &DMatrix<f64>,
@@ -143,6 +145,7 @@ pub(super) fn linear_term<'r>(
 /// J at the moves `moves_solved` for a previewed reference:
 /// ‖Rs − F·x_aug − Φ·ΔU‖²_Q̄ + ‖ΔU‖²_R̄, with `tracking_error` = Rs − F·x_aug (np·p),
 /// q (`output_weights`) and r (`move_weights`); `forced_response` (np·p) is scratch.
+#[inline]
 pub(super) fn preview_cost(
     phi: &DMatrix<f64>,
     tracking_error: &[f64],

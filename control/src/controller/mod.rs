@@ -175,6 +175,7 @@ impl Workspace {
     /// `increment` says: from x(k−1) (`previous_state`, `None` after creation or a
     /// reset, when Δx = 0), or across a gap Δx = x(k) − Am⁻¹(x(k) − Bm·u(k−1)).
     #[allow(clippy::too_many_arguments)]
+    #[inline]
     fn fill_augmented_state(
         &mut self,
         state: &[f64],

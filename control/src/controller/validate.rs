@@ -177,6 +177,7 @@ pub(super) fn validate_bounds(field: &str, bounds: Bounds) -> Result<(), ConfigE
 impl Controller {
     /// Checks one step's inputs against the session: the state (n finite values), the
     /// reference in one of its forms, and `u_applied` (m finite values).
+    #[inline]
     pub(super) fn check_inputs(
         &self,
         state: &[f64],
