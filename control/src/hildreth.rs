@@ -99,25 +99,29 @@ impl Hildreth {
         if let Some(unconstrained) = self.solution.start(g, b, x) {
             return unconstrained;
         }
-        let rows = self.solution.dual.n_constraints();
+        // The sweeps read H and K and write λ only: borrowed apart, so that nothing is
+        // reloaded through `self` in the inner loop.
+        let DualSolution { dual, lambda, K, .. } = &mut self.solution;
+        let (H, H_diag_inv) = (&dual.H, &self.H_diag_inv);
+        let rows = H.nrows();
         let mut iterations = 0;
         let mut converged = false;
         while iterations < self.max_iterations {
             iterations += 1;
             let mut change = 0.0;
             for i in 0..rows {
-                if self.H_diag_inv[i] == 0.0 {
+                if H_diag_inv[i] == 0.0 {
                     continue;
                 }
-                let column = self.solution.dual.H.column(i);
-                let mut w = self.solution.K[i];
-                for (h, lambda) in column.iter().zip(&self.solution.lambda) {
+                let column = H.column(i);
+                let mut w = K[i];
+                for (h, lambda) in column.iter().zip(lambda.iter()) {
                     w += h * lambda;
                 }
-                let previous = self.solution.lambda[i];
+                let previous = lambda[i];
                 w -= column[i] * previous;
-                let updated = f64::max(0.0, -w * self.H_diag_inv[i]);
-                self.solution.lambda[i] = updated;
+                let updated = f64::max(0.0, -w * H_diag_inv[i]);
+                lambda[i] = updated;
                 change += (updated - previous) * (updated - previous);
             }
             if change < self.tolerance {
