@@ -44,7 +44,10 @@ while read -r sessions rate mode transport; do
     zport=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])')
     hport=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])')
     rm -rf "$work/data"
-    RUST_LOG=warn "$server" --listen "tcp/127.0.0.1:$zport" --http "127.0.0.1:$hport" --data-dir "$work/data" "${flag[@]}" < /dev/null 2> "$work/server.log" &
+    # 10 s of recording per session (60 s by default): 1000 sessions at 100 Hz then fit
+    # the default session memory budget (--session-memory-mib 4096).
+    RUST_LOG=warn "$server" --listen "tcp/127.0.0.1:$zport" --http "127.0.0.1:$hport" --data-dir "$work/data" \
+        --recording-seconds 10 "${flag[@]}" < /dev/null 2> "$work/server.log" &
     server_pid=$!
     for _ in $(seq 100); do curl -sf "127.0.0.1:$hport/healthz" > /dev/null && break; sleep 0.1; done
     echo "   $sessions sessions, $rate Hz, $mode, $transport" >&2
@@ -88,7 +91,7 @@ done < <(runs)
     echo
     echo "## Networked round trip"
     echo
-    echo "\`zmpc-load run --sessions N --rate HZ --duration $seconds --mode MODE --baseline --server-pid PID [--low-latency]\` against \`zmpc-server [--low-latency]\`: one process runs N simulated carts on sessions \`load-{i}\` (the paper's cart sampled at HZ with a 2 s horizon: np = 2 s / ts, nc = max(3, 0.1 s / ts)), ticks spread over the period; the server runs as its own process with its embedded router on TCP loopback. A deadline miss is a sample without a command within 0.5·ts. The baseline is the identical traffic (same N, rate, payload sizes) against \`zmpc-load echo\`, a zenoh peer that answers with a canned Command and no controller. Ratios are server / baseline. Server handling is the server's own time per step, from the message's arrival in its zenoh callback to the reply handed to zenoh (decode, seq rules, solve, encode, send), the mean of \`zmpc_step_handling_seconds\` at \`GET /metrics\` after the run; solve is the mean of \`zmpc_solve_seconds\`. CPU is the server process over the run (% of one core); memory its RSS before configuring the sessions → at the end."
+    echo "\`zmpc-load run --sessions N --rate HZ --duration $seconds --mode MODE --baseline --server-pid PID [--low-latency]\` against \`zmpc-server --recording-seconds 10 [--low-latency]\`: one process runs N simulated carts on sessions \`load-{i}\` (the paper's cart sampled at HZ with a 2 s horizon: np = 2 s / ts, nc = max(3, 0.1 s / ts)), ticks spread over the period; the server runs as its own process with its embedded router on TCP loopback. A deadline miss is a sample without a command within 0.5·ts. The baseline is the identical traffic (same N, rate, payload sizes) against \`zmpc-load echo\`, a zenoh peer that answers with a canned Command and no controller. Ratios are server / baseline. Server handling is the server's own time per step, from the message's arrival in its zenoh callback to the reply handed to zenoh (decode, seq rules, solve, encode, send), the mean of \`zmpc_step_handling_seconds\` at \`GET /metrics\` after the run; solve is the mean of \`zmpc_solve_seconds\`. CPU is the server process over the run (% of one core); memory its RSS before configuring the sessions → at the end."
     echo
     echo "| sessions | rate Hz | mode | transport | p50 µs | p90 µs | p99 µs | max µs | misses / samples | baseline p50 µs | baseline p99 µs | ratio p50 | ratio p99 | server handling mean µs | of which solve mean µs | server CPU % | server RSS MiB |"
     echo "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
