@@ -37,3 +37,6 @@ pub const MAX_PAYLOAD_BYTES: usize = 64 * 1024;
 /// Most samples one event of a session's live view carries (`GET …/live`, ten events a
 /// second): a faster session's samples are decimated to this many, evenly.
 pub const MAX_LIVE_POINTS: usize = 25;
+/// Most samples the first event of a live view carries: the session's whole recording,
+/// decimated evenly to this many, so that the page can show it from the start.
+pub const MAX_LIVE_HISTORY_POINTS: usize = 3000;

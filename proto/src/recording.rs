@@ -99,6 +99,10 @@ pub struct LivePoint {
     /// The state the step used: the Measurement's, or the estimate for a session with
     /// an estimator.
     pub x: Vec<f64>,
+    /// For a session with an estimator: the Measurement's `measured` values, in the
+    /// order of its `estimator.measured`. Absent otherwise.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub measured: Option<Vec<f64>>,
     /// The inputs commanded, one per input.
     pub u: Vec<f64>,
     /// The moves Δu, one per input.

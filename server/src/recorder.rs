@@ -271,42 +271,47 @@ impl Recorder {
     }
 
     /// The samples from index `from` on (indices count every sample ever pushed), at
-    /// most `most` of them, evenly spread, decoded; and the index after the newest.
-    pub fn since(&self, from: u64, most: usize) -> (Vec<RecordedStep>, u64) {
+    /// most `most` of them, evenly spread, as a [`Snapshot`] of their bytes, cheap to
+    /// take under the session's lock ([`Snapshot::steps`] decodes them after); and the
+    /// index after the newest.
+    pub fn since(&self, from: u64, most: usize) -> (Snapshot, u64) {
         let oldest = self.pushed - self.slots.len() as u64;
         let skip = usize::try_from(from.saturating_sub(oldest)).unwrap_or(usize::MAX);
         let fresh = self.slots.len().saturating_sub(skip);
         let stride = fresh.div_ceil(most.max(1)).max(1);
         // The newest sample is always among them, so that a plot ends where the session is.
-        let mut picked: Vec<RecordedStep> = (0..fresh)
+        let mut picked: Vec<&Slot> = (0..fresh)
             .rev()
             .step_by(stride)
             .take(most)
-            .filter_map(|offset| self.slots[skip + offset].decode(&self.arena))
+            .map(|offset| &self.slots[skip + offset])
             .collect();
         picked.reverse();
-        (picked, self.pushed)
+        (self.copy_of(picked.into_iter(), Vec::new()), self.pushed)
     }
 
     /// What the recording holds: the samples' bytes and the changes copied. Cheap
     /// enough to take under the session's lock (one copy of the bytes in use);
     /// [`Snapshot::recording`] decodes them after.
     pub fn snapshot(&self) -> Snapshot {
-        let mut bytes = Vec::with_capacity(self.slots.iter().map(|slot| slot.end() - slot.start).sum());
-        let slots = self
-            .slots
-            .iter()
+        self.copy_of(self.slots.iter(), self.configs.iter().cloned().collect())
+    }
+
+    /// A snapshot of the bytes of `slots`, with `configs`.
+    fn copy_of<'a>(
+        &self,
+        slots: impl Iterator<Item = &'a Slot> + Clone,
+        configs: Vec<Stamped<ConfigEvent>>,
+    ) -> Snapshot {
+        let mut bytes = Vec::with_capacity(slots.clone().map(|slot| slot.end() - slot.start).sum());
+        let slots = slots
             .map(|slot| {
                 let start = bytes.len();
                 bytes.extend_from_slice(&self.arena[slot.start..slot.end()]);
                 Slot { start, ..*slot }
             })
             .collect();
-        Snapshot {
-            bytes,
-            slots,
-            configs: self.configs.iter().cloned().collect(),
-        }
+        Snapshot { bytes, slots, configs }
     }
 }
 
@@ -344,10 +349,15 @@ impl Snapshot {
     /// The session's recording.
     pub fn recording(self) -> Recording {
         Recording {
+            steps: self.steps(),
             configs: self.configs,
-            steps: self.slots.iter().filter_map(|slot| slot.decode(&self.bytes)).collect(),
             ..Recording::default()
         }
+    }
+
+    /// The samples, decoded, oldest first.
+    pub fn steps(&self) -> Vec<RecordedStep> {
+        self.slots.iter().filter_map(|slot| slot.decode(&self.bytes)).collect()
     }
 }
 
@@ -391,17 +401,18 @@ mod tests {
         assert_eq!(recording.steps[599].command.as_ref().expect("command").seq, 999);
         assert_eq!(recording.configs.len(), 1, "the configure in effect stays");
         let (live, next) = recorder.since(990, 25);
+        let live = live.steps();
         assert_eq!(next, 1000);
         assert_eq!(
             live.iter().map(|s| s.measurement.seq).collect::<Vec<_>>(),
             (990..1000).collect::<Vec<_>>()
         );
         // Decimated: at most 25, evenly, ending at the newest.
-        let (live, _) = recorder.since(0, 25);
+        let live = recorder.since(0, 25).0.steps();
         assert_eq!(live.len(), 25);
         assert_eq!(live.last().expect("newest").measurement.seq, 999);
         assert_eq!(live[0].measurement.seq, 999 - 24 * 24);
-        assert!(recorder.since(1000, 25).0.is_empty());
+        assert!(recorder.since(1000, 25).0.steps().is_empty());
     }
 
     /// Samples of every size, wrapping around the arena many times: the ring always

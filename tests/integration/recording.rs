@@ -185,6 +185,20 @@ async fn the_live_view_streams_the_steps_and_ends_with_the_session() {
         assert_eq!(point.y, [point.x[0]], "y = C·x, the cart's position");
         assert!(point.u[0].abs() <= 10.0 * point.seq as f64);
     }
+    for point in updates.iter().flat_map(|update| &update.points) {
+        assert_eq!(
+            point.measured, None,
+            "a session without an estimator has no measured values"
+        );
+    }
+    // A view opened later starts with the whole recording: all 40 samples, though an
+    // event after the first carries at most 25.
+    let history = read_events(address, "/api/v1/sessions/live/live", Vec::new(), 1).await;
+    let first: LiveUpdate = serde_json::from_str(&history[0].1).expect("a LiveUpdate");
+    assert_eq!(
+        first.points.iter().map(|p| p.seq).collect::<Vec<_>>(),
+        (1..=40).collect::<Vec<_>>()
+    );
     // Deleting the session ends its view.
     let reader = tokio::spawn(read_events(address, "/api/v1/sessions/live/live", Vec::new(), 100));
     tokio::time::sleep(Duration::from_millis(250)).await;
@@ -280,5 +294,50 @@ async fn the_dashboard_login_sets_a_cookie_that_follows_the_token_rules() {
     )
     .await;
     assert_eq!(events[0].0, "update");
+    within(20.0, server.server.shutdown()).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_live_view_of_an_estimating_session_carries_its_measured_values() {
+    let data = TempDir::new("recording-live-measured");
+    let server = start_server(data.path(), None).await;
+    let address = server.http;
+    let config = br#"{"estimator": {"kind": "kalman", "measured": [0, 2]}}"#;
+    let (status, reply) = http(address, "PUT", "/api/v1/sessions/seen", Some(config), None).await;
+    assert_eq!(status, 201, "{}", String::from_utf8_lossy(&reply));
+    for seq in 1..=5u64 {
+        let measured = [0.01 * seq as f64, 0.002];
+        let body = format!(
+            r#"{{"seq": {seq}, "measured": [{}, {}], "reference": 0}}"#,
+            measured[0], measured[1]
+        );
+        let (status, reply) = http(
+            address,
+            "POST",
+            "/api/v1/sessions/seen/step",
+            Some(body.as_bytes()),
+            None,
+        )
+        .await;
+        assert_eq!(status, 200, "{}", String::from_utf8_lossy(&reply));
+    }
+    let events = read_events(address, "/api/v1/sessions/seen/live", Vec::new(), 1).await;
+    let update: LiveUpdate = serde_json::from_str(&events[0].1).expect("a LiveUpdate");
+    assert_eq!(update.points.len(), 5);
+    for point in &update.points {
+        assert_eq!(
+            point.measured,
+            Some(vec![0.01 * point.seq as f64, 0.002]),
+            "as measured, in estimator.measured's order"
+        );
+        assert_eq!(point.x.len(), 4, "the estimate of the whole state");
+        if point.seq >= 3 {
+            assert!(
+                point.x[1] > 0.0,
+                "x is the estimate: a velocity from the rising positions, {:?}",
+                point.x
+            );
+        }
+    }
     within(20.0, server.server.shutdown()).await;
 }

@@ -1,8 +1,10 @@
 //! The live view of a session: Server-Sent Events, ten a second, each with the samples
-//! answered since the last one, as the plots take them.
+//! answered since the last one, as the plots take them; the first one with the whole
+//! recording.
 //!
 //! The view costs the control path one lock of the session per event, held to share at
-//! most [`MAX_LIVE_POINTS`] samples of its recording; the points are built after it is
+//! most [`MAX_LIVE_POINTS`] samples of its recording ([`MAX_LIVE_HISTORY_POINTS`] for the
+//! first event); the points are built after it is
 //! released, with the outputs y = C·x from the recording's own [`OutputMap`]. At most
 //! [`MAX_LIVE_VIEWS`] views are open at once on a server.
 
@@ -15,7 +17,8 @@ use axum::response::sse::{Event, KeepAlive, Sse};
 use futures_util::Stream;
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use tokio_util::sync::CancellationToken;
-use zmpc_proto::{LivePoint, LiveUpdate, limits::MAX_LIVE_POINTS};
+use zmpc_proto::limits::{MAX_LIVE_HISTORY_POINTS, MAX_LIVE_POINTS};
+use zmpc_proto::{LivePoint, LiveUpdate};
 use zmpc_recording::OutputMap;
 
 use crate::error::{Refused, ServiceError};
@@ -80,7 +83,12 @@ pub(super) async fn live(
                 () = stop.cancelled() => return None,
                 _ = ticks.tick() => {}
             }
-            let event = match registry.live_samples(&id, view.from, MAX_LIVE_POINTS) {
+            let most = if view.from == 0 {
+                MAX_LIVE_HISTORY_POINTS
+            } else {
+                MAX_LIVE_POINTS
+            };
+            let event = match registry.live_samples(&id, view.from, most) {
                 Ok(samples) => {
                     view.from = samples.next;
                     update_event(&live_update(samples))
@@ -118,6 +126,7 @@ fn live_update(samples: LiveSamples) -> LiveUpdate {
     let p = outputs.as_ref().map_or(0, OutputMap::n_outputs);
     let points = samples
         .samples
+        .steps()
         .iter()
         .filter_map(|step| {
             let (command, measurement) = (step.command.as_ref()?, &step.measurement);
@@ -131,6 +140,7 @@ fn live_update(samples: LiveSamples) -> LiveUpdate {
                 y: outputs.as_ref().map_or_else(Vec::new, |outputs| outputs.of(&x)),
                 r: measurement.reference.leading(p).to_vec(),
                 x,
+                measured: measurement.measured.clone(),
                 u: command.u.clone(),
                 du: command.du.clone(),
                 solve_us: command.solve_ns as f64 * 1e-3,

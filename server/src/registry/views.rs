@@ -4,10 +4,10 @@
 use std::sync::Arc;
 
 use zmpc_proto::{ConfigChange, Plant, SessionConfig, SessionList, SessionListEntry, SessionStatus};
-use zmpc_recording::{RecordedStep, Recording};
+use zmpc_recording::Recording;
 
 use crate::error::ServiceError;
-use crate::recorder::unix_ns;
+use crate::recorder::{Snapshot, unix_ns};
 
 use super::Registry;
 use super::hosted::Hosted;
@@ -19,8 +19,9 @@ pub struct LiveSamples {
     pub steps: u64,
     /// Measurements refused so far.
     pub errors: u64,
-    /// The samples asked for, oldest first.
-    pub samples: Vec<RecordedStep>,
+    /// The samples asked for, oldest first, as their bytes ([`Snapshot::steps`]
+    /// decodes them).
+    pub samples: Snapshot,
     /// The index to ask from next.
     pub next: u64,
     /// The plant the session answers for, whose outputs the view plots.
