@@ -89,11 +89,94 @@ const zmpc = (() => {
   }
 
   // ---- one session ----
-  function boundLines(value) {
+  function boundValues(value) {
     // [min, max] for every input, or one [min, max] per input.
     if (!Array.isArray(value)) return [];
     const pairs = Array.isArray(value[0]) ? value : [value];
-    return pairs.flat().map((bound) => ({ value: bound }));
+    return pairs.flat().filter(Number.isFinite);
+  }
+
+  // How long the page holds samples, and how many at most.
+  const HOLD_MS = 10 * 60 * 1000;
+  const HOLD_POINTS = 30000;
+
+  // The plots of a session: what each shows, read from its live points.
+  function plotSpecs(config, shape, points, rates) {
+    const cart = config.plant && config.plant.cart_pendulum !== undefined;
+    // The cart's one output is its position x.
+    const position = cart && shape.p === 1;
+    const measured = (config.estimator && config.estimator.measured) || [];
+    const constraints = config.constraints || {};
+    const indexed = (name, count, i) => (count > 1 ? `${name}${i}` : name);
+    const range = (count) => Array.from({ length: count }, (_, i) => i);
+    const measuredSeries = (state, label) => {
+      const at = measured.indexOf(state);
+      return at < 0 ? [] : [{ label, value: (p) => (p.measured ? p.measured[at] : null), dots: true, color: "rgba(134, 142, 150, 0.6)" }];
+    };
+    const outputs = [
+      ...(position ? measuredSeries(0, "x measured") : []),
+      ...range(shape.p).map((i) => ({ label: indexed("y", shape.p, i), value: (p) => p.y[i], color: SCOPE_PALETTE[(2 * i) % SCOPE_PALETTE.length] })),
+      ...range(shape.p).map((i) => ({ label: indexed("r", shape.p, i), value: (p) => p.r[i], dash: [6, 3], color: SCOPE_PALETTE[(2 * i + 1) % SCOPE_PALETTE.length] })),
+    ];
+    // The measured dots first, so that the estimate's line is drawn over them.
+    const states = cart
+      ? [...measuredSeries(2, "θ measured"), { label: measured.length ? "θ estimate" : "θ", value: (p) => p.x[2], color: SCOPE_PALETTE[0] }]
+      : range(shape.n).flatMap((i) => [
+        ...measuredSeries(i, `x${i} measured`),
+        { label: measured.length ? `x${i} estimate` : `x${i}`, value: (p) => p.x[i], color: SCOPE_PALETTE[i % SCOPE_PALETTE.length] },
+      ]);
+    return {
+      outputs: { label: position ? "x" : "y", unit: position ? "m" : "", series: outputs, minSpan: 1e-3, source: points },
+      angle: { label: cart ? "θ" : "x", unit: cart ? "rad" : "", series: states, minSpan: 2e-3, source: points },
+      force: {
+        label: "u", unit: cart ? "N" : "", series: range(shape.m).map((j) => ({ label: indexed("u", shape.m, j), value: (p) => p.u[j] })),
+        bounds: boundValues(constraints.u), minSpan: 0.02, statusBand: true, source: points,
+      },
+      du: {
+        label: "Δu", unit: cart ? "N" : "", series: range(shape.m).map((j) => ({ label: indexed("Δu", shape.m, j), value: (p) => p.du[j] })),
+        bounds: boundValues(constraints.du), minSpan: 0.02, source: points,
+      },
+      solve: { label: "solve", unit: "µs", series: [{ label: "solve", value: (p) => p.solve_us }], minSpan: 1, source: points },
+      rate: { label: "rate", unit: "Hz", series: [{ label: "steps/s", value: (row) => row.rate }], minSpan: 1, source: rates },
+    };
+  }
+
+  // The points of the shown window as CSV, with the live view's fields.
+  function pointsCsv(points, shape, from, to) {
+    const names = (name, count) => Array.from({ length: count }, (_, i) => `${name}${i}`);
+    const header = ["seq", "at_ms", ...names("y", shape.p), ...names("r", shape.p), ...names("x", shape.n),
+      ...names("measured", shape.measured), ...names("u", shape.m), ...names("du", shape.m), "solve_us", "status"];
+    const cells = (values, count) => Array.from({ length: count }, (_, i) => (values && Number.isFinite(values[i]) ? values[i] : ""));
+    const lines = [header.join(",")];
+    for (const p of points) {
+      const t = p.at_ms / 1000;
+      if (t < from || t > to) continue;
+      lines.push([p.seq, p.at_ms, ...cells(p.y, shape.p), ...cells(p.r, shape.p), ...cells(p.x, shape.n),
+        ...cells(p.measured, shape.measured), ...cells(p.u, shape.m), ...cells(p.du, shape.m), p.solve_us, p.status].join(","));
+    }
+    return lines.join("\n") + "\n";
+  }
+
+  function download(blob, name) {
+    const link = document.createElement("a");
+    link.href = URL.createObjectURL(blob);
+    link.download = name;
+    document.body.appendChild(link);
+    link.click();
+    link.remove();
+    setTimeout(() => URL.revokeObjectURL(link.href), 10000);
+  }
+
+  function statusLegend() {
+    const legend = document.getElementById("status-legend");
+    legend.replaceChildren();
+    for (const [status, colour] of Object.entries(STATUS_COLOURS)) {
+      const item = document.createElement("span");
+      const swatch = document.createElement("i");
+      swatch.style.background = colour;
+      item.append(swatch, status.replace("_", " "));
+      legend.appendChild(item);
+    }
   }
 
   function fieldOf(message) {
@@ -109,16 +192,55 @@ const zmpc = (() => {
     const base = `/api/v1/sessions/${encodeURIComponent(id)}`;
     document.getElementById("download-mcap").href = `${base}/recording?format=mcap`;
     document.getElementById("download-csv").href = `${base}/recording?format=csv`;
-    const plots = {
-      outputs: new Plot(document.getElementById("plot-outputs")),
-      angle: new Plot(document.getElementById("plot-angle")),
-      force: new Plot(document.getElementById("plot-force")),
-      du: new Plot(document.getElementById("plot-du")),
-      solve: new Plot(document.getElementById("plot-solve")),
-      rate: new Plot(document.getElementById("plot-rate")),
-    };
-    const view = { events: 0, points: 0, lastSeq: null, plots, config: null, clockOffsetMs: 0 };
+    const points = [], rates = [];
+    const titles = {};
+    for (const panel of document.querySelectorAll("[data-plot]")) titles[panel.dataset.plot] = panel.querySelector("h2").textContent;
+    const view = { events: 0, points: 0, lastSeq: null, shownSeq: null, config: null, shape: null, clockOffsetMs: 0 };
+    const scope = new Scope({
+      onState: ({ paused, zoomed, anchor }) => {
+        const button = document.getElementById("pause");
+        button.textContent = paused ? "Resume" : "Pause";
+        const state = document.getElementById("view-state");
+        state.textContent = !paused ? "live: 0 s is now"
+          : `${zoomed ? "zoomed" : "paused"}: 0 s is ${new Date(anchor * 1000).toLocaleTimeString()}`;
+        state.className = paused ? "warn" : "live";
+        view.shownSeq = scope.shownSeq();
+        document.getElementById("shown-seq").textContent = view.shownSeq ?? "–";
+      },
+    });
+    view.scope = scope;
     window.zmpcView = view;
+    statusLegend();
+    scope.state();
+
+    // (Re)builds the plots when the session's shape or configuration changes.
+    function layout() {
+      if (!view.config || !view.shape) return;
+      const containers = {};
+      for (const panel of document.querySelectorAll("[data-plot]")) containers[panel.dataset.plot] = panel.querySelector(".plot");
+      for (const container of Object.values(containers)) container.replaceChildren();
+      scope.setPlots(plotSpecs(view.config, view.shape, points, rates), containers);
+      const cart = view.config.plant && view.config.plant.cart_pendulum !== undefined;
+      document.getElementById("angle-title").textContent = cart ? "Angle θ" : "States x";
+      titles.angle = document.getElementById("angle-title").textContent;
+      document.getElementById("status-panel").hidden = false;
+    }
+
+    document.getElementById("pause").addEventListener("click", () => {
+      if (scope.paused) scope.resume(); else scope.pause();
+    });
+    document.getElementById("window").addEventListener("change", (event) => {
+      const value = event.target.value;
+      scope.setWindow(value === "all" ? Infinity : Number(value));
+    });
+    document.getElementById("export-png").addEventListener("click", async () => {
+      download(await scope.png(titles), `${id}-${Math.round(scope.anchor * 1000)}.png`);
+    });
+    document.getElementById("export-csv").addEventListener("click", () => {
+      if (!view.shape || !scope.range) return;
+      const csv = pointsCsv(points, view.shape, scope.range.from, scope.range.to);
+      download(new Blob([csv], { type: "text/csv" }), `${id}-${Math.round(scope.anchor * 1000)}.csv`);
+    });
     let tuneInitial = {};
 
     function showConfig(status) {
@@ -135,11 +257,7 @@ const zmpc = (() => {
         input.value = value === undefined ? "" : JSON.stringify(value);
         tuneInitial[input.dataset.field] = input.value;
       }
-      const cart = config.plant && config.plant.cart_pendulum !== undefined;
-      document.getElementById("angle-title").textContent = cart ? "Angle θ (rad)" : "States x";
-      const constraints = config.constraints || {};
-      plots.force.setBounds(boundLines(constraints.u));
-      plots.du.setBounds(boundLines(constraints.du));
+      layout();
     }
 
     async function loadStatus() {
@@ -212,26 +330,33 @@ const zmpc = (() => {
       }
     });
 
+    // Drops what is older than the page holds.
+    function trim(rows) {
+      const oldest = Date.now() + view.clockOffsetMs - HOLD_MS;
+      let drop = Math.max(0, rows.length - HOLD_POINTS);
+      while (drop < rows.length && rows[drop].at_ms < oldest) drop++;
+      if (drop) rows.splice(0, drop);
+    }
+
     let previous = null;
     function onUpdate(update) {
       view.events++;
       view.clockOffsetMs = update.now_ms - Date.now();
-      const cart = view.config && view.config.plant && view.config.plant.cart_pendulum !== undefined;
       for (const point of update.points) {
-        const t = point.at_ms / 1000;
-        point.y.forEach((value, i) => plots.outputs.push(point.y.length > 1 ? `y${i}` : "y", t, value));
-        point.r.forEach((value, i) => plots.outputs.push(point.r.length > 1 ? `r${i}` : "r", t, value, { dash: [6, 3] }));
-        if (cart) plots.angle.push("θ", t, point.x[2]);
-        else point.x.forEach((value, i) => plots.angle.push(`x${i}`, t, value));
-        point.u.forEach((value, j) => plots.force.push(point.u.length > 1 ? `u${j}` : "u", t, value));
-        point.du.forEach((value, j) => plots.du.push(point.du.length > 1 ? `Δu${j}` : "Δu", t, value));
-        plots.solve.push("solve", t, point.solve_us);
+        const shape = { p: point.y.length, n: point.x.length, m: point.u.length, measured: point.measured ? point.measured.length : 0 };
+        if (!view.shape || Object.keys(shape).some((key) => shape[key] !== view.shape[key])) {
+          view.shape = shape;
+          layout();
+        }
+        points.push(point);
         view.lastSeq = point.seq;
         view.points++;
       }
+      trim(points);
       if (previous && update.now_ms > previous.now_ms) {
         const rate = (update.steps - previous.steps) / ((update.now_ms - previous.now_ms) / 1000);
-        plots.rate.push("steps/s", update.now_ms / 1000, rate);
+        rates.push({ at_ms: update.now_ms, rate });
+        trim(rates);
         document.getElementById("rate").textContent = rate.toFixed(1);
       }
       previous = update;
@@ -264,8 +389,10 @@ const zmpc = (() => {
       state.textContent = "reconnecting…"; state.className = "idle";
     };
     setInterval(() => {
-      const now = (Date.now() + view.clockOffsetMs) / 1000;
-      for (const plot of Object.values(plots)) plot.draw(now);
+      if (scope.paused) return;
+      scope.draw((Date.now() + view.clockOffsetMs) / 1000);
+      view.shownSeq = scope.shownSeq();
+      document.getElementById("shown-seq").textContent = view.shownSeq ?? "–";
     }, 100);
   }
 

@@ -5,7 +5,7 @@
 //! |---|---|
 //! | `GET /` | the sessions at a glance |
 //! | `GET /sessions/{id}` | one session: live plots, its config, a form to tune or replace it |
-//! | `GET /assets/{file}` | the pages' script and style, compiled into the binary |
+//! | `GET /assets/{file}` | the pages' scripts and styles and the vendored uPlot, compiled into the binary |
 //! | `GET /login`, `POST /login` | a form that takes the admin token and sets it as a cookie |
 //! | `POST /logout` | clears the cookie |
 //! | `GET /api/v1/sessions/{id}/live` | SSE: ten `update` events a second ([`LiveUpdate`]) |
@@ -43,8 +43,12 @@ const INDEX_HTML: &str = include_str!("../../assets/index.html");
 const SESSION_HTML: &str = include_str!("../../assets/session.html");
 const LOGIN_HTML: &str = include_str!("../../assets/login.html");
 const DASHBOARD_JS: &str = include_str!("../../assets/dashboard.js");
-const PLOT_JS: &str = include_str!("../../assets/plot.js");
+const SCOPE_JS: &str = include_str!("../../assets/scope.js");
 const DASHBOARD_CSS: &str = include_str!("../../assets/dashboard.css");
+/// uPlot 1.6.32 (MIT), vendored as released: `server/assets/vendor/uplot/`.
+const UPLOT_JS: &str = include_str!("../../assets/vendor/uplot/uPlot.iife.min.js");
+const UPLOT_CSS: &str = include_str!("../../assets/vendor/uplot/uPlot.min.css");
+const UPLOT_LICENSE: &str = include_str!("../../assets/vendor/uplot/LICENSE");
 
 /// What the dashboard's handlers share.
 #[derive(Debug, Clone)]
@@ -96,12 +100,15 @@ async fn session_page(State(state): State<DashboardState>, Path(id): Path<String
     page(&state, &headers, SESSION_HTML, &format!("/sessions/{id}"))
 }
 
-/// `GET /assets/{file}`: the script and the style, which hold no data.
+/// `GET /assets/{file}`: the scripts, the styles and uPlot's licence, which hold no data.
 async fn asset(Path(file): Path<String>) -> Response {
     let (content_type, body) = match file.as_str() {
         "dashboard.js" => ("text/javascript; charset=utf-8", DASHBOARD_JS),
-        "plot.js" => ("text/javascript; charset=utf-8", PLOT_JS),
+        "scope.js" => ("text/javascript; charset=utf-8", SCOPE_JS),
         "dashboard.css" => ("text/css; charset=utf-8", DASHBOARD_CSS),
+        "uPlot.iife.min.js" => ("text/javascript; charset=utf-8", UPLOT_JS),
+        "uPlot.min.css" => ("text/css; charset=utf-8", UPLOT_CSS),
+        "uPlot-LICENSE.txt" => ("text/plain; charset=utf-8", UPLOT_LICENSE),
         _ => return (StatusCode::NOT_FOUND, "no such asset").into_response(),
     };
     (
