@@ -14,21 +14,26 @@
 //! A session is answered by the one server that claims it ([`crate::claims`]): its
 //! owner by the live set ([`crate::membership`]), once no other server holds it. For
 //! each session it claims, a server declares the session's liveliness token, then a
-//! subscriber on its `measurement` key and a *complete* queryable on its `step` key;
-//! it undeclares them, token last, when it gives the session up. Zenoh routes a
-//! Measurement to the subscribers that match its key alone, and a step query (with the
-//! default `BestMatching` target) to a complete queryable alone, so each server
-//! receives only the traffic of the sessions it answers, whatever the size of the
-//! fleet. The wildcard step queryable of every server answers the rest: an unknown
-//! session or a malformed id gets its coded error from the server the live set names
-//! for it. A Measurement to an unknown session reaches no server (no subscriber matches
+//! subscriber on its `measurement` key and, in a cluster, a *complete* queryable on its
+//! `step` key; it undeclares them, token last, when it gives the session up. Zenoh
+//! routes a Measurement to the subscribers that match its key alone, and a step query
+//! (with the default `BestMatching` target) to a complete queryable alone, so each
+//! server receives only the traffic of the sessions it answers, whatever the size of
+//! the fleet. A server alone in the live set declares no per-session step queryable:
+//! its wildcard step queryable answers the sessions it claims ([`StepRoute`]), since
+//! zenoh's session matches every query against each queryable it declared, one by one
+//! (`Session::handle_query`), which at 1000 sessions cost 60 µs a query and saturated
+//! the server at 10 000 queries a second. When a second server joins, the per-session
+//! queryables are declared, and when it goes they are undeclared again. The wildcard
+//! step queryable of every server also answers the rest: an unknown session or a
+//! malformed id gets its coded error from the server the live set names for it. A Measurement to an unknown session reaches no server (no subscriber matches
 //! it, so the sender's zenoh does not even send it). A config write is answered only
 //! once the owner's declarations for it exist ([`Registry::await_served`]), so that a
 //! cart streaming right after it loses nothing.
 
-use std::collections::{BTreeSet, HashMap, VecDeque};
+use std::collections::{BTreeSet, HashMap, HashSet, VecDeque};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
+use std::sync::{Arc, Mutex, MutexGuard, PoisonError, RwLock};
 use std::time::{Duration, Instant};
 
 use tokio::sync::Notify;
@@ -90,6 +95,26 @@ struct Context {
     claims: Arc<Claims>,
     /// What this server declares for each session it claims.
     claimed: tokio::sync::Mutex<HashMap<String, ClaimedSession>>,
+    /// The claimed sessions whose step queries the wildcard queryable answers
+    /// ([`StepRoute::Wildcard`]).
+    wildcard_steps: RwLock<HashSet<String>>,
+}
+
+/// How a claimed session's step queries reach this server.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum StepRoute {
+    /// Through the wildcard step queryable: the server is alone.
+    Wildcard,
+    /// Through the session's own complete queryable: other servers are live, and zenoh
+    /// must route the session's queries to this one alone.
+    Own,
+}
+
+impl StepRoute {
+    /// The route for a server whose live set has `servers` members.
+    fn for_live_set(servers: usize) -> Self {
+        if servers <= 1 { Self::Wildcard } else { Self::Own }
+    }
 }
 
 /// What a server declares for a session it answers, in the order of declaration.
@@ -99,8 +124,10 @@ struct ClaimedSession {
     answering: Arc<AtomicBool>,
     /// `P/owner/{id}/{zid}`, held while the others are declared.
     token: LivelinessToken,
-    /// The complete step queryable.
-    steps: Queryable<()>,
+    /// The complete step queryable, with [`StepRoute::Own`].
+    steps: Option<Queryable<()>>,
+    /// Whether the complete step queryable answers: cleared before it goes.
+    own_steps: Arc<AtomicBool>,
     /// The measurement subscriber.
     measurements: Subscriber<()>,
 }
@@ -134,6 +161,7 @@ pub async fn start(zenoh: Session, keys: KeySpace, cluster: Arc<Cluster>) -> zen
         streams: Mutex::new(HashMap::new()),
         claims,
         claimed: tokio::sync::Mutex::new(HashMap::new()),
+        wildcard_steps: RwLock::new(HashSet::new()),
     });
     // Config writes from now on wait for the declarations they need.
     context.registry.mark_served(Some(0));
@@ -144,7 +172,7 @@ pub async fn start(zenoh: Session, keys: KeySpace, cluster: Arc<Cluster>) -> zen
     let ctx = Arc::clone(&context);
     let steps = zenoh
         .declare_queryable(keys.all_sessions(Channel::Step))
-        .callback(move |query| contained("step query", || on_unclaimed_step_query(&ctx, &query)))
+        .callback(move |query| contained("step query", || on_wildcard_step_query(&ctx, query)))
         .await?;
     let ctx = Arc::clone(&context);
     context.tasks.spawn(async move { serve_claims(&ctx).await });
@@ -212,9 +240,9 @@ impl Bus {
 }
 
 impl Context {
-    /// Claims session `id`: its token, then its step queryable and measurement
-    /// subscriber. A declaration that fails drops the ones before it.
-    async fn claim(self: &Arc<Self>, id: &str) -> zenoh::Result<ClaimedSession> {
+    /// Claims session `id`: its token, then its measurement subscriber, and its step
+    /// queries by `route`. A declaration that fails drops the ones before it.
+    async fn claim(self: &Arc<Self>, id: &str, route: StepRoute) -> zenoh::Result<ClaimedSession> {
         let me = self.registry.membership().self_id();
         let token = self
             .zenoh
@@ -222,17 +250,6 @@ impl Context {
             .declare_token(self.keys.owner_token(id, me))
             .await?;
         let answering = Arc::new(AtomicBool::new(true));
-        let (ctx, flag, session) = (Arc::clone(self), Arc::clone(&answering), id.to_string());
-        let steps = self
-            .zenoh
-            .declare_queryable(self.keys.session(id, Channel::Step))
-            .complete(true)
-            .callback(move |query| {
-                if flag.load(Ordering::Acquire) {
-                    contained("step query", || on_step_query(&ctx, &session, query));
-                }
-            })
-            .await?;
         let (ctx, flag, session) = (Arc::clone(self), Arc::clone(&answering), id.to_string());
         let measurements = self
             .zenoh
@@ -243,21 +260,83 @@ impl Context {
                 }
             })
             .await?;
-        Ok(ClaimedSession {
+        let mut session = ClaimedSession {
             answering,
             token,
-            steps,
+            steps: None,
+            own_steps: Arc::new(AtomicBool::new(false)),
             measurements,
-        })
+        };
+        self.route_steps(id, &mut session, route).await?;
+        Ok(session)
+    }
+
+    /// Moves session `id`'s step queries to `route`. The new way answers before the old
+    /// one stops, so that no query is lost; a query that arrives in between may be
+    /// answered twice, which the seq rules make harmless (a repeat gets the same Command).
+    async fn route_steps(
+        self: &Arc<Self>,
+        id: &str,
+        session: &mut ClaimedSession,
+        route: StepRoute,
+    ) -> zenoh::Result<()> {
+        match (route, session.steps.take()) {
+            (StepRoute::Own, None) => {
+                let (ctx, flag, name) = (Arc::clone(self), Arc::clone(&session.own_steps), id.to_string());
+                let steps = self
+                    .zenoh
+                    .declare_queryable(self.keys.session(id, Channel::Step))
+                    .complete(true)
+                    .callback(move |query| {
+                        if flag.load(Ordering::Acquire) {
+                            contained("step query", || on_step_query(&ctx, &name, query));
+                        }
+                    })
+                    .await?;
+                session.own_steps.store(true, Ordering::Release);
+                session.steps = Some(steps);
+                self.write_wildcard_steps().remove(id);
+            }
+            (StepRoute::Wildcard, Some(steps)) => {
+                self.write_wildcard_steps().insert(id.to_string());
+                session.own_steps.store(false, Ordering::Release);
+                if let Err(error) = steps.undeclare().await {
+                    tracing::warn!(%error, session = %id, "undeclaring a session's step queryable failed");
+                }
+            }
+            (StepRoute::Wildcard, None) => {
+                self.write_wildcard_steps().insert(id.to_string());
+            }
+            (StepRoute::Own, steps @ Some(_)) => session.steps = steps,
+        }
+        Ok(())
+    }
+
+    fn write_wildcard_steps(&self) -> std::sync::RwLockWriteGuard<'_, HashSet<String>> {
+        self.wildcard_steps.write().unwrap_or_else(PoisonError::into_inner)
+    }
+
+    /// Whether the wildcard step queryable answers claimed session `id`.
+    fn steps_by_wildcard(&self, id: &str) -> bool {
+        self.wildcard_steps
+            .read()
+            .unwrap_or_else(PoisonError::into_inner)
+            .contains(id)
     }
 
     /// Gives session `id` up: its callbacks stop answering at once, then go, and its
     /// token goes last, so that whoever claims it next starts after this server stopped.
     async fn release(&self, id: &str, session: ClaimedSession) {
         session.answering.store(false, Ordering::Release);
+        session.own_steps.store(false, Ordering::Release);
+        self.write_wildcard_steps().remove(id);
+        let steps = match session.steps {
+            Some(steps) => steps.undeclare().await,
+            None => Ok(()),
+        };
         let undeclared = [
             session.measurements.undeclare().await,
-            session.steps.undeclare().await,
+            steps,
             session.token.undeclare().await,
         ];
         for error in undeclared.into_iter().filter_map(Result::err) {
@@ -458,6 +537,7 @@ async fn serve_claims(ctx: &Arc<Context>) {
         membership.borrow_and_update();
         claims.borrow_and_update();
         let owned: BTreeSet<String> = ctx.registry.owned_ids().into_iter().collect();
+        let route = StepRoute::for_live_set(ctx.registry.membership().live().len());
         let mut claimed = ctx.claimed.lock().await;
         let candidates: BTreeSet<String> = claimed.keys().chain(&owned).cloned().collect();
         let mut waiting = 0_usize;
@@ -465,7 +545,7 @@ async fn serve_claims(ctx: &Arc<Context>) {
         for id in candidates {
             let holds = claimed.contains_key(&id);
             match next_move(&me, owned.contains(&id), holds, &ctx.claims.others(&id)) {
-                Move::Claim => match ctx.claim(&id).await {
+                Move::Claim => match ctx.claim(&id, route).await {
                     Ok(session) => {
                         claimed.insert(id, session);
                         claims_made += 1;
@@ -478,7 +558,13 @@ async fn serve_claims(ctx: &Arc<Context>) {
                     }
                 }
                 Move::Wait => waiting += 1,
-                Move::Stay => {}
+                Move::Stay => {
+                    if let Some(session) = claimed.get_mut(&id)
+                        && let Err(error) = ctx.route_steps(&id, session, route).await
+                    {
+                        tracing::error!(%error, session = %id, "cannot declare a session's step queryable");
+                    }
+                }
             }
         }
         let answering = claimed.len();
@@ -507,20 +593,31 @@ async fn serve_claims(ctx: &Arc<Context>) {
     }
 }
 
-/// A step query on the wildcard queryable, on zenoh's receive thread. Zenoh hands a
-/// query that reaches this server to every local queryable that matches it, so the
-/// sessions this server hosts are left to their own queryable (of whichever server
-/// claims them); an unknown session or a malformed id is refused here, by the server
-/// the live set names for it.
-fn on_unclaimed_step_query(ctx: &Arc<Context>, query: &Query) {
+/// A step query on the wildcard queryable, on zenoh's receive thread. It answers the
+/// sessions this server claims with [`StepRoute::Wildcard`]. Zenoh hands a query that
+/// reaches this server to every local queryable that matches it, so the other sessions
+/// this server hosts are left to their own queryable (of whichever server claims
+/// them); an unknown session or a malformed id is refused here, by the server the live
+/// set names for it.
+fn on_wildcard_step_query(ctx: &Arc<Context>, query: Query) {
     if ctx.stop.is_cancelled() {
         return;
     }
     let arrived = Instant::now();
-    let id = ctx
-        .keys
-        .session_id_of(query.key_expr().as_str(), Channel::Step)
-        .unwrap_or("");
+    // The key's own copy (a reference count), so that the query can move on.
+    let key = query.key_expr().clone();
+    let Some(id) = ctx.keys.session_id_of(key.as_str(), Channel::Step) else {
+        return refuse_unclaimed_step(ctx, &query, "", arrived);
+    };
+    if ctx.steps_by_wildcard(id) {
+        return on_step_query(ctx, id, query);
+    }
+    refuse_unclaimed_step(ctx, &query, id, arrived);
+}
+
+/// Refuses a step query of session `id` that this server does not host, if the live
+/// set names this server for it.
+fn refuse_unclaimed_step(ctx: &Arc<Context>, query: &Query, id: &str, arrived: Instant) {
     let Err(error) = ctx.registry.hosted(id) else {
         return;
     };
