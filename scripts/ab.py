@@ -35,6 +35,8 @@ LOADS = [
     ("1 cart, 100 Hz, stream", ["--sessions", "1", "--rate", "100", "--mode", "stream"]),
     ("1 cart, 100 Hz, query", ["--sessions", "1", "--rate", "100", "--mode", "query"]),
     ("100 carts, 100 Hz, stream", ["--sessions", "100", "--rate", "100", "--mode", "stream"]),
+    # Many sessions by query: zenoh matches each query against every queryable declared.
+    ("1000 carts, 10 Hz, query", ["--sessions", "1000", "--rate", "10", "--mode", "query"]),
 ]
 
 
