@@ -9,6 +9,7 @@ zmpc-load) drives them in interleaved rounds, the order alternating from round t
 
 - 1 cart at 100 Hz by stream, and by query;
 - 100 carts at 100 Hz by stream;
+- 1000 carts at 10 Hz by query (zenoh matches a query against every queryable);
 - the in-process step benchmark (control/benches/step.rs, its per-step table), each
   commit's own binary in turn.
 
