@@ -2,8 +2,8 @@
 // draws them; this file decides what they show. A `Scope` is a group of plots on one
 // time axis: live (the window ends now), paused (the window is frozen while samples keep
 // arriving) or zoomed (a dragged time range, paused); a cursor shared by all of them; and
-// the export of the shown window as PNG and CSV. Each `ScopePlot` reads its rows from a
-// source (an array of objects with `at_ms`, oldest first) through its series' `value`.
+// the shown plots as one PNG. Each `ScopePlot` reads its rows from a source (an array of
+// objects with `at_ms`, oldest first) through its series' `value`.
 "use strict";
 
 const SCOPE_PALETTE = ["#1f5fbf", "#d9480f", "#2b8a3e", "#7048e8", "#c2255c", "#0b7285", "#5c940d", "#862e9c"];
@@ -54,7 +54,7 @@ function firstAtOrAfter(rows, t) {
 }
 
 class ScopePlot {
-  // `spec`: {title, unit, label, series: [{label, value(row), color?, dash?, dots?}],
+  // `spec`: {label, unit, series: [{label, value(row), color?, dash?, dots?}],
   // bounds: [numbers], minSpan, statusBand, source}.
   constructor(scope, container, spec) {
     this.scope = scope;
@@ -327,4 +327,3 @@ class Scope {
 }
 
 window.Scope = Scope;
-window.STATUS_COLOURS = STATUS_COLOURS;
