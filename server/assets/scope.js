@@ -43,6 +43,23 @@ function formatReading(value) {
   return String(Number(value.toPrecision(4)));
 }
 
+// The ticks at whole multiples of `step` from `origin` in [min, max], with the step: the
+// next smaller nice step while fewer than three fit (uPlot chooses its step by the
+// ticks' spacing alone, which on a short axis can leave one tick).
+function ticksFrom(origin, min, max, step) {
+  for (;;) {
+    const first = Math.ceil((min - origin) / step - 1e-9);
+    const last = Math.floor((max - origin) / step + 1e-9);
+    const smaller = NICE_STEPS[NICE_STEPS.indexOf(step) - 1];
+    if (last - first + 1 >= 3 || smaller === undefined) {
+      const ticks = [];
+      for (let k = first; k <= last; k++) ticks.push(origin + k * step);
+      return { ticks, step };
+    }
+    step = smaller;
+  }
+}
+
 // The index of the first row at or after time `t` (seconds) in rows sorted by `at_ms`.
 function firstAtOrAfter(rows, t) {
   let lo = 0, hi = rows.length;
@@ -61,6 +78,7 @@ class ScopePlot {
     this.container = container;
     this.spec = spec;
     this.ticks = { x: [], y: [] };
+    this.steps = { x: 1, y: 1 };
     this.rows = [];
     this.drawn = 0;
     this.newestSeq = null;
@@ -94,8 +112,8 @@ class ScopePlot {
           labelSize: 16,
           incrs: NICE_STEPS,
           space: 50,
-          splits: (u, axis, min, max, step) => plot.timeSplits(min, max, step),
-          values: (u, splits, axis, space, step) => plot.recordTicks("x", splits.map((t) => formatTick(t - scope.anchor, stepDecimals(step)))),
+          splits: (u, axis, min, max, step) => plot.splits("x", scope.anchor, min, max, step),
+          values: (u, splits) => plot.labels("x", splits, scope.anchor),
         },
         {
           label: yLabel,
@@ -103,7 +121,8 @@ class ScopePlot {
           incrs: NICE_STEPS,
           space: 28,
           size: (u, values) => 16 + 8 * Math.max(2, ...(values || []).map((v) => v.length)),
-          values: (u, splits, axis, space, step) => plot.recordTicks("y", splits.map((v) => formatTick(v, stepDecimals(step)))),
+          splits: (u, axis, min, max, step) => plot.splits("y", 0, min, max, step),
+          values: (u, splits) => plot.labels("y", splits, 0),
         },
       ],
       cursor: {
@@ -140,17 +159,20 @@ class ScopePlot {
     return [lo - margin, hi + margin];
   }
 
-  // Time ticks at whole steps back from the anchor (now, or the instant of the pause).
-  timeSplits(min, max, step) {
-    const anchor = this.scope.anchor;
-    const splits = [];
-    for (let t = anchor - Math.floor((anchor - min) / step + 1e-9) * step; t <= max + 1e-9; t += step) splits.push(t);
-    return splits;
+  // An axis's ticks, at whole steps from `origin`: zero for a value, the anchor (now,
+  // or the instant of the pause) for time. Keeps the step for the labels.
+  splits(axis, origin, min, max, step) {
+    const { ticks, step: used } = ticksFrom(origin, min, max, step);
+    this.steps[axis] = used;
+    return ticks;
   }
 
-  recordTicks(axis, labels) {
-    this.ticks[axis] = labels;
-    return labels;
+  // The labels of an axis's ticks, counted from `origin`, with the decimals its step
+  // needs; kept for the page's tests.
+  labels(axis, splits, origin) {
+    const decimals = stepDecimals(this.steps[axis]);
+    this.ticks[axis] = splits.map((value) => formatTick(value - origin, decimals));
+    return this.ticks[axis];
   }
 
   // A drag on the plot zooms every plot of the scope to its time range.

@@ -190,15 +190,15 @@ test("the running session appears, its plots advance, and a tune through the for
   await row.locator("a").click();
   await page.waitForURL(`${base}/sessions/${SESSION}`);
   await page.waitForFunction(() => window.zmpcView && window.zmpcView.shownSeq !== null);
-  const forceImage = () => document.querySelector("#plot-force canvas").toDataURL();
-  const first = await page.evaluate((image) => ({ seq: window.zmpcView.shownSeq, image: eval(image)() }), forceImage.toString());
-  await page.waitForTimeout(1500);
-  const later = await page.evaluate((image) => ({
+  const shown = () => ({
     seq: window.zmpcView.shownSeq,
-    image: eval(image)(),
+    image: document.querySelector("#plot-force canvas").toDataURL(),
     events: window.zmpcView.events,
     drawn: window.zmpcView.scope.plots.force.drawn,
-  }), forceImage.toString());
+  });
+  const first = await page.evaluate(shown);
+  await page.waitForTimeout(1500);
+  const later = await page.evaluate(shown);
   assert.ok(later.seq > first.seq + 25, `the view follows the 50 Hz cart: seq ${first.seq} → ${later.seq}`);
   assert.notEqual(later.image, first.image, "the force plot is redrawn with new samples");
   assert.ok(later.events >= 10, `about ten events a second: ${later.events}`);
@@ -243,11 +243,14 @@ function significantDigits(label) {
 
 // Every plot's tick labels on both axes, as the page last drew them.
 const allTicks = () => Object.fromEntries(Object.entries(window.zmpcView.scope.plots).map(([name, plot]) => [name, plot.ticks]));
+// Each plot's y range and plotting height, for a failure's message.
+const yScales = () => Object.fromEntries(Object.entries(window.zmpcView.scope.plots).map(([name, plot]) =>
+  [name, [plot.uplot.scales.y.min, plot.uplot.scales.y.max, plot.uplot.bbox.height / devicePixelRatio, plot.drawn]]));
 
-function checkTicks(ticks) {
+function checkTicks(ticks, scales = {}) {
   for (const [name, axes] of Object.entries(ticks)) {
     for (const [axis, labels] of Object.entries(axes)) {
-      const where = `${name}.${axis}: ${JSON.stringify(labels)}`;
+      const where = `${name}.${axis}: ${JSON.stringify(labels)} (y range, height, rows: ${JSON.stringify(scales[name])})`;
       assert.ok(labels.length >= 2, `at least two ticks, ${where}`);
       assert.equal(new Set(labels).size, labels.length, `distinct ticks, ${where}`);
       for (const label of labels) {
@@ -281,7 +284,7 @@ test("the plots read like a scope: ticks, pause, zoom, window, PNG and CSV", asy
   await logIn(page, `/sessions/${SESSION}`);
   // Readable ticks on every axis, frame after frame while the cart moves and settles.
   for (let frame = 0; frame < 6; frame++) {
-    checkTicks(await page.evaluate(allTicks));
+    checkTicks(await page.evaluate(allTicks), await page.evaluate(yScales));
     await page.waitForTimeout(500);
   }
   const legend = await page.locator("#plot-force .u-legend").textContent();
@@ -320,7 +323,7 @@ test("the plots read like a scope: ticks, pause, zoom, window, PNG and CSV", asy
   }
   assert.ok(spans.every((span) => span > 2 && span < 4), `a 3 s zoom of the 10 s window: ${spans}`);
   assert.match(await page.textContent("#view-state"), /zoomed/);
-  checkTicks(await page.evaluate(allTicks));
+  checkTicks(await page.evaluate(allTicks), await page.evaluate(yScales));
   await page.screenshot({ path: join(SHOTS, "session-zoomed.png"), fullPage: true });
 
   // The zoomed window as PNG and CSV.
@@ -358,7 +361,7 @@ test("the plots read like a scope: ticks, pause, zoom, window, PNG and CSV", asy
   const pageAge = await page.evaluate(() => performance.now() / 1000);
   const span = whole.axes.force[1] - whole.axes.force[0];
   assert.ok(span > pageAge + 2, `the whole recording, from the first event, reaches back before the page: ${span} s, the page ${pageAge} s old`);
-  checkTicks(await page.evaluate(allTicks));
+  checkTicks(await page.evaluate(allTicks), await page.evaluate(yScales));
   await page.screenshot({ path: join(SHOTS, "session-whole-recording.png"), fullPage: true });
   assert.deepEqual(errors, [], "no console error");
   await page.close();
@@ -377,7 +380,7 @@ test("an estimating session shows its measured values beside the estimate", asyn
   assert.ok(angle.data.every((count) => count > 20), `both series have points: ${angle.data}`);
   const outputs = await page.evaluate(() => window.zmpcView.scope.plots.outputs.spec.series.map((s) => s.label));
   assert.deepEqual(outputs, ["x measured", "y", "r"]);
-  checkTicks(await page.evaluate(allTicks));
+  checkTicks(await page.evaluate(allTicks), await page.evaluate(yScales));
   await page.screenshot({ path: join(SHOTS, "session-estimating.png"), fullPage: true });
   assert.deepEqual(errors, [], "no console error");
   await page.close();
