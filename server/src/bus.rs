@@ -26,8 +26,9 @@
 //! the server at 10 000 queries a second. When a second server joins, the per-session
 //! queryables are declared, and when it goes they are undeclared again. The wildcard
 //! step queryable of every server also answers the rest: an unknown session or a
-//! malformed id gets its coded error from the server the live set names for it. A Measurement to an unknown session reaches no server (no subscriber matches
-//! it, so the sender's zenoh does not even send it). A config write is answered only
+//! malformed id gets its coded error from the server the live set names for it. A
+//! Measurement to an unknown session reaches no server (no subscriber matches it, so
+//! the sender's zenoh does not even send it). A config write is answered only
 //! once the owner's declarations for it exist ([`Registry::await_served`]), so that a
 //! cart streaming right after it loses nothing.
 

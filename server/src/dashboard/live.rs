@@ -2,11 +2,11 @@
 //! answered since the last one, as the plots take them; the first one with the whole
 //! recording.
 //!
-//! The view costs the control path one lock of the session per event, held to share at
-//! most [`MAX_LIVE_POINTS`] samples of its recording ([`MAX_LIVE_HISTORY_POINTS`] for the
-//! first event); the points are built after it is
-//! released, with the outputs y = C·x from the recording's own [`OutputMap`]. At most
-//! [`MAX_LIVE_VIEWS`] views are open at once on a server.
+//! The view costs the control path one lock of the session per event, held to copy the
+//! wire bytes of at most [`MAX_LIVE_POINTS`] samples of its recording
+//! ([`MAX_LIVE_HISTORY_POINTS`] for the first event); they are decoded and the points
+//! built after it is released, with the outputs y = C·x from the recording's own
+//! [`OutputMap`]. At most [`MAX_LIVE_VIEWS`] views are open at once on a server.
 
 use std::convert::Infallible;
 use std::sync::Arc;

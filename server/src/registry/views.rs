@@ -92,8 +92,8 @@ impl Registry {
     }
 
     /// What the live view of session `id` reads from sample index `from` on (0 at
-    /// first), taken under the session's lock: the samples since, decimated to `most`,
-    /// the counters and the plant they were answered for.
+    /// first), taken under the session's lock: the bytes of the samples since,
+    /// decimated to `most`, the counters and the plant they were answered for.
     pub fn live_samples(&self, id: &str, from: u64, most: usize) -> Result<LiveSamples, ServiceError> {
         let hosted = self.hosted(id)?;
         let state = hosted.lock()?;
