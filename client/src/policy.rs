@@ -384,6 +384,57 @@ impl EdgePolicy {
         }
     }
 
+    /// Sample `k` passed without a reading (the plant's measurement was lost or stale):
+    /// nothing is sent, and the fallback applies at once, as after a missed deadline:
+    /// a Command already received for this sample (compensated), else the plan, else
+    /// the gain law on x̂(k), the model's prediction from the last reading through the
+    /// inputs held since (with an estimator, its prediction without a correction).
+    /// Before any reading there is nothing to predict from, and the inputs are held.
+    /// Returns the inputs in effect.
+    pub fn on_lost_sample(&mut self, k: u64, schedule: &ReferenceSchedule) -> &[f64] {
+        self.sample = k;
+        self.awaiting = None;
+        let held = self.u.clone();
+        let due = match self.policy {
+            Policy::Compensated | Policy::ServerCompensated => {
+                while self.ahead.front().is_some_and(|command| command.seq < k + 1) {
+                    self.ahead.pop_front();
+                }
+                let due = self.ahead.front().is_some_and(|command| command.seq == k + 1);
+                if due { self.ahead.pop_front() } else { None }
+            }
+            Policy::HoldLast | Policy::TwoStage => None,
+        };
+        let predicted = match &mut self.estimator {
+            Some(estimator) => estimator.resume().then(|| {
+                estimator.predict(&held);
+                estimator.commit();
+                estimator.state().to_vec()
+            }),
+            None => self.previous_state.as_ref().map(|previous| {
+                let mut state = previous.clone();
+                self.model.advance(&mut state, &held, self.ts, self.substeps);
+                state
+            }),
+        };
+        if let Some(command) = due {
+            self.apply_command(k, command);
+        } else if let Some(state) = predicted.as_deref().filter(|state| state.iter().all(|x| x.is_finite())) {
+            let r = schedule.value_at(k as f64 * self.ts);
+            let (u, source) = self.fallback(k, state, r);
+            self.apply(&u, source);
+        } else if let Some(u) = self.plan.at(k) {
+            let u = u.to_vec();
+            self.apply(&u, Source::PlanBuffer);
+        } else {
+            self.source = Source::Held;
+        }
+        if let Some(state) = predicted {
+            self.previous_state = Some(state);
+        }
+        &self.u
+    }
+
     /// A Command arrived at `now`. Returns the inputs to apply now, if any. A Command
     /// with a non-finite value, or not one per input, is ignored.
     pub fn on_command(&mut self, now: f64, command: &Command) -> Option<Vec<f64>> {
@@ -561,6 +612,35 @@ mod tests {
         // The deadline then passes without effect.
         assert_eq!(edge.on_deadline(0.05, &state, &schedule), None);
         assert_eq!(edge.force(), [3.0]);
+    }
+
+    #[test]
+    fn a_lost_reading_falls_back_to_the_plan_then_to_the_gain_law_on_the_predicted_state() {
+        let (state, schedule) = at_rest();
+        let mut edge = policy(Policy::TwoStage);
+        // Before any reading: nothing to predict from, the force is held.
+        assert_eq!(edge.on_lost_sample(0, &schedule), [0.0]);
+        assert_eq!(edge.source(), Source::Held);
+        edge.on_sample(1, 0.1, &state, &schedule);
+        edge.on_command(0.11, &command(2, 3.0, &[3.0, 4.0, 5.0]));
+        assert_eq!(edge.on_lost_sample(2, &schedule), [4.0]);
+        assert_eq!(edge.source(), Source::PlanBuffer);
+        assert_eq!(edge.on_lost_sample(3, &schedule), [5.0]);
+        // Past the plan: the gain law, on x̂(4) predicted from x(1) through 3, 4 and 5 N.
+        let mut predicted = state.clone();
+        for u in [3.0, 4.0, 5.0] {
+            edge.model.advance(&mut predicted, &[u], 0.1, 4);
+        }
+        let expected = edge
+            .law
+            .control(&predicted, edge.previous_state.as_deref(), &[5.0], &[0.0]);
+        assert_eq!(edge.on_lost_sample(4, &schedule), expected.as_slice());
+        assert_eq!(edge.source(), Source::GainLaw);
+        // No deadline is pending, and the next reading's Measurement reports the force held.
+        assert_eq!(edge.on_deadline(0.45, &state, &schedule), None);
+        let action = edge.on_sample(5, 0.5, &state, &schedule);
+        assert_eq!(action.measurement.seq, 6);
+        assert_eq!(action.measurement.u_applied, Some(expected));
     }
 
     #[test]
