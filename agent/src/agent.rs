@@ -20,10 +20,13 @@ use tokio::sync::{Notify, mpsc};
 use tokio::time::Instant;
 use zmpc_client::{Client, ClientError, EdgePolicy, LinkMode, MAX_LEAD, Policy, SessionLink, StreamReply};
 use zmpc_control::{ReferenceSchedule, SimulatedPlant};
-use zmpc_proto::{Command, ConfigChange, ConfigEvent, Measurement, PlantSample, Scenario, SessionConfig, SessionInfo};
+use zmpc_proto::{
+    Command, ConfigChange, ConfigEvent, Measurement, PlantSample, Scenario, SessionConfig, SessionInfo, SetPointChange,
+};
 use zmpc_recording::{McapWriter, unix_ns};
 
 use crate::plant::{ExecBridge, Plant, PlantError};
+use crate::ros2::{self, Ros2Cart, Ros2Counts, Ros2Options};
 use crate::scenario::{self, ScenarioError};
 use crate::simulate::{OutputMap, Sample, Trajectory, state_names};
 
@@ -39,6 +42,8 @@ pub enum PlantSpec {
     Simulated,
     /// A bridge process (`--plant exec:CMD`).
     Exec(String),
+    /// A ROS 2 robot through rmw_zenoh (`--plant ros2`); paced by the wall clock.
+    Ros2(Ros2Options),
 }
 
 /// Everything a run needs.
@@ -135,6 +140,8 @@ pub struct AgentReport {
     pub round_trip_ns: Histogram<u64>,
     /// The SessionInfo the server returned.
     pub info: SessionInfo,
+    /// For a ROS 2 plant, what it received and dropped.
+    pub ros2: Option<Ros2Counts>,
 }
 
 impl AgentReport {
@@ -147,6 +154,9 @@ impl AgentReport {
 impl std::fmt::Display for AgentReport {
     fn fmt(&self, formatter: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         writeln!(formatter, "{}", crate::simulate::Summary::of(&self.trajectory))?;
+        if let Some(counts) = &self.ros2 {
+            writeln!(formatter, "{counts}")?;
+        }
         match (self.round_trip_us(0.5), self.round_trip_us(0.99)) {
             (Some(p50), Some(p99)) => write!(
                 formatter,
@@ -318,6 +328,8 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
     scenario::validate(&scenario)?;
     let ts = scenario.session.ts;
     let deadline = options.deadline.unwrap_or_else(|| Duration::from_secs_f64(0.5 * ts));
+    // A robot is not simulated: its time is the wall clock's.
+    let realtime = options.realtime || matches!(options.plant, PlantSpec::Ros2(_));
 
     let mut builder = Client::builder()
         .endpoints(options.connect.iter().cloned())
@@ -378,8 +390,20 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
             let values = measured.as_ref().map_or(n_states, Vec::len);
             Plant::Exec(ExecBridge::spawn(command, values)?)
         }
+        PlantSpec::Ros2(ros) => Plant::Ros2(Box::new(
+            Ros2Cart::declare(
+                client.zenoh(),
+                &ros2::node_name(&options.session_id),
+                ros,
+                n_states,
+                measured.as_deref(),
+                scenario.session.plant.n_outputs(),
+                ts,
+            )
+            .await?,
+        )),
     };
-    let bridged = matches!(plant, Plant::Exec(_));
+    let bridged = plant.is_external();
     // The scenario's disturbance acts on a simulated plant (a bridge's cart has its own).
     let disturbed = |u: &[f64], t: f64| {
         if bridged {
@@ -388,9 +412,12 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
             scenario::disturbed(&scenario, u, t)
         }
     };
-    let partial_periods = options.realtime && plant.holds_partial_periods();
+    let partial_periods = realtime && plant.holds_partial_periods();
+    // A robot takes each force as soon as it is decided.
+    let at_once = plant.actuates_at_once();
 
-    let schedule = ReferenceSchedule::new(&scenario.reference, ts, scenario.session.plant.n_outputs());
+    let outputs_p = scenario.session.plant.n_outputs();
+    let scenario_schedule = ReferenceSchedule::new(&scenario.reference, ts, outputs_p);
     let outputs = OutputMap::new(&scenario.session.plant)?;
     let mut samples = Vec::with_capacity(scenario.steps);
     let mut round_trip_ns = round_trip_histogram();
@@ -402,89 +429,128 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
     let mut previous_u = vec![0.0; simulated_inputs];
     for k in 0..scenario.steps {
         let sample_end = started + Duration::from_secs_f64((k + 1) as f64 * ts);
-        let measured_values = plant.measure().await?;
-        let (reading, state) = match (&sensor, &measured) {
-            // A bridge reads the measured states; the others are unknown (NaN in the CSV).
-            (_, Some(indices)) if bridged => {
-                let mut state = vec![f64::NAN; n_states];
-                for (&index, &value) in indices.iter().zip(&measured_values) {
-                    state[index] = value;
-                }
-                (measured_values, state)
-            }
-            (Some(sensor), _) => (sensor.read(&measured_values, k as u64), measured_values),
-            (None, _) => (measured_values.clone(), measured_values),
-        };
         let t = k as f64 * ts;
-        // The policy's clock: the wall clock in real time, the sample instant otherwise.
-        let clock = |now: Instant| {
-            if options.realtime {
-                now.duration_since(started).as_secs_f64()
-            } else {
-                t
-            }
+        // The newest set-point of a ROS 2 reference topic replaces the scenario's.
+        let live_schedule = match &plant {
+            Plant::Ros2(cart) => cart
+                .set_point()
+                .map(|value| ReferenceSchedule::new(&[SetPointChange { t_from: 0.0, value }], ts, outputs_p)),
+            _ => None,
         };
-        let action = policy.on_sample(k as u64, clock(Instant::now()), &reading, &schedule);
-        let seq = action.measurement.seq;
+        let schedule = live_schedule.as_ref().unwrap_or(&scenario_schedule);
         let mut held_since = Instant::now();
-        if sent_at.len() == SENT_WINDOW {
-            sent_at.pop_front();
-        }
-        sent_at.push_back((seq, Instant::now()));
-        recorder.log(|writer, at_ns| writer.measurement(at_ns, &action.measurement))?;
-        send(&link, &reply_sender, action.measurement).await;
-        let mut pending_deadline = action.deadline.map(|_| Instant::now() + deadline);
-        // Without real time, the sample waits at most the deadline for its own Command.
-        let wait_until = if options.realtime {
-            sample_end
-        } else {
-            Instant::now() + deadline
-        };
-        loop {
-            let deadline_sleep = async {
-                match pending_deadline {
-                    Some(at) => tokio::time::sleep_until(at).await,
-                    None => std::future::pending().await,
+        // The state for the trajectory (NaN where unknown), and the seq of the sample.
+        let (state, seq) = match plant.measure().await? {
+            None => {
+                let u = policy.on_lost_sample(k as u64, schedule).to_vec();
+                tracing::warn!(
+                    k,
+                    stage = policy.source().as_str(),
+                    ?u,
+                    "fallback: no fresh reading of the plant"
+                );
+                if at_once {
+                    plant.apply(&u, ts).await?;
                 }
-            };
-            tokio::select! {
-                Some(command) = replies.recv() => {
-                    let now = Instant::now();
-                    recorder.log(|writer, at_ns| writer.command(at_ns, &command))?;
-                    if partial_periods {
-                        catch_up(&mut plant, &disturbed(policy.force(), t), &mut held_since, now, ts);
-                    }
-                    if let Some(&(_, sent)) = sent_at.iter().find(|(s, _)| *s == command.seq) {
-                        let _ = round_trip_ns.record(now.duration_since(sent).as_nanos() as u64);
-                    }
-                    policy.on_command(clock(now), &command);
-                    if !options.realtime && command.seq == seq {
-                        break;
-                    }
-                }
-                () = deadline_sleep => {
-                    let now = Instant::now();
-                    if partial_periods {
-                        catch_up(&mut plant, &disturbed(policy.force(), t), &mut held_since, now, ts);
-                    }
-                    pending_deadline = None;
-                    if let Some(u) = policy.on_deadline(clock(now), &state, &schedule) {
-                        tracing::warn!(k, stage = policy.source().as_str(), ?u, "fallback: no command in time");
-                    }
-                    if !options.realtime {
-                        break;
-                    }
-                }
-                () = tokio::time::sleep_until(wait_until) => break,
+                (vec![f64::NAN; n_states], k as u64 + 1)
             }
-        }
-        if pending_deadline.is_some() {
-            policy.on_deadline(clock(Instant::now()), &state, &schedule);
-        }
+            Some(measured_values) => {
+                let (reading, state) = match (&sensor, &measured) {
+                    // A bridge reads the measured states; the others are unknown (NaN in the CSV).
+                    (_, Some(indices)) if bridged => {
+                        let mut state = vec![f64::NAN; n_states];
+                        for (&index, &value) in indices.iter().zip(&measured_values) {
+                            state[index] = value;
+                        }
+                        (measured_values, state)
+                    }
+                    (Some(sensor), _) => (sensor.read(&measured_values, k as u64), measured_values),
+                    (None, _) => (measured_values.clone(), measured_values),
+                };
+                // The policy's clock: the wall clock in real time, the sample instant otherwise.
+                let clock = |now: Instant| {
+                    if realtime {
+                        now.duration_since(started).as_secs_f64()
+                    } else {
+                        t
+                    }
+                };
+                let action = policy.on_sample(k as u64, clock(Instant::now()), &reading, schedule);
+                if at_once && let Some(u) = &action.force {
+                    plant.apply(u, ts).await?;
+                }
+                let seq = action.measurement.seq;
+                held_since = Instant::now();
+                if sent_at.len() == SENT_WINDOW {
+                    sent_at.pop_front();
+                }
+                sent_at.push_back((seq, Instant::now()));
+                recorder.log(|writer, at_ns| writer.measurement(at_ns, &action.measurement))?;
+                send(&link, &reply_sender, action.measurement).await;
+                let mut pending_deadline = action.deadline.map(|_| Instant::now() + deadline);
+                // Without real time, the sample waits at most the deadline for its own Command.
+                let wait_until = if realtime {
+                    sample_end
+                } else {
+                    Instant::now() + deadline
+                };
+                loop {
+                    let deadline_sleep = async {
+                        match pending_deadline {
+                            Some(at) => tokio::time::sleep_until(at).await,
+                            None => std::future::pending().await,
+                        }
+                    };
+                    tokio::select! {
+                        Some(command) = replies.recv() => {
+                            let now = Instant::now();
+                            recorder.log(|writer, at_ns| writer.command(at_ns, &command))?;
+                            if partial_periods {
+                                catch_up(&mut plant, &disturbed(policy.force(), t), &mut held_since, now, ts);
+                            }
+                            if let Some(&(_, sent)) = sent_at.iter().find(|(s, _)| *s == command.seq) {
+                                let _ = round_trip_ns.record(now.duration_since(sent).as_nanos() as u64);
+                            }
+                            let applied = policy.on_command(clock(now), &command);
+                            if at_once && let Some(u) = applied {
+                                plant.apply(&u, ts).await?;
+                            }
+                            if !realtime && command.seq == seq {
+                                break;
+                            }
+                        }
+                        () = deadline_sleep => {
+                            let now = Instant::now();
+                            if partial_periods {
+                                catch_up(&mut plant, &disturbed(policy.force(), t), &mut held_since, now, ts);
+                            }
+                            pending_deadline = None;
+                            if let Some(u) = policy.on_deadline(clock(now), &state, schedule) {
+                                tracing::warn!(k, stage = policy.source().as_str(), ?u, "fallback: no command in time");
+                                if at_once {
+                                    plant.apply(&u, ts).await?;
+                                }
+                            }
+                            if !realtime {
+                                break;
+                            }
+                        }
+                        () = tokio::time::sleep_until(wait_until) => break,
+                    }
+                }
+                if pending_deadline.is_some()
+                    && let Some(u) = policy.on_deadline(clock(Instant::now()), &state, schedule)
+                    && at_once
+                {
+                    plant.apply(&u, ts).await?;
+                }
+                (state, seq)
+            }
+        };
         let u = policy.force().to_vec();
         if partial_periods {
             catch_up(&mut plant, &disturbed(&u, t), &mut held_since, sample_end, ts);
-        } else {
+        } else if !at_once {
             plant.apply(&disturbed(&u, t), ts).await?;
         }
         if !bridged {
@@ -513,10 +579,14 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
             violation: applied.map_or(0.0, |command| command.violation),
         });
         previous_u = u;
-        if options.realtime {
+        if realtime {
             tokio::time::sleep_until(sample_end).await;
         }
     }
+    let ros2_counts = match &plant {
+        Plant::Ros2(cart) => Some(cart.counts()),
+        _ => None,
+    };
     plant.close().await;
     recorder.finish()?;
     drop(replies);
@@ -530,5 +600,6 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
         },
         round_trip_ns,
         info,
+        ros2: ros2_counts,
     })
 }

@@ -6,7 +6,10 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use zmpc_client::{DEFAULT_ENDPOINT, LinkMode, Policy};
 
+use zmpc_ros2::TopicName;
+
 use crate::agent::{self, AgentOptions, PlantSpec};
+use crate::ros2::Ros2Options;
 use crate::{output, scenario, simulate};
 
 /// The zmpc edge agent.
@@ -75,16 +78,36 @@ pub struct RunArgs {
     /// How measurements reach the server: `stream` or `query`.
     #[arg(long, default_value = "stream")]
     pub mode: LinkMode,
-    /// Pace samples by the wall clock (otherwise as fast as replies come).
+    /// Pace samples by the wall clock (otherwise as fast as replies come); implied by
+    /// `--plant ros2`.
     #[arg(long)]
     pub realtime: bool,
     /// Deadline for each command, in ms (default 0.5·ts).
     #[arg(long = "deadline-ms")]
     pub deadline_ms: Option<f64>,
-    /// The plant: `sim` (the scenario's, simulated) or `exec:CMD` (a bridge process
-    /// speaking JSON lines; see docs/protocol.md).
+    /// The plant: `sim` (the scenario's, simulated), `exec:CMD` (a bridge process
+    /// speaking JSON lines; see docs/protocol.md) or `ros2` (a ROS 2 robot through
+    /// rmw_zenoh, paced by the wall clock; see docs/ros2.md).
     #[arg(long, default_value = "sim")]
     pub plant: String,
+    /// With `--plant ros2`: the ROS domain id.
+    #[arg(long = "ros-domain", default_value_t = 0)]
+    pub ros_domain: u32,
+    /// With `--plant ros2`: the sensor_msgs/msg/JointState topic (an absolute name).
+    #[arg(long = "joint-states", default_value = "/joint_states")]
+    pub joint_states: String,
+    /// With `--plant ros2`: the joints whose position and velocity make the state, in
+    /// its order.
+    #[arg(long, value_delimiter = ',', default_value = "slider_to_cart,pendulum_joint")]
+    pub joints: Vec<String>,
+    /// With `--plant ros2`: the std_msgs/msg/Float64MultiArray topic the force is
+    /// published on.
+    #[arg(long = "command-topic", default_value = "/effort_controller/commands")]
+    pub command_topic: String,
+    /// With `--plant ros2`: a std_msgs/msg/Float64MultiArray topic whose newest message
+    /// (one number per output) is the set-point, replacing the scenario's schedule.
+    #[arg(long = "reference-topic")]
+    pub reference_topic: Option<String>,
     /// Key prefix of the service.
     #[arg(long, default_value = "zmpc")]
     pub prefix: String,
@@ -151,11 +174,15 @@ impl RunArgs {
         let config = self.config.as_deref().map(read_config).transpose()?;
         let plant = match self.plant.as_str() {
             "sim" => PlantSpec::Simulated,
+            "ros2" => PlantSpec::Ros2(self.ros2_options()?),
             other => match other.strip_prefix("exec:") {
                 Some(command) if !command.trim().is_empty() => PlantSpec::Exec(command.to_string()),
-                _ => anyhow::bail!("--plant must be `sim` or `exec:CMD`, got {other:?}"),
+                _ => anyhow::bail!("--plant must be `sim`, `exec:CMD` or `ros2`, got {other:?}"),
             },
         };
+        if self.reference_topic.is_some() && !matches!(plant, PlantSpec::Ros2(_)) {
+            anyhow::bail!("--reference-topic needs --plant ros2");
+        }
         let deadline = match self.deadline_ms {
             Some(ms) if ms.is_finite() && ms > 0.0 => Some(std::time::Duration::from_secs_f64(ms / 1e3)),
             Some(ms) => anyhow::bail!("--deadline-ms must be positive, got {ms}"),
@@ -185,6 +212,28 @@ impl RunArgs {
     }
 }
 
+impl RunArgs {
+    /// The ROS 2 plant's topics and joints.
+    fn ros2_options(&self) -> anyhow::Result<Ros2Options> {
+        let topic = |flag: &str, name: &str| TopicName::new(name).with_context(|| format!("--{flag}"));
+        let joints: Vec<String> = self.joints.iter().map(|joint| joint.trim().to_string()).collect();
+        if joints.iter().any(String::is_empty) {
+            anyhow::bail!("--joints: a joint name is empty");
+        }
+        Ok(Ros2Options {
+            domain: self.ros_domain,
+            joint_states: topic("joint-states", &self.joint_states)?,
+            joints,
+            command_topic: topic("command-topic", &self.command_topic)?,
+            reference_topic: self
+                .reference_topic
+                .as_deref()
+                .map(|name| topic("reference-topic", name))
+                .transpose()?,
+        })
+    }
+}
+
 /// Arguments of `zmpc-agent simulate`.
 #[derive(Debug, clap::Args)]
 pub struct SimulateArgs {
@@ -200,12 +249,23 @@ pub struct SimulateArgs {
     pub plot: Option<PathBuf>,
 }
 
+/// Logs to stderr, filtered by `RUST_LOG` (default `warn`: the fallbacks, dropped
+/// messages and configuration warnings of a run).
+fn init_logging() {
+    use tracing_subscriber::EnvFilter;
+    tracing_subscriber::fmt()
+        .with_env_filter(EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("warn")))
+        .with_writer(std::io::stderr)
+        .init();
+}
+
 /// Parses the process arguments and runs the command.
 pub fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         AgentCommand::Simulate(args) => run_simulate(&args),
         AgentCommand::Replay(args) => run_replay(&args),
         AgentCommand::Run(args) => {
+            init_logging();
             let options = args.options()?;
             let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
             let report = runtime.block_on(agent::run(&options))?;

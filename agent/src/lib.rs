@@ -3,7 +3,9 @@
 //! # Layout
 //! - `agent`: [`run`], a plant closed loop against the service, deciding what to apply
 //!   through `zmpc_client::EdgePolicy`; [`AgentOptions`] and [`AgentReport`].
-//! - `plant`: the simulated cart, or a bridge process (`exec:CMD`, JSON lines).
+//! - `plant`: the simulated cart, a bridge process (`exec:CMD`, JSON lines), or a ROS 2
+//!   robot.
+//! - `ros2`: the ROS 2 plant, a native rmw_zenoh node ([`Ros2Options`], [`Ros2Counts`]).
 //! - [`scenario`]: the built-in paper experiments and scenario files.
 //! - `simulate`: the offline closed loop ([`simulate()`]), a run's [`Trajectory`] of
 //!   [`Sample`]s, and its [`Summary`].
@@ -23,6 +25,7 @@ pub mod cli;
 mod output;
 mod plant;
 mod replay;
+mod ros2;
 pub mod scenario;
 mod simulate;
 
@@ -30,4 +33,5 @@ pub use agent::{AgentError, AgentOptions, AgentReport, PlantSpec, quantile_us, r
 pub use output::{OutputError, PlotError, WrittenOutputs, write_csv, write_figures, write_outputs};
 pub use plant::PlantError;
 pub use replay::{ReplayError, ReplayReport, ReplayedSample, replay};
+pub use ros2::{DropKind, Ros2Counts, Ros2Options};
 pub use simulate::{Sample, SimulateError, Summary, Trajectory, simulate, state_names};

@@ -1,6 +1,6 @@
-//! Plant adapters of the edge agent: the simulated cart of `zmpc-control`, or a real
+//! Plant adapters of the edge agent: the simulated cart of `zmpc-control`, a real
 //! cart behind a bridge process speaking the JSON line protocol of
-//! [`zmpc_proto::bridge`].
+//! [`zmpc_proto::bridge`], or a ROS 2 robot ([`crate::ros2`]).
 
 use std::process::Stdio;
 use std::time::Duration;
@@ -10,6 +10,8 @@ use tokio::process::{Child, ChildStdin, ChildStdout};
 use zmpc_control::simulation::SimulatedPlant;
 use zmpc_proto::bridge::{ForceLine, StateLine};
 use zmpc_proto::{decode_json, encode_json, limits::MAX_PAYLOAD_BYTES};
+
+use crate::ros2::Ros2Cart;
 
 /// How long a bridge may take to report a state.
 const BRIDGE_TIMEOUT: Duration = Duration::from_secs(5);
@@ -28,6 +30,9 @@ pub enum PlantError {
     /// Reading or writing the bridge failed, or it exited.
     #[error("bridge: {0}")]
     Io(String),
+    /// The ROS 2 node could not be declared, or a force not published.
+    #[error("ros2: {0}")]
+    Ros2(String),
     /// The bridge sent a line that is not a valid state.
     #[error("bridge sent {line:?}: {reason}")]
     BadLine {
@@ -52,15 +57,26 @@ pub enum Plant {
     },
     /// A real cart behind a bridge process.
     Exec(ExecBridge),
+    /// A ROS 2 robot, through rmw_zenoh topics.
+    Ros2(Box<Ros2Cart>),
 }
 
 impl Plant {
-    /// The state now.
-    pub async fn measure(&mut self) -> Result<Vec<f64>, PlantError> {
+    /// The state now; `None` when this sample has no reading (a ROS 2 robot's joint
+    /// states are missing or stale).
+    pub async fn measure(&mut self) -> Result<Option<Vec<f64>>, PlantError> {
         match self {
-            Plant::Simulated { state, .. } => Ok(state.clone()),
-            Plant::Exec(bridge) => bridge.read_state().await,
+            Plant::Simulated { state, .. } => Ok(Some(state.clone())),
+            Plant::Exec(bridge) => bridge.read_state().await.map(Some),
+            Plant::Ros2(cart) => Ok(cart.measure()),
         }
+    }
+
+    /// Whether the plant reads itself (a bridge, a robot) rather than being simulated
+    /// here: its reading is what it reports, and the scenario's sensor and disturbance
+    /// do not apply.
+    pub fn is_external(&self) -> bool {
+        !matches!(self, Plant::Simulated { .. })
     }
 
     /// Applies `u` for one period of `ts` seconds (the simulator advances by it; a bridge
@@ -72,6 +88,7 @@ impl Plant {
                 Ok(())
             }
             Plant::Exec(bridge) => bridge.write_force(u).await,
+            Plant::Ros2(cart) => cart.apply(u).await,
         }
     }
 
@@ -80,6 +97,12 @@ impl Plant {
     /// which advances by whole samples).
     pub fn holds_partial_periods(&self) -> bool {
         matches!(self, Plant::Simulated { plant, .. } if !plant.is_discrete())
+    }
+
+    /// Whether each force is applied as soon as it is decided (a robot on the wall
+    /// clock), rather than once per period at its end.
+    pub fn actuates_at_once(&self) -> bool {
+        matches!(self, Plant::Ros2(_))
     }
 
     /// Advances a simulator by `dt` seconds (at most one period) under `u`, keeping its

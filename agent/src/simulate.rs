@@ -135,7 +135,7 @@ pub fn simulate(scenario: &Scenario) -> Result<Trajectory, SimulateError> {
 pub struct Summary {
     /// Number of samples.
     pub steps: usize,
-    /// Root-mean-square of r(k) − y(k) over the run and the outputs.
+    /// Root-mean-square of r(k) − y(k) over the run and the outputs known at the edge.
     pub tracking_rms: f64,
     /// Largest |θ| (state 2) over the run, for a cart-pendulum.
     pub max_abs_theta: Option<f64>,
@@ -160,11 +160,13 @@ impl Summary {
         let samples = &trajectory.samples;
         let max_abs = |value: fn(&Sample) -> f64| samples.iter().map(value).fold(0.0, |a: f64, b| a.max(b.abs()));
         let largest = |values: &[f64]| values.iter().fold(0.0, |a: f64, b| a.max(b.abs()));
-        let squared_error: f64 = samples
+        // Outputs unknown at the edge (NaN: not measured, or a sample without a reading)
+        // are left out.
+        let errors = samples
             .iter()
-            .map(|s| s.r.iter().zip(&s.y).map(|(r, y)| (r - y).powi(2)).sum::<f64>())
-            .sum();
-        let values = samples.first().map_or(1, |s| s.y.len().max(1));
+            .flat_map(|s| s.r.iter().zip(&s.y).map(|(r, y)| r - y))
+            .filter(|error| error.is_finite());
+        let (squared_error, values) = errors.fold((0.0, 0usize), |(sum, n), error| (sum + error * error, n + 1));
         let mut status_counts = [0; SolveStatus::ALL.len()];
         let mut fallback_counts = [0; 3];
         for sample in samples {
@@ -181,7 +183,7 @@ impl Summary {
         }
         Self {
             steps: samples.len(),
-            tracking_rms: (squared_error / (samples.len() * values).max(1) as f64).sqrt(),
+            tracking_rms: (squared_error / values.max(1) as f64).sqrt(),
             max_abs_theta: (trajectory.state_names.get(2).map(String::as_str) == Some("theta"))
                 .then(|| max_abs(|s| s.state[2])),
             max_abs_du: samples.iter().map(|s| largest(&s.du)).fold(0.0, f64::max),
