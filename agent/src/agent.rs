@@ -34,6 +34,8 @@ use crate::simulate::{OutputMap, Sample, Trajectory, state_names};
 const REPLY_QUEUE: usize = 256;
 /// Sent Measurements remembered to time their Commands.
 const SENT_WINDOW: usize = 64;
+/// How long a ROS 2 robot may take to publish its first valid JointState.
+const FIRST_READING_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// Which plant the agent drives.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -422,6 +424,9 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
     let mut samples = Vec::with_capacity(scenario.steps);
     let mut round_trip_ns = round_trip_histogram();
     let mut sent_at: VecDeque<(u64, Instant)> = VecDeque::with_capacity(SENT_WINDOW);
+    if let Plant::Ros2(cart) = &plant {
+        cart.wait_for_first_reading(FIRST_READING_TIMEOUT).await?;
+    }
     if let Some(loop_started) = &options.loop_started {
         loop_started.notify_one();
     }

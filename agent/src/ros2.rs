@@ -366,6 +366,22 @@ impl Ros2Cart {
         })
     }
 
+    /// Waits until a first JointState is taken, so that the loop starts with a reading;
+    /// fails after `timeout`.
+    pub async fn wait_for_first_reading(&self, timeout: std::time::Duration) -> Result<(), PlantError> {
+        let started = tokio::time::Instant::now();
+        while self.newest.lock().unwrap_or_else(PoisonError::into_inner).is_none() {
+            if started.elapsed() > timeout {
+                return Err(PlantError::Ros2(format!(
+                    "no valid JointState within {timeout:?} (dropped so far: {})",
+                    self.counts()
+                )));
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+        }
+        Ok(())
+    }
+
     /// The newest reading, if its stamp is at most one period old; else the sample is
     /// lost (counted).
     pub fn measure(&mut self) -> Option<Vec<f64>> {

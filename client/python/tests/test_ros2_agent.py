@@ -198,3 +198,88 @@ def test_the_agent_holds_the_pendulum_tracks_a_step_and_rides_out_a_lost_stream(
     # Each Command's force reached the cart as it was sent.
     received = [c["data"][0] for c in log["commands"]]
     assert all(any(abs(force - c["u"]) <= 1e-12 for force in received) for c in commands.values())
+
+
+def attachment(sequence_number):
+    return struct.pack("<qqB", sequence_number, time.time_ns(), 16) + bytes(16)
+
+
+def joint_state(names, position, velocity):
+    now = time.time_ns()
+    stamp = TYPESTORE.types["builtin_interfaces/msg/Time"](sec=now // 10**9, nanosec=now % 10**9)
+    message = TYPESTORE.types[JOINT_STATE](
+        header=TYPESTORE.types["std_msgs/msg/Header"](stamp=stamp, frame_id=""),
+        name=names, position=np.array(position, dtype=np.float64), velocity=np.array(velocity, dtype=np.float64),
+        effort=np.array([], dtype=np.float64),
+    )
+    return bytes(TYPESTORE.serialize_cdr(message, JOINT_STATE))
+
+
+def test_bad_joint_states_are_dropped_and_counted_and_a_set_point_topic_steers_an_estimating_session(
+    binaries, tmp_path
+):
+    # The edge reads positions only: the session estimates the velocities.
+    scenario = write_scenario(
+        tmp_path / "estimating.json",
+        {"session": {"ts": 0.1}, "steps": 60, "reference": [[0, 0]], "measurement": {"measured": [0, 2]}},
+    )
+    robot = Robot(binaries, tmp_path, ["--x0", "0,0,0.03,0", "--duration", "6.5"])
+    intruder = session_on(robot.endpoint)
+    names = ["slider_to_cart", "pendulum_joint"]
+    states = key("/joint_states", JOINT_STATE)
+    bad = {
+        "no_attachment": (states, joint_state(names, [0.0, 0.0], [0.0, 0.0]), None),
+        "wrong_type_hash": (states.rsplit("/", 1)[0] + "/RIHS01_" + "0" * 64,
+                            joint_state(names, [0.0, 0.0], [0.0, 0.0]), attachment(1)),
+        "undecodable": (states, b"\x00\x01\x00\x00\x01", attachment(1)),
+        "missing_joint": (states, joint_state(names[:1], [0.0], [0.0]), attachment(1)),
+        "mismatched_lengths": (states, joint_state(names, [0.0], [0.0, 0.0]), attachment(1)),
+        "non_finite": (states, joint_state(names, [0.0, float("nan")], [0.0, 0.0]), attachment(1)),
+    }
+    set_point = TYPESTORE.types[FLOAT64_MULTI_ARRAY](
+        layout=TYPESTORE.types["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0),
+        data=np.array([0.3], dtype=np.float64),
+    )
+    set_point_payload = bytes(TYPESTORE.serialize_cdr(set_point, FLOAT64_MULTI_ARRAY))
+
+    def intrude():
+        agent_tokens(intruder)
+        time.sleep(1.0)
+        for round_number in range(3):
+            for key_expr, payload, attached in bad.values():
+                if attached is None:
+                    intruder.put(key_expr, payload)
+                else:
+                    intruder.put(key_expr, payload, attachment=attached)
+                time.sleep(0.05)
+            intruder.put(key("/cart_setpoint", FLOAT64_MULTI_ARRAY), set_point_payload,
+                         attachment=attachment(round_number + 1))
+            time.sleep(0.3)
+
+    record = tmp_path / "agent.mcap"
+    try:
+        thread = threading.Thread(target=intrude, daemon=True)
+        thread.start()
+        result = robot.run_agent(binaries, [
+            "--session", "ros-estimating", "--scenario", scenario, "--reference-topic", "/cart_setpoint",
+            "--record", record,
+        ])
+        thread.join(timeout=15)
+        log = robot.cart_log()
+    finally:
+        intruder.close()
+        robot.stop()
+
+    taken, _, dropped = dropped_counts(result.stdout)
+    assert dropped == {kind: 3 for kind in bad}, result.stdout
+    assert taken > 400, result.stdout
+    # Each kind is logged once, with its name.
+    for kind in bad:
+        assert result.stderr.count(f"kind=\"{kind}\"") + result.stderr.count(f"kind={kind}") == 1, result.stderr
+    # The loop went on: up all along, and at the set-point published on the topic.
+    samples = log["samples"]
+    assert max(abs(sample["state"][2]) for sample in samples) < 0.15
+    assert abs(samples[-1]["state"][0] - 0.3) < 0.02, samples[-1]
+    # The session saw the positions alone.
+    measurements = [doc for topic, _, doc in read_mcap(record) if topic == "/zmpc/measurement"]
+    assert measurements and all(len(m["measured"]) == 2 and not m.get("state") for m in measurements)
