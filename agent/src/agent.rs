@@ -318,7 +318,9 @@ fn record_error(path: &std::path::Path, error: &dyn std::fmt::Display) -> AgentE
 /// sends the Measurement the policy makes, and reports every Command and deadline to
 /// it, applying the force it returns. With `realtime`, events happen at their wall-clock
 /// times and a simulated plant is integrated between them (a bridge takes one force per
-/// period: the one in effect at the end of it). Without, time stands still while the
+/// period: the one in effect at the end of it; a ROS 2 robot, always in real time, is
+/// sent each force as it is decided, and a sample without a fresh reading falls back
+/// at once). Without, time stands still while the
 /// agent waits: each sample ends when this sample's Command arrives or the deadline
 /// passes, and the plant then advances one period under the force decided.
 pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {

@@ -76,7 +76,7 @@ pub enum DropKind {
 }
 
 impl DropKind {
-    /// Every kind, in the order of [`DropCounts`].
+    /// Every kind, in the order of the counts.
     pub const ALL: [DropKind; 6] = [
         DropKind::NoAttachment,
         DropKind::WrongTypeHash,
