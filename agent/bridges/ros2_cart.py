@@ -9,6 +9,8 @@ attachment and liveliness tokens. It applies the std_msgs/msg/Float64MultiArray
 efforts it receives on the command topic; one without a valid attachment, with another
 type hash, or with a non-finite first value is ignored and counted.
 
+Its zenoh session is a peer connected to the router, as rmw_zenoh's nodes are by default.
+
 Usage: ros2_cart.py --connect tcp/127.0.0.1:7447 [--domain 0] [--rate 100]
        [--x0 0,0,0.05,0] [--duration 10] [--blackout START:LENGTH] [--log FILE.json]
 
@@ -109,9 +111,12 @@ def main():
     names = args.joints.split(",")
     blackout = [float(v) for v in args.blackout.split(":")] if args.blackout else None
 
+    # rmw_zenoh's default session: a peer that connects to the router, multicast off,
+    # listening on loopback only here.
     config = zenoh.Config()
-    config.insert_json5("mode", '"client"')
+    config.insert_json5("mode", '"peer"')
     config.insert_json5("connect/endpoints", json.dumps([args.connect]))
+    config.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
     config.insert_json5("scouting/multicast/enabled", "false")
     session = zenoh.open(config)
     zid = str(session.zid())
