@@ -404,10 +404,12 @@ impl Ros2Cart {
     }
 
     /// Publishes `u` on the command topic, with the next attachment. A non-finite value
-    /// (which the edge policy never gives) is refused, not sent.
+    /// (which the edge policy never gives) is not sent, and the robot's controller holds
+    /// the last force: stopping the run here would leave it holding that force too.
     pub async fn apply(&mut self, u: &[f64]) -> Result<(), PlantError> {
         if u.iter().any(|value| !value.is_finite()) {
-            return Err(PlantError::Ros2(format!("refusing to send a non-finite force {u:?}")));
+            tracing::error!(?u, "not publishing a non-finite force");
+            return Ok(());
         }
         let message = Float64MultiArray {
             layout: Default::default(),

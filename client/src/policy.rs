@@ -389,11 +389,16 @@ impl EdgePolicy {
     /// a Command already received for this sample (compensated), else the plan, else
     /// the gain law on x̂(k), the model's prediction from the last reading through the
     /// inputs held since (with an estimator, its prediction without a correction).
-    /// Before any reading there is nothing to predict from, and the inputs are held.
-    /// Returns the inputs in effect.
+    /// Before any reading there is nothing to predict from, and the inputs are held;
+    /// the hold-last policy, which has no fallback, holds them too. Returns the inputs
+    /// in effect.
     pub fn on_lost_sample(&mut self, k: u64, schedule: &ReferenceSchedule) -> &[f64] {
         self.sample = k;
         self.awaiting = None;
+        if self.policy == Policy::HoldLast {
+            self.source = Source::Held;
+            return &self.u;
+        }
         let held = self.u.clone();
         let due = match self.policy {
             Policy::Compensated | Policy::ServerCompensated => {
@@ -641,6 +646,16 @@ mod tests {
         let action = edge.on_sample(5, 0.5, &state, &schedule);
         assert_eq!(action.measurement.seq, 6);
         assert_eq!(action.measurement.u_applied, Some(expected));
+    }
+
+    #[test]
+    fn hold_last_holds_through_a_lost_reading() {
+        let (state, schedule) = at_rest();
+        let mut edge = policy(Policy::HoldLast);
+        edge.on_sample(0, 0.0, &state, &schedule);
+        edge.on_command(0.01, &command(1, 3.0, &[3.0, 4.0, 5.0]));
+        assert_eq!(edge.on_lost_sample(1, &schedule), [3.0]);
+        assert_eq!(edge.source(), Source::Held);
     }
 
     #[test]
