@@ -27,8 +27,8 @@
 
 use std::collections::VecDeque;
 
-use zmpc_control::{Controller, Estimator, ReferenceSchedule, SimulatedPlant};
-use zmpc_proto::{Command, Measurement, SessionInfo, SolveStatus};
+use zmpc_control::{Controller, Estimator, Prbs, ReferenceSchedule, SimulatedPlant};
+use zmpc_proto::{Command, Excitation, Measurement, SessionInfo, SolveStatus};
 
 use crate::fallback::{FallbackLaw, PlanBuffer};
 
@@ -172,8 +172,13 @@ pub struct EdgePolicy {
     preview: Option<usize>,
     /// The session's number of inputs m.
     inputs: usize,
-    /// The inputs in effect.
+    /// The inputs in effect: those decided plus the excitation.
     u: Vec<f64>,
+    /// The inputs decided (a Command's, a fallback's), without the excitation.
+    decided: Vec<f64>,
+    /// The excitation added to the inputs decided, and its value over this sample.
+    excitation: Option<Prbs>,
+    offset: Vec<f64>,
     /// x(k−1) as measured, for the gain law.
     previous_state: Option<Vec<f64>>,
     /// The newest Command's plan.
@@ -242,6 +247,9 @@ impl EdgePolicy {
             preview: preview.then_some(info.config.np),
             inputs,
             u: vec![0.0; inputs],
+            decided: vec![0.0; inputs],
+            excitation: None,
+            offset: vec![0.0; inputs],
             previous_state: None,
             plan: PlanBuffer::default(),
             awaiting: None,
@@ -256,12 +264,20 @@ impl EdgePolicy {
         })
     }
 
+    /// Adds `excitation` to every force from now on (an identification experiment):
+    /// the force in effect is the one decided plus the excitation of the sample, and
+    /// each Measurement reports that sum in `u_applied`.
+    pub fn with_excitation(mut self, excitation: Option<Excitation>) -> Self {
+        self.excitation = excitation.map(|excitation| Prbs::new(excitation, self.inputs));
+        self
+    }
+
     /// The policy.
     pub fn policy(&self) -> Policy {
         self.policy
     }
 
-    /// The inputs in effect (the force on the cart).
+    /// The inputs in effect (the force on the cart), the excitation included.
     pub fn force(&self) -> &[f64] {
         &self.u
     }
@@ -290,6 +306,7 @@ impl EdgePolicy {
         self.sample = k;
         // The inputs held over the last period, before any fallback replaces them now.
         let held = self.u.clone();
+        let excited = self.excite(k);
         let estimate;
         let state = match &mut self.estimator {
             Some(estimator) => {
@@ -344,6 +361,9 @@ impl EdgePolicy {
                 self.last_target.map_or(lead_target, |last| lead_target.max(last + 1))
             }
         };
+        if excited && force.is_none() {
+            force = Some(self.u.clone());
+        }
         let (state_sent, u_applied, lead) = match self.policy {
             Policy::Compensated => {
                 let (predicted, u_before) = self.predict(k, target, state);
@@ -395,6 +415,7 @@ impl EdgePolicy {
     pub fn on_lost_sample(&mut self, k: u64, schedule: &ReferenceSchedule) -> &[f64] {
         self.sample = k;
         self.awaiting = None;
+        self.excite(k);
         if self.policy == Policy::HoldLast {
             self.source = Source::Held;
             return &self.u;
@@ -496,7 +517,7 @@ impl EdgePolicy {
         let state = self.estimator.as_ref().map_or(state, Estimator::state);
         let (u, source) = self.fallback(sample, state, r);
         self.apply(&u, source);
-        Some(u)
+        Some(self.u.clone())
     }
 
     /// Stage 1, the plan; stage 2, the gain law on x(k), x(k−1).
@@ -514,15 +535,34 @@ impl EdgePolicy {
     fn apply_command(&mut self, sample: u64, command: Command) -> Vec<f64> {
         self.plan.refill(sample, &command.u_plan, self.inputs);
         self.apply(&command.u, Source::Controller(command.status));
-        let u = command.u.clone();
         self.applied = Some(command);
-        u
+        self.u.clone()
     }
 
+    /// Decides the inputs `u`; the excitation of the sample is added to them.
     fn apply(&mut self, u: &[f64], source: Source) {
+        self.decided.clear();
+        self.decided.extend_from_slice(u);
         self.u.clear();
-        self.u.extend_from_slice(u);
+        self.u.extend(
+            self.decided
+                .iter()
+                .zip(&self.offset)
+                .map(|(decided, offset)| decided + offset),
+        );
         self.source = source;
+    }
+
+    /// Sample `k` starts: the inputs in effect take its excitation. Whether there is one.
+    fn excite(&mut self, k: u64) -> bool {
+        let Some(excitation) = &mut self.excitation else {
+            return false;
+        };
+        self.offset.copy_from_slice(excitation.at(k));
+        for ((u, decided), offset) in self.u.iter_mut().zip(&self.decided).zip(&self.offset) {
+            *u = decided + offset;
+        }
+        true
     }
 
     /// x̂(target) from x(k) through the inputs expected over samples k..target−1, and
@@ -530,6 +570,8 @@ impl EdgePolicy {
     fn predict(&mut self, k: u64, target: u64, state: &[f64]) -> (Vec<f64>, Vec<f64>) {
         self.predicted.copy_from_slice(state);
         let mut u = self.u.clone();
+        let mut decided = self.decided.clone();
+        let mut excitation = self.excitation.clone();
         for sample in k..target {
             if sample > k {
                 let expected = self
@@ -539,8 +581,12 @@ impl EdgePolicy {
                     .map(|command| command.u.as_slice())
                     .or_else(|| self.plan.at(sample));
                 if let Some(expected) = expected {
-                    u = expected.to_vec();
+                    decided = expected.to_vec();
                 }
+                u = match &mut excitation {
+                    Some(excitation) => excitation.excite(sample, &decided),
+                    None => decided.clone(),
+                };
             }
             self.model.advance(&mut self.predicted, &u, self.ts, self.substeps);
         }
@@ -646,6 +692,35 @@ mod tests {
         let action = edge.on_sample(5, 0.5, &state, &schedule);
         assert_eq!(action.measurement.seq, 6);
         assert_eq!(action.measurement.u_applied, Some(expected));
+    }
+
+    #[test]
+    fn an_excitation_rides_on_every_force_and_is_reported_as_applied() {
+        let (state, schedule) = at_rest();
+        let excitation = Excitation::Prbs { amplitude: 2.0 };
+        let mut prbs = Prbs::new(excitation, 1);
+        let mut edge = policy(Policy::TwoStage).with_excitation(Some(excitation));
+        // The excitation of sample 0 acts at once, on the 0 N held.
+        let action = edge.on_sample(0, 0.0, &state, &schedule);
+        let e0 = prbs.at(0)[0];
+        assert_eq!(action.force, Some(vec![e0]));
+        assert_eq!(
+            edge.on_command(0.01, &command(1, 3.0, &[3.0, 4.0])),
+            Some(vec![3.0 + e0])
+        );
+        assert_eq!(edge.force(), [3.0 + e0]);
+        // Sample 1: the Command's force is held, with sample 1's excitation on it, and the
+        // Measurement reports what acted over sample 0.
+        let action = edge.on_sample(1, 0.1, &state, &schedule);
+        let e1 = prbs.at(1)[0];
+        assert_eq!(action.measurement.u_applied, Some(vec![3.0 + e0]));
+        assert_eq!(action.force, Some(vec![3.0 + e1]));
+        // A fallback is excited too.
+        let fallback = edge.on_deadline(0.16, &state, &schedule).expect("a fallback");
+        assert_eq!(fallback, [4.0 + e1]);
+        let e2 = prbs.at(2)[0];
+        let lost = edge.on_lost_sample(2, &schedule)[0];
+        assert_eq!(lost, edge.decided[0] + e2);
     }
 
     #[test]

@@ -18,6 +18,7 @@
 //! - [`simulation`]: the plant integrated by RK4 for offline closed-loop runs and the
 //!   edge, the reference schedule of a run, the fall angle, and a quantised, noisy
 //!   sensor with its seeded noise.
+//! - [`excitation`]: the pseudo-random binary force of an identification experiment.
 //! - [`lead`]: delay compensation at the server: a state predicted over `lead` samples.
 //! - [`session`]: a controller behind the protocol's seq rules and `lead`, as every
 //!   transport answers a Measurement.
@@ -38,6 +39,7 @@ pub mod discretise;
 pub mod dual;
 pub mod error;
 pub mod estimator;
+pub mod excitation;
 pub mod hildreth;
 pub mod lead;
 pub mod plant;
@@ -52,6 +54,7 @@ pub use controller::{Controller, Increment, Memory, Reference, StepOutput};
 pub use dual::{DualQp, DualSolution, QpSolution};
 pub use error::{ConfigError, StepError};
 pub use estimator::Estimator;
+pub use excitation::Prbs;
 pub use hildreth::Hildreth;
 pub use qp::{QpSolver, SolveStatus};
 pub use session::{Answer, OtherDimensions, Refusal, SessionController};

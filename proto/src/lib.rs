@@ -44,7 +44,7 @@ pub use message::{
     SessionListEntry, SessionStats, SessionStatus, SolveStatus,
 };
 pub use recording::{ConfigChange, ConfigEvent, LivePoint, LiveUpdate, PlantSample};
-pub use scenario::{Disturbance, MeasurementModel, Scenario, SetPointChange};
+pub use scenario::{Disturbance, Excitation, MeasurementModel, Scenario, SetPointChange};
 
 /// Version of the message schema. Bumped on any incompatible change.
 pub const SCHEMA_VERSION: u32 = 1;

@@ -15,6 +15,9 @@
 //!  "disturbance": {"force": 1.0, "from": 3.0},
 //!  "measurement": {"measured": [0, 2], "quantise": [2e-5, 0.0015], "noise": [1e-4, 1e-3], "seed": 7}}
 //! ```
+//!
+//! and a pseudo-random binary force on top of the controller's (`"excite": "prbs:2"`),
+//! so that a closed-loop recording identifies the plant (`zmpc-agent identify`).
 
 use serde::{Deserialize, Serialize};
 
@@ -57,6 +60,63 @@ pub struct Scenario {
     /// What the edge reads of the plant. Default: the full state, exactly.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub measurement: Option<MeasurementModel>,
+    /// An excitation added to the controller's force at the edge, and reported in
+    /// `u_applied` with it. Default: none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub excite: Option<Excitation>,
+}
+
+/// `prbs:AMPLITUDE`: a pseudo-random binary sequence of ±AMPLITUDE (N on the cart; for
+/// a `state_space` plant, on each input) added to the controller's inputs, a new value
+/// each sample. The sequence is the same in every run.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(try_from = "String", into = "String")]
+pub enum Excitation {
+    /// ±amplitude, switching at random sample instants.
+    Prbs {
+        /// The amplitude, finite and positive.
+        amplitude: f64,
+    },
+}
+
+/// Why an excitation does not parse.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("an excitation is `prbs:AMPLITUDE` with a finite, positive amplitude, got {0:?}")]
+pub struct BadExcitation(String);
+
+impl std::str::FromStr for Excitation {
+    type Err = BadExcitation;
+
+    fn from_str(text: &str) -> Result<Self, Self::Err> {
+        let amplitude = text
+            .strip_prefix("prbs:")
+            .and_then(|amplitude| amplitude.trim().parse::<f64>().ok())
+            .filter(|amplitude| amplitude.is_finite() && *amplitude > 0.0)
+            .ok_or_else(|| BadExcitation(text.chars().take(64).collect()))?;
+        Ok(Excitation::Prbs { amplitude })
+    }
+}
+
+impl TryFrom<String> for Excitation {
+    type Error = BadExcitation;
+
+    fn try_from(text: String) -> Result<Self, Self::Error> {
+        text.parse()
+    }
+}
+
+impl From<Excitation> for String {
+    fn from(excitation: Excitation) -> Self {
+        excitation.to_string()
+    }
+}
+
+impl std::fmt::Display for Excitation {
+    fn fmt(&self, formatter: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Excitation::Prbs { amplitude } => write!(formatter, "prbs:{amplitude}"),
+        }
+    }
 }
 
 /// `{"force": 1.0, "from": 3.0}`: a constant force added to the plant's inputs from
@@ -164,6 +224,7 @@ impl Default for Scenario {
             plant: None,
             disturbance: None,
             measurement: None,
+            excite: None,
         }
     }
 }
@@ -207,6 +268,22 @@ mod tests {
         let encoded = serde_json::to_vec(&scenario).expect("encodes");
         let again: Scenario = decode_json(&encoded, usize::MAX).expect("decodes again");
         assert_eq!(again, scenario);
+    }
+
+    #[test]
+    fn an_excitation_is_prbs_with_a_positive_amplitude() {
+        let scenario: Scenario = decode_json(br#"{"excite": "prbs:2.5"}"#, usize::MAX).expect("decodes");
+        assert_eq!(scenario.excite, Some(Excitation::Prbs { amplitude: 2.5 }));
+        assert_eq!(
+            serde_json::to_string(&scenario.excite).expect("encodes"),
+            r#""prbs:2.5""#
+        );
+        for bad in ["prbs:0", "prbs:-1", "prbs:nan", "prbs:", "sine:2", "2"] {
+            assert!(bad.parse::<Excitation>().is_err(), "{bad}");
+            let text = format!(r#"{{"excite": "{bad}"}}"#);
+            let error = decode_json::<Scenario>(text.as_bytes(), usize::MAX).expect_err(bad);
+            assert!(error.to_string().contains("prbs:AMPLITUDE"), "{error}");
+        }
     }
 
     #[test]
