@@ -360,7 +360,8 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
         Some(deadline.as_secs_f64()),
         scenario.preview,
         scenario.substeps,
-    )?;
+    )?
+    .with_excitation(scenario.excite);
     // A query may be answered up to the largest lead later than it was sent.
     let query_timeout = match options.policy {
         Policy::TwoStage => deadline,

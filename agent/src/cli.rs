@@ -32,6 +32,39 @@ pub enum AgentCommand {
     /// Re-runs a recording's Measurements through an offline controller, with the
     /// recorded config or a new one, and reports where the forces differ.
     Replay(ReplayArgs),
+    /// Identifies a recording's plant (the cart's physical parameters, or a discrete
+    /// linear model) and its sensors' noise, and writes the session config with them.
+    Identify(IdentifyArgs),
+}
+
+/// Arguments of `zmpc-agent identify`.
+#[derive(Debug, clap::Args)]
+pub struct IdentifyArgs {
+    /// The recording: from `GET /api/v1/sessions/{id}/recording`, `run --record` or
+    /// `simulate --record`.
+    #[arg(value_name = "RECORDING.mcap")]
+    pub file: PathBuf,
+    /// The model: the cart's parameters of eq. (5)–(6), or a discrete (A, B) of the
+    /// recording's order. Default: the recorded plant's kind.
+    #[arg(long, value_enum)]
+    pub plant: Option<crate::identify::PlantKind>,
+    /// The cart's parameters held at the recorded config's values.
+    #[arg(long, value_delimiter = ',', default_value = "gravity,length")]
+    pub fix: Vec<String>,
+    /// Where to write the recorded session config with the identified plant and
+    /// measurement noise.
+    #[arg(long, value_name = "config.json")]
+    pub out: Option<PathBuf>,
+    /// Where to draw the measured against the simulated trajectories. Default: beside
+    /// --out, with the extension .svg.
+    #[arg(long, value_name = "FILE.svg")]
+    pub plot: Option<PathBuf>,
+    /// Samples per shooting window. Default: one second's worth.
+    #[arg(long)]
+    pub window: Option<usize>,
+    /// RK4 steps per sample of the cart's model.
+    #[arg(long, default_value_t = 10)]
+    pub substeps: usize,
 }
 
 /// Arguments of `zmpc-agent replay`.
@@ -139,6 +172,11 @@ pub struct RunArgs {
     /// and the plant's true state when it is simulated (docs/recording.md).
     #[arg(long, value_name = "FILE.mcap")]
     pub record: Option<PathBuf>,
+    /// A pseudo-random binary force of ±AMPLITUDE N added to the controller's
+    /// (`prbs:AMPLITUDE`) and reported in `u_applied`, so that a recording identifies
+    /// the plant; replaces the scenario's `excite`.
+    #[arg(long, value_name = "prbs:AMPLITUDE")]
+    pub excite: Option<zmpc_proto::Excitation>,
 }
 
 impl RunArgs {
@@ -170,6 +208,9 @@ impl RunArgs {
                 noise: per_state(&self.noise),
                 seed: self.seed,
             });
+        }
+        if self.excite.is_some() {
+            scenario.excite = self.excite;
         }
         let config = self.config.as_deref().map(read_config).transpose()?;
         let plant = match self.plant.as_str() {
@@ -247,6 +288,15 @@ pub struct SimulateArgs {
     /// A directory to write SVG figures into (position, angle, force, cost).
     #[arg(long)]
     pub plot: Option<PathBuf>,
+    /// A pseudo-random binary force of ±AMPLITUDE N added to the controller's
+    /// (`prbs:AMPLITUDE`), so that the run identifies the plant; replaces the
+    /// scenario's `excite`.
+    #[arg(long, value_name = "prbs:AMPLITUDE")]
+    pub excite: Option<zmpc_proto::Excitation>,
+    /// Where to record the run as MCAP, as `run --record` does, stamped with the
+    /// simulated time.
+    #[arg(long, value_name = "FILE.mcap")]
+    pub record: Option<PathBuf>,
 }
 
 /// Logs to stderr, filtered by `RUST_LOG` (default `warn`: the fallbacks, dropped
@@ -265,6 +315,7 @@ pub fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         AgentCommand::Simulate(args) => run_simulate(&args),
         AgentCommand::Replay(args) => run_replay(&args),
+        AgentCommand::Identify(args) => run_identify(&args),
         AgentCommand::Run(args) => {
             init_logging();
             let options = args.options()?;
@@ -305,6 +356,40 @@ pub fn run_replay(args: &ReplayArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `zmpc-agent identify`: prints the parameters and the fit, writes the config and the figure.
+pub fn run_identify(args: &IdentifyArgs) -> anyhow::Result<()> {
+    let bytes = std::fs::read(&args.file).with_context(|| format!("cannot read {}", args.file.display()))?;
+    let recording = zmpc_recording::Recording::from_mcap(&bytes).with_context(|| format!("{}", args.file.display()))?;
+    let options = crate::identify::IdentifyOptions {
+        plant: args.plant,
+        cart: zmpc_identify::CartOptions {
+            fixed: args.fix.clone(),
+            window: args.window,
+            substeps: args.substeps,
+        },
+    };
+    let identified =
+        crate::identify::identify(&recording, &options).with_context(|| format!("{}", args.file.display()))?;
+    println!("recording          {}", args.file.display());
+    println!("{}", identified.identification);
+    if let Some(out) = &args.out {
+        let mut text = serde_json::to_string_pretty(&identified.config())?;
+        text.push('\n');
+        std::fs::write(out, text).with_context(|| format!("cannot write {}", out.display()))?;
+        println!("config             {}", out.display());
+    }
+    if let Some(plot) = args
+        .plot
+        .clone()
+        .or_else(|| args.out.as_ref().map(|out| out.with_extension("svg")))
+    {
+        crate::identify::write_figure(&identified, &plot)
+            .map_err(|reason| anyhow::anyhow!("figure {}: {reason}", plot.display()))?;
+        println!("figure             {}", plot.display());
+    }
+    Ok(())
+}
+
 /// A SessionConfig JSON file.
 fn read_config(path: &Path) -> anyhow::Result<zmpc_proto::SessionConfig> {
     let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
@@ -323,14 +408,33 @@ pub fn print_outputs(written: &output::WrittenOutputs) {
 
 /// `zmpc-agent simulate`: writes the CSV and figures and prints a summary.
 pub fn run_simulate(args: &SimulateArgs) -> anyhow::Result<()> {
-    let scenario = scenario::load(&args.scenario)?;
-    let trajectory = simulate::simulate(&scenario)?;
+    let mut scenario = scenario::load(&args.scenario)?;
+    if args.excite.is_some() {
+        scenario.excite = args.excite;
+    }
+    let (trajectory, recording) = match &args.record {
+        Some(_) => {
+            let (trajectory, recording) = simulate::simulate_recorded(&scenario)?;
+            (trajectory, Some(recording))
+        }
+        None => (simulate::simulate(&scenario)?, None),
+    };
     let title = scenario_title(&args.scenario);
     let written = output::write_outputs(&trajectory, Some(&args.out), args.plot.as_deref(), &title)
         .with_context(|| format!("scenario {}", args.scenario))?;
     println!("scenario           {}", args.scenario);
     println!("{}", simulate::Summary::of(&trajectory));
     print_outputs(&written);
+    if let (Some(path), Some(recording)) = (&args.record, recording) {
+        let file = std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
+        recording
+            .write_mcap(std::io::BufWriter::new(file))
+            .with_context(|| format!("recording {}", path.display()))?
+            .into_inner()
+            .map_err(|error| anyhow::anyhow!("recording {}: {}", path.display(), error.error()))?
+            .sync_all()?;
+        println!("recording          {}", path.display());
+    }
     Ok(())
 }
 

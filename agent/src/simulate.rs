@@ -5,13 +5,19 @@
 //! cost, status and iterations. The controller answers each sample's Measurement as
 //! the server does ([`SessionController`]: the seq rules, the estimator). The plant,
 //! the scenario's `plant` when it gives one, is then advanced by one sample with
-//! `substeps` RK4 steps under u(k) plus the scenario's disturbance.
+//! `substeps` RK4 steps under u(k) plus the scenario's disturbance. With an
+//! excitation, u(k) is the controller's force plus the excitation's, and the next
+//! Measurement reports it in `u_applied`, as the edge agent does.
+//!
+//! [`simulate_recorded`] also returns the run as a [`Recording`], as the edge agent
+//! records one (`--record`), stamped with the simulated time.
 
 use zmpc_client::Source;
 use zmpc_control::{
-    ConfigError, Controller, ReferenceSchedule, Refusal, SessionController, SimulatedPlant, SolveStatus,
+    ConfigError, Controller, Prbs, ReferenceSchedule, Refusal, SessionController, SimulatedPlant, SolveStatus,
 };
-use zmpc_proto::{Measurement, Scenario};
+use zmpc_proto::{ConfigChange, ConfigEvent, Measurement, PlantSample, Scenario};
+use zmpc_recording::{RecordedStep, Recording, Stamped, unix_ns};
 
 pub use zmpc_recording::{OutputMap, state_names};
 
@@ -83,9 +89,33 @@ pub enum SimulateError {
 /// A scenario whose `measurement` reads only some states gets an estimator on its
 /// session if it has none ([`scenario::with_estimator`]).
 pub fn simulate(scenario: &Scenario) -> Result<Trajectory, SimulateError> {
+    run(scenario, None)
+}
+
+/// Runs `scenario` as [`simulate`] does, and returns the run's recording too: its
+/// configuration, each Measurement and Command, and the plant's true state, stamped
+/// with the simulated time from now on.
+pub fn simulate_recorded(scenario: &Scenario) -> Result<(Trajectory, Recording), SimulateError> {
+    let mut recording = Recording::default();
+    let trajectory = run(scenario, Some(&mut recording))?;
+    Ok((trajectory, recording))
+}
+
+fn run(scenario: &Scenario, mut recording: Option<&mut Recording>) -> Result<Trajectory, SimulateError> {
     let scenario = &scenario::with_estimator(scenario.clone());
     scenario::validate(scenario)?;
     let config = &scenario.session;
+    let started_ns = unix_ns();
+    let sample_ns = |k: usize| started_ns + (k as f64 * config.ts * 1e9) as u64;
+    if let Some(recording) = recording.as_deref_mut() {
+        recording.configs.push(Stamped {
+            at_ns: started_ns,
+            message: ConfigEvent {
+                change: ConfigChange::Configure,
+                config: config.clone(),
+            },
+        });
+    }
     let mut session = SessionController::new(Controller::new(config)?)?;
     let plant = SimulatedPlant::new(scenario.plant.as_ref().unwrap_or(&config.plant))?;
     let sensor = scenario::sensor(scenario, plant.n_states())?;
@@ -93,20 +123,51 @@ pub fn simulate(scenario: &Scenario) -> Result<Trajectory, SimulateError> {
     let p = session.controller().n_outputs();
     let schedule = ReferenceSchedule::new(&scenario.reference, config.ts, p);
     let mut state = scenario.x0.clone().unwrap_or_else(|| vec![0.0; plant.n_states()]);
+    let mut excitation = scenario.excite.map(|excite| Prbs::new(excite, plant.n_inputs()));
     let mut samples = Vec::with_capacity(scenario.steps);
+    // The inputs applied over the last sample, when they are not the controller's.
+    let mut u_applied = None;
     for k in 0..scenario.steps {
         let t = k as f64 * config.ts;
         let r = schedule.value_at(t).to_vec();
         let reference = schedule.wire_reference(k as u64, config.ts, scenario.preview.then_some(config.np));
-        let measurement = match &sensor {
+        let mut measurement = match &sensor {
             Some(sensor) => Measurement::of_measured(k as u64, sensor.read(&state, k as u64), reference),
             None => Measurement::new(k as u64, state.clone(), reference),
         };
+        measurement.u_applied = u_applied.take();
         let command = session
             .answer(&measurement)
             .map_err(|source| SimulateError::Step { k, source })?
             .command;
-        let applied = scenario::disturbed(scenario, &command.u, t);
+        let u = match &mut excitation {
+            Some(excitation) => {
+                let excited = excitation.excite(k as u64, &command.u);
+                u_applied = Some(excited.clone());
+                excited
+            }
+            None => command.u.clone(),
+        };
+        let applied = scenario::disturbed(scenario, &u, t);
+        if let Some(recording) = recording.as_deref_mut() {
+            let at_ns = sample_ns(k);
+            recording.plant.push(Stamped {
+                at_ns,
+                message: PlantSample {
+                    seq: k as u64,
+                    t,
+                    state: state.clone(),
+                    u: u.clone(),
+                    source: command.status.to_string(),
+                },
+            });
+            recording.steps.push(RecordedStep {
+                measurement,
+                received_ns: at_ns,
+                command: Some(command.clone()),
+                sent_ns: at_ns,
+            });
+        }
         samples.push(Sample {
             k,
             t,
@@ -119,7 +180,7 @@ pub fn simulate(scenario: &Scenario) -> Result<Trajectory, SimulateError> {
             source: Source::Controller(command.status),
             iterations: command.iterations as usize,
             violation: command.violation,
-            u: command.u,
+            u,
         });
         plant.advance(&mut state, &applied, config.ts, scenario.substeps);
     }
