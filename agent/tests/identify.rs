@@ -4,47 +4,27 @@
 
 use zmpc_agent::{IdentifyOptions, PlantKind, Summary, identify, replay, scenario, simulate, simulate_recorded};
 use zmpc_identify::{CartOptions, IdentifyError};
-use zmpc_proto::{CartPendulumParams, Excitation, Plant, Scenario, SessionConfig, decode_json};
+use zmpc_proto::{CartPendulumParams, Plant, Scenario, SessionConfig, decode_json};
 use zmpc_recording::Recording;
 
-/// Table I with the cart friction and the pendulum mass 30 % higher; the inertia
-/// about the pivot follows the mass (I = Is + m·l², Is as in Table I).
+/// The lab cart of `agent/scenarios/lab-cart-identify.json`: Table I with the cart
+/// friction and the pendulum mass 30 % higher (the inertia about the pivot following
+/// the mass, I = Is + m·l²), run closed loop on the datasheet's session with a ±2 N
+/// PRBS, its x and θ read by quantised, noisy encoders.
+fn lab_scenario() -> Scenario {
+    scenario::load(concat!(env!("CARGO_MANIFEST_DIR"), "/scenarios/lab-cart-identify.json")).expect("scenario")
+}
+
 fn true_cart() -> CartPendulumParams {
-    let datasheet = CartPendulumParams::default();
-    let own_inertia = datasheet.inertia - datasheet.pendulum_mass * datasheet.length.powi(2);
-    let pendulum_mass = 1.3 * datasheet.pendulum_mass;
-    CartPendulumParams {
-        cart_friction: 1.3 * datasheet.cart_friction,
-        pendulum_mass,
-        inertia: own_inertia + pendulum_mass * datasheet.length.powi(2),
-        ..datasheet
+    match lab_scenario().plant {
+        Some(Plant::CartPendulum(params)) => params,
+        other => panic!("{other:?}"),
     }
 }
 
 /// The sensors: quantisation steps and noise standard deviations of x and θ.
 const QUANTISE: [f64; 2] = [2e-5, 0.0015];
 const NOISE: [f64; 2] = [2e-4, 2e-3];
-
-/// The datasheet's session, estimating from x and θ with the default measurement noise.
-fn datasheet_session() -> SessionConfig {
-    decode_json(
-        br#"{"rw": 0.003, "estimator": {"kind": "kalman", "measured": [0, 2]}}"#,
-        usize::MAX,
-    )
-    .expect("config")
-}
-
-fn lab_scenario(session: SessionConfig, steps: usize, excite: Option<Excitation>) -> Scenario {
-    let text = format!(
-        r#"{{"steps": {steps}, "reference": [[0, 0], [5, 0.3], [20, -0.2], [35, 0], [50, 0.25], [80, 0]],
-            "measurement": {{"measured": [0, 2], "quantise": {QUANTISE:?}, "noise": {NOISE:?}, "seed": 11}}}}"#
-    );
-    let mut scenario: Scenario = decode_json(text.as_bytes(), usize::MAX).expect("scenario");
-    scenario.session = session;
-    scenario.plant = Some(Plant::CartPendulum(true_cart()));
-    scenario.excite = excite;
-    scenario
-}
 
 fn recording_of(scenario: &Scenario) -> Recording {
     let (_, recording) = simulate_recorded(scenario).expect("runs");
@@ -66,17 +46,28 @@ fn cart_options(fixed: &[&str]) -> IdentifyOptions {
 
 #[test]
 fn an_excited_closed_loop_recording_identifies_the_cart_and_its_sensors() {
-    let recording = recording_of(&lab_scenario(
-        datasheet_session(),
-        1200,
-        Some(Excitation::Prbs { amplitude: 2.0 }),
-    ));
+    let scenario = lab_scenario();
+    let datasheet = scenario.session.clone();
+    assert_eq!(
+        scenario.measurement.as_ref().and_then(|m| m.quantise.clone()),
+        Some(QUANTISE.to_vec())
+    );
+    assert_eq!(
+        scenario.measurement.as_ref().and_then(|m| m.noise.clone()),
+        Some(NOISE.to_vec())
+    );
+    let truth = true_cart();
+    let table_i = CartPendulumParams::default();
+    assert!((truth.cart_friction / table_i.cart_friction - 1.3).abs() < 1e-12);
+    assert!((truth.pendulum_mass / table_i.pendulum_mass - 1.3).abs() < 1e-12);
+    let own_inertia = |params: &CartPendulumParams| params.inertia - params.pendulum_mass * params.length.powi(2);
+    assert!((own_inertia(&truth) - own_inertia(&table_i)).abs() < 1e-9);
+    let recording = recording_of(&scenario);
     // The pendulum's own friction hardly shows in 2 min of data; the datasheet's is
     // right here, and held.
     let identified =
         identify(&recording, &cart_options(&["gravity", "length", "pendulum_friction"])).expect("identifies");
     eprintln!("{}", identified.identification);
-    let truth = true_cart();
     let true_values = [
         ("cart_mass", truth.cart_mass),
         ("pendulum_mass", truth.pendulum_mass),
@@ -136,10 +127,15 @@ fn an_excited_closed_loop_recording_identifies_the_cart_and_its_sensors() {
     assert_eq!(replayed.compared(), recording.steps.len());
     // ... and holds the true cart closer to its set-points than the datasheet's.
     let tracking = |session: SessionConfig| {
-        let run = simulate(&lab_scenario(session, 1200, None)).expect("runs");
+        let run = simulate(&Scenario {
+            session,
+            excite: None,
+            ..scenario.clone()
+        })
+        .expect("runs");
         Summary::of(&run).tracking_rms
     };
-    let (datasheet, identified_rms) = (tracking(datasheet_session()), tracking(config));
+    let (datasheet, identified_rms) = (tracking(datasheet), tracking(config));
     eprintln!("tracking rms: datasheet {datasheet} m, identified {identified_rms} m");
     assert!(
         identified_rms < datasheet,
@@ -149,7 +145,9 @@ fn an_excited_closed_loop_recording_identifies_the_cart_and_its_sensors() {
 
 #[test]
 fn a_run_that_never_leaves_the_upright_is_refused_by_name() {
-    let mut scenario = lab_scenario(datasheet_session(), 400, None);
+    let mut scenario = lab_scenario();
+    scenario.steps = 400;
+    scenario.excite = None;
     scenario.reference = vec![zmpc_proto::SetPointChange::scalar(0.0, 0.0)];
     scenario.measurement = None;
     let recording = recording_of(&scenario);
@@ -167,11 +165,9 @@ fn a_run_that_never_leaves_the_upright_is_refused_by_name() {
 
 #[test]
 fn what_cannot_be_identified_says_why() {
-    let recording = recording_of(&lab_scenario(
-        datasheet_session(),
-        200,
-        Some(Excitation::Prbs { amplitude: 2.0 }),
-    ));
+    let mut scenario = lab_scenario();
+    scenario.steps = 200;
+    let recording = recording_of(&scenario);
     // M, m and l only appear as M + m and m·l.
     let error = identify(&recording, &cart_options(&["gravity"])).expect_err("refused");
     assert!(matches!(error, IdentifyError::Structural(_)), "{error}");

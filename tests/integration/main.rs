@@ -13,6 +13,7 @@ mod crash_restart;
 mod estimation;
 mod fallback;
 mod grafana;
+mod identify;
 mod limits;
 mod load;
 mod model_vs_proxy;
