@@ -20,6 +20,14 @@
 //!
 //! The estimate error evolves as (I − L·C_e)·A_e, whose spectral radius is below 1
 //! exactly when (A_e, C_e) is detectable; a configuration that is not is refused.
+//!
+//! The innovation ν = z − C_e·ξ⁻ of a correct model with the right noises is white
+//! with covariance S = C_e·P·C_eᵀ + R, so each measured value's normalised innovation
+//! squared ν_i²/S_ii averages 1. [`Estimator::nis`] is that average over the last
+//! [`NIS_WINDOW`] corrected samples: far above 1, the model or `measurement_noise` is
+//! wrong (the noise larger than said); far below, the noise smaller than said
+//! ([`NisVerdict`]). A noise said too small shows only as far as it dominates the
+//! innovation: NIS ≈ 1 + R_true/(C·P·Cᵀ) as R → 0.
 //! Allocates nothing per sample: [`Estimator::resume`] (or [`Estimator::initialise`]),
 //! [`Estimator::predict`] and [`Estimator::correct`] work on a candidate that
 //! [`Estimator::commit`] makes the estimate, so that a refused step changes nothing.
@@ -61,6 +69,37 @@ pub fn default_process_noise(plant: &Plant, state: usize) -> f64 {
 /// The default variance per sample of the disturbance's random walk, per input.
 pub const DEFAULT_DISTURBANCE_NOISE: f64 = 0.01;
 
+/// Samples over which [`Estimator::nis`] averages.
+pub const NIS_WINDOW: usize = 100;
+
+/// Where a window's mean NIS says the filter is wrong: beyond a factor 3 of its
+/// expected 1. A right filter's mean over [`NIS_WINDOW`] white samples is 1 ± 0.14
+/// (one standard deviation of χ²₁/100), so it stays inside.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NisVerdict {
+    /// Above 3: the innovations are larger than the filter expects (the measurement
+    /// noise larger than `measurement_noise` says, or the model wrong).
+    High,
+    /// Below 1/3: the measurement noise smaller than `measurement_noise` says.
+    Low,
+}
+
+impl NisVerdict {
+    /// The factor from 1 beyond which a mean NIS is flagged.
+    pub const FACTOR: f64 = 3.0;
+
+    /// The verdict on a window's mean NIS; `None` inside the band.
+    pub fn of(mean: f64) -> Option<Self> {
+        if mean > Self::FACTOR {
+            Some(NisVerdict::High)
+        } else if mean < 1.0 / Self::FACTOR {
+            Some(NisVerdict::Low)
+        } else {
+            None
+        }
+    }
+}
+
 /// A steady-state Kalman filter for one session.
 #[derive(Debug, Clone)]
 pub struct Estimator {
@@ -88,6 +127,18 @@ pub struct Estimator {
     candidate: Vec<f64>,
     /// A buffer for one prediction.
     scratch: Vec<f64>,
+    /// S_ii, the innovation variance of each measured value.
+    innovation_variance: Vec<f64>,
+    /// The candidate's ν_i²/S_ii, and the predictions it was corrected from: S holds
+    /// for one.
+    nis_candidate: Vec<f64>,
+    nis_predictions: usize,
+    /// The last [`NIS_WINDOW`] samples' ν_i²/S_ii (a ring, by sample), their sums,
+    /// how many it holds and where the next goes.
+    nis_ring: Vec<f64>,
+    nis_sums: Vec<f64>,
+    nis_count: usize,
+    nis_next: usize,
 }
 
 impl Estimator {
@@ -183,13 +234,22 @@ impl Estimator {
         };
         let covariance = filter_dare(&A_e, &C_e, &Q_w, &R).ok_or_else(undetectable)?;
         let innovation = &C_e * &covariance * C_e.transpose() + &R;
+        let innovation_variance: Vec<f64> = innovation.diagonal().iter().copied().collect();
         let gain = &covariance * C_e.transpose() * innovation.try_inverse().ok_or_else(undetectable)?;
         let error_dynamics = (DMatrix::identity(size, size) - &gain * &C_e) * &A_e;
         match spectral_radius(&error_dynamics) {
             Some(radius) if radius < 1.0 - 1e-9 && gain.iter().all(|value| value.is_finite()) => {}
             _ => return Err(undetectable()),
         }
+        let p = measured.len();
         Ok(Self {
+            innovation_variance,
+            nis_candidate: vec![0.0; p],
+            nis_predictions: 0,
+            nis_ring: vec![0.0; NIS_WINDOW * p],
+            nis_sums: vec![0.0; p],
+            nis_count: 0,
+            nis_next: 0,
             n,
             m,
             am_rows: am.transpose().as_slice().to_vec(),
@@ -244,7 +304,7 @@ impl Estimator {
     pub fn footprint_bytes(&self) -> usize {
         let size = self.n + self.m;
         let p = self.measured.len();
-        let words = self.n * self.n + self.n * self.m + 2 * size * p + size * size + 3 * size;
+        let words = self.n * self.n + self.n * self.m + 2 * size * p + size * size + 3 * size + (NIS_WINDOW + 3) * p;
         words * std::mem::size_of::<f64>() + p * std::mem::size_of::<usize>()
     }
 
@@ -269,6 +329,7 @@ impl Estimator {
     /// Starts a candidate at the measured states `measured`, the others and the
     /// disturbance 0: the first measurement, or one after too long a gap.
     pub fn initialise(&mut self, measured: &[f64]) {
+        self.nis_predictions = 0;
         self.candidate.fill(0.0);
         for (&index, &value) in self.measured.iter().zip(measured) {
             self.candidate[index] = value;
@@ -278,6 +339,7 @@ impl Estimator {
     /// Starts a candidate at the committed estimate; `false`, starting nothing, if
     /// there is none.
     pub fn resume(&mut self) -> bool {
+        self.nis_predictions = 0;
         self.candidate.copy_from_slice(&self.estimate);
         self.has_estimate
     }
@@ -298,6 +360,7 @@ impl Estimator {
             self.scratch[i] = free + forced;
         }
         self.candidate[..n].copy_from_slice(&self.scratch[..n]);
+        self.nis_predictions += 1;
     }
 
     /// Corrects the candidate with the measured values z:
@@ -305,7 +368,9 @@ impl Estimator {
     pub fn correct(&mut self, measured: &[f64]) -> &[f64] {
         let p = self.measured.len();
         for (slot, (&index, &value)) in self.measured.iter().zip(measured).enumerate() {
-            self.scratch[slot] = value - self.candidate[index];
+            let innovation = value - self.candidate[index];
+            self.scratch[slot] = innovation;
+            self.nis_candidate[slot] = innovation * innovation / self.innovation_variance[slot];
         }
         for (row, estimate) in self.candidate.iter_mut().enumerate() {
             let gain_row = &self.gain_rows[row * p..(row + 1) * p];
@@ -323,6 +388,34 @@ impl Estimator {
     pub fn commit(&mut self) {
         self.estimate.copy_from_slice(&self.candidate);
         self.has_estimate = true;
+        if std::mem::take(&mut self.nis_predictions) == 1 {
+            self.record_nis();
+        }
+    }
+
+    /// Adds the committed sample's ν_i²/S_ii to the window.
+    fn record_nis(&mut self) {
+        let p = self.measured.len();
+        let slot = &mut self.nis_ring[self.nis_next * p..(self.nis_next + 1) * p];
+        for ((old, sum), new) in slot.iter_mut().zip(&mut self.nis_sums).zip(&self.nis_candidate) {
+            *sum += new - *old;
+            *old = *new;
+        }
+        self.nis_count = (self.nis_count + 1).min(NIS_WINDOW);
+        self.nis_next = (self.nis_next + 1) % NIS_WINDOW;
+        // Each lap, the sums again from the ring, so that rounding cannot build up.
+        if self.nis_next == 0 {
+            for (i, sum) in self.nis_sums.iter_mut().enumerate() {
+                *sum = self.nis_ring.iter().skip(i).step_by(p).sum();
+            }
+        }
+    }
+
+    /// Each measured value's mean ν_i²/S_ii over the last samples corrected from one
+    /// prediction (at most [`NIS_WINDOW`]), and how many they are; expected 1.
+    pub fn nis(&self) -> (Vec<f64>, usize) {
+        let count = self.nis_count.max(1) as f64;
+        (self.nis_sums.iter().map(|sum| sum / count).collect(), self.nis_count)
     }
 }
 
@@ -374,6 +467,70 @@ mod tests {
             disturbance_noise: None,
         };
         Estimator::new(am, bm, &SessionConfig::default().plant, &config)
+    }
+
+    /// The mean NIS of each measured value over a run of the filter's own model (a
+    /// stable one, whose states stay where rounding cannot hide the innovation), its
+    /// noises as the filter assumes them, the sensors' above the process's: ≈ 1; with
+    /// the measurement noise said 100× too small or too large, outside the band on
+    /// every state.
+    #[test]
+    fn the_nis_is_one_with_the_right_noises_and_far_off_with_wrong_ones() {
+        let session: SessionConfig = zmpc_proto::decode_json(
+            br#"{"plant": {"state_space": {"a": [[0, 1], [-2, -0.5]], "b": [[0], [1]], "c": [[1, 0]]}}}"#,
+            usize::MAX,
+        )
+        .expect("config");
+        let controller = crate::Controller::new(&session).expect("valid");
+        let (am, bm) = controller.discrete_model();
+        let sigma = [1e-2, 2e-2];
+        let run = |said: f64| {
+            let config = EstimatorConfig {
+                kind: EstimatorKind::Kalman,
+                measured: vec![0, 1],
+                process_noise: None,
+                measurement_noise: Some(sigma.iter().map(|s| said * s * s).collect()),
+                disturbance_noise: Some(vec![1e-12]),
+            };
+            let mut estimator = Estimator::new(am, bm, &session.plant, &config).expect("detectable");
+            let noise = crate::Noise::new(3);
+            let process = default_process_noise(&session.plant, 0).sqrt();
+            let mut x = [0.0; 2];
+            for k in 0..(3 * NIS_WINDOW as u64) {
+                let z = [
+                    x[0] + sigma[0] * noise.normal(0, k),
+                    x[1] + sigma[1] * noise.normal(1, k),
+                ];
+                if k == 0 {
+                    estimator.initialise(&z);
+                } else {
+                    assert!(estimator.resume());
+                    estimator.predict(&[0.0]);
+                }
+                estimator.correct(&z);
+                estimator.commit();
+                x = [0, 1].map(|i| am[(i, 0)] * x[0] + am[(i, 1)] * x[1] + process * noise.normal(2 + i as u64, k));
+            }
+            estimator.nis()
+        };
+        let (right, samples) = run(1.0);
+        assert_eq!(samples, NIS_WINDOW);
+        assert!(right.iter().all(|nis| (0.7..1.3).contains(nis)), "{right:?}");
+        assert!(right.iter().all(|nis| NisVerdict::of(*nis).is_none()), "{right:?}");
+        let (too_small, _) = run(0.01);
+        assert!(
+            too_small
+                .iter()
+                .all(|nis| NisVerdict::of(*nis) == Some(NisVerdict::High)),
+            "{too_small:?}"
+        );
+        let (too_large, _) = run(100.0);
+        assert!(
+            too_large
+                .iter()
+                .all(|nis| NisVerdict::of(*nis) == Some(NisVerdict::Low)),
+            "{too_large:?}"
+        );
     }
 
     /// P solves the DARE it is the solution of.

@@ -53,7 +53,7 @@ pub use analysis::Gains;
 pub use controller::{Controller, Increment, Memory, Reference, StepOutput};
 pub use dual::{DualQp, DualSolution, QpSolution};
 pub use error::{ConfigError, StepError};
-pub use estimator::Estimator;
+pub use estimator::{Estimator, NIS_WINDOW, NisVerdict};
 pub use excitation::Prbs;
 pub use hildreth::Hildreth;
 pub use qp::{QpSolver, SolveStatus};

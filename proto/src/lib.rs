@@ -40,7 +40,7 @@ pub use encode::encode_json;
 pub use keys::{Channel, KeyError, KeySpace, validate_session_id};
 pub use message::{
     ClusterServer, ClusterView, Command, ConfigAck, ConfigRecord, ErrorBody, ErrorCode, ErrorReply, Gains,
-    IntoInputValues, Measurement, ReferenceValue, SeqOrder, SessionActivity, SessionInfo, SessionList,
+    InnovationStats, IntoInputValues, Measurement, ReferenceValue, SeqOrder, SessionActivity, SessionInfo, SessionList,
     SessionListEntry, SessionStats, SessionStatus, SolveStatus,
 };
 pub use recording::{ConfigChange, ConfigEvent, LivePoint, LiveUpdate, PlantSample};

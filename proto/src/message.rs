@@ -679,6 +679,23 @@ pub struct SessionStats {
     /// What the session's steps came to, by code and status.
     #[serde(flatten)]
     pub activity: SessionActivity,
+    /// For a session with an estimator: how its Kalman filter's innovations compare
+    /// with what it expects.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub innovation: Option<InnovationStats>,
+}
+
+/// `{"samples": 100, "nis": [1.02, 0.97]}`: each measured value's mean normalised
+/// innovation squared ν²/S over the filter's last samples, in the order of
+/// `estimator.measured`. Expected 1; beyond a factor 3 either way, the session's
+/// warnings name the state (its `measurement_noise` or the model is wrong).
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct InnovationStats {
+    /// The samples averaged (at most 100; a verdict needs all 100).
+    pub samples: u32,
+    /// The mean NIS of each measured value.
+    pub nis: Vec<f64>,
 }
 
 /// A session's steps by outcome, in its statistics and in the session list.

@@ -377,6 +377,11 @@ const zmpc = (() => {
       document.getElementById("live-state").className = "bad";
       return;
     }
+    // The warnings change while the session runs (an estimator's innovations).
+    setInterval(async () => {
+      const reply = await api(base);
+      if (reply.ok) document.getElementById("warnings").textContent = (reply.body.warnings || []).join("; ");
+    }, 2000);
     const source = new EventSource(`${base}/live`);
     source.addEventListener("update", (event) => onUpdate(JSON.parse(event.data)));
     source.addEventListener("end", (event) => {

@@ -140,7 +140,11 @@ async fn healthz() -> Json<serde_json::Value> {
 async fn metrics(State(state): State<AppState>) -> impl IntoResponse {
     (
         [(header::CONTENT_TYPE, metrics::CONTENT_TYPE)],
-        state.cluster.registry().metrics().render(),
+        state
+            .cluster
+            .registry()
+            .metrics()
+            .render(state.cluster.registry().innovations()),
     )
 }
 

@@ -155,14 +155,51 @@ impl Metrics {
         self.session_memory_bytes.store(memory_bytes as u64, Ordering::Relaxed);
     }
 
-    /// The Prometheus text exposition (version 0.0.4) of every metric.
-    pub fn render(self: &Arc<Self>) -> String {
+    /// The Prometheus text exposition (version 0.0.4) of every metric, with the
+    /// estimating sessions' `innovations`.
+    pub fn render(self: &Arc<Self>, innovations: Vec<SessionInnovation>) -> String {
         let mut registry = Registry::default();
         registry.register_collector(Box::new(Arc::clone(self)));
+        registry.register_collector(Box::new(Innovations(innovations)));
         let mut out = String::with_capacity(4096);
         // Writing into a String cannot fail.
         let _ = prometheus_client::encoding::prometheus_text::encode(&mut out, &registry);
         out
+    }
+}
+
+/// One measured state's mean NIS in an estimating session, for `zmpc_estimator_nis`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SessionInnovation {
+    /// The session id.
+    pub session: String,
+    /// The measured state's name (`theta`, `x2`).
+    pub state: String,
+    /// Its mean normalised innovation squared over the filter's last samples.
+    pub nis: f64,
+}
+
+/// The `zmpc_estimator_nis` gauges of one scrape.
+#[derive(Debug)]
+struct Innovations(Vec<SessionInnovation>);
+
+impl Collector for Innovations {
+    fn encode(&self, mut encoder: DescriptorEncoder) -> Result<(), std::fmt::Error> {
+        let mut gauge = encoder.encode_descriptor(
+            "zmpc_estimator_nis",
+            "Mean normalised innovation squared of each measured state over an estimating session's last 100 samples; expected 1.",
+            None,
+            MetricType::Gauge,
+        )?;
+        for innovation in &self.0 {
+            gauge
+                .encode_family(&[
+                    ("session", innovation.session.as_str()),
+                    ("state", innovation.state.as_str()),
+                ])?
+                .encode_gauge(&innovation.nis)?;
+        }
+        Ok(())
     }
 }
 
@@ -244,7 +281,7 @@ mod tests {
         metrics.set_sessions(2, 40_000);
         metrics.set_claimed(1);
         metrics.record_received(Transport::Stream);
-        let text = metrics.render();
+        let text = metrics.render(Vec::new());
         assert!(
             text.contains("zmpc_zenoh_received_total{transport=\"stream\"} 1\n"),
             "{text}"
@@ -262,7 +299,7 @@ mod tests {
             std::time::Duration::from_micros(30),
             std::time::Duration::from_micros(12),
         );
-        let text = metrics.render();
+        let text = metrics.render(Vec::new());
         assert!(text.contains("zmpc_step_handling_seconds_bucket{le=\"2e-05\"} 0\n"));
         assert!(text.contains("zmpc_step_handling_seconds_bucket{le=\"5e-05\"} 1\n"));
         assert!(text.contains("zmpc_step_handling_seconds_sum 0.00003\n"), "{text}");

@@ -14,6 +14,7 @@ mod estimation;
 mod fallback;
 mod grafana;
 mod identify;
+mod innovation;
 mod limits;
 mod load;
 mod model_vs_proxy;

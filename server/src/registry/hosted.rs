@@ -7,8 +7,8 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 
 use hdrhistogram::Histogram;
-use zmpc_control::{Controller, SessionController};
-use zmpc_proto::{ErrorCode, SessionActivity, SessionConfig, SessionInfo, SessionStats, SolveStatus};
+use zmpc_control::{Controller, NIS_WINDOW, NisVerdict, SessionController};
+use zmpc_proto::{ErrorCode, InnovationStats, SessionActivity, SessionConfig, SessionInfo, SessionStats, SolveStatus};
 
 use crate::error::ServiceError;
 use crate::limits::StepRate;
@@ -55,6 +55,17 @@ impl Hosted {
             .lock()
             .map_err(|_| ServiceError::Internal("session lock poisoned".to_string()))
     }
+}
+
+/// One measured state's mean NIS.
+#[derive(Debug, Clone, PartialEq)]
+pub(super) struct StateInnovation {
+    /// The state index.
+    pub(super) state: usize,
+    /// Its name (`theta`, `x2`).
+    pub(super) name: String,
+    /// Its mean normalised innovation squared.
+    pub(super) nis: f64,
 }
 
 #[derive(Debug)]
@@ -144,7 +155,59 @@ impl HostedState {
             solve_ns_p50: quantile(0.5),
             solve_ns_p99: quantile(0.99),
             activity: self.activity(unix_ns()),
+            innovation: self.innovation(),
         }
+    }
+
+    /// The estimator's innovation statistics, for a session with one.
+    pub(super) fn innovation(&self) -> Option<InnovationStats> {
+        let (nis, samples) = self.controller.estimator()?.nis();
+        Some(InnovationStats {
+            samples: samples as u32,
+            nis,
+        })
+    }
+
+    /// Each measured state's mean NIS, and the samples averaged, for a session with an
+    /// estimator.
+    pub(super) fn innovation_by_state(&self) -> Option<(Vec<StateInnovation>, usize)> {
+        let estimator = self.info.config.estimator.as_ref()?;
+        let stats = self.innovation()?;
+        let names = zmpc_recording::state_names(&self.info.config.plant);
+        let states = estimator
+            .measured
+            .iter()
+            .zip(&stats.nis)
+            .map(|(&state, &nis)| StateInnovation {
+                state,
+                name: names.get(state).cloned().unwrap_or_else(|| format!("x{state}")),
+                nis,
+            })
+            .collect();
+        Some((states, stats.samples as usize))
+    }
+
+    /// The configuration's warnings, and a warning for each measured state whose mean
+    /// NIS over a whole window is beyond [`NisVerdict`]'s band.
+    pub(super) fn warnings(&self) -> Vec<String> {
+        let mut warnings = self.info.warnings.clone();
+        let Some((states, NIS_WINDOW)) = self.innovation_by_state() else {
+            return warnings;
+        };
+        for StateInnovation { state, name, nis } in states {
+            let why = match NisVerdict::of(nis) {
+                Some(NisVerdict::High) => {
+                    "the sensor is noisier than estimator.measurement_noise says, or the model is wrong"
+                }
+                Some(NisVerdict::Low) => "the sensor is less noisy than estimator.measurement_noise says",
+                None => continue,
+            };
+            warnings.push(format!(
+                "estimator: the innovations of {name} (state {state}) are {nis:.3}× what the filter expects \
+                 (mean NIS over the last {NIS_WINDOW} samples, expected 1): {why}"
+            ));
+        }
+        warnings
     }
 }
 

@@ -7,6 +7,7 @@ use zmpc_proto::{ConfigChange, Plant, SessionConfig, SessionList, SessionListEnt
 use zmpc_recording::Recording;
 
 use crate::error::ServiceError;
+use crate::metrics::SessionInnovation;
 use crate::recorder::{Snapshot, unix_ns};
 
 use super::Registry;
@@ -40,8 +41,10 @@ impl Registry {
         let state = hosted.lock()?;
         let mut stats = state.stats();
         stats.last_command = stats.last_command.map(|command| self.signed(command));
+        let mut info = state.info.clone();
+        info.warnings = state.warnings();
         Ok(SessionStatus {
-            info: state.info.clone(),
+            info,
             stats,
             owner: self.membership.owner_of(id),
         })
@@ -50,12 +53,8 @@ impl Registry {
     /// Every session with its counters, ordered by id.
     pub fn list(&self) -> SessionList {
         let now_ns = unix_ns();
-        let sessions: Vec<(String, Arc<Hosted>)> = self
-            .read()
-            .iter()
-            .map(|(id, hosted)| (id.clone(), Arc::clone(hosted)))
-            .collect();
-        let sessions = sessions
+        let sessions = self
+            .sessions()
             .into_iter()
             .filter_map(|(id, hosted)| {
                 let state = hosted.lock().ok()?;
@@ -64,13 +63,40 @@ impl Registry {
                     errors: state.errors,
                     activity: state.activity(now_ns),
                     spectral_radius: state.info.spectral_radius,
-                    warnings: state.info.warnings.clone(),
+                    warnings: state.warnings(),
                     owner: self.membership.owner_of(&id),
                     id,
                 })
             })
             .collect();
         SessionList { sessions }
+    }
+
+    /// Each measured state's mean NIS in the estimating sessions, by session id.
+    pub fn innovations(&self) -> Vec<SessionInnovation> {
+        let mut innovations = Vec::new();
+        for (session, hosted) in self.sessions() {
+            let Ok(state) = hosted.lock() else { continue };
+            let Some((states, samples)) = state.innovation_by_state() else {
+                continue;
+            };
+            if samples > 0 {
+                innovations.extend(states.into_iter().map(|state| SessionInnovation {
+                    session: session.clone(),
+                    state: state.name,
+                    nis: state.nis,
+                }));
+            }
+        }
+        innovations
+    }
+
+    /// The sessions, ordered by id, each to be locked on its own.
+    fn sessions(&self) -> Vec<(String, Arc<Hosted>)> {
+        self.read()
+            .iter()
+            .map(|(id, hosted)| (id.clone(), Arc::clone(hosted)))
+            .collect()
     }
 
     /// Forgets the controller state of `id`: the next step takes Δx = 0, u(k−1) = 0, and
