@@ -5,7 +5,7 @@
 //! (taps 15 and 14, the primitive polynomial x¹⁵ + x¹⁴ + 1): it repeats after
 //! 2¹⁵ − 1 = 32 767 samples and has as many +amplitude as −amplitude samples but one,
 //! so its mean is ≈ 0 and its spectrum is flat up to half the sampling rate. Input j
-//! takes bit j of the register, the sequence delayed by j samples.
+//! takes bit j mod 15 of the register, the sequence delayed by j mod 15 samples.
 
 use zmpc_proto::Excitation;
 
@@ -24,14 +24,14 @@ pub struct Prbs {
 }
 
 impl Prbs {
-    /// The excitation `excitation` on `inputs` inputs (at most 15).
+    /// The excitation `excitation` on `inputs` inputs.
     pub fn new(excitation: Excitation, inputs: usize) -> Self {
         let Excitation::Prbs { amplitude } = excitation;
         let mut prbs = Self {
             amplitude,
             register: SEED,
             sample: 0,
-            values: vec![0.0; inputs.min(15)],
+            values: vec![0.0; inputs],
         };
         prbs.fill();
         prbs
@@ -55,7 +55,7 @@ impl Prbs {
 
     fn fill(&mut self) {
         for (bit, value) in self.values.iter_mut().enumerate() {
-            *value = if (self.register >> bit) & 1 == 1 {
+            *value = if (self.register >> (bit % 15)) & 1 == 1 {
                 self.amplitude
             } else {
                 -self.amplitude

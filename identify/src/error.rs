@@ -53,8 +53,9 @@ pub enum IdentifyError {
     Structural(String),
     /// The recording does not excite the plant enough to tell these parameters.
     #[error(
-        "the recording does not excite the plant enough to identify {}: {reason}; record a run with `--excite prbs:AMPLITUDE` or set-point changes",
-        names.join(", ")
+        "the recording does not excite the plant enough to identify {}: {reason}; hold them at the config's values (add {} to --fix) or record a run with `--excite prbs:AMPLITUDE` or set-point changes",
+        names.join(", "),
+        names.join(",")
     )]
     NotIdentifiable {
         /// The parameters.
