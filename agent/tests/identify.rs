@@ -264,4 +264,18 @@ fn a_state_space_recording_identifies_its_discrete_model() {
         );
         assert!(fit.one_step_rms.is_some());
     }
+    // From the first state alone, (A, B) is not unique.
+    let mut partial = scenario;
+    let sensor = partial.measurement.as_mut().expect("a sensor");
+    sensor.measured = vec![0];
+    sensor.noise = Some(vec![1e-3]);
+    let options = IdentifyOptions {
+        plant: None,
+        cart: CartOptions::default(),
+    };
+    let error = identify(&recording_of(&partial), &options).expect_err("refused");
+    assert!(
+        matches!(error, IdentifyError::Structural(_)) && error.to_string().contains("not unique"),
+        "{error}"
+    );
 }

@@ -2,12 +2,12 @@
 //! order: the multiple-shooting fit of [`crate::shooting`] on the entries of A and B.
 //!
 //! The fit starts from the least-squares (A, B) of the one-sample regression
-//! x(k+1) ≈ [A B]·[x(k); u(k)] when every state is measured, else from the recorded
-//! model, discretised by zero-order hold. C is the recorded session's. The order is
-//! the recorded plant's number of states.
+//! x(k+1) ≈ [A B]·[x(k); u(k)]. C is the recorded session's, and the order the
+//! recorded plant's number of states. Every state must be measured: from fewer, any
+//! change of basis that keeps C fits as well, and (A, B) is not unique.
 
 use lm_nalgebra::DMatrix;
-use zmpc_control::{Controller, SimulatedPlant};
+use zmpc_control::SimulatedPlant;
 use zmpc_proto::{Plant, StateSpace};
 
 use crate::error::IdentifyError;
@@ -56,11 +56,8 @@ impl Model for Linear {
     }
 }
 
-/// [A B] by least squares on the one-sample regression, with every state measured.
+/// [A B] by least squares on the one-sample regression, every state measured.
 fn least_squares(experiment: &Experiment, n: usize, m: usize) -> Option<Vec<f64>> {
-    if !experiment.measures_every_state() {
-        return None;
-    }
     let pairs: Vec<(Vec<f64>, Vec<f64>)> = experiment
         .segments
         .iter()
@@ -90,19 +87,16 @@ fn least_squares(experiment: &Experiment, n: usize, m: usize) -> Option<Vec<f64>
 pub fn identify(experiment: &Experiment, window: Option<usize>) -> Result<Identification, IdentifyError> {
     let config = &experiment.config;
     let (n, m) = (config.plant.n_states(), config.plant.n_inputs());
-    let controller =
-        Controller::new(config).map_err(|error| IdentifyError::Fit(format!("the recorded config: {error}")))?;
     let linear = Linear { n, m };
-    let start = match least_squares(experiment, n, m) {
-        Some(start) => start,
-        None => {
-            let (a, b) = controller.discrete_model();
-            a.row_iter()
-                .flat_map(|row| row.iter().copied().collect::<Vec<_>>())
-                .chain(b.row_iter().flat_map(|row| row.iter().copied().collect::<Vec<_>>()))
-                .collect()
-        }
-    };
+    if !experiment.measures_every_state() {
+        return Err(IdentifyError::Structural(format!(
+            "a state_space model of {n} states is not unique from {} measured values: any change of basis \
+             that keeps C fits them as well; measure every state, or identify the cart's parameters",
+            experiment.measured.len()
+        )));
+    }
+    let start = least_squares(experiment, n, m)
+        .ok_or_else(|| IdentifyError::Fit("the one-sample least squares is singular".to_string()))?;
     let scale = vec![1.0; start.len()];
     let window = window.unwrap_or((1.0 / config.ts).round() as usize);
     let fitted = shooting::fit(experiment, &linear, &start, &scale, window, 1)?;
