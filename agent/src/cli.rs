@@ -336,8 +336,7 @@ pub fn main() -> anyhow::Result<()> {
 
 /// `zmpc-agent replay`: prints what differs and writes the comparison if asked.
 pub fn run_replay(args: &ReplayArgs) -> anyhow::Result<()> {
-    let bytes = std::fs::read(&args.file).with_context(|| format!("cannot read {}", args.file.display()))?;
-    let recording = zmpc_recording::Recording::from_mcap(&bytes).with_context(|| format!("{}", args.file.display()))?;
+    let recording = read_recording(&args.file)?;
     let config = args.config.as_deref().map(read_config).transpose()?;
     let report = crate::replay::replay(&recording, config.as_ref(), args.tolerance)?;
     println!("recording          {}", args.file.display());
@@ -358,8 +357,7 @@ pub fn run_replay(args: &ReplayArgs) -> anyhow::Result<()> {
 
 /// `zmpc-agent identify`: prints the parameters and the fit, writes the config and the figure.
 pub fn run_identify(args: &IdentifyArgs) -> anyhow::Result<()> {
-    let bytes = std::fs::read(&args.file).with_context(|| format!("cannot read {}", args.file.display()))?;
-    let recording = zmpc_recording::Recording::from_mcap(&bytes).with_context(|| format!("{}", args.file.display()))?;
+    let recording = read_recording(&args.file)?;
     let options = crate::identify::IdentifyOptions {
         plant: args.plant,
         cart: zmpc_identify::CartOptions {
@@ -388,6 +386,12 @@ pub fn run_identify(args: &IdentifyArgs) -> anyhow::Result<()> {
         println!("figure             {}", plot.display());
     }
     Ok(())
+}
+
+/// An MCAP recording file.
+fn read_recording(path: &Path) -> anyhow::Result<zmpc_recording::Recording> {
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    zmpc_recording::Recording::from_mcap(&bytes).with_context(|| format!("{}", path.display()))
 }
 
 /// A SessionConfig JSON file.
