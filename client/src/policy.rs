@@ -623,6 +623,7 @@ mod tests {
             solve_ns: 0,
             state_estimate: None,
             slack: None,
+            kkt: None,
             server: None,
         }
     }

@@ -24,7 +24,7 @@
 //! each exactly as a factorisation from scratch would. Nothing is allocated per solve.
 #![allow(non_snake_case)]
 
-use crate::dual::{DualQp, DualSolution, QpSolution, multiply};
+use crate::dual::{DualQp, DualSolution, QpSetupError, QpSolution, RefillScratch, multiply};
 use zmpc_proto::SolveStatus;
 
 /// The dual active-set solver with its buffers.
@@ -75,6 +75,17 @@ impl ActiveSet {
     /// The last solve's multipliers λ and active set, and the precomputed matrices.
     pub fn solution(&self) -> &DualSolution {
         &self.solution
+    }
+
+    /// Replaces E and M by matrices of the same dimensions ([`DualQp::refill`]); the
+    /// warm start is kept, as a guess for the new QP. Allocates nothing.
+    pub(crate) fn refill(
+        &mut self,
+        E: &nalgebra::DMatrix<f64>,
+        M: &nalgebra::DMatrix<f64>,
+        scratch: &mut RefillScratch,
+    ) -> Result<(), QpSetupError> {
+        self.solution.dual.refill(E, M, scratch)
     }
 
     /// Factorises H_WW; false if it is not positive definite (dependent rows).

@@ -69,6 +69,45 @@ impl DualQp {
         })
     }
 
+    /// Replaces E and M by matrices of the same dimensions, reusing every buffer, for a
+    /// QP whose matrices change between solves (a nonlinear session's linearisation):
+    /// E⁻¹, E⁻¹·Mᵀ and H are written in place, with `scratch`'s buffers
+    /// ([`RefillScratch`]). Allocates nothing. After an error the QP is unusable until
+    /// the next successful refill.
+    ///
+    /// # Panics
+    /// If a matrix has other dimensions than this QP's: a bug in the caller.
+    pub(crate) fn refill(
+        &mut self,
+        E: &DMatrix<f64>,
+        M: &DMatrix<f64>,
+        scratch: &mut RefillScratch,
+    ) -> Result<(), QpSetupError> {
+        let n = self.n_variables();
+        assert!(
+            E.shape() == (n, n) && M.shape() == self.M.shape() && scratch.factor.shape() == (n, n),
+            "QP dimensions"
+        );
+        scratch.factor.copy_from(E);
+        if !cholesky_inverse(&mut scratch.factor, &mut self.E_inv) {
+            return Err(QpSetupError::HessianNotPositiveDefinite);
+        }
+        self.M.copy_from(M);
+        M.transpose_to(&mut scratch.transposed);
+        self.E_inv_Mt.gemm(1.0, &self.E_inv, &scratch.transposed, 0.0);
+        self.H.gemm(1.0, M, &self.E_inv_Mt, 0.0);
+        Ok(())
+    }
+
+    /// Buffers for [`DualQp::refill`] of this QP's dimensions.
+    pub(crate) fn refill_scratch(&self) -> RefillScratch {
+        let (rows, n) = self.M.shape();
+        RefillScratch {
+            factor: DMatrix::zeros(n, n),
+            transposed: DMatrix::zeros(n, rows),
+        }
+    }
+
     /// Number of unknowns n.
     pub fn n_variables(&self) -> usize {
         self.E_inv.nrows()
@@ -88,6 +127,29 @@ impl DualQp {
     pub fn hessian_inverse(&self) -> &DMatrix<f64> {
         &self.E_inv
     }
+}
+
+/// The buffers [`DualQp::refill`] works in: E's Cholesky factor and Mᵀ.
+#[derive(Debug, Clone)]
+pub struct RefillScratch {
+    factor: DMatrix<f64>,
+    transposed: DMatrix<f64>,
+}
+
+/// Writes A⁻¹ to `inverse` for a symmetric positive definite `factor`, which is
+/// overwritten by its Cholesky factor; false, leaving `inverse` undefined, when it is not
+/// positive definite. Allocates only then, to restore `factor`'s buffer.
+fn cholesky_inverse(factor: &mut DMatrix<f64>, inverse: &mut DMatrix<f64>) -> bool {
+    let n = factor.nrows();
+    let matrix = std::mem::replace(factor, DMatrix::zeros(0, 0));
+    let Some(cholesky) = Cholesky::new(matrix) else {
+        *factor = DMatrix::zeros(n, n);
+        return false;
+    };
+    inverse.fill_with_identity();
+    cholesky.solve_mut(inverse);
+    *factor = cholesky.unpack_dirty();
+    true
 }
 
 /// What a dual solver keeps of its last solve, over the prepared matrices: the

@@ -19,6 +19,9 @@
 //!   edge, the reference schedule of a run, the fall angle, and a quantised, noisy
 //!   sensor with its seeded noise.
 //! - [`excitation`]: the pseudo-random binary force of an identification experiment.
+//! - [`nonlinear`]: nonlinear MPC on the cart-pendulum's own equations (5)–(6):
+//!   multiple shooting, the RK4 map with exact sensitivities, the real-time iteration's
+//!   preparation and feedback phases over a condensed QP.
 //! - [`lead`]: delay compensation at the server: a state predicted over `lead` samples.
 //! - [`session`]: a controller behind the protocol's seq rules and `lead`, as every
 //!   transport answers a Measurement.
@@ -42,6 +45,7 @@ pub mod estimator;
 pub mod excitation;
 pub mod hildreth;
 pub mod lead;
+pub mod nonlinear;
 pub mod plant;
 pub mod prediction;
 pub mod qp;
@@ -56,6 +60,7 @@ pub use error::{ConfigError, StepError};
 pub use estimator::{Estimator, NIS_WINDOW, NisVerdict};
 pub use excitation::Prbs;
 pub use hildreth::Hildreth;
+pub use nonlinear::{NonlinearController, NonlinearStep};
 pub use qp::{QpSolver, SolveStatus};
 pub use session::{Answer, OtherDimensions, Refusal, SessionController};
 pub use simulation::{FALL_ANGLE, Noise, ReferenceSchedule, Sensor, SimulatedPlant};

@@ -71,3 +71,38 @@ fn the_estimator_update_does_not_allocate() {
     }
     assert_eq!(allocations() - before, 0, "the estimator allocated");
 }
+
+/// A nonlinear session's feedback phase allocates nothing over a whole swing-up (active
+/// force and track bounds included). Its preparation, which runs after the Command has
+/// left, allocates only the packing buffers of the two matrix products it hands to
+/// nalgebra (matrixmultiply's), the same number every sample.
+#[test]
+fn the_nonlinear_feedback_phase_does_not_allocate() {
+    let config: SessionConfig =
+        serde_json::from_str(r#"{"plant": {"cart_pendulum": {}}, "nonlinear": {}}"#).expect("config");
+    let mut controller = zmpc_control::NonlinearController::new(&config).expect("valid");
+    let plant = SimulatedPlant::new(&config.plant).expect("valid");
+    let mut state = vec![0.0, 0.0, std::f64::consts::PI, 0.0];
+    controller
+        .step(&state, Reference::SetPoint(0.0), None)
+        .expect("first step");
+    let mut active_rows = 0;
+    let mut preparation_allocations = std::collections::BTreeSet::new();
+    for k in 1..100 {
+        let before = allocations();
+        controller.prepare();
+        preparation_allocations.insert(allocations() - before);
+        let before = allocations();
+        let output = controller.step(&state, Reference::SetPoint(0.0), None).expect("step");
+        let u = output.u;
+        active_rows = active_rows.max(output.active.len());
+        assert_eq!(allocations() - before, 0, "the feedback phase of sample {k} allocated");
+        plant.advance(&mut state, &[u], config.ts, 10);
+    }
+    assert!(active_rows > 0, "the swing-up never met a bound");
+    assert_eq!(preparation_allocations.len(), 1, "{preparation_allocations:?}");
+    assert!(
+        preparation_allocations.iter().all(|&count| count <= 2),
+        "{preparation_allocations:?}"
+    );
+}

@@ -143,6 +143,7 @@ mod tests {
             solve_ns: 0,
             state_estimate: None,
             slack: None,
+            kkt: None,
             server: None,
         });
         RecordedStep {

@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 /// The complete description of one controller. See the module docs for the JSON form.
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(from = "SessionConfigFields")]
 pub struct SessionConfig {
     /// The plant the controller is designed for.
     #[serde(default)]
@@ -50,13 +50,20 @@ pub struct SessionConfig {
     /// an explicit `{}` means unconstrained.
     #[serde(default = "Constraints::paper")]
     pub constraints: Constraints,
-    /// Settings of Hildreth's QP solver.
+    /// Settings of the QP solver: Hildreth's by default, the active-set method
+    /// ([`SolverSettings::nonlinear`]) for a nonlinear session.
     #[serde(default)]
     pub solver: SolverSettings,
     /// A state estimator at the server, for an edge that measures only some states.
     /// Absent: every Measurement carries the full state.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub estimator: Option<EstimatorConfig>,
+    /// Nonlinear MPC on the plant's nonlinear equations instead of Wang's linear MPC
+    /// (`docs/control.md`, "Nonlinear MPC"); `np`, `nc`, `rw` and `weights` then do not
+    /// apply. With it, `ts` defaults to 0.05 s and `constraints` to |F| ≤ 40 N with the
+    /// soft track bound |x| ≤ 0.8 m ([`Constraints::swing_up`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub nonlinear: Option<NonlinearConfig>,
 }
 
 impl Default for SessionConfig {
@@ -71,6 +78,157 @@ impl Default for SessionConfig {
             constraints: Constraints::paper(),
             solver: SolverSettings::default(),
             estimator: None,
+            nonlinear: None,
+        }
+    }
+}
+
+/// The wire form of a [`SessionConfig`]: the defaults of `ts` and `constraints` depend on
+/// whether the session is nonlinear, so both are resolved after the whole object is read.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SessionConfigFields {
+    #[serde(default)]
+    plant: Plant,
+    #[serde(default)]
+    ts: Option<f64>,
+    #[serde(default = "default_np")]
+    np: usize,
+    #[serde(default = "default_nc")]
+    nc: usize,
+    #[serde(default)]
+    rw: Option<f64>,
+    #[serde(default)]
+    weights: Option<Weights>,
+    #[serde(default)]
+    constraints: Option<Constraints>,
+    #[serde(default)]
+    solver: Option<SolverSettings>,
+    #[serde(default)]
+    estimator: Option<EstimatorConfig>,
+    #[serde(default)]
+    nonlinear: Option<NonlinearConfig>,
+}
+
+impl From<SessionConfigFields> for SessionConfig {
+    fn from(fields: SessionConfigFields) -> Self {
+        let nonlinear = fields.nonlinear.is_some();
+        Self {
+            plant: fields.plant,
+            ts: fields.ts.unwrap_or(if nonlinear {
+                NonlinearConfig::DEFAULT_TS
+            } else {
+                default_ts()
+            }),
+            np: fields.np,
+            nc: fields.nc,
+            rw: fields.rw,
+            weights: fields.weights,
+            constraints: fields.constraints.unwrap_or_else(|| {
+                if nonlinear {
+                    Constraints::swing_up()
+                } else {
+                    Constraints::paper()
+                }
+            }),
+            solver: fields.solver.unwrap_or(if nonlinear {
+                SolverSettings::nonlinear()
+            } else {
+                SolverSettings::default()
+            }),
+            estimator: fields.estimator,
+            nonlinear: fields.nonlinear,
+        }
+    }
+}
+
+/// A nonlinear MPC session (`docs/control.md`, "Nonlinear MPC"): multiple shooting on
+/// the RK4 map of the plant's nonlinear equations, solved by the real-time iteration.
+///
+/// ```json
+/// {"horizon": 60, "substeps": 4,
+///  "weights": {"states": [10, 1, 10, 0.1], "input": [0.001], "terminal": [100, 10, 100, 10]},
+///  "iterations": 1}
+/// ```
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NonlinearConfig {
+    /// The horizon N in samples. Default 60 (3 s at 0.05 s).
+    #[serde(default = "NonlinearConfig::default_horizon")]
+    pub horizon: usize,
+    /// Equal RK4 steps per sample in the prediction model. Default 4.
+    #[serde(default = "NonlinearConfig::default_substeps")]
+    pub substeps: usize,
+    /// The cost's weights Q, R and Q_N.
+    #[serde(default)]
+    pub weights: NonlinearWeights,
+    /// SQP iterations per sample; 1 is the real-time iteration. Default 1.
+    #[serde(default = "NonlinearConfig::default_iterations")]
+    pub iterations: usize,
+}
+
+impl NonlinearConfig {
+    /// The sampling period of a nonlinear session that gives none.
+    pub const DEFAULT_TS: f64 = 0.05;
+
+    fn default_horizon() -> usize {
+        60
+    }
+    fn default_substeps() -> usize {
+        4
+    }
+    fn default_iterations() -> usize {
+        1
+    }
+}
+
+impl Default for NonlinearConfig {
+    fn default() -> Self {
+        Self {
+            horizon: Self::default_horizon(),
+            substeps: Self::default_substeps(),
+            weights: NonlinearWeights::default(),
+            iterations: Self::default_iterations(),
+        }
+    }
+}
+
+/// The diagonal weights of a nonlinear session's cost
+/// J = Ts·Σ_{k<N} [(s_k − s_ref)ᵀQ(s_k − s_ref) + Fᵀ_k R F_k] + (s_N − s_ref)ᵀQ_N(s_N − s_ref).
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NonlinearWeights {
+    /// diag(Q), one per state. Default [10, 1, 10, 0.1].
+    #[serde(default = "NonlinearWeights::default_states")]
+    pub states: Vec<f64>,
+    /// diag(R), one per input. Default [0.001].
+    #[serde(default = "NonlinearWeights::default_input")]
+    pub input: Vec<f64>,
+    /// diag(Q_N), one per state. Default [100, 10, 100, 10].
+    #[serde(default = "NonlinearWeights::default_terminal")]
+    pub terminal: Vec<f64>,
+}
+
+impl NonlinearWeights {
+    fn default_states() -> Vec<f64> {
+        vec![10.0, 1.0, 10.0, 0.1]
+    }
+    fn default_input() -> Vec<f64> {
+        vec![0.001]
+    }
+    fn default_terminal() -> Vec<f64> {
+        vec![100.0, 10.0, 100.0, 10.0]
+    }
+}
+
+impl Default for NonlinearWeights {
+    fn default() -> Self {
+        Self {
+            states: Self::default_states(),
+            input: Self::default_input(),
+            terminal: Self::default_terminal(),
         }
     }
 }
@@ -398,6 +556,17 @@ impl Constraints {
         }
     }
 
+    /// The default of a nonlinear session: |F| ≤ 40 N and the track |x| ≤ 0.8 m as a
+    /// soft bound at the default price, the first case of the swing-up study
+    /// (`docs/control.md`, "Nonlinear MPC").
+    pub fn swing_up() -> Self {
+        Self {
+            u: Some(InputBounds::All(Bounds { min: -40.0, max: 40.0 })),
+            du: None,
+            states: vec![StateBound::state(0, -0.8, 0.8).softened(SoftPenalty::default())],
+        }
+    }
+
     /// The paper's Δu bound with its two modes of operation made explicit: track limits
     /// −0.3 ≤ x ≤ 1.2 m, angle limits |θ| ≤ 0.1 rad, and |u| ≤ 40 N (the `paper-bounded`
     /// scenario, and the hard case of the solver benchmarks).
@@ -690,6 +859,18 @@ pub struct SolverSettings {
     pub tolerance: f64,
 }
 
+impl SolverSettings {
+    /// The default of a nonlinear session, whose QP changes every sample: the exact
+    /// active-set method, with room for every row to enter and leave the working set.
+    pub fn nonlinear() -> Self {
+        Self {
+            kind: SolverKind::ActiveSet,
+            max_iterations: 1000,
+            ..Self::default()
+        }
+    }
+}
+
 impl Default for SolverSettings {
     fn default() -> Self {
         Self {
@@ -720,6 +901,37 @@ mod tests {
         );
         assert_eq!(config.np, 20);
         assert_eq!(config.nc, 3);
+    }
+
+    #[test]
+    fn a_nonlinear_session_has_the_swing_up_defaults() {
+        let config = decode(r#"{"plant": {"cart_pendulum": {}}, "nonlinear": {}}"#).expect("decodes");
+        assert_eq!(config.ts, 0.05);
+        assert_eq!(config.nonlinear, Some(NonlinearConfig::default()));
+        assert_eq!(config.constraints, Constraints::swing_up());
+        assert_eq!(config.solver, SolverSettings::nonlinear());
+        let nonlinear = config.nonlinear.as_ref().expect("nonlinear");
+        assert_eq!(
+            (nonlinear.horizon, nonlinear.substeps, nonlinear.iterations),
+            (60, 4, 1)
+        );
+        assert_eq!(nonlinear.weights.terminal, vec![100.0, 10.0, 100.0, 10.0]);
+        // What is given is kept; what it writes reads back the same.
+        let text = r#"{"plant": {"cart_pendulum": {}}, "ts": 0.02,
+            "nonlinear": {"horizon": 50, "substeps": 2, "weights": {"states": [1, 1, 1, 1], "input": [0.01], "terminal": [1, 1, 1, 1]}, "iterations": 2},
+            "constraints": {"u": [-20, 20], "states": [{"index": 0, "min": -0.8, "max": 0.8, "soft": {}}]}}"#;
+        let config = decode(text).expect("decodes");
+        assert_eq!(config.ts, 0.02);
+        assert_eq!(
+            config.constraints.u,
+            Some(InputBounds::All(Bounds { min: -20.0, max: 20.0 }))
+        );
+        let encoded = serde_json::to_string(&config).expect("encodes");
+        assert_eq!(decode(&encoded).expect("decodes again"), config);
+        // Without `nonlinear` every default is the paper's, as before.
+        assert_eq!(decode("{}").expect("decodes").nonlinear, None);
+        let error = decode(r#"{"nonlinear": {"horizon": 60, "np": 3}}"#).expect_err("unknown field");
+        assert!(error.to_string().contains("nonlinear"), "{error}");
     }
 
     #[test]

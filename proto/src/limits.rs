@@ -4,6 +4,13 @@
 //! that a hostile or mistaken configuration cannot exhaust the server. They are part of
 //! the protocol and are documented in `docs/protocol.md`.
 
+/// Largest accepted horizon of a nonlinear session (`nonlinear.horizon`): its QP has
+/// one unknown per sample, as `MAX_MOVES`.
+pub const MAX_NONLINEAR_HORIZON: usize = 100;
+/// Largest accepted number of RK4 steps per sample in a nonlinear session's model.
+pub const MAX_NONLINEAR_SUBSTEPS: usize = 100;
+/// Largest accepted number of SQP iterations per sample (`nonlinear.iterations`).
+pub const MAX_SQP_ITERATIONS: usize = 50;
 /// Largest accepted prediction horizon `np`.
 pub const MAX_NP: usize = 1000;
 /// Largest accepted control horizon `nc`.

@@ -308,6 +308,10 @@ pub struct Command {
     /// For a session with soft bounds: the largest bound violation the plan accepts, in
     /// the bound's unit (0 when every soft bound holds).
     pub slack: Option<f64>,
+    /// For a nonlinear session: the SQP's stationarity residual, the largest entry of
+    /// the Lagrangian's gradient in the forces at the linearisation point with the QP's
+    /// multipliers (0 at a KKT point of the nonlinear program).
+    pub kkt: Option<f64>,
     /// The zenoh id of the server that computed it (lowercase hex, as zenoh prints it);
     /// absent from a Command computed in process.
     pub server: Option<String>,
@@ -359,6 +363,8 @@ impl Serialize for Command {
             #[serde(skip_serializing_if = "Option::is_none")]
             slack: Option<f64>,
             #[serde(skip_serializing_if = "Option::is_none")]
+            kkt: Option<f64>,
+            #[serde(skip_serializing_if = "Option::is_none")]
             server: Option<&'a str>,
         }
         Wire {
@@ -377,6 +383,7 @@ impl Serialize for Command {
             solve_ns: self.solve_ns,
             state_estimate: self.state_estimate.as_deref(),
             slack: self.slack,
+            kkt: self.kkt,
             server: self.server.as_deref(),
         }
         .serialize(serializer)
@@ -404,6 +411,8 @@ struct CommandFields {
     state_estimate: Option<Vec<f64>>,
     #[serde(default)]
     slack: Option<f64>,
+    #[serde(default)]
+    kkt: Option<f64>,
     #[serde(default)]
     server: Option<String>,
 }
@@ -433,6 +442,7 @@ impl TryFrom<CommandFields> for Command {
             solve_ns: fields.solve_ns,
             state_estimate: fields.state_estimate,
             slack: fields.slack,
+            kkt: fields.kkt,
             server: fields.server,
         })
     }

@@ -195,6 +195,7 @@ const COMMAND_SCHEMA: &str = r##"{
     "solve_ns": {"type": "integer", "minimum": 0},
     "state_estimate": {"type": "array", "items": {"type": "number"}},
     "slack": {"type": "number"},
+    "kkt": {"type": "number"},
     "server": {"type": "string"}
   }
 }"##;

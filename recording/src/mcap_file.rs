@@ -242,6 +242,7 @@ mod tests {
             solve_ns: 200,
             state_estimate: None,
             slack: None,
+            kkt: None,
             server: Some("ab12".to_string()),
         }
     }

@@ -111,7 +111,7 @@ pub(super) fn weights(config: &SessionConfig, m: usize, p: usize) -> Result<(Vec
 }
 
 /// The bounds of every input, from one pair or one pair per input.
-pub(super) fn input_bounds(
+pub(crate) fn input_bounds(
     field: &str,
     bounds: Option<&InputBounds>,
     m: usize,
@@ -141,7 +141,7 @@ pub(super) fn input_bounds(
 }
 
 /// Checks a soft bound's penalty: ρ₁ ≥ 0 and ρ₂ > 0, both finite.
-pub(super) fn validate_penalty(field: &str, penalty: SoftPenalty) -> Result<(), ConfigError> {
+pub(crate) fn validate_penalty(field: &str, penalty: SoftPenalty) -> Result<(), ConfigError> {
     if !(penalty.linear.is_finite() && penalty.linear >= 0.0) {
         return Err(ConfigError::field(
             format!("{field}.linear"),
@@ -161,7 +161,7 @@ pub(super) fn validate_penalty(field: &str, penalty: SoftPenalty) -> Result<(), 
 }
 
 /// Checks one [min, max] pair: finite, min ≤ max.
-pub(super) fn validate_bounds(field: &str, bounds: Bounds) -> Result<(), ConfigError> {
+pub(crate) fn validate_bounds(field: &str, bounds: Bounds) -> Result<(), ConfigError> {
     if !(bounds.min.is_finite() && bounds.max.is_finite()) {
         return Err(ConfigError::field(field, "bounds must be finite"));
     }

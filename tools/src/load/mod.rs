@@ -409,6 +409,7 @@ fn echo_command(seq: u64, nc: usize) -> Vec<u8> {
         solve_ns: 1000,
         state_estimate: None,
         slack: None,
+        kkt: None,
         // A zenoh id as the server writes it: 16 bytes in hex.
         server: Some("0123456789abcdef0123456789abcdef".to_string()),
     };

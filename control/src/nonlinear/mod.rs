@@ -1,0 +1,486 @@
+//! Nonlinear MPC of the cart-pendulum on its own nonlinear equations (5)–(6): direct
+//! multiple shooting, solved by the real-time iteration (Diehl, Bock, Schlöder 2005).
+//!
+//! At sample k, with s_0 the measured state and s_ref = [r, 0, 0, 0],
+//!
+//! ```text
+//! minimise  Ts·Σ_{k<N} [(s_k − s_ref)ᵀQ(s_k − s_ref) + R·F_k²] + (s_N − s_ref)ᵀQ_N(s_N − s_ref)
+//!           + Σ_soft (ρ₁·ε + ρ₂·ε²)
+//! subject to s_{k+1} = φ(s_k, F_k) (the RK4 map, [`model`]), u_min ≤ F_k ≤ u_max (k < N),
+//!           v_min − ε ≤ s_k[i] ≤ v_max + ε at the nodes k = 1 … N, ε ≥ 0
+//! ```
+//!
+//! over the nodes s_1 … s_N and the forces F_0 … F_{N−1}. θ enters unwrapped. Each SQP
+//! iteration linearises the dynamics at the current iterate, condenses the QP into the
+//! forces ([`condensing`]) and solves it with the dual active-set method; the cost is
+//! quadratic, so the Gauss–Newton Hessian is its exact Hessian. The full step is taken.
+//!
+//! The real-time iteration splits each sample in two phases:
+//! - **preparation** ([`NonlinearController::prepare`]), after a Command has left: the
+//!   solution shifted by one sample, the RK4 map and its sensitivities at every node,
+//!   condensing, and the QP's E and M with the dual matrices (everything but the
+//!   measured state);
+//! - **feedback** ([`NonlinearController::step`]), when the Measurement arrives: the
+//!   gap Δs_0 = s_measured − s_0 enters g and b linearly, one QP solve, the full step;
+//!   it allocates nothing. With `iterations` > 1 further SQP iterations (preparation
+//!   and feedback at Δs_0 = 0) follow before the Command.
+//!
+//! [`NonlinearController::converge`] iterates the SQP to a KKT point instead, for the
+//! reference checks against an independent NLP solver.
+#![allow(non_snake_case)]
+
+mod condensing;
+pub mod model;
+mod problem;
+
+use nalgebra::DMatrix;
+use zmpc_proto::{Command, SessionConfig, SolveStatus};
+
+use crate::active_set::ActiveSet;
+use crate::controller::{Reference, check_applied_input};
+use crate::dual::{DualQp, RefillScratch, multiply};
+use crate::error::{ConfigError, StepError};
+use condensing::Condensed;
+use model::{CartModel, Linearisation, NX};
+use problem::Problem;
+
+/// The outcome of one [`NonlinearController::step`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct NonlinearStep<'a> {
+    /// The force F_0 to apply over the next period.
+    pub u: f64,
+    /// F_0 − u(k−1).
+    pub delta_u: f64,
+    /// The planned forces F_0 … F_{N−1}, on the hard bounds.
+    pub u_plan: &'a [f64],
+    /// The cost J at the new iterate (the nodes and forces after the step).
+    pub cost: f64,
+    /// How the last QP solve ended.
+    pub status: SolveStatus,
+    /// SQP iterations performed.
+    pub sqp_iterations: usize,
+    /// Working-set changes of the QP solves, summed over the SQP iterations.
+    pub qp_iterations: usize,
+    /// The active rows of the last QP ([`problem`]'s order).
+    pub active: &'a [usize],
+    /// Largest violation of the last QP's constraints by its own solution.
+    pub violation: f64,
+    /// With soft bounds: the largest slack.
+    pub slack: Option<f64>,
+    /// The stationarity residual of the last SQP iteration: ‖E_F·ΔF‖∞, which is the
+    /// Lagrangian's gradient in the forces at the linearisation point with the QP's
+    /// multipliers (0 at a KKT point).
+    pub kkt: f64,
+    /// The largest shooting gap ‖φ(s_k, F_k) − s_{k+1}‖∞ of the linearisation point.
+    pub gap: f64,
+}
+
+impl NonlinearStep<'_> {
+    /// The Command that answers Measurement `seq`; `solve_ns` is the measured time.
+    pub fn command(&self, seq: u64, solve_ns: u64) -> Command {
+        Command {
+            seq,
+            u: vec![self.u],
+            du: vec![self.delta_u],
+            u_plan: self.u_plan.to_vec(),
+            cost: self.cost,
+            status: self.status,
+            iterations: self.qp_iterations as u32,
+            active: self.active.iter().map(|&row| row as u32).collect(),
+            violation: self.violation,
+            solve_ns,
+            state_estimate: None,
+            slack: self.slack,
+            kkt: Some(self.kkt),
+            server: None,
+        }
+    }
+}
+
+/// Buffers of the feedback phase.
+#[derive(Debug, Clone)]
+struct Workspace {
+    g: Vec<f64>,
+    b: Vec<f64>,
+    /// The QP's solution: ΔF, then the slacks.
+    z: Vec<f64>,
+    /// E·z.
+    Ez: Vec<f64>,
+    /// The forces on the hard bounds.
+    u_plan: Vec<f64>,
+}
+
+/// Where the iterate stands in the real-time iteration.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Phase {
+    /// No solution yet (after creation or a reset): the next Measurement sets every
+    /// node to it, with zero forces.
+    Empty,
+    /// The iterate belongs to the coming sample but is not linearised.
+    Unprepared,
+    /// The QP of the iterate is ready: only the measured state is missing.
+    Prepared,
+    /// The iterate is the last sample's solution: it is shifted before the next.
+    Solved,
+}
+
+/// A nonlinear MPC controller of the cart-pendulum.
+#[derive(Debug, Clone)]
+pub struct NonlinearController {
+    config: SessionConfig,
+    problem: Problem,
+    model: CartModel,
+    /// The iterate: nodes s_0 … s_N and forces F_0 … F_{N−1}.
+    states: Vec<[f64; NX]>,
+    forces: Vec<f64>,
+    /// φ, A and B at every node of the iterate, and the gaps c_k.
+    linear: Vec<Linearisation>,
+    gaps: Vec<[f64; NX]>,
+    condensed: Condensed,
+    qp: ActiveSet,
+    scratch: RefillScratch,
+    work: Workspace,
+    phase: Phase,
+    /// u(k−1).
+    previous_u: f64,
+}
+
+impl NonlinearController {
+    /// Validates `config`, which must have `nonlinear`, and allocates every buffer.
+    pub fn new(config: &SessionConfig) -> Result<Self, ConfigError> {
+        let Some(nonlinear) = &config.nonlinear else {
+            return Err(ConfigError::field(
+                "nonlinear",
+                "is required for a nonlinear controller",
+            ));
+        };
+        let (problem, model) = Problem::new(config, nonlinear)?;
+        let N = problem.horizon;
+        let (unknowns, rows) = (problem.unknowns(), problem.rows());
+        let condensed = Condensed::new(&problem);
+        // The QP's buffers, over a placeholder E until the first preparation.
+        let dual = DualQp::new(&DMatrix::identity(unknowns, unknowns), &condensed.M)
+            .map_err(|error| ConfigError::field("constraints", error.to_string()))?;
+        let scratch = dual.refill_scratch();
+        let qp = ActiveSet::from_dual(dual, problem.max_qp_iterations);
+        let linear = Linearisation {
+            next: [0.0; NX],
+            A: [[0.0; NX]; NX],
+            B: [0.0; NX],
+        };
+        Ok(Self {
+            config: config.clone(),
+            model,
+            states: vec![[0.0; NX]; N + 1],
+            forces: vec![0.0; N],
+            linear: vec![linear; N],
+            gaps: vec![[0.0; NX]; N],
+            condensed,
+            qp,
+            scratch,
+            work: Workspace {
+                g: vec![0.0; unknowns],
+                b: vec![0.0; rows],
+                z: vec![0.0; unknowns],
+                Ez: vec![0.0; unknowns],
+                u_plan: vec![0.0; N],
+            },
+            phase: Phase::Empty,
+            previous_u: 0.0,
+            problem,
+        })
+    }
+
+    /// The preparation phase for the next sample: the last solution shifted by one
+    /// sample (F_{N−1} kept, s_N = φ(s_N, F_{N−1})), linearised and condensed. A host
+    /// calls it after a Command has left; [`NonlinearController::step`] runs it itself
+    /// when it has not run. Before the first Measurement there is nothing to prepare.
+    pub fn prepare(&mut self) {
+        if self.phase == Phase::Solved {
+            self.shift(1);
+        }
+        if self.phase == Phase::Unprepared {
+            self.linearise_and_condense();
+        }
+    }
+
+    /// Shifts the last solution by `samples` samples, as after that many Commands:
+    /// for a Measurement after a gap.
+    pub fn skip(&mut self, samples: usize) {
+        if self.phase != Phase::Empty {
+            self.shift(samples);
+        }
+    }
+
+    fn shift(&mut self, samples: usize) {
+        let N = self.problem.horizon;
+        for _ in 0..samples.min(N) {
+            self.states.copy_within(1.., 0);
+            self.forces.copy_within(1.., 0);
+            self.states[N] = self.model.next(&self.states[N - 1], self.forces[N - 1]);
+        }
+        self.phase = Phase::Unprepared;
+    }
+
+    /// Linearises and condenses the iterate. A non-finite linearisation (a state of
+    /// 1e300) leaves the QP unprepared.
+    fn linearise_and_condense(&mut self) {
+        for k in 0..self.problem.horizon {
+            let linear = self.model.linearise(&self.states[k], self.forces[k]);
+            self.gaps[k] = std::array::from_fn(|i| linear.next[i] - self.states[k + 1][i]);
+            self.linear[k] = linear;
+        }
+        self.condensed
+            .prepare(&self.problem, &self.states, &self.forces, &self.linear, &self.gaps);
+        // E is positive definite by construction (R > 0, ρ₂ > 0) when it is finite.
+        if self
+            .qp
+            .refill(&self.condensed.E, &self.condensed.M, &mut self.scratch)
+            .is_ok()
+        {
+            self.phase = Phase::Prepared;
+        }
+    }
+
+    /// One sample of the real-time iteration for the measured `state` and the
+    /// `reference` (a set point on x, or a preview of x at the nodes 1 … N): the
+    /// feedback phase, then any further SQP iterations the config asks for. An invalid
+    /// input is refused and leaves the controller untouched; a non-finite result is
+    /// refused and forgets the solution ([`NonlinearController::reset`]).
+    pub fn step(
+        &mut self,
+        state: &[f64],
+        reference: Reference<'_>,
+        u_applied: Option<&[f64]>,
+    ) -> Result<NonlinearStep<'_>, StepError> {
+        self.iterate(state, reference, u_applied, self.problem.iterations, 0.0)
+    }
+
+    /// Iterates the SQP from the current iterate for `state` until the force step and
+    /// the shooting gaps are at most `tolerance` (∞-norms) or `max_iterations` have run:
+    /// a KKT point of the nonlinear program, for reference checks.
+    pub fn converge(
+        &mut self,
+        state: &[f64],
+        reference: Reference<'_>,
+        max_iterations: usize,
+        tolerance: f64,
+    ) -> Result<NonlinearStep<'_>, StepError> {
+        self.iterate(state, reference, None, max_iterations, tolerance)
+    }
+
+    /// Replaces the iterate for the coming sample (N + 1 nodes, N forces), e.g. with an
+    /// initial guess for [`NonlinearController::converge`]. Returns false, changing
+    /// nothing, on other lengths.
+    pub fn set_iterate(&mut self, states: &[[f64; NX]], forces: &[f64]) -> bool {
+        if states.len() != self.states.len() || forces.len() != self.forces.len() {
+            return false;
+        }
+        self.states.copy_from_slice(states);
+        self.forces.copy_from_slice(forces);
+        self.phase = Phase::Unprepared;
+        true
+    }
+
+    /// The last QP solved, (E, M, g, b) of ½·zᵀ·E·z + gᵀ·z subject to M·z ≤ b
+    /// ([`problem`]'s rows), until the next preparation: e.g. to solve it elsewhere.
+    pub fn last_qp(&self) -> (&DMatrix<f64>, &DMatrix<f64>, &[f64], &[f64]) {
+        (&self.condensed.E, &self.condensed.M, &self.work.g, &self.work.b)
+    }
+
+    /// The iterate: the nodes s_0 … s_N and the forces F_0 … F_{N−1}.
+    pub fn iterate_nodes(&self) -> (&[[f64; NX]], &[f64]) {
+        (&self.states, &self.forces)
+    }
+
+    fn iterate(
+        &mut self,
+        state: &[f64],
+        reference: Reference<'_>,
+        u_applied: Option<&[f64]>,
+        max_iterations: usize,
+        tolerance: f64,
+    ) -> Result<NonlinearStep<'_>, StepError> {
+        let measured = self.check_inputs(state, reference, u_applied)?;
+        let N = self.problem.horizon;
+        let reference_at = |k: usize| match reference {
+            Reference::SetPoint(r) => r,
+            Reference::Preview(values) => values[k.max(1) - 1],
+            Reference::SetPoints(_) | Reference::PreviewRows(_) => unreachable!("refused by check_inputs"),
+        };
+        if self.phase == Phase::Empty {
+            self.states.fill(measured);
+            self.forces.fill(0.0);
+            self.phase = Phase::Unprepared;
+        }
+        let (mut qp_iterations, mut sqp_iterations) = (0, 0);
+        let (mut status, mut violation, mut kkt, mut gap);
+        loop {
+            self.prepare();
+            if self.phase != Phase::Prepared {
+                self.reset();
+                return Err(StepError::NonFiniteResult);
+            }
+            let initial_gap: [f64; NX] = std::array::from_fn(|i| measured[i] - self.states[0][i]);
+            let work = &mut self.work;
+            self.condensed
+                .feedback_terms(&self.problem, &initial_gap, reference_at, &mut work.g, &mut work.b);
+            let solution = self.qp.solve(&work.g, &work.b, &mut work.z);
+            if !(solution.violation.is_finite() && work.z.iter().all(|value| value.is_finite())) {
+                self.qp.discard_last_solve();
+                self.reset();
+                return Err(StepError::NonFiniteResult);
+            }
+            qp_iterations += solution.iterations;
+            sqp_iterations += 1;
+            (status, violation) = (solution.status, solution.violation);
+            multiply(&self.condensed.E, &work.z, &mut work.Ez);
+            kkt = largest_magnitude(&work.Ez[..N]);
+            gap = largest_magnitude(self.gaps.as_flattened());
+            let step = largest_magnitude(&work.z[..N]);
+            // The full step along the linearised dynamics.
+            let mut delta = initial_gap;
+            self.states[0] = measured;
+            for k in 0..N {
+                let Linearisation { A, B, .. } = &self.linear[k];
+                let force_step = work.z[k];
+                delta = std::array::from_fn(|i| {
+                    (0..NX).map(|l| A[i][l] * delta[l]).sum::<f64>() + B[i] * force_step + self.gaps[k][i]
+                });
+                self.forces[k] += force_step;
+                for (value, change) in self.states[k + 1].iter_mut().zip(&delta) {
+                    *value += change;
+                }
+            }
+            self.phase = Phase::Unprepared;
+            if sqp_iterations >= max_iterations || (step <= tolerance && gap <= tolerance) {
+                break;
+            }
+        }
+        self.phase = Phase::Solved;
+        // The plan on the hard bounds: what the QP returned, to its tolerance.
+        let work = &mut self.work;
+        work.u_plan.copy_from_slice(&self.forces);
+        if let Some(bounds) = self.problem.u_bounds {
+            for force in &mut work.u_plan {
+                *force = force.clamp(bounds.min, bounds.max);
+            }
+        }
+        let cost = self.cost(&reference_at) + self.soft_price(&self.work.z[N..]);
+        if !(cost.is_finite() && self.work.u_plan.iter().all(|value| value.is_finite())) {
+            self.reset();
+            return Err(StepError::NonFiniteResult);
+        }
+        let u = self.work.u_plan[0];
+        let delta_u = u - u_applied.map_or(self.previous_u, |applied| applied[0]);
+        self.previous_u = u;
+        let slacks = &self.work.z[N..];
+        Ok(NonlinearStep {
+            u,
+            delta_u,
+            u_plan: &self.work.u_plan,
+            cost,
+            status,
+            sqp_iterations,
+            qp_iterations,
+            active: self.qp.solution().active_set(),
+            violation,
+            slack: (self.problem.n_soft > 0).then(|| slacks.iter().fold(0.0_f64, |largest, &slack| largest.max(slack))),
+            kkt,
+            gap,
+        })
+    }
+
+    /// J at the iterate's nodes and forces, without the soft bounds' price.
+    fn cost(&self, reference_at: &impl Fn(usize) -> f64) -> f64 {
+        let problem = &self.problem;
+        let mut cost = 0.0;
+        for (k, node) in self.states.iter().enumerate() {
+            let weights = problem.node_weights(k);
+            for i in 0..NX {
+                let target = if i == 0 { reference_at(k) } else { 0.0 };
+                cost += weights[i] * (node[i] - target) * (node[i] - target);
+            }
+        }
+        let input_weight = problem.ts * problem.r;
+        cost + self
+            .forces
+            .iter()
+            .map(|force| input_weight * force * force)
+            .sum::<f64>()
+    }
+
+    fn soft_price(&self, slacks: &[f64]) -> f64 {
+        self.problem
+            .bounds
+            .iter()
+            .filter_map(|bound| bound.soft)
+            .map(|(slot, penalty)| penalty.linear * slacks[slot] + penalty.quadratic * slacks[slot] * slacks[slot])
+            .sum()
+    }
+
+    /// Checks a step's inputs: 4 finite states, a finite set point or a preview of N
+    /// finite values, and one finite `u_applied`.
+    fn check_inputs(
+        &self,
+        state: &[f64],
+        reference: Reference<'_>,
+        u_applied: Option<&[f64]>,
+    ) -> Result<[f64; NX], StepError> {
+        let measured = <[f64; NX]>::try_from(state).map_err(|_| StepError::BadState {
+            expected: NX,
+            got: state.len().to_string(),
+        })?;
+        if let Some(index) = measured.iter().position(|value| !value.is_finite()) {
+            return Err(StepError::BadState {
+                expected: NX,
+                got: format!("a non-finite value at index {index}"),
+            });
+        }
+        let N = self.problem.horizon;
+        let bad_reference = |got: String| StepError::BadReference {
+            expected: format!("one finite number (x's set point) or {N} finite numbers (x at the nodes 1 … {N})"),
+            got,
+        };
+        match reference {
+            Reference::SetPoint(value) if value.is_finite() => {}
+            Reference::Preview(values) if values.len() == N && values.iter().all(|value| value.is_finite()) => {}
+            Reference::SetPoint(_) | Reference::Preview(_) => {
+                return Err(bad_reference("a non-finite value or another length".to_string()));
+            }
+            Reference::SetPoints(values) => return Err(bad_reference(format!("{} values", values.len()))),
+            Reference::PreviewRows(rows) => return Err(bad_reference(format!("{} rows", rows.len()))),
+        }
+        if let Some(values) = u_applied {
+            check_applied_input(values, 1)?;
+        }
+        Ok(measured)
+    }
+
+    /// Forgets the solution: the next step starts from every node at its measured
+    /// state and zero forces.
+    pub fn reset(&mut self) {
+        self.phase = Phase::Empty;
+        self.previous_u = 0.0;
+    }
+
+    /// The configuration, with all defaults filled in.
+    pub fn config(&self) -> &SessionConfig {
+        &self.config
+    }
+
+    /// The horizon N.
+    pub fn horizon(&self) -> usize {
+        self.problem.horizon
+    }
+
+    /// The prediction model: the RK4 map and its sensitivities.
+    pub fn model(&self) -> &CartModel {
+        &self.model
+    }
+}
+
+/// max_i |values_i|.
+fn largest_magnitude(values: &[f64]) -> f64 {
+    values.iter().fold(0.0_f64, |largest, value| largest.max(value.abs()))
+}

@@ -1,0 +1,316 @@
+//! Nonlinear MPC against an independent derivation and in closed loop on the nonlinear
+//! plant: the swing-up from hanging down (`tests/reference/derive_nonlinear.py`).
+
+use std::f64::consts::PI;
+
+use serde_json::Value;
+use zmpc_control::{NonlinearController, Reference, SimulatedPlant, SolveStatus};
+use zmpc_proto::{CartPendulumParams, Plant, SessionConfig};
+
+fn reference() -> Value {
+    serde_json::from_str(include_str!("../../tests/reference/nonlinear_reference.json")).expect("reference JSON")
+}
+
+/// The session of the reference: every default of a nonlinear cart session.
+fn swing_up_config() -> SessionConfig {
+    serde_json::from_str(r#"{"plant": {"cart_pendulum": {}}, "nonlinear": {}}"#).expect("config")
+}
+
+fn numbers(value: &Value) -> Vec<f64> {
+    value
+        .as_array()
+        .expect("array")
+        .iter()
+        .map(|v| v.as_f64().expect("number"))
+        .collect()
+}
+
+#[test]
+fn the_defaults_are_the_reference_problem() {
+    let config = swing_up_config();
+    let problem = &reference()["problem"];
+    let nonlinear = config.nonlinear.as_ref().expect("nonlinear");
+    assert_eq!(config.ts, problem["ts"].as_f64().expect("number"));
+    assert_eq!(nonlinear.horizon as u64, problem["horizon"].as_u64().expect("integer"));
+    assert_eq!(
+        nonlinear.substeps as u64,
+        problem["substeps"].as_u64().expect("integer")
+    );
+    assert_eq!(nonlinear.weights.states, numbers(&problem["states_weights"]));
+    assert_eq!(
+        nonlinear.weights.input,
+        vec![problem["input_weight"].as_f64().expect("number")]
+    );
+    assert_eq!(nonlinear.weights.terminal, numbers(&problem["terminal_weights"]));
+    let bound = &config.constraints.states[0];
+    let soft = bound.soft.expect("soft track bound");
+    assert_eq!([bound.min, bound.max], [-0.8, 0.8]);
+    assert_eq!(vec![soft.linear, soft.quadratic], numbers(&problem["soft"]));
+    assert_eq!(
+        config.constraints.u,
+        Some(zmpc_proto::InputBounds::All(zmpc_proto::Bounds {
+            min: -40.0,
+            max: 40.0
+        }))
+    );
+}
+
+/// At 20 states along IPOPT's own swing-up, the SQP iterated to convergence from the
+/// guess IPOPT started from reaches IPOPT's optimum: the first force within 1e-4 N and
+/// the cost within 1e-6 relative.
+#[test]
+fn converged_sqp_is_the_ipopt_optimum() {
+    let reference = reference();
+    let mut controller = NonlinearController::new(&swing_up_config()).expect("valid");
+    let checks = reference["checks"].as_array().expect("checks");
+    assert_eq!(checks.len(), 20);
+    let (mut worst_force, mut worst_cost) = (0.0_f64, 0.0_f64);
+    for check in checks {
+        let sample = check["sample"].as_u64().expect("integer");
+        let state = numbers(&check["state"]);
+        let guess_states: Vec<[f64; 4]> = check["guess_states"]
+            .as_array()
+            .expect("nodes")
+            .iter()
+            .map(|node| numbers(node).try_into().expect("4 states"))
+            .collect();
+        assert!(controller.set_iterate(&guess_states, &numbers(&check["guess_forces"])));
+        let step = controller
+            .converge(&state, Reference::SetPoint(0.0), 200, 1e-11)
+            .expect("converges");
+        assert!(
+            step.sqp_iterations < 200,
+            "sample {sample}: not converged after 200 iterations"
+        );
+        assert_ne!(step.status, SolveStatus::Infeasible, "sample {sample}");
+        let (force, cost) = (
+            check["force"].as_f64().expect("number"),
+            check["cost"].as_f64().expect("number"),
+        );
+        let force_error = (step.u - force).abs();
+        let cost_error = (step.cost - cost).abs() / cost.abs();
+        println!(
+            "sample {sample:2}: F {:10.6} (IPOPT {force:10.6}, {force_error:.1e}), J {:.8} ({cost_error:.1e}), {} SQP iterations, kkt {:.1e}",
+            step.u, step.cost, step.sqp_iterations, step.kkt
+        );
+        assert!(
+            force_error <= 1e-4,
+            "sample {sample}: F {} against IPOPT's {force}",
+            step.u
+        );
+        assert!(
+            cost_error <= 1e-6,
+            "sample {sample}: J {} against IPOPT's {cost}",
+            step.cost
+        );
+        // E_F's entries reach 1e6 (the upright is unstable, and the horizon 3 s long), so
+        // a force step of 1e-11 leaves a residual of up to 1e-5.
+        assert!(step.kkt <= 1e-4, "sample {sample}: stationarity residual {}", step.kkt);
+        worst_force = worst_force.max(force_error);
+        worst_cost = worst_cost.max(cost_error);
+    }
+    println!("worst first-force error {worst_force:.2e} N, worst relative cost error {worst_cost:.2e}");
+}
+
+/// What a closed loop of the real-time iteration did.
+struct Run {
+    ts: f64,
+    states: Vec<Vec<f64>>,
+    forces: Vec<f64>,
+    plans_within_bounds: bool,
+}
+
+impl Run {
+    /// The first time from which |θ| < 0.05 rad for good.
+    fn up(&self) -> Option<f64> {
+        self.holding_from(|state| state[2].abs() < 0.05)
+    }
+
+    /// The first time from which |θ| < 0.05 rad and |x| < 1 cm for good.
+    fn settled(&self) -> Option<f64> {
+        self.holding_from(|state| state[2].abs() < 0.05 && state[0].abs() < 0.01)
+    }
+
+    fn holding_from(&self, holds: impl Fn(&[f64]) -> bool) -> Option<f64> {
+        let last_failure = self.states.iter().rposition(|state| !holds(state));
+        match last_failure {
+            Some(k) if k + 1 == self.states.len() => None,
+            Some(k) => Some((k + 1) as f64 * self.ts),
+            None => Some(0.0),
+        }
+    }
+
+    fn max_abs(&self, index: usize) -> f64 {
+        self.states.iter().map(|state| state[index].abs()).fold(0.0, f64::max)
+    }
+}
+
+/// The real-time iteration (one SQP iteration a sample, the preparation after each
+/// Command) on `plant`, integrated by RK4 with 10 substeps a sample.
+fn swing_up(plant: &Plant, seconds: f64) -> Run {
+    let config = swing_up_config();
+    let mut controller = NonlinearController::new(&config).expect("valid");
+    let simulated = SimulatedPlant::new(plant).expect("plant");
+    let mut state = vec![0.0, 0.0, PI, 0.0];
+    let mut run = Run {
+        ts: config.ts,
+        states: Vec::new(),
+        forces: Vec::new(),
+        plans_within_bounds: true,
+    };
+    for _ in 0..(seconds / config.ts).round() as usize {
+        let step = controller.step(&state, Reference::SetPoint(0.0), None).expect("step");
+        assert_eq!(step.sqp_iterations, 1);
+        run.plans_within_bounds &= step.u_plan.len() == 60 && step.u_plan.iter().all(|force| force.abs() <= 40.0);
+        let u = step.u;
+        run.states.push(state.clone());
+        run.forces.push(u);
+        controller.prepare();
+        simulated.advance(&mut state, &[u], config.ts, 10);
+    }
+    run
+}
+
+fn heavier_pendulum() -> Plant {
+    let nominal = CartPendulumParams::default();
+    Plant::CartPendulum(CartPendulumParams {
+        pendulum_mass: 1.2 * nominal.pendulum_mass,
+        inertia: 1.2 * nominal.inertia,
+        ..nominal
+    })
+}
+
+fn check_swing_up(run: &Run, name: &str) {
+    let (up, settled) = (run.up(), run.settled());
+    let (max_x, max_force) = (run.max_abs(0), run.forces.iter().map(|f| f.abs()).fold(0.0, f64::max));
+    println!("{name}: up at {up:?} s, settled at {settled:?} s, max |x| {max_x:.4} m, max |F| {max_force:.3} N");
+    assert!(up.is_some_and(|t| t <= 5.0), "{name}: not up within 5 s ({up:?})");
+    assert!(
+        settled.is_some_and(|t| t <= 6.0),
+        "{name}: not settled within 6 s ({settled:?})"
+    );
+    assert!(
+        max_x <= 0.82,
+        "{name}: |x| reached {max_x} m, over the soft bound by more than 2 cm"
+    );
+    assert!(
+        max_force <= 40.0 && run.plans_within_bounds,
+        "{name}: a force beyond 40 N"
+    );
+}
+
+#[test]
+fn real_time_iteration_swings_the_pendulum_up() {
+    check_swing_up(&swing_up(&Plant::default(), 8.0), "nominal");
+}
+
+#[test]
+fn real_time_iteration_swings_a_heavier_pendulum_up() {
+    check_swing_up(&swing_up(&heavier_pendulum(), 8.0), "pendulum 20 % heavier");
+}
+
+/// Each config a nonlinear session cannot take is refused with the field and the reason.
+#[test]
+fn configs_a_nonlinear_session_cannot_take_are_refused() {
+    let refused = |json: &str| -> (String, String) {
+        let config: SessionConfig = serde_json::from_str(json).expect("decodes");
+        match NonlinearController::new(&config) {
+            Err(zmpc_control::ConfigError::Field { field, reason }) => (field, reason),
+            Ok(_) => panic!("{json} was accepted"),
+        }
+    };
+    let (field, reason) = refused(
+        r#"{"plant": {"state_space": {"a": [[1.0]], "b": [[1.0]], "c": [[1.0]], "discrete": true}}, "nonlinear": {}}"#,
+    );
+    assert_eq!(field, "nonlinear");
+    assert!(reason.contains("cart_pendulum"), "{reason}");
+    for (json, expected) in [
+        (r#"{"nonlinear": {}, "rw": 0.1}"#, "rw"),
+        (
+            r#"{"nonlinear": {}, "constraints": {"du": [-10, 10]}}"#,
+            "constraints.du",
+        ),
+        (r#"{"nonlinear": {}, "solver": {"kind": "hildreth"}}"#, "solver.kind"),
+        (r#"{"nonlinear": {"horizon": 0}}"#, "nonlinear.horizon"),
+        (r#"{"nonlinear": {"horizon": 101}}"#, "nonlinear.horizon"),
+        (r#"{"nonlinear": {"iterations": 0}}"#, "nonlinear.iterations"),
+        (r#"{"nonlinear": {"substeps": 0}}"#, "nonlinear.substeps"),
+        (
+            r#"{"nonlinear": {"weights": {"states": [1, 1, 1]}}}"#,
+            "nonlinear.weights.states",
+        ),
+        (
+            r#"{"nonlinear": {"weights": {"input": [0]}}}"#,
+            "nonlinear.weights.input[0]",
+        ),
+        (
+            r#"{"nonlinear": {"weights": {"terminal": [1, 1, -1, 1]}}}"#,
+            "nonlinear.weights.terminal[2]",
+        ),
+        (
+            r#"{"nonlinear": {}, "constraints": {"states": [{"index": 4, "min": -1, "max": 1}]}}"#,
+            "constraints.states[0].index",
+        ),
+        (r#"{"nonlinear": {}, "constraints": {"u": [5, -5]}}"#, "constraints.u"),
+        (r#"{"nonlinear": {}, "ts": 0}"#, "ts"),
+        (
+            r#"{"nonlinear": {}, "estimator": {"kind": "kalman", "measured": [0, 2]}}"#,
+            "estimator",
+        ),
+    ] {
+        assert_eq!(refused(json).0, expected, "{json}");
+    }
+}
+
+/// Bad step inputs are refused, and leave the controller as it was: the next step is
+/// the step it would have been.
+#[test]
+fn bad_inputs_are_refused_and_change_nothing() {
+    let config = swing_up_config();
+    let mut controller = NonlinearController::new(&config).expect("valid");
+    let mut twin = controller.clone();
+    let state = [0.0, 0.0, PI, 0.0];
+    for (state, reference) in [
+        (&[0.0, 0.0, PI][..], Reference::SetPoint(0.0)),
+        (&[0.0, f64::NAN, PI, 0.0][..], Reference::SetPoint(0.0)),
+        (&state[..], Reference::SetPoint(f64::INFINITY)),
+        (&state[..], Reference::Preview(&[0.0; 59])),
+        (&state[..], Reference::SetPoints(&[0.0, 0.0])),
+    ] {
+        assert!(controller.step(state, reference, None).is_err());
+    }
+    assert!(
+        controller
+            .step(&state, Reference::SetPoint(0.0), Some(&[f64::NAN]))
+            .is_err()
+    );
+    let a = controller.step(&state, Reference::SetPoint(0.0), None).expect("step").u;
+    let b = twin.step(&state, Reference::SetPoint(0.0), None).expect("step").u;
+    assert_eq!(a.to_bits(), b.to_bits());
+    // A state too large for the model never yields a force.
+    assert!(
+        controller
+            .step(&[1e300, 1e300, 1e300, 1e300], Reference::SetPoint(0.0), None)
+            .is_err()
+    );
+    let after = controller
+        .step(&state, Reference::SetPoint(0.0), None)
+        .expect("recovers");
+    assert!(after.u.is_finite() && after.u.abs() <= 40.0);
+}
+
+/// A preview equal to the set point at every node is the set point.
+#[test]
+fn a_constant_preview_is_the_set_point() {
+    let config = swing_up_config();
+    let mut set_point = NonlinearController::new(&config).expect("valid");
+    let mut preview = set_point.clone();
+    let state = [0.1, 0.0, 0.2, 0.0];
+    let a = set_point.step(&state, Reference::SetPoint(0.3), None).expect("step");
+    let (u, cost) = (a.u, a.cost);
+    let b = preview
+        .step(&state, Reference::Preview(&[0.3; 60]), None)
+        .expect("step");
+    assert!((b.u - u).abs() <= 1e-12 * u.abs().max(1.0), "{} against {u}", b.u);
+    assert!((b.cost - cost).abs() <= 1e-12 * cost.abs().max(1.0));
+}
