@@ -278,13 +278,13 @@ impl RunArgs {
 /// Arguments of `zmpc-agent simulate`.
 #[derive(Debug, clap::Args)]
 pub struct SimulateArgs {
-    /// A built-in scenario (paper-unconstrained, paper-constrained, paper-bounded) or
-    /// the path of a scenario JSON file.
+    /// A built-in scenario (paper-unconstrained, paper-constrained, paper-bounded,
+    /// swing-up) or the path of a scenario JSON file.
     #[arg(long)]
     pub scenario: String,
-    /// Where to write the trajectory CSV.
+    /// Where to write the trajectory CSV; without it, only the summary and the figures.
     #[arg(long)]
-    pub out: PathBuf,
+    pub out: Option<PathBuf>,
     /// A directory to write SVG figures into (position, angle, force, cost).
     #[arg(long)]
     pub plot: Option<PathBuf>,
@@ -424,7 +424,7 @@ pub fn run_simulate(args: &SimulateArgs) -> anyhow::Result<()> {
         None => (simulate::simulate(&scenario)?, None),
     };
     let title = scenario_title(&args.scenario);
-    let written = output::write_outputs(&trajectory, Some(&args.out), args.plot.as_deref(), &title)
+    let written = output::write_outputs(&trajectory, args.out.as_deref(), args.plot.as_deref(), &title)
         .with_context(|| format!("scenario {}", args.scenario))?;
     println!("scenario           {}", args.scenario);
     println!("{}", simulate::Summary::of(&trajectory));

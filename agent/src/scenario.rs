@@ -4,12 +4,13 @@ use std::path::Path;
 
 use zmpc_control::{ConfigError, Sensor};
 use zmpc_proto::{
-    Constraints, EstimatorConfig, EstimatorKind, MeasurementModel, Scenario, SessionConfig, decode_json,
+    Constraints, EstimatorConfig, EstimatorKind, MeasurementModel, NonlinearConfig, Scenario, SessionConfig,
+    SetPointChange, SolverSettings, decode_json,
     limits::{MAX_SCENARIO_STEPS, MAX_SUBSTEPS},
 };
 
 /// Names of the built-in scenarios, for `--scenario NAME`.
-pub const BUILTIN_NAMES: [&str; 3] = ["paper-unconstrained", "paper-constrained", "paper-bounded"];
+pub const BUILTIN_NAMES: [&str; 4] = ["paper-unconstrained", "paper-constrained", "paper-bounded", "swing-up"];
 
 /// Why a scenario could not be loaded.
 #[derive(Debug, thiserror::Error)]
@@ -45,8 +46,14 @@ pub enum ScenarioError {
 ///   Ts=0.1 s, no constraints;
 /// - `paper-constrained`: Figs. 6–7, the same with −10 ≤ Δu ≤ 10;
 /// - `paper-bounded`: the same with the paper's two modes of operation made explicit:
-///   track limits −0.3 ≤ x ≤ 1.2 m, angle limits |θ| ≤ 0.1 rad, and |u| ≤ 40 N.
+///   track limits −0.3 ≤ x ≤ 1.2 m, angle limits |θ| ≤ 0.1 rad, and |u| ≤ 40 N;
+/// - `swing-up`: nonlinear MPC swings the pendulum up from hanging down, x0 = [0, 0, π, 0],
+///   and holds it at x = 0: a nonlinear session on its defaults (Ts = 0.05 s, N = 60,
+///   |F| ≤ 40 N, soft |x| ≤ 0.8 m), 8 s.
 pub fn builtin(name: &str) -> Option<Scenario> {
+    if name == "swing-up" {
+        return Some(swing_up());
+    }
     let constraints = match name {
         "paper-unconstrained" => Constraints::default(),
         "paper-constrained" => Constraints::paper(),
@@ -60,6 +67,23 @@ pub fn builtin(name: &str) -> Option<Scenario> {
         },
         ..Scenario::default()
     })
+}
+
+/// The `swing-up` scenario.
+fn swing_up() -> Scenario {
+    Scenario {
+        session: SessionConfig {
+            ts: NonlinearConfig::DEFAULT_TS,
+            constraints: Constraints::swing_up(),
+            solver: SolverSettings::nonlinear(),
+            nonlinear: Some(NonlinearConfig::default()),
+            ..SessionConfig::default()
+        },
+        x0: Some(vec![0.0, 0.0, std::f64::consts::PI, 0.0]),
+        steps: 160,
+        reference: vec![SetPointChange::scalar(0.0, 0.0)],
+        ..Scenario::default()
+    }
 }
 
 /// Loads `--scenario NAME|FILE`: a built-in name, or the path of a JSON scenario file.

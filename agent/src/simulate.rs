@@ -14,7 +14,7 @@
 
 use zmpc_client::Source;
 use zmpc_control::{
-    ConfigError, Controller, Prbs, ReferenceSchedule, Refusal, SessionController, SimulatedPlant, SolveStatus,
+    ConfigError, ControlLaw, Prbs, ReferenceSchedule, Refusal, SessionController, SimulatedPlant, SolveStatus,
 };
 use zmpc_proto::{ConfigChange, ConfigEvent, Measurement, PlantSample, Scenario};
 use zmpc_recording::{RecordedStep, Recording, Stamped, unix_ns};
@@ -116,7 +116,7 @@ fn run(scenario: &Scenario, mut recording: Option<&mut Recording>) -> Result<Tra
             },
         });
     }
-    let mut session = SessionController::new(Controller::new(config)?)?;
+    let mut session = SessionController::new(ControlLaw::new(config)?)?;
     let plant = SimulatedPlant::new(scenario.plant.as_ref().unwrap_or(&config.plant))?;
     let sensor = scenario::sensor(scenario, plant.n_states())?;
     let outputs = OutputMap::new(&config.plant)?;
@@ -130,7 +130,7 @@ fn run(scenario: &Scenario, mut recording: Option<&mut Recording>) -> Result<Tra
     for k in 0..scenario.steps {
         let t = k as f64 * config.ts;
         let r = schedule.value_at(t).to_vec();
-        let reference = schedule.wire_reference(k as u64, config.ts, scenario.preview.then_some(config.np));
+        let reference = schedule.wire_reference(k as u64, config.ts, scenario.preview.then_some(config.preview_len()));
         let mut measurement = match &sensor {
             Some(sensor) => Measurement::of_measured(k as u64, sensor.read(&state, k as u64), reference),
             None => Measurement::new(k as u64, state.clone(), reference),
@@ -140,6 +140,9 @@ fn run(scenario: &Scenario, mut recording: Option<&mut Recording>) -> Result<Tra
             .answer(&measurement)
             .map_err(|source| SimulateError::Step { k, source })?
             .command;
+        // The nonlinear law's preparation for the next sample, as a server runs it once
+        // the Command has left.
+        session.prepare();
         let u = match &mut excitation {
             Some(excitation) => {
                 let excited = excitation.excite(k as u64, &command.u);

@@ -255,3 +255,68 @@ fn paper_bounded_with_a_soft_track_limit_is_always_feasible() {
         "the cart holds near its soft track end, x reached {largest}"
     );
 }
+
+/// The first time from which `holds` for every sample to the end of the run.
+fn holding_from(trajectory: &zmpc_agent::Trajectory, holds: impl Fn(&[f64]) -> bool) -> Option<f64> {
+    let samples = &trajectory.samples;
+    match samples.iter().rposition(|sample| !holds(&sample.state)) {
+        Some(k) if k + 1 == samples.len() => None,
+        Some(k) => Some(samples[k + 1].t),
+        None => Some(0.0),
+    }
+}
+
+/// `zmpc-agent simulate --scenario swing-up`, on the nominal plant and with the
+/// pendulum 20 % heavier than the model: up (|θ| < 0.05 rad) within 5 s, settled at
+/// x = 0 within 1 cm by 6 s, |x| at most 2 cm over the soft 0.8 m, |F| ≤ 40 N.
+#[test]
+fn the_swing_up_scenario_swings_up_and_settles() {
+    let nominal = scenario::builtin("swing-up").expect("built-in");
+    let params = zmpc_proto::CartPendulumParams::default();
+    let heavier = zmpc_proto::Scenario {
+        plant: Some(zmpc_proto::Plant::CartPendulum(zmpc_proto::CartPendulumParams {
+            pendulum_mass: 1.2 * params.pendulum_mass,
+            inertia: 1.2 * params.inertia,
+            ..params
+        })),
+        ..nominal.clone()
+    };
+    for (name, scenario) in [("nominal", nominal), ("pendulum 20 % heavier", heavier)] {
+        let trajectory = simulate(&scenario).expect("runs");
+        assert_eq!(trajectory.samples[0].state[2], std::f64::consts::PI);
+        let up = holding_from(&trajectory, |s| s[2].abs() < 0.05);
+        let settled = holding_from(&trajectory, |s| s[2].abs() < 0.05 && s[0].abs() < 0.01);
+        let max_x = trajectory.samples.iter().map(|s| s.state[0].abs()).fold(0.0, f64::max);
+        let max_u = trajectory.samples.iter().map(|s| s.u[0].abs()).fold(0.0, f64::max);
+        println!("{name}: up at {up:?} s, settled at {settled:?} s, max |x| {max_x:.4} m, max |F| {max_u:.3} N");
+        assert!(up.is_some_and(|t| t <= 5.0), "{name}: up at {up:?}");
+        assert!(settled.is_some_and(|t| t <= 6.0), "{name}: settled at {settled:?}");
+        assert!(max_x <= 0.82, "{name}: |x| reached {max_x}");
+        assert!(max_u <= 40.0, "{name}: |F| reached {max_u}");
+        assert!(
+            trajectory
+                .samples
+                .iter()
+                .all(|s| s.source == Source::Controller(SolveStatus::Optimal)
+                    || s.source == Source::Controller(SolveStatus::Unconstrained)),
+            "{name}: a QP did not end optimal"
+        );
+    }
+}
+
+/// The one command of the README: the swing-up's figures without a CSV.
+#[test]
+fn cli_plots_the_swing_up_without_a_csv() {
+    let dir = std::env::temp_dir().join(format!("zmpc-swing-up-{}", std::process::id()));
+    let output = Command::new(env!("CARGO_BIN_EXE_zmpc-agent"))
+        .args(["simulate", "--scenario", "swing-up", "--plot"])
+        .arg(&dir)
+        .output()
+        .expect("runs");
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(stdout.contains("steps              160"), "{stdout}");
+    let angle = std::fs::read_to_string(dir.join("angle.svg")).expect("angle figure");
+    assert!(angle.contains("<polyline"));
+    std::fs::remove_dir_all(&dir).expect("clean up");
+}

@@ -244,7 +244,7 @@ impl EdgePolicy {
             predicted: vec![0.0; model.n_states()],
             model,
             substeps: substeps.max(1),
-            preview: preview.then_some(info.config.np),
+            preview: preview.then_some(info.config.preview_len()),
             inputs,
             u: vec![0.0; inputs],
             decided: vec![0.0; inputs],

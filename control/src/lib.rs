@@ -22,6 +22,8 @@
 //! - [`nonlinear`]: nonlinear MPC on the cart-pendulum's own equations (5)–(6):
 //!   multiple shooting, the RK4 map with exact sensitivities, the real-time iteration's
 //!   preparation and feedback phases over a condensed QP.
+//! - [`law`]: a session's control law as its config chooses it, linear or nonlinear
+//!   ([`ControlLaw`]), behind one surface for the hosts.
 //! - [`lead`]: delay compensation at the server: a state predicted over `lead` samples.
 //! - [`session`]: a controller behind the protocol's seq rules and `lead`, as every
 //!   transport answers a Measurement.
@@ -44,6 +46,7 @@ pub mod error;
 pub mod estimator;
 pub mod excitation;
 pub mod hildreth;
+pub mod law;
 pub mod lead;
 pub mod nonlinear;
 pub mod plant;
@@ -60,6 +63,7 @@ pub use error::{ConfigError, StepError};
 pub use estimator::{Estimator, NIS_WINDOW, NisVerdict};
 pub use excitation::Prbs;
 pub use hildreth::Hildreth;
+pub use law::ControlLaw;
 pub use nonlinear::{NonlinearController, NonlinearStep};
 pub use qp::{QpSolver, SolveStatus};
 pub use session::{Answer, OtherDimensions, Refusal, SessionController};

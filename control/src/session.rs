@@ -17,9 +17,10 @@ use std::time::Instant;
 
 use zmpc_proto::{Command, Measurement, SeqOrder, limits::MAX_LEAD};
 
-use crate::controller::{Controller, Increment, Reference};
+use crate::controller::{Increment, Reference};
 use crate::error::{ConfigError, StepError};
 use crate::estimator::Estimator;
+use crate::law::ControlLaw;
 use crate::lead::LeadPredictor;
 
 /// Why a Measurement was refused. The session is left untouched.
@@ -57,7 +58,7 @@ pub struct Answer {
 /// A session's controller with its seq memory and delay-compensation history.
 #[derive(Debug, Clone)]
 pub struct SessionController {
-    controller: Controller,
+    controller: ControlLaw,
     lead: LeadPredictor,
     /// The session's estimator, if its config has one.
     estimator: Option<Estimator>,
@@ -71,13 +72,16 @@ pub struct SessionController {
 
 impl SessionController {
     /// Wraps a fresh controller, with the estimator its config asks for.
-    pub fn new(controller: Controller) -> Result<Self, ConfigError> {
+    pub fn new(controller: impl Into<ControlLaw>) -> Result<Self, ConfigError> {
+        let controller = controller.into();
         let config = controller.config();
-        let lead = LeadPredictor::new(&config.plant, config.ts, config.nc)?;
-        let (am, bm) = controller.discrete_model();
-        let estimator = match &config.estimator {
-            Some(estimator) => Some(Estimator::new(am, bm, &config.plant, estimator)?),
-            None => None,
+        let lead = LeadPredictor::new(&config.plant, config.ts, controller.plan_len())?;
+        let estimator = match (&config.estimator, controller.linear()) {
+            (Some(estimator), Some(linear)) => {
+                let (am, bm) = linear.discrete_model();
+                Some(Estimator::new(am, bm, &config.plant, estimator)?)
+            }
+            _ => None,
         };
         Ok(Self {
             controller,
@@ -95,15 +99,21 @@ impl SessionController {
     }
 
     /// The controller.
-    pub fn controller(&self) -> &Controller {
+    pub fn controller(&self) -> &ControlLaw {
         &self.controller
+    }
+
+    /// The preparation phase for the next sample, to run once a Command has left (the
+    /// nonlinear law's real-time iteration; nothing for a linear law).
+    pub fn prepare(&mut self) {
+        self.controller.prepare();
     }
 
     /// An estimate of the heap bytes this session controller holds: the controller's
     /// (see [`Controller::footprint_bytes`]), the history of plans kept for `lead` and
     /// the plan of the last Command.
     pub fn footprint_bytes(&self) -> usize {
-        let last_plan = self.controller.config().nc * self.controller.n_inputs() * std::mem::size_of::<f64>();
+        let last_plan = self.controller.plan_len() * self.controller.n_inputs() * std::mem::size_of::<f64>();
         let estimator = self.estimator.as_ref().map_or(0, Estimator::footprint_bytes);
         self.controller.footprint_bytes() + self.lead.footprint_bytes() + last_plan + estimator
     }
@@ -120,7 +130,8 @@ impl SessionController {
     /// two steps, the next step answers as the tuned controller would have with that
     /// memory. The estimator, which a tune cannot change, keeps its estimate. Changes
     /// nothing if `tuned` has other dimensions.
-    pub fn retune(&mut self, mut tuned: Controller) -> Result<(), OtherDimensions> {
+    pub fn retune(&mut self, tuned: impl Into<ControlLaw>) -> Result<(), OtherDimensions> {
+        let mut tuned = tuned.into();
         if !tuned.carry_over(&self.controller) {
             return Err(OtherDimensions);
         }
@@ -168,6 +179,11 @@ impl SessionController {
             _ => {}
         }
         let started = Instant::now();
+        if let (ControlLaw::Nonlinear(_), Some(lead)) = (&self.controller, measurement.lead) {
+            // The server's prediction over `lead` runs on a linear model; a nonlinear
+            // session's edge compensates its delay itself.
+            return Err(StepError::BadLead { max: 0, got: lead }.into());
+        }
         let estimates = self.estimator.is_some();
         let measured_state = measured_state(
             &mut self.estimator,
@@ -192,8 +208,14 @@ impl SessionController {
         } else {
             Increment::FromPreviousSample
         };
-        let output = self.controller.step_with(state, reference, u_applied, increment)?;
-        let mut command = output.command(measurement.seq, started.elapsed().as_nanos() as u64);
+        let skipped = match (order, last) {
+            (SeqOrder::AfterGap, Some(last)) => measurement.seq - last - 1,
+            _ => 0,
+        };
+        let mut command = self
+            .controller
+            .step(state, reference, u_applied, increment, skipped, measurement.seq)?;
+        command.solve_ns = started.elapsed().as_nanos() as u64;
         command.state_estimate = state_estimate;
         if let Some(estimator) = &mut self.estimator {
             estimator.commit();
@@ -270,6 +292,7 @@ fn measured_state<'a>(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::controller::Controller;
     use zmpc_proto::{ReferenceValue, SessionConfig};
 
     fn measurement(seq: u64) -> Measurement {

@@ -77,7 +77,7 @@ fn the_closed_loop_with_the_estimator_matches_numpy() {
     };
     let mut session = SessionController::new(Controller::new(&config).expect("valid")).expect("valid");
     let (am, bm) = {
-        let (am, bm) = session.controller().discrete_model();
+        let (am, bm) = session.controller().linear().expect("linear").discrete_model();
         (am.clone(), bm.clone())
     };
     let from = case["disturbance_from"].as_u64().expect("from");

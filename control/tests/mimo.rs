@@ -210,8 +210,8 @@ fn a_tune_of_other_dimensions_is_refused() {
         np: 30,
         ..SessionConfig::default()
     };
-    let before = session.controller().memory().clone();
+    let before = session.controller().linear().expect("linear").memory().clone();
     assert!(session.retune(Controller::new(&other).expect("valid")).is_err());
-    assert_eq!(session.controller().memory(), &before);
+    assert_eq!(session.controller().linear().expect("linear").memory(), &before);
     assert_eq!(session.controller().config().np, 20);
 }

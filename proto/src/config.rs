@@ -253,6 +253,11 @@ impl SessionConfig {
         self.rw.unwrap_or(Self::DEFAULT_RW)
     }
 
+    /// The samples of a previewed reference: np, or a nonlinear session's horizon N.
+    pub fn preview_len(&self) -> usize {
+        self.nonlinear.as_ref().map_or(self.np, |nonlinear| nonlinear.horizon)
+    }
+
     /// Applies a tune: every field the tune gives replaces the config's.
     #[must_use]
     pub fn tuned(&self, tune: &SessionTune) -> SessionConfig {

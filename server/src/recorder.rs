@@ -17,7 +17,7 @@
 use std::collections::VecDeque;
 use std::ops::Range;
 
-use zmpc_control::Controller;
+use zmpc_control::ControlLaw;
 use zmpc_proto::{Command, ConfigChange, ConfigEvent, Measurement, SessionConfig, decode_json};
 pub use zmpc_recording::unix_ns;
 use zmpc_recording::{RecordedStep, Recording, Stamped};
@@ -48,16 +48,16 @@ const FIXED_SAMPLE_BYTES: usize = 512;
 /// The bytes one sample of `controller`'s session takes at most with a set-point
 /// reference: every number at its longest, the constraint rows for `active`, and its
 /// slot in the index.
-fn sample_bytes(controller: &Controller) -> usize {
+fn sample_bytes(controller: &ControlLaw) -> usize {
     let (n, m, p) = (controller.n_states(), controller.n_inputs(), controller.n_outputs());
-    let nc = controller.config().nc;
+    let nc = controller.plan_len();
     // seq, t and lead; the state (or the measured states, at most n); the set-points;
     // u_applied.
     let measurement = 3 + n + p + m;
     // seq, cost, iterations, violation, solve_ns and slack; u and du; the plan; the
     // state estimate.
     let command = 6 + 2 * m + nc * m + n;
-    let rows = controller.qp().n_constraints();
+    let rows = controller.qp_rows();
     FIXED_SAMPLE_BYTES + NUMBER_BYTES * (measurement + command) + INDEX_BYTES * rows + std::mem::size_of::<Slot>()
 }
 
@@ -131,7 +131,7 @@ pub struct Recorder {
 
 impl Recorder {
     /// An empty ring of `seconds` for `controller`'s session, which starts with `change`.
-    pub fn new(seconds: f64, controller: &Controller, change: ConfigChange) -> Self {
+    pub fn new(seconds: f64, controller: &ControlLaw, change: ConfigChange) -> Self {
         let mut recorder = Self {
             seconds,
             capacity: 0,
@@ -150,14 +150,14 @@ impl Recorder {
     }
 
     /// The footprint a ring of `seconds` would have for `controller`'s session.
-    pub fn footprint_for(seconds: f64, controller: &Controller) -> usize {
+    pub fn footprint_for(seconds: f64, controller: &ControlLaw) -> usize {
         let (capacity, arena_bytes) = Self::size_for(seconds, controller);
         arena_bytes + capacity * std::mem::size_of::<Slot>()
     }
 
     /// The most samples, and the arena's bytes, of a ring of `seconds` for
     /// `controller`'s session.
-    fn size_for(seconds: f64, controller: &Controller) -> (usize, usize) {
+    fn size_for(seconds: f64, controller: &ControlLaw) -> (usize, usize) {
         let per_sample = sample_bytes(controller);
         let wanted = (seconds / controller.config().ts).ceil();
         // `as` saturates: a NaN or negative span is no ring.
@@ -167,7 +167,7 @@ impl Recorder {
 
     /// Follows the session to `controller` after `change`: sizes the ring for its
     /// dimensions (keeping the newest samples that fit) and logs the change.
-    pub fn reconfigure(&mut self, controller: &Controller, change: ConfigChange) {
+    pub fn reconfigure(&mut self, controller: &ControlLaw, change: ConfigChange) {
         let (capacity, arena_bytes) = Self::size_for(self.seconds, controller);
         if (capacity, arena_bytes) != (self.capacity, self.arena.len()) {
             let old_arena = std::mem::replace(&mut self.arena, written_through(arena_bytes));
@@ -368,8 +368,8 @@ mod tests {
     use zmpc_control::SessionController;
     use zmpc_proto::encode_json;
 
-    fn controller() -> Controller {
-        Controller::new(&SessionConfig::default()).expect("paper's controller")
+    fn controller() -> ControlLaw {
+        ControlLaw::new(&SessionConfig::default()).expect("paper's controller")
     }
 
     fn step(recorder: &mut Recorder, seq: u64) {
@@ -475,7 +475,7 @@ mod tests {
         for seq in 0..1000 {
             step(&mut recorder, seq);
         }
-        let smaller = Controller::new(&SessionConfig {
+        let smaller = ControlLaw::new(&SessionConfig {
             ts: 0.2,
             ..SessionConfig::default()
         })
@@ -490,14 +490,14 @@ mod tests {
 
     #[test]
     fn the_bounds_of_docs_recording_md() {
-        let config = |json: &str| Controller::new(&serde_json::from_str(json).expect("config")).expect("controller");
+        let config = |json: &str| ControlLaw::new(&serde_json::from_str(json).expect("config")).expect("controller");
         let paper = config("{}");
         let lab = config(r#"{"ts": 0.02, "np": 100, "nc": 5}"#);
         let largest = config(
             r#"{"np": 300, "nc": 100, "ts": 0.01, "rw": 1.0,
                 "constraints": {"u": [-40, 40], "du": [-10, 10], "states": [{"index": 2, "min": -0.2, "max": 0.2}]}}"#,
         );
-        let ring = |controller: &Controller| Recorder::footprint_for(60.0, controller);
+        let ring = |controller: &ControlLaw| Recorder::footprint_for(60.0, controller);
         // The paper's: about 1.2 KB a sample, 0.7 MB for 600.
         assert!((1000..1400).contains(&sample_bytes(&paper)), "{}", sample_bytes(&paper));
         assert!((600_000..840_000).contains(&ring(&paper)), "{}", ring(&paper));
@@ -552,7 +552,7 @@ mod tests {
             ts: 0.01,
             ..SessionConfig::default()
         };
-        let controller = Controller::new(&config).expect("valid");
+        let controller = ControlLaw::new(&config).expect("valid");
         let mut session = SessionController::new(controller.clone()).expect("session");
         // Real payloads of the session, encoded before counting.
         let samples: Vec<(Vec<u8>, Vec<u8>)> = (1..=500)

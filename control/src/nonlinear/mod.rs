@@ -34,15 +34,31 @@ pub mod model;
 mod problem;
 
 use nalgebra::DMatrix;
-use zmpc_proto::{Command, SessionConfig, SolveStatus};
+use zmpc_proto::{Command, SessionConfig, SessionInfo, SolveStatus};
 
 use crate::active_set::ActiveSet;
-use crate::controller::{Reference, check_applied_input};
+use crate::analysis::Gains;
+use crate::controller::{Controller, Reference, check_applied_input};
 use crate::dual::{DualQp, RefillScratch, multiply};
 use crate::error::{ConfigError, StepError};
 use condensing::Condensed;
 use model::{CartModel, Linearisation, NX};
 use problem::Problem;
+
+/// What a nonlinear controller holds besides its arrays: the config, the gain law.
+const NONLINEAR_OVERHEAD_BYTES: usize = 1024;
+
+/// The gains of Wang's unconstrained MPC on the upright linearisation of `config`'s
+/// plant at its period, with the paper's np, nc and rw, and its spectral radius.
+fn upright_gain_law(config: &SessionConfig) -> Result<(Gains, Option<f64>), ConfigError> {
+    let linear = Controller::new(&SessionConfig {
+        plant: config.plant.clone(),
+        ts: config.ts,
+        constraints: zmpc_proto::Constraints::default(),
+        ..SessionConfig::default()
+    })?;
+    Ok((linear.gains().clone(), linear.spectral_radius()))
+}
 
 /// The outcome of one [`NonlinearController::step`].
 #[derive(Debug, Clone, PartialEq)]
@@ -116,12 +132,11 @@ enum Phase {
     /// No solution yet (after creation or a reset): the next Measurement sets every
     /// node to it, with zero forces.
     Empty,
-    /// The iterate belongs to the coming sample but is not linearised.
+    /// The iterate, once shifted by `shift_due` samples, belongs to the coming sample;
+    /// it is not linearised.
     Unprepared,
     /// The QP of the iterate is ready: only the measured state is missing.
     Prepared,
-    /// The iterate is the last sample's solution: it is shifted before the next.
-    Solved,
 }
 
 /// A nonlinear MPC controller of the cart-pendulum.
@@ -141,8 +156,12 @@ pub struct NonlinearController {
     scratch: RefillScratch,
     work: Workspace,
     phase: Phase,
+    /// Samples the iterate lags the coming one by: 1 after a step, more after a gap.
+    shift_due: usize,
     /// u(k−1).
-    previous_u: f64,
+    previous_u: [f64; 1],
+    /// The gain law reported in SessionInfo and its closed loop's spectral radius.
+    upright: (Gains, Option<f64>),
 }
 
 impl NonlinearController {
@@ -186,7 +205,9 @@ impl NonlinearController {
                 u_plan: vec![0.0; N],
             },
             phase: Phase::Empty,
-            previous_u: 0.0,
+            shift_due: 0,
+            previous_u: [0.0],
+            upright: upright_gain_law(config)?,
             problem,
         })
     }
@@ -196,19 +217,25 @@ impl NonlinearController {
     /// calls it after a Command has left; [`NonlinearController::step`] runs it itself
     /// when it has not run. Before the first Measurement there is nothing to prepare.
     pub fn prepare(&mut self) {
-        if self.phase == Phase::Solved {
-            self.shift(1);
+        if self.phase == Phase::Empty {
+            return;
+        }
+        if self.shift_due > 0 {
+            self.shift(self.shift_due);
+            self.shift_due = 0;
         }
         if self.phase == Phase::Unprepared {
             self.linearise_and_condense();
         }
     }
 
-    /// Shifts the last solution by `samples` samples, as after that many Commands:
-    /// for a Measurement after a gap.
+    /// Declares that `samples` more samples pass before the next Measurement than the
+    /// one the solution is shifted for: a Measurement after a gap in seq, whose missed
+    /// samples the edge ran on its plan.
     pub fn skip(&mut self, samples: usize) {
-        if self.phase != Phase::Empty {
-            self.shift(samples);
+        if self.phase != Phase::Empty && samples > 0 {
+            self.shift_due += samples;
+            self.phase = Phase::Unprepared;
         }
     }
 
@@ -279,6 +306,7 @@ impl NonlinearController {
         self.states.copy_from_slice(states);
         self.forces.copy_from_slice(forces);
         self.phase = Phase::Unprepared;
+        self.shift_due = 0;
         true
     }
 
@@ -312,6 +340,7 @@ impl NonlinearController {
             self.states.fill(measured);
             self.forces.fill(0.0);
             self.phase = Phase::Unprepared;
+            self.shift_due = 0;
         }
         let (mut qp_iterations, mut sqp_iterations) = (0, 0);
         let (mut status, mut violation, mut kkt, mut gap);
@@ -357,7 +386,7 @@ impl NonlinearController {
                 break;
             }
         }
-        self.phase = Phase::Solved;
+        self.shift_due = 1;
         // The plan on the hard bounds: what the QP returned, to its tolerance.
         let work = &mut self.work;
         work.u_plan.copy_from_slice(&self.forces);
@@ -372,8 +401,8 @@ impl NonlinearController {
             return Err(StepError::NonFiniteResult);
         }
         let u = self.work.u_plan[0];
-        let delta_u = u - u_applied.map_or(self.previous_u, |applied| applied[0]);
-        self.previous_u = u;
+        let delta_u = u - u_applied.map_or(self.previous_u[0], |applied| applied[0]);
+        self.previous_u = [u];
         let slacks = &self.work.z[N..];
         Ok(NonlinearStep {
             u,
@@ -461,7 +490,92 @@ impl NonlinearController {
     /// state and zero forces.
     pub fn reset(&mut self) {
         self.phase = Phase::Empty;
-        self.previous_u = 0.0;
+        self.shift_due = 0;
+        self.previous_u = [0.0];
+    }
+
+    /// u(k−1), the last force computed.
+    pub fn previous_u(&self) -> &[f64] {
+        &self.previous_u
+    }
+
+    /// Takes over another nonlinear controller's solution, u(k−1) and warm start for a
+    /// retune between two steps: its next step iterates from the same trajectory with
+    /// the new weights and bounds. Returns false, changing nothing, unless both have
+    /// the same period, horizon and substeps.
+    pub fn carry_over(&mut self, from: &NonlinearController) -> bool {
+        let (ours, theirs) = (self.config.nonlinear.as_ref(), from.config.nonlinear.as_ref());
+        let same_model = self.config.ts == from.config.ts
+            && ours.map(|c| (c.horizon, c.substeps)) == theirs.map(|c| (c.horizon, c.substeps));
+        if !same_model {
+            return false;
+        }
+        self.states.copy_from_slice(&from.states);
+        self.forces.copy_from_slice(&from.forces);
+        self.phase = if from.phase == Phase::Empty {
+            Phase::Empty
+        } else {
+            Phase::Unprepared
+        };
+        self.shift_due = from.shift_due;
+        self.previous_u = from.previous_u;
+        if self.problem.rows() == from.problem.rows() {
+            self.qp.warm_start_from(&from.qp);
+        }
+        true
+    }
+
+    /// What a session with this controller reports: its config and, as the gain law an
+    /// edge falls back on near the upright, the unconstrained gains of Wang's MPC on the
+    /// upright linearisation (eq. 7) at the session's period with the paper's horizons
+    /// and weight (np 20, nc 3, rw 0.001), with that loop's spectral radius.
+    pub fn info(&self, id: &str) -> SessionInfo {
+        SessionInfo {
+            id: id.to_string(),
+            config: self.config.clone(),
+            gains: self.upright.0.clone(),
+            spectral_radius: self.upright.1,
+            warnings: Vec::new(),
+        }
+    }
+
+    /// An upper bound on the multiply-adds of one sample: the RK4 map with its
+    /// sensitivities at every node, condensing, the dual matrices, and the QP's
+    /// iterations, times the SQP iterations.
+    pub fn worst_case_work(&self) -> usize {
+        let problem = &self.problem;
+        let (N, unknowns, rows) = (problem.horizon, problem.unknowns(), problem.rows());
+        let substeps = self.config.nonlinear.as_ref().map_or(1, |c| c.substeps);
+        let sensitivities = N * substeps * 4 * (NX * (NX + 1) * NX + 100);
+        let condensing = 4 * N * N * N / 3 + NX * NX * N * N;
+        let dual = unknowns * unknowns * unknowns + 2 * rows * unknowns * rows;
+        let qp = problem.max_qp_iterations * (rows * unknowns + unknowns * unknowns);
+        problem.iterations * (sensitivities + condensing + dual + qp)
+    }
+
+    /// An estimate of the heap bytes this controller holds, from its dimensions: the
+    /// iterate and its linearisation, the condensed QP, the dual matrices (rows × rows
+    /// dominates) and the solver's buffers.
+    pub fn footprint_bytes(&self) -> usize {
+        let problem = &self.problem;
+        let (N, u, rows) = (problem.horizon, problem.unknowns(), problem.rows());
+        let nodes = N + 1;
+        let iterate = NX * nodes + N + (NX * NX + 2 * NX) * N + NX * N;
+        let condensed = N * NX * nodes
+            + (NX * NX + 2 * NX) * nodes
+            + NX * NX * nodes
+            + u * u
+            + rows * u
+            + u
+            + NX * N
+            + rows
+            + NX * rows;
+        let dual = u * u + rows * u + rows * rows + u * rows;
+        let solver = 3 * rows + rows.div_ceil(8) + (u + 1) * (u + 1) + 5 * (u + 1) + u;
+        let scratch = u * u + u * rows;
+        let workspace = 3 * u + rows + N + u;
+        let words = iterate + condensed + dual + solver + scratch + workspace;
+        words * std::mem::size_of::<f64>() + NONLINEAR_OVERHEAD_BYTES
     }
 
     /// The configuration, with all defaults filled in.

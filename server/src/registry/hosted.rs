@@ -7,7 +7,7 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 
 use hdrhistogram::Histogram;
-use zmpc_control::{Controller, NIS_WINDOW, NisVerdict, SessionController};
+use zmpc_control::{ControlLaw, NIS_WINDOW, NisVerdict, SessionController};
 use zmpc_proto::{ErrorCode, InnovationStats, SessionActivity, SessionConfig, SessionInfo, SessionStats, SolveStatus};
 
 use crate::error::ServiceError;
@@ -222,7 +222,7 @@ fn nonzero<'a>(names: impl Iterator<Item = &'a str>, counts: &[u64]) -> BTreeMap
 
 /// Builds the controller and its SessionInfo from a config.
 pub(super) fn build(id: &str, config: &SessionConfig) -> Result<(SessionController, SessionInfo), ServiceError> {
-    let controller = Controller::new(config).map_err(ServiceError::BadConfig)?;
+    let controller = ControlLaw::new(config).map_err(ServiceError::BadConfig)?;
     let info = controller.info(id);
     let controller = SessionController::new(controller).map_err(ServiceError::BadConfig)?;
     Ok((controller, info))
@@ -242,7 +242,7 @@ pub(super) fn new_hosted(
     })
 }
 
-pub(super) fn is_heavy(controller: &Controller) -> bool {
+pub(super) fn is_heavy(controller: &ControlLaw) -> bool {
     controller.worst_case_work() > HEAVY_STEP_WORK
 }
 

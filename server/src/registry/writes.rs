@@ -7,7 +7,7 @@ use std::sync::Arc;
 use std::sync::atomic::Ordering;
 
 use zenoh::time::{NTP64, Timestamp};
-use zmpc_control::{ConfigError, Controller, SessionController};
+use zmpc_control::{ConfigError, ControlLaw, SessionController};
 use zmpc_proto::{
     ConfigChange, ConfigRecord, SessionConfig, SessionInfo, SessionTune, decode_json, limits::MAX_PAYLOAD_BYTES,
     validate_session_id,
@@ -173,7 +173,7 @@ impl Registry {
         let registry = Arc::clone(self);
         let owned_id = id.to_string();
         let tuned = tokio::task::spawn_blocking(move || {
-            let tuned = Controller::new(&config).map_err(ServiceError::BadConfig)?;
+            let tuned = ControlLaw::new(&config).map_err(ServiceError::BadConfig)?;
             let info = tuned.info(&owned_id);
             // The budget is checked with the tuned controller's arrays and recording in
             // place of the running one's, before anything is persisted.
@@ -197,7 +197,7 @@ impl Registry {
     }
 
     /// Hands `hosted`'s memory to the `tuned` controller under its lock.
-    fn retune_hosted(&self, hosted: &Hosted, tuned: Controller, info: &SessionInfo) -> Result<(), ServiceError> {
+    fn retune_hosted(&self, hosted: &Hosted, tuned: ControlLaw, info: &SessionInfo) -> Result<(), ServiceError> {
         {
             let mut state = hosted.lock()?;
             let heavy = is_heavy(&tuned);
@@ -295,7 +295,7 @@ impl Registry {
             _ => false,
         };
         if let (true, Some(hosted)) = (retunable, &running) {
-            let tuned = Controller::new(config).map_err(ServiceError::BadConfig)?;
+            let tuned = ControlLaw::new(config).map_err(ServiceError::BadConfig)?;
             let info = tuned.info(id);
             self.write_config(id, &info.config, &record.stamp)?;
             self.retune_hosted(hosted, tuned, &info)?;
