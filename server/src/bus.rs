@@ -645,12 +645,17 @@ fn on_step_query(ctx: &Arc<Context>, id: &str, query: Query) {
             let task = async move {
                 let outcome = Registry::step_on_pool(&registry, &id, payload, Transport::Query).await;
                 answer_step_query(&registry, &query, &id, outcome, arrived);
+                Registry::prepare_on_pool(&registry, hosted).await;
             };
             ctx.tasks.spawn_on(task, &ctx.runtime);
         }
         found => {
+            let prepares = found.as_ref().ok().filter(|hosted| hosted.prepares()).cloned();
             let outcome = ctx.registry.step_found(found, &payload, Transport::Query);
             answer_step_query(&ctx.registry, &query, id, outcome, arrived);
+            if let Some(hosted) = prepares {
+                ctx.registry.prepare(&hosted);
+            }
         }
     }
 }
@@ -692,8 +697,12 @@ fn on_measurement(ctx: &Arc<Context>, id: &str, sample: &Sample) {
         }
         return;
     }
+    let prepares = hosted.prepares().then(|| Arc::clone(&hosted));
     let outcome = ctx.registry.step_found(Ok(hosted), &payload, Transport::Stream);
     publish_command(&ctx.registry, &stream.publisher, id, outcome, arrived);
+    if let Some(hosted) = prepares {
+        ctx.registry.prepare(&hosted);
+    }
 }
 
 /// A heavy session's stream worker: steps its queue in order on the blocking pool.
@@ -705,6 +714,9 @@ async fn stream_worker(ctx: &Context, id: &str, queue: &StreamQueue, publisher: 
         };
         let outcome = Registry::step_on_pool(&ctx.registry, id, payload, Transport::Stream).await;
         publish_command(&ctx.registry, publisher, id, outcome, arrived);
+        if let Ok(hosted) = ctx.registry.hosted(id) {
+            Registry::prepare_on_pool(&ctx.registry, hosted).await;
+        }
     }
 }
 

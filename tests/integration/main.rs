@@ -22,5 +22,6 @@ mod persistence;
 mod recording;
 mod session_handle;
 mod step_paths;
+mod swing_up;
 mod tls;
 mod tune;

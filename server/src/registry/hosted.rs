@@ -32,6 +32,9 @@ pub struct Hosted {
     /// Whether one step may take long enough to stall an async worker (a tune may
     /// change it).
     pub(super) heavy: AtomicBool,
+    /// Whether its law has a preparation phase to run after each Command (nonlinear MPC's
+    /// real-time iteration). A retune keeps the law's kind.
+    pub(super) prepares: bool,
     /// The bytes the session holds, by estimate, as the memory budget counts them.
     pub(super) footprint_bytes: AtomicUsize,
     /// How fast the session may step.
@@ -44,6 +47,12 @@ impl Hosted {
     /// Whether steps of this session should run on the blocking pool.
     pub fn is_heavy(&self) -> bool {
         self.heavy.load(Ordering::Relaxed)
+    }
+
+    /// Whether the session prepares its next step after each Command
+    /// ([`super::Registry::prepare`]).
+    pub fn prepares(&self) -> bool {
+        self.prepares
     }
 
     pub(super) fn footprint_bytes(&self) -> usize {
@@ -236,6 +245,7 @@ pub(super) fn new_hosted(
 ) -> Arc<Hosted> {
     Arc::new(Hosted {
         heavy: AtomicBool::new(is_heavy(controller.controller())),
+        prepares: matches!(controller.controller(), ControlLaw::Nonlinear(_)),
         footprint_bytes: AtomicUsize::new(footprint_of(&controller, recorder.footprint_bytes())),
         step_rate,
         state: Mutex::new(HostedState::new(controller, info, recorder)),

@@ -47,6 +47,25 @@ impl Registry {
         self.step_payload(&hosted, payload, transport)
     }
 
+    /// The preparation phase of `hosted`'s next step, once its Command has left: the
+    /// nonlinear law's linearisation and condensing (nothing for other sessions).
+    pub fn prepare(&self, hosted: &Hosted) {
+        if hosted.prepares()
+            && let Ok(mut state) = hosted.lock()
+        {
+            state.controller.prepare();
+        }
+    }
+
+    /// [`Registry::prepare`] on the blocking pool, for a heavy session.
+    pub async fn prepare_on_pool(registry: &Arc<Registry>, hosted: Arc<Hosted>) {
+        if hosted.prepares() {
+            let registry = Arc::clone(registry);
+            // A failed task has nothing to report: the next step prepares itself.
+            let _ = tokio::task::spawn_blocking(move || registry.prepare(&hosted)).await;
+        }
+    }
+
     /// Decodes a Measurement payload and steps `hosted`.
     fn step_payload(&self, hosted: &Hosted, payload: &[u8], transport: Transport) -> Result<EncodedCommand, Refused> {
         let received_ns = unix_ns();
