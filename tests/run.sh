@@ -15,7 +15,7 @@ cargo clippy --workspace --all-targets --release --locked -- -D warnings
 echo "== API docs of every crate (warnings, broken links included, are errors)"
 RUSTDOCFLAGS="-D warnings" cargo doc --workspace --no-deps --release --locked
 
-echo "== Python environment: the reference derivations (numpy, scipy, quadprog) and the zmpc package"
+echo "== Python environment: the reference derivations (numpy, scipy, quadprog, casadi) and the zmpc package"
 if [ ! -x .venv/bin/python ]; then
     python3 -m venv .venv
 fi
@@ -32,6 +32,9 @@ for derivation in derive_reference derive_mimo derive_estimation; do
         exit 1
     fi
 done
+# The nonlinear program solved by IPOPT (CasADi): converged to tol 1e-12, its numbers are
+# compared at 1e-7; it has no --perturb inputs (tests/reference/README.md).
+.venv/bin/python tests/reference/derive_nonlinear.py --check
 
 echo "== build every target once (release profile; the process tests start the binaries)"
 # --all-targets unifies the features of dev-dependencies into the binaries' build, so the

@@ -314,3 +314,44 @@ fn a_constant_preview_is_the_set_point() {
     assert!((b.u - u).abs() <= 1e-12 * u.abs().max(1.0), "{} against {u}", b.u);
     assert!((b.cost - cost).abs() <= 1e-12 * cost.abs().max(1.0));
 }
+
+/// A retune mid-swing keeps the solution it iterates from: the tuned session's next
+/// Command is the one a controller built with the tuned config and handed the same
+/// trajectory gives; a tune of the horizon is refused as another model.
+#[test]
+fn a_retune_keeps_the_trajectory() {
+    use zmpc_control::{ControlLaw, SessionController};
+    use zmpc_proto::{Measurement, ReferenceValue, SessionTune};
+    let config = swing_up_config();
+    let mut session = SessionController::new(ControlLaw::new(&config).expect("valid")).expect("session");
+    let plant = SimulatedPlant::new(&config.plant).expect("plant");
+    let mut state = vec![0.0, 0.0, PI, 0.0];
+    for k in 0..20 {
+        let command = session
+            .answer(&Measurement::new(k, state.clone(), ReferenceValue::SetPoint(0.0)))
+            .expect("answer")
+            .command;
+        session.prepare();
+        plant.advance(&mut state, &command.u, config.ts, 10);
+    }
+    let tune: SessionTune =
+        serde_json::from_str(r#"{"constraints": {"u": [-30, 30]}, "nonlinear": {"weights": {"input": [0.01]}}}"#)
+            .expect("tune");
+    let tuned = config.tuned(&tune);
+    assert_eq!(tuned.nonlinear.as_ref().expect("nonlinear").weights.input, vec![0.01]);
+    let mut fresh = ControlLaw::new(&tuned).expect("valid");
+    assert!(fresh.carry_over(session.controller()));
+    session
+        .retune(ControlLaw::new(&tuned).expect("valid"))
+        .expect("same model");
+    let next = Measurement::new(20, state.clone(), ReferenceValue::SetPoint(0.0));
+    let command = session.answer(&next).expect("answer").command;
+    assert!(command.u_plan.iter().all(|force| force.abs() <= 30.0));
+    let mut twin = SessionController::new(fresh).expect("session");
+    assert_eq!(twin.answer(&next).expect("answer").command.u, command.u);
+
+    let longer: SessionTune = serde_json::from_str(r#"{"constraints": {"u": [-30, 30]}}"#).expect("tune");
+    let mut other = swing_up_config().tuned(&longer);
+    other.nonlinear.as_mut().expect("nonlinear").horizon = 40;
+    assert!(session.retune(ControlLaw::new(&other).expect("valid")).is_err());
+}

@@ -284,6 +284,24 @@ impl SessionConfig {
         if let Some(solver) = tune.solver {
             config.solver = solver;
         }
+        if let Some(nonlinear_tune) = &tune.nonlinear {
+            // A linear session tuned so becomes a nonlinear one, which a retune refuses.
+            let nonlinear = config.nonlinear.get_or_insert_with(NonlinearConfig::default);
+            if let Some(weights) = &nonlinear_tune.weights {
+                for (given, weight) in [
+                    (&weights.states, &mut nonlinear.weights.states),
+                    (&weights.input, &mut nonlinear.weights.input),
+                    (&weights.terminal, &mut nonlinear.weights.terminal),
+                ] {
+                    if let Some(values) = given {
+                        weight.clone_from(values);
+                    }
+                }
+            }
+            if let Some(iterations) = nonlinear_tune.iterations {
+                nonlinear.iterations = iterations;
+            }
+        }
         config
     }
 }
@@ -321,6 +339,39 @@ pub struct SessionTune {
     /// Replaces `solver`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub solver: Option<SolverSettings>,
+    /// For a nonlinear session: replaces its weights or SQP iterations (its horizon and
+    /// substeps fix the model and cannot be tuned).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub nonlinear: Option<NonlinearTune>,
+}
+
+/// The part of a [`NonlinearConfig`] a live session may change.
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NonlinearTune {
+    /// Replaces the weights it gives (`states`, `input`, `terminal`), keeping the others.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weights: Option<NonlinearWeightsTune>,
+    /// Replaces `iterations`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub iterations: Option<usize>,
+}
+
+/// Weights of a nonlinear session to replace, each optional.
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NonlinearWeightsTune {
+    /// Replaces diag(Q).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub states: Option<Vec<f64>>,
+    /// Replaces diag(R).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub input: Option<Vec<f64>>,
+    /// Replaces diag(Q_N).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub terminal: Option<Vec<f64>>,
 }
 
 impl SessionTune {

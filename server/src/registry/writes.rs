@@ -37,7 +37,8 @@ fn store_error(error: crate::store::StoreError) -> ServiceError {
 
 /// Whether a tune from `a` to `b` keeps the controller's dimensions, as a tune does.
 fn same_model(a: &SessionConfig, b: &SessionConfig) -> bool {
-    a.plant == b.plant && a.ts == b.ts && a.np == b.np && a.nc == b.nc
+    let nonlinear_model = |config: &SessionConfig| config.nonlinear.as_ref().map(|c| (c.horizon, c.substeps));
+    a.plant == b.plant && a.ts == b.ts && a.np == b.np && a.nc == b.nc && nonlinear_model(a) == nonlinear_model(b)
 }
 
 /// A stored or received stamp; an unreadable one orders as the oldest.

@@ -29,7 +29,9 @@ class Command:
     ``status`` is ``"unconstrained"``, ``"optimal"``, ``"iteration_limit"`` or
     ``"infeasible"``; whatever it is, ``u`` and ``u_plan`` are within the hard input bounds.
     ``state_estimate`` is the x-hat(k) a session with an estimator used, ``slack`` the
-    largest soft-bound violation the plan accepts (each ``None`` otherwise). ``server`` is
+    largest soft-bound violation the plan accepts (each ``None`` otherwise). For a
+    nonlinear session ``u_plan`` is the whole planned force sequence (N values) and
+    ``kkt`` the SQP's stationarity residual (``None`` for a linear one). ``server`` is
     the zenoh id of the server that computed it.
     """
 
@@ -46,6 +48,7 @@ class Command:
     raw: Dict[str, Any] = field(repr=False, compare=False)
     state_estimate: Optional[List[float]] = None
     slack: Optional[float] = None
+    kkt: Optional[float] = None
     server: Optional[str] = None
 
     @classmethod
@@ -67,6 +70,7 @@ class Command:
             raw=raw,
             state_estimate=[float(x) for x in raw["state_estimate"]] if "state_estimate" in raw else None,
             slack=float(raw["slack"]) if "slack" in raw else None,
+            kkt=float(raw["kkt"]) if "kkt" in raw else None,
             server=str(raw["server"]) if "server" in raw else None,
         )
         return command
