@@ -23,6 +23,7 @@ const SHOTS = join(ROOT, "target/browser-screenshots");
 const TOKEN = "browser-s3cret";
 const SESSION = "browser-cart";
 const ESTIMATING = "browser-estimating-cart";
+const SWING = "browser-swing-up";
 
 async function freePort() {
   return new Promise((done, failed) => {
@@ -79,7 +80,7 @@ async function eventually(what, check, ms = 15000) {
   throw new Error(`never: ${what} (last: ${last})`);
 }
 
-let server, agent, estimatingAgent, browser, base, dataDir;
+let server, agent, estimatingAgent, swingAgent, browser, base, dataDir;
 
 before(async () => {
   mkdirSync(SHOTS, { recursive: true });
@@ -109,7 +110,16 @@ before(async () => {
   estimatingAgent = start("zmpc-agent", [
     "run", "--connect", `tcp/127.0.0.1:${zenohPort}`, "--session", ESTIMATING, "--realtime", "--scenario", estimating,
   ]);
-  for (const id of [SESSION, ESTIMATING]) {
+  // A nonlinear session swinging the pendulum up from hanging (θ = π), then holding it.
+  const swingUp = join(dataDir, "swing-up.json");
+  writeFileSync(swingUp, JSON.stringify({
+    session: { plant: { cart_pendulum: {} }, nonlinear: {} },
+    x0: [0, 0, Math.PI, 0], steps: 1800, reference: [[0, 0]],
+  }));
+  swingAgent = start("zmpc-agent", [
+    "run", "--connect", `tcp/127.0.0.1:${zenohPort}`, "--session", SWING, "--realtime", "--scenario", swingUp,
+  ]);
+  for (const id of [SESSION, ESTIMATING, SWING]) {
     await eventually(`the agent's session ${id} steps`, async () => {
       const { status, body } = await api(`/api/v1/sessions/${id}`);
       return status === 200 && body.stats.steps > 0;
@@ -131,6 +141,7 @@ after(async () => {
   await browser?.close().catch(() => {});
   await stop(agent);
   await stop(estimatingAgent);
+  await stop(swingAgent);
   await stop(server);
   if (dataDir) rmSync(dataDir, { recursive: true, force: true });
 });
@@ -382,6 +393,25 @@ test("an estimating session shows its measured values beside the estimate", asyn
   assert.deepEqual(outputs, ["x measured", "y", "r"]);
   checkTicks(await page.evaluate(allTicks), await page.evaluate(yScales));
   await page.screenshot({ path: join(SHOTS, "session-estimating.png"), fullPage: true });
+  assert.deepEqual(errors, [], "no console error");
+  await page.close();
+});
+
+test("a nonlinear session's angle plot spans the swing from hanging to upright", async () => {
+  const errors = [];
+  const { page } = await newPage(errors);
+  await logIn(page, `/sessions/${SWING}`);
+  await page.selectOption("#window", "all");
+  await page.waitForTimeout(1000);
+  const angle = await page.evaluate(() => {
+    const plot = window.zmpcView.scope.plots.angle;
+    const values = plot.uplot.data.slice(1).flat().filter((v) => v != null);
+    return { min: Math.min(...values), max: Math.max(...values), scale: [plot.uplot.scales.y.min, plot.uplot.scales.y.max] };
+  });
+  assert.ok(angle.max > 3 && angle.min < 0.1, `the swing from π to the upright is in the data: ${JSON.stringify(angle)}`);
+  assert.ok(angle.scale[0] <= angle.min && angle.scale[1] >= angle.max, `the y axis spans it: ${JSON.stringify(angle)}`);
+  checkTicks(await page.evaluate(allTicks), await page.evaluate(yScales));
+  await page.screenshot({ path: join(SHOTS, "session-swing-up.png"), fullPage: true });
   assert.deepEqual(errors, [], "no console error");
   await page.close();
 });
