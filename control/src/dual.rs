@@ -72,8 +72,13 @@ impl DualQp {
     /// Replaces E and M by matrices of the same dimensions, reusing every buffer, for a
     /// QP whose matrices change between solves (a nonlinear session's linearisation):
     /// E⁻¹, E⁻¹·Mᵀ and H are written in place, with `scratch`'s buffers
-    /// ([`RefillScratch`]). Allocates nothing. After an error the QP is unusable until
-    /// the next successful refill.
+    /// ([`RefillScratch`]). Allocates nothing but the packing buffers of nalgebra's
+    /// matrix products. After an error the QP is unusable until the next successful
+    /// refill.
+    ///
+    /// Rows of M with a single entry ±1 (bounds on one unknown) cost no products: for
+    /// such a row i = s·e_aᵀ, E⁻¹·m_i = s·E⁻¹[:, a] and H[i, j] = s·(E⁻¹·Mᵀ)[a, j]. Only
+    /// the other rows G go through E⁻¹·M_Gᵀ and M_G·(E⁻¹·M_Gᵀ).
     ///
     /// # Panics
     /// If a matrix has other dimensions than this QP's: a bug in the caller.
@@ -83,9 +88,9 @@ impl DualQp {
         M: &DMatrix<f64>,
         scratch: &mut RefillScratch,
     ) -> Result<(), QpSetupError> {
-        let n = self.n_variables();
+        let (rows, n) = self.M.shape();
         assert!(
-            E.shape() == (n, n) && M.shape() == self.M.shape() && scratch.factor.shape() == (n, n),
+            E.shape() == (n, n) && M.shape() == (rows, n) && scratch.factor.shape() == (n, n),
             "QP dimensions"
         );
         scratch.factor.copy_from(E);
@@ -93,9 +98,75 @@ impl DualQp {
             return Err(QpSetupError::HessianNotPositiveDefinite);
         }
         self.M.copy_from(M);
-        M.transpose_to(&mut scratch.transposed);
-        self.E_inv_Mt.gemm(1.0, &self.E_inv, &scratch.transposed, 0.0);
-        self.H.gemm(1.0, M, &self.E_inv_Mt, 0.0);
+        // Each row: a signed unit (its column and sign), or the next general row.
+        scratch.general.clear();
+        for (i, row) in M.row_iter().enumerate() {
+            let mut nonzero = row.iter().enumerate().filter(|(_, value)| **value != 0.0);
+            scratch.unit[i] = match (nonzero.next(), nonzero.next()) {
+                (Some((column, &value)), None) if value.abs() == 1.0 => Some((column, value)),
+                _ => {
+                    scratch.general.push(i);
+                    None
+                }
+            };
+        }
+        let g = scratch.general.len();
+        // M_G and M_Gᵀ, then Y_G = E⁻¹·M_Gᵀ (n × g).
+        for (slot, &row) in scratch.general.iter().enumerate() {
+            for j in 0..n {
+                scratch.gathered[(slot, j)] = M[(row, j)];
+                scratch.transposed[(j, slot)] = M[(row, j)];
+            }
+        }
+        scratch
+            .product
+            .columns_mut(0, g)
+            .gemm(1.0, &self.E_inv, &scratch.transposed.columns(0, g), 0.0);
+        for (i, unit) in scratch.unit.iter().enumerate() {
+            if let Some((column, sign)) = *unit {
+                let mut target = self.E_inv_Mt.column_mut(i);
+                target.copy_from(&self.E_inv.column(column));
+                target *= sign;
+            }
+        }
+        for (slot, &row) in scratch.general.iter().enumerate() {
+            self.E_inv_Mt.column_mut(row).copy_from(&scratch.product.column(slot));
+        }
+        // H_GG = M_G·Y_G (g × g); H's column j of a unit row j = t·e_bᵀ is t·(M·E⁻¹)[:, b],
+        // a column of (E⁻¹·Mᵀ)ᵀ; of a general row, (E⁻¹·Mᵀ)[a, j] for the unit rows
+        // and H_GG for the others.
+        scratch.gram.view_mut((0, 0), (g, g)).gemm(
+            1.0,
+            &scratch.gathered.rows(0, g),
+            &scratch.product.columns(0, g),
+            0.0,
+        );
+        self.E_inv_Mt.transpose_to(&mut scratch.product_t);
+        let mut general_slot = 0;
+        for j in 0..rows {
+            let mut column = self.H.column_mut(j);
+            match scratch.unit[j] {
+                Some((b, sign)) => {
+                    column.copy_from(&scratch.product_t.column(b));
+                    column *= sign;
+                }
+                None => {
+                    let y = self.E_inv_Mt.column(j);
+                    let gram = scratch.gram.column(general_slot);
+                    let mut slot = 0;
+                    for (i, value) in column.iter_mut().enumerate() {
+                        *value = match scratch.unit[i] {
+                            Some((a, sign)) => sign * y[a],
+                            None => {
+                                slot += 1;
+                                gram[slot - 1]
+                            }
+                        };
+                    }
+                    general_slot += 1;
+                }
+            }
+        }
         Ok(())
     }
 
@@ -104,7 +175,13 @@ impl DualQp {
         let (rows, n) = self.M.shape();
         RefillScratch {
             factor: DMatrix::zeros(n, n),
+            unit: vec![None; rows],
+            general: Vec::with_capacity(rows),
+            gathered: DMatrix::zeros(rows, n),
             transposed: DMatrix::zeros(n, rows),
+            product: DMatrix::zeros(n, rows),
+            product_t: DMatrix::zeros(rows, n),
+            gram: DMatrix::zeros(rows, rows),
         }
     }
 
@@ -129,11 +206,18 @@ impl DualQp {
     }
 }
 
-/// The buffers [`DualQp::refill`] works in: E's Cholesky factor and Mᵀ.
+/// The buffers [`DualQp::refill`] works in: E's Cholesky factor, which rows are signed
+/// units, the other rows' M_G and M_Gᵀ, E⁻¹·M_Gᵀ, (E⁻¹·Mᵀ)ᵀ and M_G·E⁻¹·M_Gᵀ.
 #[derive(Debug, Clone)]
 pub struct RefillScratch {
     factor: DMatrix<f64>,
+    unit: Vec<Option<(usize, f64)>>,
+    general: Vec<usize>,
+    gathered: DMatrix<f64>,
     transposed: DMatrix<f64>,
+    product: DMatrix<f64>,
+    product_t: DMatrix<f64>,
+    gram: DMatrix<f64>,
 }
 
 /// Writes A⁻¹ to `inverse` for a symmetric positive definite `factor`, which is
@@ -252,5 +336,49 @@ pub(crate) fn multiply(a: &DMatrix<f64>, v: &[f64], out: &mut [f64]) {
                 *value += coefficient * scale;
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A refill gives the matrices a fresh construction gives, for an M with signed unit
+    /// rows among general ones, and refuses an E that is not positive definite.
+    #[test]
+    fn a_refill_is_a_fresh_construction() {
+        let n = 7;
+        let mut seed = 0x2545_f491_4f6c_dd1d_u64;
+        let mut next = || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        let random = DMatrix::from_fn(n, n, |_, _| next());
+        let E = &random * random.transpose() + DMatrix::identity(n, n);
+        let mut M = DMatrix::from_fn(12, n, |_, _| next());
+        for (row, (column, sign)) in [(0, (0, -1.0)), (1, (0, 1.0)), (4, (3, 1.0)), (11, (6, -1.0))] {
+            M.row_mut(row).fill(0.0);
+            M[(row, column)] = sign;
+        }
+        let fresh = DualQp::new(&E, &M).expect("positive definite");
+        let mut refilled = DualQp::new(&DMatrix::identity(n, n), &DMatrix::zeros(12, n)).expect("identity");
+        let mut scratch = refilled.refill_scratch();
+        refilled.refill(&E, &M, &mut scratch).expect("positive definite");
+        for (name, a, b) in [
+            ("E⁻¹", &refilled.E_inv, &fresh.E_inv),
+            ("E⁻¹·Mᵀ", &refilled.E_inv_Mt, &fresh.E_inv_Mt),
+            ("H", &refilled.H, &fresh.H),
+            ("M", &refilled.M, &fresh.M),
+        ] {
+            let error = (a - b).abs().max();
+            assert!(error <= 1e-12, "{name} differs by {error}");
+        }
+        let indefinite = -DMatrix::<f64>::identity(n, n);
+        assert_eq!(
+            refilled.refill(&indefinite, &M, &mut scratch),
+            Err(QpSetupError::HessianNotPositiveDefinite)
+        );
     }
 }

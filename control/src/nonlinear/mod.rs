@@ -572,7 +572,7 @@ impl NonlinearController {
             + NX * rows;
         let dual = u * u + rows * u + rows * rows + u * rows;
         let solver = 3 * rows + rows.div_ceil(8) + (u + 1) * (u + 1) + 5 * (u + 1) + u;
-        let scratch = u * u + u * rows;
+        let scratch = u * u + 3 * rows + 4 * rows * u + rows * rows;
         let workspace = 3 * u + rows + N + u;
         let words = iterate + condensed + dual + solver + scratch + workspace;
         words * std::mem::size_of::<f64>() + NONLINEAR_OVERHEAD_BYTES
