@@ -25,6 +25,9 @@ server=target/release/zmpc-server
 echo "== in-process step benchmark" >&2
 cargo bench -p zmpc-control --bench step -- --warm-up-time 1 --measurement-time 3 > "$work/bench.txt"
 
+echo "== nonlinear MPC, in process, beside Clarabel and CasADi/IPOPT" >&2
+ZMPC_REFERENCE_PYTHON=.venv/bin/python cargo bench -p zmpc-control --bench nonlinear > "$work/nonlinear.txt"
+
 echo "== networked round trips" >&2
 rows="$work/rows.md"
 : > "$rows"
@@ -76,6 +79,8 @@ print(f"| {sys.argv[2]} | {sys.argv[3]} | {sys.argv[4]} | {sys.argv[5]} | {f(s['
 PY
 done < <(runs)
 
+NONLINEAR_METHOD='`cargo bench -p zmpc-control --bench nonlinear`: the swing-up (N = 60, 4 RK4 substeps, |F| ≤ 40 N, soft |x| ≤ 0.8 m, 241 QP rows) run closed loop once by the real-time iteration (one SQP iteration a sample), then its 160 measured states replayed 20 times into a fresh controller, each phase of each sample timed on its own. The feedback phase is what stands between a Measurement and its Command; the preparation runs after the Command has left. Clarabel 0.11 is set up for and solves each sample'"'"'s condensed QP (the matrices change every sample); CasADi 3.8 with IPOPT solves the same NLP to convergence (tol 1e-12, exact Hessian) at every sample of its own swing-up, warm-started from its shifted solution (`tests/reference/derive_nonlinear.py --timing`), in the same run. The last column is IPOPT'"'"'s p50 over the row'"'"'s.'
+
 {
     echo "# Benchmarks"
     echo
@@ -88,6 +93,12 @@ done < <(runs)
     echo '`cargo bench -p zmpc-control --bench step`: each scenario is run closed loop once (nonlinear plant, 150 samples, 1 m step at t = 1 s, Np = 20, Nc = 3, Ts = 0.1 s, rw = 0.001); the benchmark replays its measurements into a fresh controller, timing each step, and solves the identical QPs with Clarabel 0.11 (set up once, then `update_q`/`update_b`/`solve`). "active set" rows use `"solver": {"kind": "active_set"}`, the others Hildreth.'
     echo
     sed -n '/^| scenario/,$p' "$work/bench.txt"
+    echo
+    echo "## Nonlinear MPC, in process"
+    echo
+    echo "$NONLINEAR_METHOD"
+    echo
+    sed -n '/^| phase/,$p' "$work/nonlinear.txt"
     echo
     echo "## Networked round trip"
     echo

@@ -18,7 +18,7 @@ use std::time::Duration;
 use hdrhistogram::Histogram;
 use tokio::sync::{Notify, mpsc};
 use tokio::time::Instant;
-use zmpc_client::{Client, ClientError, EdgePolicy, LinkMode, MAX_LEAD, Policy, SessionLink, StreamReply};
+use zmpc_client::{Client, ClientError, EdgePolicy, LinkMode, MAX_LEAD, Policy, SessionLink, Source, StreamReply};
 use zmpc_control::{ReferenceSchedule, SimulatedPlant};
 use zmpc_proto::{
     Command, ConfigChange, ConfigEvent, Measurement, PlantSample, Scenario, SessionConfig, SessionInfo, SetPointChange,
@@ -534,6 +534,9 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
                             }
                             pending_deadline = None;
                             if let Some(u) = policy.on_deadline(clock(now), &state, schedule) {
+                                if policy.source() == Source::GainLaw && policy.zero_past_the_plan(&state) {
+                                    tracing::warn!(k, "fallback: no command in time and past the plan, away from the upright: 0 N");
+                                }
                                 tracing::warn!(k, stage = policy.source().as_str(), ?u, "fallback: no command in time");
                                 if at_once {
                                     plant.apply(&u, ts).await?;

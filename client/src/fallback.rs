@@ -56,6 +56,9 @@ pub struct FallbackLaw {
     u_bounds: Option<InputBounds>,
     /// The session's input move bounds, if any.
     du_bounds: Option<InputBounds>,
+    /// A nonlinear session's: the law, of the upright linearisation, holds only near
+    /// the upright, and elsewhere the force is 0.
+    upright_only: bool,
 }
 
 impl FallbackLaw {
@@ -71,11 +74,23 @@ impl FallbackLaw {
             outputs,
             u_bounds: info.config.constraints.u.clone(),
             du_bounds: info.config.constraints.du.clone(),
+            upright_only: info.config.nonlinear.is_some(),
         }
     }
 
+    /// The angle within which a nonlinear session's gain law, designed at the upright,
+    /// is used: |θ| < 0.3 rad (θ unwrapped, as the session measures it).
+    pub const UPRIGHT_ANGLE: f64 = 0.3;
+
+    /// Whether the law holds at `state`: always for a linear session; for a nonlinear
+    /// one only near the upright ([`FallbackLaw::UPRIGHT_ANGLE`]), the force being 0
+    /// elsewhere.
+    pub fn holds_at(&self, state: &[f64]) -> bool {
+        !self.upright_only || state.get(2).is_some_and(|theta| theta.abs() < Self::UPRIGHT_ANGLE)
+    }
+
     /// u(k) from x(k), x(k−1) (None: take Δx = 0), u(k−1) and r(k) (one value per
-    /// output). Always finite for finite inputs; each move is clamped to its Δu bounds,
+    /// output); 0 where the law does not hold ([`FallbackLaw::holds_at`]). Always finite for finite inputs; each move is clamped to its Δu bounds,
     /// then each input to its amplitude bounds, as the constrained controller would keep
     /// them. An input whose law is not finite holds u(k−1).
     pub fn control(
@@ -85,6 +100,9 @@ impl FallbackLaw {
         previous_u: &[f64],
         reference: &[f64],
     ) -> Vec<f64> {
+        if !self.holds_at(state) {
+            return vec![0.0; self.ky.len()];
+        }
         let n = self.outputs.first().map_or(0, Vec::len);
         let clamp = |value: f64, bounds: Option<Bounds>| match bounds {
             Some(bounds) => value.clamp(bounds.min, bounds.max),
@@ -218,6 +236,25 @@ mod tests {
         let local = law.control(&state, Some(&previous), &[0.5, 0.1], &[1.0, -0.5]);
         for (a, b) in u.iter().zip(&local) {
             assert!((a - b).abs() < 1e-9 * a.abs().max(1.0), "{u:?} vs {local:?}");
+        }
+    }
+
+    /// A nonlinear session's law acts near the upright only: 0 N with the pendulum down.
+    #[test]
+    fn a_nonlinear_sessions_law_holds_near_the_upright_only() {
+        let config: SessionConfig =
+            serde_json::from_str(r#"{"plant": {"cart_pendulum": {}}, "nonlinear": {}}"#).expect("config");
+        let info = zmpc_control::NonlinearController::new(&config)
+            .expect("valid")
+            .info("t");
+        let law = FallbackLaw::from_session_info(&info);
+        let near = [0.1, 0.0, 0.2, 0.0];
+        assert!(law.holds_at(&near));
+        let u = law.control(&near, Some(&[0.1, 0.0, 0.19, 0.0]), &[0.0], &[0.0]);
+        assert!(u[0] != 0.0 && u[0].abs() <= 40.0, "{u:?}");
+        for down in [[0.0, 0.0, std::f64::consts::PI, 0.0], [0.0, 0.0, -0.31, 0.0]] {
+            assert!(!law.holds_at(&down));
+            assert_eq!(law.control(&down, None, &[5.0], &[0.0]), vec![0.0]);
         }
     }
 }

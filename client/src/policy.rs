@@ -520,6 +520,12 @@ impl EdgePolicy {
         Some(self.u.clone())
     }
 
+    /// Whether a fallback at `state` past the plan applies 0 N (a nonlinear session away
+    /// from the upright, [`FallbackLaw::holds_at`]).
+    pub fn zero_past_the_plan(&self, state: &[f64]) -> bool {
+        !self.law.holds_at(state)
+    }
+
     /// Stage 1, the plan; stage 2, the gain law on x(k), x(k−1).
     fn fallback(&self, sample: u64, state: &[f64], r: &[f64]) -> (Vec<f64>, Source) {
         match self.plan.at(sample) {
