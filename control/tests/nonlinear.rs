@@ -103,9 +103,7 @@ fn converged_sqp_is_the_ipopt_optimum() {
             "sample {sample}: J {} against IPOPT's {cost}",
             step.cost
         );
-        // E_F's entries reach 1e6 (the upright is unstable, and the horizon 3 s long), so
-        // a force step of 1e-11 leaves a residual of up to 1e-5.
-        assert!(step.kkt <= 1e-4, "sample {sample}: stationarity residual {}", step.kkt);
+        assert!(step.kkt <= 1e-6, "sample {sample}: stationarity residual {}", step.kkt);
         worst_force = worst_force.max(force_error);
         worst_cost = worst_cost.max(cost_error);
     }

@@ -309,8 +309,8 @@ pub struct Command {
     /// the bound's unit (0 when every soft bound holds).
     pub slack: Option<f64>,
     /// For a nonlinear session: the SQP's stationarity residual, the largest entry of
-    /// the Lagrangian's gradient in the forces at the linearisation point with the QP's
-    /// multipliers (0 at a KKT point of the nonlinear program).
+    /// the Lagrangian's gradient in the nodes and forces at the linearisation point with
+    /// the QP's multipliers (0 at a KKT point of the nonlinear program).
     pub kkt: Option<f64>,
     /// The zenoh id of the server that computed it (lowercase hex, as zenoh prints it);
     /// absent from a Command computed in process.

@@ -39,7 +39,7 @@ use zmpc_proto::{Command, SessionConfig, SessionInfo, SolveStatus};
 use crate::active_set::ActiveSet;
 use crate::analysis::Gains;
 use crate::controller::{Controller, Reference, check_applied_input};
-use crate::dual::{DualQp, RefillScratch, multiply};
+use crate::dual::{DualQp, RefillScratch};
 use crate::error::{ConfigError, StepError};
 use condensing::Condensed;
 use model::{CartModel, Linearisation, NX};
@@ -83,9 +83,10 @@ pub struct NonlinearStep<'a> {
     pub violation: f64,
     /// With soft bounds: the largest slack.
     pub slack: Option<f64>,
-    /// The stationarity residual of the last SQP iteration: ‖E_F·ΔF‖∞, which is the
-    /// Lagrangian's gradient in the forces at the linearisation point with the QP's
-    /// multipliers (0 at a KKT point).
+    /// The stationarity residual of the last SQP iteration: the largest entry of the
+    /// Lagrangian's gradient in the nodes s_1 … s_N and the forces at the linearisation
+    /// point with the QP's multipliers, which the QP's own stationarity makes
+    /// −∇²J·Δw: max(‖2·W_k·Δs_k‖∞, ‖2·Ts·R·ΔF_k‖∞) (0 at a KKT point).
     pub kkt: f64,
     /// The largest shooting gap ‖φ(s_k, F_k) − s_{k+1}‖∞ of the linearisation point.
     pub gap: f64,
@@ -120,8 +121,6 @@ struct Workspace {
     b: Vec<f64>,
     /// The QP's solution: ΔF, then the slacks.
     z: Vec<f64>,
-    /// E·z.
-    Ez: Vec<f64>,
     /// The forces on the hard bounds.
     u_plan: Vec<f64>,
 }
@@ -201,7 +200,6 @@ impl NonlinearController {
                 g: vec![0.0; unknowns],
                 b: vec![0.0; rows],
                 z: vec![0.0; unknowns],
-                Ez: vec![0.0; unknowns],
                 u_plan: vec![0.0; N],
             },
             phase: Phase::Empty,
@@ -363,13 +361,14 @@ impl NonlinearController {
             qp_iterations += solution.iterations;
             sqp_iterations += 1;
             (status, violation) = (solution.status, solution.violation);
-            multiply(&self.condensed.E, &work.z, &mut work.Ez);
-            kkt = largest_magnitude(&work.Ez[..N]);
             gap = largest_magnitude(self.gaps.as_flattened());
             let step = largest_magnitude(&work.z[..N]);
-            // The full step along the linearised dynamics.
+            // The full step along the linearised dynamics, and the stationarity residual
+            // ∇²J·Δw in the full space of nodes and forces.
             let mut delta = initial_gap;
             self.states[0] = measured;
+            let input_curvature = 2.0 * self.problem.ts * self.problem.r;
+            kkt = 0.0_f64;
             for k in 0..N {
                 let Linearisation { A, B, .. } = &self.linear[k];
                 let force_step = work.z[k];
@@ -380,6 +379,9 @@ impl NonlinearController {
                 for (value, change) in self.states[k + 1].iter_mut().zip(&delta) {
                     *value += change;
                 }
+                let weights = self.problem.node_weights(k + 1);
+                let node = (0..NX).fold(0.0_f64, |largest, i| largest.max((2.0 * weights[i] * delta[i]).abs()));
+                kkt = kkt.max(node).max((input_curvature * force_step).abs());
             }
             self.phase = Phase::Unprepared;
             if sqp_iterations >= max_iterations || (step <= tolerance && gap <= tolerance) {
