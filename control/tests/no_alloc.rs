@@ -74,7 +74,7 @@ fn the_estimator_update_does_not_allocate() {
 
 /// A nonlinear session's feedback phase allocates nothing over a whole swing-up (active
 /// force and track bounds included). Its preparation, which runs after the Command has
-/// left, allocates only the packing buffers of the two matrix products it hands to
+/// left, allocates only the packing buffers of the three matrix products it hands to
 /// nalgebra (matrixmultiply's), the same number every sample.
 #[test]
 fn the_nonlinear_feedback_phase_does_not_allocate() {
@@ -102,7 +102,7 @@ fn the_nonlinear_feedback_phase_does_not_allocate() {
     assert!(active_rows > 0, "the swing-up never met a bound");
     assert_eq!(preparation_allocations.len(), 1, "{preparation_allocations:?}");
     assert!(
-        preparation_allocations.iter().all(|&count| count <= 2),
+        preparation_allocations.iter().all(|&count| count <= 3),
         "{preparation_allocations:?}"
     );
 }

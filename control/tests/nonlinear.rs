@@ -353,3 +353,16 @@ fn a_retune_keeps_the_trajectory() {
     other.nonlinear.as_mut().expect("nonlinear").horizon = 40;
     assert!(session.retune(ControlLaw::new(&other).expect("valid")).is_err());
 }
+
+/// The session warns when condensing through the upright leaves its QP too badly
+/// conditioned for the dual solver: not at the defaults, at a horizon of 80.
+#[test]
+fn a_long_horizon_through_the_unstable_upright_is_warned_about() {
+    let defaults = NonlinearController::new(&swing_up_config()).expect("valid");
+    assert_eq!(defaults.info("t").warnings, Vec::<String>::new());
+    let long: SessionConfig =
+        serde_json::from_str(r#"{"plant": {"cart_pendulum": {}}, "nonlinear": {"horizon": 80}}"#).expect("config");
+    let warnings = NonlinearController::new(&long).expect("valid").info("t").warnings;
+    assert_eq!(warnings.len(), 1, "{warnings:?}");
+    assert!(warnings[0].contains("horizon"), "{}", warnings[0]);
+}

@@ -45,6 +45,11 @@ use condensing::Condensed;
 use model::{CartModel, Linearisation, NX};
 use problem::Problem;
 
+/// The largest condition number of the condensed Hessian at the upright without a
+/// warning: the defaults' is 5e12; beyond 1e13 the dual solver's multipliers keep
+/// fewer than three digits.
+const MAX_CONDITION: f64 = 1e13;
+
 /// What a nonlinear controller holds besides its arrays: the config, the gain law.
 const NONLINEAR_OVERHEAD_BYTES: usize = 1024;
 
@@ -161,6 +166,8 @@ pub struct NonlinearController {
     previous_u: [f64; 1],
     /// The gain law reported in SessionInfo and its closed loop's spectral radius.
     upright: (Gains, Option<f64>),
+    /// Warnings found at construction.
+    warnings: Vec<String>,
 }
 
 impl NonlinearController {
@@ -186,7 +193,7 @@ impl NonlinearController {
             A: [[0.0; NX]; NX],
             B: [0.0; NX],
         };
-        Ok(Self {
+        let mut controller = Self {
             config: config.clone(),
             model,
             states: vec![[0.0; NX]; N + 1],
@@ -206,8 +213,40 @@ impl NonlinearController {
             shift_due: 0,
             previous_u: [0.0],
             upright: upright_gain_law(config)?,
+            warnings: Vec::new(),
             problem,
-        })
+        };
+        controller.warn_of_conditioning();
+        Ok(controller)
+    }
+
+    /// Warns when the condensed QP at the upright equilibrium is conditioned worse than
+    /// [`MAX_CONDITION`]: every linearisation near the upright then loses most of its
+    /// digits in the dual solver, and steps may be refused.
+    fn warn_of_conditioning(&mut self) {
+        self.states.fill([0.0; NX]);
+        self.forces.fill(0.0);
+        self.phase = Phase::Unprepared;
+        self.linearise_and_condense();
+        let N = self.problem.horizon;
+        let eigenvalues = self
+            .condensed
+            .E
+            .view((0, 0), (N, N))
+            .into_owned()
+            .symmetric_eigenvalues();
+        let (smallest, largest) = (eigenvalues.min(), eigenvalues.max());
+        let condition = if smallest > 0.0 {
+            largest / smallest
+        } else {
+            f64::INFINITY
+        };
+        if condition > MAX_CONDITION {
+            self.warnings.push(format!(
+                "the condensed QP at the upright has condition number {condition:.1e} (above {MAX_CONDITION:.0e}): over a horizon of {N} samples the unstable upright amplifies the early forces so much that steps lose precision and may be refused; shorten the horizon or raise nonlinear.weights.input"
+            ));
+        }
+        self.reset();
     }
 
     /// The preparation phase for the next sample: the last solution shifted by one
@@ -257,13 +296,29 @@ impl NonlinearController {
         }
         self.condensed
             .prepare(&self.problem, &self.states, &self.forces, &self.linear, &self.gaps);
-        // E is positive definite by construction (R > 0, ρ₂ > 0) when it is finite.
-        if self
-            .qp
-            .refill(&self.condensed.E, &self.condensed.M, &mut self.scratch)
-            .is_ok()
-        {
-            self.phase = Phase::Prepared;
+        // E is positive definite by construction (R > 0, ρ₂ > 0) when it is finite, but
+        // condensing through the unstable upright conditions it badly (κ ≈ 5e12 at the
+        // defaults); where rounding makes it indefinite, its diagonal is raised by
+        // 1e-12, then 1e-10 … of its largest entry until it factorises.
+        if !self.condensed.E.iter().all(|value| value.is_finite()) {
+            return;
+        }
+        let largest = self.condensed.E.diagonal().max();
+        for regularisation in [0.0, 1e-12, 1e-10, 1e-8, 1e-6] {
+            if regularisation > 0.0 {
+                let raise = regularisation * largest;
+                for k in 0..self.problem.horizon {
+                    self.condensed.E[(k, k)] += raise;
+                }
+            }
+            if self
+                .qp
+                .refill(&self.condensed.E, &self.condensed.M, &mut self.scratch)
+                .is_ok()
+            {
+                self.phase = Phase::Prepared;
+                return;
+            }
         }
     }
 
@@ -271,7 +326,7 @@ impl NonlinearController {
     /// `reference` (a set point on x, or a preview of x at the nodes 1 … N): the
     /// feedback phase, then any further SQP iterations the config asks for. An invalid
     /// input is refused and leaves the controller untouched; a non-finite result is
-    /// refused and forgets the solution ([`NonlinearController::reset`]).
+    /// refused, the solution kept for the next sample while it is finite.
     pub fn step(
         &mut self,
         state: &[f64],
@@ -345,7 +400,7 @@ impl NonlinearController {
         loop {
             self.prepare();
             if self.phase != Phase::Prepared {
-                self.reset();
+                self.refused();
                 return Err(StepError::NonFiniteResult);
             }
             let initial_gap: [f64; NX] = std::array::from_fn(|i| measured[i] - self.states[0][i]);
@@ -355,7 +410,7 @@ impl NonlinearController {
             let solution = self.qp.solve(&work.g, &work.b, &mut work.z);
             if !(solution.violation.is_finite() && work.z.iter().all(|value| value.is_finite())) {
                 self.qp.discard_last_solve();
-                self.reset();
+                self.refused();
                 return Err(StepError::NonFiniteResult);
             }
             qp_iterations += solution.iterations;
@@ -399,6 +454,8 @@ impl NonlinearController {
         }
         let cost = self.cost(&reference_at) + self.soft_price(&self.work.z[N..]);
         if !(cost.is_finite() && self.work.u_plan.iter().all(|value| value.is_finite())) {
+            // The step itself overflowed (a state of 1e300): the iterate it left is no
+            // guess for anything.
             self.reset();
             return Err(StepError::NonFiniteResult);
         }
@@ -420,6 +477,25 @@ impl NonlinearController {
             kkt,
             gap,
         })
+    }
+
+    /// After a step refused before it changed the iterate (a QP that could not be set
+    /// up or solved finitely): the solution is kept while it is finite, to be shifted to
+    /// the next sample as the edge runs on its plan, since a cold start in mid-swing is
+    /// the worse guess; otherwise it is forgotten.
+    fn refused(&mut self) {
+        let finite = self
+            .states
+            .as_flattened()
+            .iter()
+            .chain(&self.forces)
+            .all(|value| value.is_finite());
+        if finite {
+            self.phase = Phase::Unprepared;
+            self.shift_due = 1;
+        } else {
+            self.reset();
+        }
     }
 
     /// J at the iterate's nodes and forces, without the soft bounds' price.
@@ -537,7 +613,7 @@ impl NonlinearController {
             config: self.config.clone(),
             gains: self.upright.0.clone(),
             spectral_radius: self.upright.1,
-            warnings: Vec::new(),
+            warnings: self.warnings.clone(),
         }
     }
 
