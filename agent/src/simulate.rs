@@ -65,6 +65,19 @@ pub struct Trajectory {
     pub samples: Vec<Sample>,
 }
 
+impl Trajectory {
+    /// The time from which `holds` is true of the plant's state at every sample to the
+    /// end of the run (0 if always), or `None` if it fails at the last sample: e.g. when
+    /// a swing-up is up for good, `|state| state[2].abs() < 0.05`.
+    pub fn holding_from(&self, holds: impl Fn(&[f64]) -> bool) -> Option<f64> {
+        match self.samples.iter().rposition(|sample| !holds(&sample.state)) {
+            Some(k) if k + 1 == self.samples.len() => None,
+            Some(k) => Some(self.samples[k + 1].t),
+            None => Some(0.0),
+        }
+    }
+}
+
 /// Why a simulation could not run to the end.
 #[derive(Debug, thiserror::Error)]
 pub enum SimulateError {

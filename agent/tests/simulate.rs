@@ -256,16 +256,6 @@ fn paper_bounded_with_a_soft_track_limit_is_always_feasible() {
     );
 }
 
-/// The first time from which `holds` for every sample to the end of the run.
-fn holding_from(trajectory: &zmpc_agent::Trajectory, holds: impl Fn(&[f64]) -> bool) -> Option<f64> {
-    let samples = &trajectory.samples;
-    match samples.iter().rposition(|sample| !holds(&sample.state)) {
-        Some(k) if k + 1 == samples.len() => None,
-        Some(k) => Some(samples[k + 1].t),
-        None => Some(0.0),
-    }
-}
-
 /// `zmpc-agent simulate --scenario swing-up`, on the nominal plant and with the
 /// pendulum 20 % heavier than the model: up (|θ| < 0.05 rad) within 5 s, settled at
 /// x = 0 within 1 cm by 6 s, |x| at most 2 cm over the soft 0.8 m, |F| ≤ 40 N.
@@ -284,8 +274,8 @@ fn the_swing_up_scenario_swings_up_and_settles() {
     for (name, scenario) in [("nominal", nominal), ("pendulum 20 % heavier", heavier)] {
         let trajectory = simulate(&scenario).expect("runs");
         assert_eq!(trajectory.samples[0].state[2], std::f64::consts::PI);
-        let up = holding_from(&trajectory, |s| s[2].abs() < 0.05);
-        let settled = holding_from(&trajectory, |s| s[2].abs() < 0.05 && s[0].abs() < 0.01);
+        let up = trajectory.holding_from(|s| s[2].abs() < 0.05);
+        let settled = trajectory.holding_from(|s| s[2].abs() < 0.05 && s[0].abs() < 0.01);
         let max_x = trajectory.samples.iter().map(|s| s.state[0].abs()).fold(0.0, f64::max);
         let max_u = trajectory.samples.iter().map(|s| s.u[0].abs()).fold(0.0, f64::max);
         println!("{name}: up at {up:?} s, settled at {settled:?} s, max |x| {max_x:.4} m, max |F| {max_u:.3} N");

@@ -117,6 +117,63 @@ impl CartPendulum {
     /// The right-hand side of the nonlinear equations (5)–(6), solved for ẍ and θ̈:
     /// d/dt [x, ẋ, θ, θ̇] for the force `force` (N).
     pub fn derivative(&self, state: &[f64; 4], force: f64) -> [f64; 4] {
+        let terms = self.terms(state, force);
+        [state[1], terms.x_ddot, state[3], terms.theta_ddot]
+    }
+
+    /// The right-hand side f(s, F) of (5)–(6) with its Jacobians J_s = ∂f/∂s (row-major)
+    /// and J_F = ∂f/∂F, differentiated by hand: with a, b, c and D of
+    /// [`CartPendulum::derivative`]'s solution, for v ∈ (ẋ, θ, θ̇, F),
+    ///
+    /// ```text
+    /// ∂ẍ/∂v = (I·a_v − c_v·b − c·b_v − ẍ·D_v) / D,   ∂θ̈/∂v = (M0·b_v − c_v·a − c·a_v − θ̈·D_v) / D
+    /// ```
+    ///
+    /// (`nonlinear::model`'s test checks them against central differences).
+    #[allow(clippy::type_complexity)]
+    pub fn derivative_and_jacobian(&self, state: &[f64; 4], force: f64) -> ([f64; 4], [[f64; 4]; 4], [f64; 4]) {
+        let Terms {
+            inertia: I,
+            total_mass: M0,
+            ml,
+            sin,
+            cos,
+            cart: a,
+            pendulum: b,
+            coupling: c,
+            determinant: D,
+            x_ddot,
+            theta_ddot,
+        } = self.terms(state, force);
+        let CartPendulumParams {
+            cart_friction: f,
+            pendulum_friction: C,
+            gravity: g,
+            ..
+        } = self.params;
+        let theta_dot = state[3];
+        // c and D depend on θ only, b neither on ẋ nor on F.
+        let a_v = [-f, ml * theta_dot * theta_dot * cos, 2.0 * ml * theta_dot * sin, 1.0];
+        let b_v = [0.0, ml * g * cos, -C, 0.0];
+        let c_v = [0.0, -ml * sin, 0.0, 0.0];
+        let D_v = [0.0, -2.0 * c * c_v[1], 0.0, 0.0];
+        let x_ddot_v: [f64; 4] = std::array::from_fn(|v| (I * a_v[v] - c_v[v] * b - c * b_v[v] - x_ddot * D_v[v]) / D);
+        let theta_ddot_v: [f64; 4] =
+            std::array::from_fn(|v| (M0 * b_v[v] - c_v[v] * a - c * a_v[v] - theta_ddot * D_v[v]) / D);
+        // f depends on x nowhere.
+        let J_s = [
+            [0.0, 1.0, 0.0, 0.0],
+            [0.0, x_ddot_v[0], x_ddot_v[1], x_ddot_v[2]],
+            [0.0, 0.0, 0.0, 1.0],
+            [0.0, theta_ddot_v[0], theta_ddot_v[1], theta_ddot_v[2]],
+        ];
+        let J_F = [0.0, x_ddot_v[3], 0.0, theta_ddot_v[3]];
+        ([state[1], x_ddot, state[3], theta_ddot], J_s, J_F)
+    }
+
+    /// The terms of (5)–(6) solved for ẍ and θ̈:
+    /// [M0, m·l·cos θ; m·l·cos θ, I] · [ẍ; θ̈] = [a; b].
+    fn terms(&self, state: &[f64; 4], force: f64) -> Terms {
         let CartPendulumParams {
             cart_mass: M,
             pendulum_mass: m,
@@ -131,15 +188,43 @@ impl CartPendulum {
         let M0 = M + m;
         let ml = m * l;
         let (sin, cos) = theta.sin_cos();
-        // [M0, ml·cos θ; ml·cos θ, I] · [ẍ; θ̈] = [rhs_cart; rhs_pendulum]
         let rhs_cart = force - f * x_dot + ml * theta_dot * theta_dot * sin;
         let rhs_pendulum = ml * g * sin - C * theta_dot;
         let coupling = ml * cos;
         let determinant = M0 * I - coupling * coupling;
-        let x_ddot = (I * rhs_cart - coupling * rhs_pendulum) / determinant;
-        let theta_ddot = (M0 * rhs_pendulum - coupling * rhs_cart) / determinant;
-        [x_dot, x_ddot, theta_dot, theta_ddot]
+        Terms {
+            inertia: I,
+            total_mass: M0,
+            ml,
+            sin,
+            cos,
+            cart: rhs_cart,
+            pendulum: rhs_pendulum,
+            coupling,
+            determinant,
+            x_ddot: (I * rhs_cart - coupling * rhs_pendulum) / determinant,
+            theta_ddot: (M0 * rhs_pendulum - coupling * rhs_cart) / determinant,
+        }
     }
+}
+
+/// The terms of the cart-pendulum's accelerations at one state and force.
+struct Terms {
+    inertia: f64,
+    total_mass: f64,
+    ml: f64,
+    sin: f64,
+    cos: f64,
+    /// a = F − f·ẋ + m·l·θ̇²·sin θ.
+    cart: f64,
+    /// b = m·l·g·sin θ − C·θ̇.
+    pendulum: f64,
+    /// c = m·l·cos θ.
+    coupling: f64,
+    /// D = M0·I − c².
+    determinant: f64,
+    x_ddot: f64,
+    theta_ddot: f64,
 }
 
 /// A linear model x' = A x + B u (or its discrete counterpart), y = C x, with m inputs

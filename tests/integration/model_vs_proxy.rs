@@ -5,7 +5,7 @@
 //! cells and runs; docs/reliability-validation.md has its table.
 
 use zmpc_client::Policy;
-use zmpc_tests::{ServerProcess, TempDir, free_port, within};
+use zmpc_tests::{ServerProcess, TempDir, free_port, udp_server_args, within};
 use zmpc_tools::faults::matrix::{self, Cell, Variant};
 use zmpc_tools::faults::network::{Conditions, OutageClass};
 use zmpc_tools::faults::sim::Task;
@@ -15,16 +15,7 @@ use zmpc_tools::faults::validate;
 async fn the_target_cell_through_the_real_proxy_agrees_with_the_model() {
     let data = TempDir::new("model-vs-proxy");
     let udp_port = free_port();
-    let args: Vec<String> = [
-        "--listen".to_string(),
-        format!("udp/127.0.0.1:{udp_port}"),
-        "--http".to_string(),
-        format!("127.0.0.1:{}", free_port()),
-        "--data-dir".to_string(),
-        data.path().display().to_string(),
-    ]
-    .into();
-    let server = ServerProcess::start(&args).await;
+    let server = ServerProcess::start(&udp_server_args(udp_port, data.path())).await;
     let cell = Cell {
         ts: 0.025,
         conditions: Conditions {

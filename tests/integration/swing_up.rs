@@ -8,23 +8,13 @@ use std::time::Duration;
 use tokio::net::UdpSocket;
 use zmpc_agent::{AgentOptions, Trajectory, scenario};
 use zmpc_proto::{Measurement, ReferenceValue};
-use zmpc_tests::{ServerProcess, TempDir, free_port, start_server, within};
+use zmpc_tests::{ServerProcess, TempDir, free_port, start_server, udp_server_args, within};
 use zmpc_tools::faults::proxy::{self, FaultClock, FaultSpec};
-
-/// The first time from which `holds` for every sample to the end.
-fn holding_from(trajectory: &Trajectory, holds: impl Fn(&[f64]) -> bool) -> Option<f64> {
-    let samples = &trajectory.samples;
-    match samples.iter().rposition(|sample| !holds(&sample.state)) {
-        Some(k) if k + 1 == samples.len() => None,
-        Some(k) => Some(samples[k + 1].t),
-        None => Some(0.0),
-    }
-}
 
 /// Up within 5 s, settled at x = 0 within 1 cm by 6 s, |x| ≤ 0.82 m, |F| ≤ 40 N.
 fn assert_swung_up(name: &str, trajectory: &Trajectory) {
-    let up = holding_from(trajectory, |s| s[2].abs() < 0.05);
-    let settled = holding_from(trajectory, |s| s[2].abs() < 0.05 && s[0].abs() < 0.01);
+    let up = trajectory.holding_from(|s| s[2].abs() < 0.05);
+    let settled = trajectory.holding_from(|s| s[2].abs() < 0.05 && s[0].abs() < 0.01);
     let max_x = trajectory.samples.iter().map(|s| s.state[0].abs()).fold(0.0, f64::max);
     let max_u = trajectory.samples.iter().map(|s| s.u[0].abs()).fold(0.0, f64::max);
     println!("{name}: up at {up:?} s, settled at {settled:?} s, max |x| {max_x:.4} m, max |F| {max_u:.3} N");
@@ -76,16 +66,7 @@ async fn a_real_time_agent_swings_the_pendulum_up_over_zenoh() {
 async fn the_swing_up_holds_through_ten_percent_loss() {
     let data = TempDir::new("swing-up-loss");
     let udp_port = free_port();
-    let args: Vec<String> = [
-        "--listen".to_string(),
-        format!("udp/127.0.0.1:{udp_port}"),
-        "--http".to_string(),
-        format!("127.0.0.1:{}", free_port()),
-        "--data-dir".to_string(),
-        data.path().display().to_string(),
-    ]
-    .into();
-    let server = ServerProcess::start(&args).await;
+    let server = ServerProcess::start(&udp_server_args(udp_port, data.path())).await;
     let socket = Arc::new(UdpSocket::bind("127.0.0.1:0").await.expect("proxy socket"));
     let listen = socket.local_addr().expect("address");
     let spec = FaultSpec {

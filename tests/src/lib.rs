@@ -57,6 +57,20 @@ pub async fn within<T>(seconds: f64, future: impl IntoFuture<Output = T>) -> T {
     }
 }
 
+/// The arguments of a `zmpc-server` process whose zenoh listens on loopback UDP port
+/// `udp_port` (for the fault proxy to stand in front of), with HTTP on a free port and
+/// its store in `data_dir`.
+pub fn udp_server_args(udp_port: u16, data_dir: &Path) -> Vec<String> {
+    vec![
+        "--listen".to_string(),
+        format!("udp/127.0.0.1:{udp_port}"),
+        "--http".to_string(),
+        format!("127.0.0.1:{}", free_port()),
+        "--data-dir".to_string(),
+        data_dir.display().to_string(),
+    ]
+}
+
 /// A loopback TCP port that was free a moment ago.
 pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")

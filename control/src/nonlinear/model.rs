@@ -6,19 +6,13 @@
 //! recursion itself, not of the flow: each stage k_i = f(p_i, F) at p_i = s + c_i·h·k_{i−1}
 //! has the sensitivity K_i = J_s(p_i)·(P + c_i·h·K_{i−1}) + [0 | J_F(p_i)], with P = ∂s/∂(s₀, F)
 //! the sensitivity of the step's start, so that A and B are exact to rounding (forward
-//! mode by hand). The Jacobians J_s and J_F of the right-hand side are differentiated by
-//! hand from [`CartPendulum::derivative`]'s solution of (5)–(6) for ẍ and θ̈:
-//!
-//! ```text
-//! a = F − f·ẋ + m·l·θ̇²·sin θ,   b = m·l·g·sin θ − C·θ̇,   c = m·l·cos θ,   D = M0·I − c²
-//! ẍ = (I·a − c·b) / D,          θ̈ = (M0·b − c·a) / D
-//! ∂ẍ/∂v = (I·a_v − c_v·b − c·b_v − ẍ·D_v) / D,   ∂θ̈/∂v = (M0·b_v − c_v·a − c·a_v − θ̈·D_v) / D
-//! ```
+//! mode by hand). The Jacobians J_s and J_F of the right-hand side are the plant's
+//! ([`CartPendulum::derivative_and_jacobian`], differentiated by hand from the solution
+//! of (5)–(6) for ẍ and θ̈: with a = F − f·ẋ + m·l·θ̇²·sin θ, b = m·l·g·sin θ − C·θ̇,
+//! c = m·l·cos θ and D = M0·I − c², ẍ = (I·a − c·b) / D and θ̈ = (M0·b − c·a) / D).
 //!
 //! A test checks A and B against central differences of φ.
 #![allow(non_snake_case)]
-
-use zmpc_proto::CartPendulumParams;
 
 use crate::plant::CartPendulum;
 
@@ -125,7 +119,7 @@ impl CartModel {
             }
             None => (*s, *P),
         };
-        let (derivative, J_s, J_F) = derivative_and_jacobian(&self.plant.params, &point, force);
+        let (derivative, J_s, J_F) = self.plant.derivative_and_jacobian(&point, force);
         let mut K = [[0.0; NX + 1]; NX];
         for i in 0..NX {
             for j in 0..=NX {
@@ -142,61 +136,13 @@ fn axpy(s: &[f64; NX], t: f64, k: &[f64; NX]) -> [f64; NX] {
     std::array::from_fn(|i| s[i] + t * k[i])
 }
 
-/// The right-hand side f(s, F) of (5)–(6) with J_s = ∂f/∂s and J_F = ∂f/∂F.
-fn derivative_and_jacobian(
-    params: &CartPendulumParams,
-    state: &[f64; NX],
-    force: f64,
-) -> ([f64; NX], [[f64; NX]; NX], [f64; NX]) {
-    let CartPendulumParams {
-        cart_mass: M,
-        pendulum_mass: m,
-        length: l,
-        inertia: I,
-        cart_friction: f,
-        pendulum_friction: C,
-        gravity: g,
-        ..
-    } = *params;
-    let [_, x_dot, theta, theta_dot] = *state;
-    let M0 = M + m;
-    let ml = m * l;
-    let (sin, cos) = theta.sin_cos();
-    let a = force - f * x_dot + ml * theta_dot * theta_dot * sin;
-    let b = ml * g * sin - C * theta_dot;
-    let c = ml * cos;
-    let D = M0 * I - c * c;
-    let x_ddot = (I * a - c * b) / D;
-    let theta_ddot = (M0 * b - c * a) / D;
-
-    // Partials by v ∈ (ẋ, θ, θ̇, F); c and D depend on θ only, b not on ẋ or F.
-    let a_v = [-f, ml * theta_dot * theta_dot * cos, 2.0 * ml * theta_dot * sin, 1.0];
-    let b_v = [0.0, ml * g * cos, -C, 0.0];
-    let c_v = [0.0, -ml * sin, 0.0, 0.0];
-    let D_v = [0.0, -2.0 * c * c_v[1], 0.0, 0.0];
-    let x_ddot_v: [f64; 4] = std::array::from_fn(|v| (I * a_v[v] - c_v[v] * b - c * b_v[v] - x_ddot * D_v[v]) / D);
-    let theta_ddot_v: [f64; 4] =
-        std::array::from_fn(|v| (M0 * b_v[v] - c_v[v] * a - c * a_v[v] - theta_ddot * D_v[v]) / D);
-
-    let derivative = [x_dot, x_ddot, theta_dot, theta_ddot];
-    // Columns of J_s are x, ẋ, θ, θ̇: f depends on x nowhere.
-    let J_s = [
-        [0.0, 1.0, 0.0, 0.0],
-        [0.0, x_ddot_v[0], x_ddot_v[1], x_ddot_v[2]],
-        [0.0, 0.0, 0.0, 1.0],
-        [0.0, theta_ddot_v[0], theta_ddot_v[1], theta_ddot_v[2]],
-    ];
-    let J_F = [0.0, x_ddot_v[3], 0.0, theta_ddot_v[3]];
-    (derivative, J_s, J_F)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
     fn model() -> CartModel {
         CartModel::new(
-            CartPendulum::new(CartPendulumParams::default()).expect("paper"),
+            CartPendulum::new(zmpc_proto::CartPendulumParams::default()).expect("paper"),
             0.05,
             4,
         )
