@@ -11,7 +11,7 @@ mod common;
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
-use zmpc_control::{Controller, SessionController};
+use zmpc_control::{ControlLaw, SessionController};
 use zmpc_proto::limits::{MAX_CONSTRAINT_ROWS, MAX_LEAD, MAX_NC};
 use zmpc_proto::{Bounds, Constraints, Measurement, SessionConfig, SolverKind, StateBound};
 
@@ -56,7 +56,7 @@ fn live_bytes() -> isize {
 /// is full, and its estimate.
 fn measured_and_estimated(config: &SessionConfig) -> (usize, usize) {
     let before = live_bytes();
-    let mut session = SessionController::new(Controller::new(config).expect("valid")).expect("valid");
+    let mut session = SessionController::new(ControlLaw::new(config).expect("valid")).expect("valid");
     let mut last = None;
     for seq in 1..=u64::from(MAX_LEAD) + 10 {
         let measurement = match config.estimator {
@@ -64,6 +64,7 @@ fn measured_and_estimated(config: &SessionConfig) -> (usize, usize) {
             None => Measurement::new(seq, vec![0.01, 0.0, 0.01, 0.0], 1.0),
         };
         last = Some(session.answer(&measurement).expect("answered").command);
+        session.prepare();
     }
     // The last Command is kept by the session; the one returned here is a copy.
     drop(last);
@@ -121,6 +122,19 @@ fn the_estimate_is_within_a_tenth_of_the_bytes_held() {
         (
             config(largest_np, MAX_NC, true, SolverKind::ActiveSet),
             "the largest accepted, active set",
+        ),
+        (
+            serde_json::from_str(r#"{"plant": {"cart_pendulum": {}}, "nonlinear": {}}"#).expect("config"),
+            "nonlinear, the swing-up's defaults",
+        ),
+        (
+            serde_json::from_str(
+                r#"{"plant": {"cart_pendulum": {}}, "nonlinear": {"horizon": 50},
+                    "constraints": {"u": [-40, 40], "states": [{"index": 0, "min": -0.8, "max": 0.8, "soft": {}},
+                                                          {"index": 2, "min": -7, "max": 7}]}}"#,
+            )
+            .expect("config"),
+            "nonlinear, horizon 50, two bounds",
         ),
     ];
     for (config, name) in cases {
