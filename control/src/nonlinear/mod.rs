@@ -303,7 +303,8 @@ impl NonlinearController {
         if !self.condensed.E.iter().all(|value| value.is_finite()) {
             return;
         }
-        let largest = self.condensed.E.diagonal().max();
+        let E = &self.condensed.E;
+        let largest = (0..E.nrows()).map(|k| E[(k, k)]).fold(0.0, f64::max);
         for regularisation in [0.0, 1e-12, 1e-10, 1e-8, 1e-6] {
             if regularisation > 0.0 {
                 let raise = regularisation * largest;
