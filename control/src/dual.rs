@@ -209,7 +209,7 @@ impl DualQp {
 /// The buffers [`DualQp::refill`] works in: E's Cholesky factor, which rows are signed
 /// units, the other rows' M_G and M_Gᵀ, E⁻¹·M_Gᵀ, (E⁻¹·Mᵀ)ᵀ and M_G·E⁻¹·M_Gᵀ.
 #[derive(Debug, Clone)]
-pub struct RefillScratch {
+pub(crate) struct RefillScratch {
     factor: DMatrix<f64>,
     unit: Vec<Option<(usize, f64)>>,
     general: Vec<usize>,

@@ -110,7 +110,7 @@ impl SessionController {
     }
 
     /// An estimate of the heap bytes this session controller holds: the controller's
-    /// (see [`Controller::footprint_bytes`]), the history of plans kept for `lead` and
+    /// (see [`crate::Controller::footprint_bytes`]), the history of plans kept for `lead` and
     /// the plan of the last Command.
     pub fn footprint_bytes(&self) -> usize {
         let last_plan = self.controller.plan_len() * self.controller.n_inputs() * std::mem::size_of::<f64>();

@@ -12,7 +12,7 @@
 //!
 //! over the nodes s_1 … s_N and the forces F_0 … F_{N−1}. θ enters unwrapped. Each SQP
 //! iteration linearises the dynamics at the current iterate, condenses the QP into the
-//! forces ([`condensing`]) and solves it with the dual active-set method; the cost is
+//! forces (`condensing.rs`) and solves it with the dual active-set method; the cost is
 //! quadratic, so the Gauss–Newton Hessian is its exact Hessian. The full step is taken.
 //!
 //! The real-time iteration splits each sample in two phases:
@@ -82,7 +82,7 @@ pub struct NonlinearStep<'a> {
     pub sqp_iterations: usize,
     /// Working-set changes of the QP solves, summed over the SQP iterations.
     pub qp_iterations: usize,
-    /// The active rows of the last QP ([`problem`]'s order).
+    /// The active rows of the last QP (in the order of `problem.rs`).
     pub active: &'a [usize],
     /// Largest violation of the last QP's constraints by its own solution.
     pub violation: f64,
@@ -365,7 +365,7 @@ impl NonlinearController {
     }
 
     /// The last QP solved, (E, M, g, b) of ½·zᵀ·E·z + gᵀ·z subject to M·z ≤ b
-    /// ([`problem`]'s rows), until the next preparation: e.g. to solve it elsewhere.
+    /// (the rows of `problem.rs`), until the next preparation: e.g. to solve it elsewhere.
     pub fn last_qp(&self) -> (&DMatrix<f64>, &DMatrix<f64>, &[f64], &[f64]) {
         (&self.condensed.E, &self.condensed.M, &self.work.g, &self.work.b)
     }
