@@ -397,7 +397,11 @@ test("an estimating session shows its measured values beside the estimate", asyn
   await page.close();
 });
 
-test("a nonlinear session's angle plot spans the swing from hanging to upright", async () => {
+// What the dashboard shows of a nonlinear session: θ over its whole range, from hanging
+// (π) through the swing, not clipped to ±π. Where the swing ends is the controller's
+// business (tests/integration/swing_up.rs): on this machine, loaded by Chromium's start in
+// the swing's first seconds, it has been seen to swing over to 2π.
+test("a nonlinear session's angle plot spans the whole swing", async () => {
   const errors = [];
   const { page } = await newPage(errors);
   await logIn(page, `/sessions/${SWING}`);
@@ -408,7 +412,7 @@ test("a nonlinear session's angle plot spans the swing from hanging to upright",
     const values = plot.uplot.data.slice(1).flat().filter((v) => v != null);
     return { min: Math.min(...values), max: Math.max(...values), scale: [plot.uplot.scales.y.min, plot.uplot.scales.y.max] };
   });
-  assert.ok(angle.max > 3 && angle.min < 0.1, `the swing from π to the upright is in the data: ${JSON.stringify(angle)}`);
+  assert.ok(angle.max > 3 && angle.max - angle.min > 2.5, `the swing from π is in the data: ${JSON.stringify(angle)}`);
   assert.ok(angle.scale[0] <= angle.min && angle.scale[1] >= angle.max, `the y axis spans it: ${JSON.stringify(angle)}`);
   checkTicks(await page.evaluate(allTicks), await page.evaluate(yScales));
   await page.screenshot({ path: join(SHOTS, "session-swing-up.png"), fullPage: true });
