@@ -40,4 +40,6 @@ pub use output::{OutputError, PlotError, WrittenOutputs, write_csv, write_figure
 pub use plant::PlantError;
 pub use replay::{ReplayError, ReplayReport, ReplayedSample, replay};
 pub use ros2::{DropKind, Ros2Counts, Ros2Options};
-pub use simulate::{Sample, SimulateError, Summary, Trajectory, simulate, simulate_recorded, state_names};
+pub use simulate::{
+    Sample, SimulateError, Summary, SwingUpFigures, Trajectory, simulate, simulate_recorded, state_names,
+};

@@ -78,6 +78,32 @@ impl Trajectory {
     }
 }
 
+/// What a swing-up did ([`Trajectory::swing_up`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SwingUpFigures {
+    /// From when |θ| < 0.05 rad for good, if it got there.
+    pub up: Option<f64>,
+    /// From when, besides, |x| < 1 cm for good.
+    pub settled: Option<f64>,
+    /// The largest |x| of the run, in m.
+    pub max_abs_x: f64,
+    /// The largest |F| applied, in N.
+    pub max_abs_u: f64,
+}
+
+impl Trajectory {
+    /// The figures of a cart-pendulum run swinging up to the upright at x = 0.
+    pub fn swing_up(&self) -> SwingUpFigures {
+        let largest = |value: fn(&Sample) -> f64| self.samples.iter().map(value).fold(0.0, f64::max);
+        SwingUpFigures {
+            up: self.holding_from(|s| s[2].abs() < 0.05),
+            settled: self.holding_from(|s| s[2].abs() < 0.05 && s[0].abs() < 0.01),
+            max_abs_x: largest(|sample| sample.state[0].abs()),
+            max_abs_u: largest(|sample| sample.u[0].abs()),
+        }
+    }
+}
+
 /// Why a simulation could not run to the end.
 #[derive(Debug, thiserror::Error)]
 pub enum SimulateError {

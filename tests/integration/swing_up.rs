@@ -13,10 +13,12 @@ use zmpc_tools::faults::proxy::{self, FaultClock, FaultSpec};
 
 /// Up within 5 s, settled at x = 0 within 1 cm by 6 s, |x| ≤ 0.82 m, |F| ≤ 40 N.
 fn assert_swung_up(name: &str, trajectory: &Trajectory) {
-    let up = trajectory.holding_from(|s| s[2].abs() < 0.05);
-    let settled = trajectory.holding_from(|s| s[2].abs() < 0.05 && s[0].abs() < 0.01);
-    let max_x = trajectory.samples.iter().map(|s| s.state[0].abs()).fold(0.0, f64::max);
-    let max_u = trajectory.samples.iter().map(|s| s.u[0].abs()).fold(0.0, f64::max);
+    let zmpc_agent::SwingUpFigures {
+        up,
+        settled,
+        max_abs_x: max_x,
+        max_abs_u: max_u,
+    } = trajectory.swing_up();
     println!("{name}: up at {up:?} s, settled at {settled:?} s, max |x| {max_x:.4} m, max |F| {max_u:.3} N");
     assert!(up.is_some_and(|t| t <= 5.0), "{name}: up at {up:?}");
     assert!(settled.is_some_and(|t| t <= 6.0), "{name}: settled at {settled:?}");
