@@ -23,7 +23,7 @@ fi
 .venv/bin/pip install --quiet --disable-pip-version-check "./client/python[test]"
 
 echo "== the committed reference numbers are what the numpy derivations give (tests/reference/README.md)"
-for derivation in derive_reference derive_mimo derive_estimation; do
+for derivation in derive_reference derive_mimo derive_estimation derive_nonlinear_estimation; do
     .venv/bin/python "tests/reference/$derivation.py" --check
     # Inputs a few ulps off, as another CPU's rounding is, still pass; a real change fails.
     .venv/bin/python "tests/reference/$derivation.py" --check --perturb 1e-15

@@ -296,6 +296,35 @@ fn the_swing_up_scenario_swings_up_and_settles() {
     }
 }
 
+/// The lab cart's swing-up (`scenarios/swing-up-encoders.json`): only x and θ measured,
+/// on 20 µm and 4096-count encoders with noise of 0.1 mm and 1 mrad; the session's
+/// extended Kalman filter estimates the rest, and the swing-up meets the built-in's
+/// bounds, the estimate near the state it never sees whole.
+#[test]
+fn the_swing_up_from_the_encoders_alone_swings_up_and_settles() {
+    let path = format!("{}/scenarios/swing-up-encoders.json", env!("CARGO_MANIFEST_DIR"));
+    let trajectory = simulate(&scenario::load(&path).expect("scenario")).expect("runs");
+    let zmpc_agent::SwingUpFigures {
+        up,
+        settled,
+        max_abs_x: max_x,
+        max_abs_u: max_u,
+    } = trajectory.swing_up();
+    let worst_angle = trajectory
+        .samples
+        .iter()
+        .map(|sample| (sample.state_estimate.as_ref().expect("estimated")[2] - sample.state[2]).abs())
+        .fold(0.0, f64::max);
+    println!(
+        "encoders: up at {up:?} s, settled at {settled:?} s, max |x| {max_x:.4} m, max |F| {max_u:.3} N, largest |θ̂ − θ| {worst_angle:.2e} rad"
+    );
+    assert!(up.is_some_and(|t| t <= 5.0), "up at {up:?}");
+    assert!(settled.is_some_and(|t| t <= 6.0), "settled at {settled:?}");
+    assert!(max_x <= 0.82, "|x| reached {max_x}");
+    assert!(max_u <= 40.0, "|F| reached {max_u}");
+    assert!(worst_angle < 0.02, "θ̂ off by {worst_angle} rad");
+}
+
 /// The one command of the README: the swing-up's figures without a CSV.
 #[test]
 fn cli_plots_the_swing_up_without_a_csv() {

@@ -27,7 +27,7 @@
 
 use std::collections::VecDeque;
 
-use zmpc_control::{Controller, Estimator, Prbs, ReferenceSchedule, SimulatedPlant};
+use zmpc_control::{ControlLaw, Estimator, Prbs, ReferenceSchedule, SimulatedPlant};
 use zmpc_proto::{Command, Excitation, Measurement, SessionInfo, SolveStatus};
 
 use crate::fallback::{FallbackLaw, PlanBuffer};
@@ -228,11 +228,7 @@ impl EdgePolicy {
                     "the compensated policy predicts and sends a full state; with an estimator use server-compensated",
                 ));
             }
-            Some(estimator) => {
-                let controller = Controller::new(&info.config)?;
-                let (am, bm) = controller.discrete_model();
-                Some(Estimator::new(am, bm, &info.config.plant, estimator)?)
-            }
+            Some(estimator) => Some(ControlLaw::new(&info.config)?.estimator(estimator)?),
             None => None,
         };
         Ok(Self {
@@ -604,6 +600,7 @@ impl EdgePolicy {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use zmpc_control::Controller;
     use zmpc_proto::SessionConfig;
 
     /// The paper's session: ts = 0.1 s, so the two-stage deadline is at 0.05 s.

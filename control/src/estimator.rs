@@ -28,6 +28,12 @@
 //! wrong (the noise larger than said); far below, the noise smaller than said
 //! ([`NisVerdict`]). A noise said too small shows only as far as it dominates the
 //! innovation: NIS ≈ 1 + R_true/(C·P·Cᵀ) as R → 0.
+//!
+//! A nonlinear session's filter is the extended Kalman filter of the same ξ on the RK4
+//! map of the cart's nonlinear equations (`extended.rs`, [`Estimator::extended`]): it
+//! predicts through φ and carries its covariance, starting from this P of the upright
+//! linearisation.
+//!
 //! Allocates nothing per sample: [`Estimator::resume`] (or [`Estimator::initialise`]),
 //! [`Estimator::predict`] and [`Estimator::correct`] work on a candidate that
 //! [`Estimator::commit`] makes the estimate, so that a refused step changes nothing.
@@ -38,6 +44,10 @@ use zmpc_proto::{EstimatorConfig, Plant};
 
 use crate::analysis::spectral_radius;
 use crate::error::{ConfigError, StepError};
+use crate::nonlinear::model::{CartModel, NX};
+use extended::{Covariance, ExtendedFilter, NE};
+
+mod extended;
 
 /// Doubling steps of the DARE solver; it converges quadratically, in a few dozen.
 const MAX_DOUBLINGS: usize = 200;
@@ -100,7 +110,26 @@ impl NisVerdict {
     }
 }
 
-/// A steady-state Kalman filter for one session.
+/// How the filter predicts and corrects.
+#[derive(Debug, Clone)]
+enum Filter {
+    /// The steady-state filter of a linear model.
+    Steady {
+        /// Am by rows (n·n).
+        am_rows: Vec<f64>,
+        /// Bm by rows (n·m).
+        bm_rows: Vec<f64>,
+        /// L by rows ((n+m) · measured).
+        gain_rows: Vec<f64>,
+        /// S_ii, the innovation variance of each measured value.
+        innovation_variance: Vec<f64>,
+    },
+    /// The extended filter on the nonlinear model.
+    Extended(Box<ExtendedFilter>),
+}
+
+/// A session's Kalman filter: steady-state on a linear model, extended on the
+/// cart's nonlinear one.
 #[derive(Debug, Clone)]
 pub struct Estimator {
     /// n, the plant's states.
@@ -109,15 +138,12 @@ pub struct Estimator {
     m: usize,
     /// The measured state indices, in Measurement order.
     measured: Vec<usize>,
-    /// Am by rows (n·n).
-    am_rows: Vec<f64>,
-    /// Bm by rows (n·m).
-    bm_rows: Vec<f64>,
-    /// L by rows ((n+m) · measured).
-    gain_rows: Vec<f64>,
-    /// L ((n+m) × measured).
+    filter: Filter,
+    /// L ((n+m) × measured) of the steady-state filter (the extended filter's at the
+    /// upright).
     gain: DMatrix<f64>,
-    /// P, the prior covariance ((n+m) × (n+m)).
+    /// P, the steady-state filter's prior covariance ((n+m) × (n+m)); the extended
+    /// filter's P₀.
     covariance: DMatrix<f64>,
     /// ξ̂ = [x̂; d̂] after the last committed measurement.
     estimate: Vec<f64>,
@@ -127,8 +153,6 @@ pub struct Estimator {
     candidate: Vec<f64>,
     /// A buffer for one prediction.
     scratch: Vec<f64>,
-    /// S_ii, the innovation variance of each measured value.
-    innovation_variance: Vec<f64>,
     /// The candidate's ν_i²/S_ii, and the predictions it was corrected from: S holds
     /// for one.
     nis_candidate: Vec<f64>,
@@ -149,6 +173,32 @@ impl Estimator {
         plant: &Plant,
         config: &EstimatorConfig,
     ) -> Result<Self, ConfigError> {
+        Self::design(am, bm, plant, config).map(|(estimator, _)| estimator)
+    }
+
+    /// The extended filter of `config` on the nonlinear RK4 map `model` of the cart
+    /// `plant`. Its P₀, and the check that the measured states tell the others, are
+    /// those of the steady-state filter on the map's upright linearisation.
+    pub fn extended(model: &CartModel, plant: &Plant, config: &EstimatorConfig) -> Result<Self, ConfigError> {
+        let upright = model.linearise(&[0.0; NX], 0.0);
+        let am = DMatrix::from_fn(NX, NX, |i, j| upright.A[i][j]);
+        let bm = DMatrix::from_fn(NX, 1, |i, _| upright.B[i]);
+        let (mut estimator, (process, measurement)) = Self::design(&am, &bm, plant, config)?;
+        let initial: Covariance = std::array::from_fn(|i| std::array::from_fn(|j| estimator.covariance[(i, j)]));
+        let process: [f64; NE] = std::array::from_fn(|i| process[i]);
+        estimator.filter = Filter::Extended(Box::new(ExtendedFilter::new(*model, process, measurement, initial)));
+        Ok(estimator)
+    }
+
+    /// The steady-state filter, with the process noise of ξ and the measurement noise
+    /// (the diagonals of Q_w and R) it was designed for.
+    #[allow(clippy::type_complexity)]
+    fn design(
+        am: &DMatrix<f64>,
+        bm: &DMatrix<f64>,
+        plant: &Plant,
+        config: &EstimatorConfig,
+    ) -> Result<(Self, (Vec<f64>, Vec<f64>)), ConfigError> {
         let (n, m) = (am.nrows(), bm.ncols());
         let measured = config.measured.clone();
         if measured.is_empty() {
@@ -242,8 +292,14 @@ impl Estimator {
             _ => return Err(undetectable()),
         }
         let p = measured.len();
-        Ok(Self {
+        let filter = Filter::Steady {
+            am_rows: am.transpose().as_slice().to_vec(),
+            bm_rows: bm.transpose().as_slice().to_vec(),
+            gain_rows: gain.transpose().as_slice().to_vec(),
             innovation_variance,
+        };
+        let estimator = Self {
+            filter,
             nis_candidate: vec![0.0; p],
             nis_predictions: 0,
             nis_ring: vec![0.0; NIS_WINDOW * p],
@@ -252,9 +308,6 @@ impl Estimator {
             nis_next: 0,
             n,
             m,
-            am_rows: am.transpose().as_slice().to_vec(),
-            bm_rows: bm.transpose().as_slice().to_vec(),
-            gain_rows: gain.transpose().as_slice().to_vec(),
             gain,
             covariance,
             estimate: vec![0.0; size],
@@ -262,15 +315,19 @@ impl Estimator {
             candidate: vec![0.0; size],
             scratch: vec![0.0; size],
             measured,
-        })
+        };
+        let process_noise = process.into_iter().chain(disturbance).collect();
+        Ok((estimator, (process_noise, measurement)))
     }
 
-    /// The filter gain L ((n+m) × measured).
+    /// The steady-state filter gain L ((n+m) × measured); the extended filter's at the
+    /// upright, where it settles when held there.
     pub fn gain(&self) -> &DMatrix<f64> {
         &self.gain
     }
 
-    /// The prior covariance P of the filter DARE ((n+m) × (n+m)).
+    /// The prior covariance P of the filter DARE ((n+m) × (n+m)); for the extended
+    /// filter that of its upright linearisation, its P₀.
     pub fn covariance(&self) -> &DMatrix<f64> {
         &self.covariance
     }
@@ -304,8 +361,12 @@ impl Estimator {
     pub fn footprint_bytes(&self) -> usize {
         let size = self.n + self.m;
         let p = self.measured.len();
-        let words = self.n * self.n + self.n * self.m + 2 * size * p + size * size + 3 * size + (NIS_WINDOW + 3) * p;
-        words * std::mem::size_of::<f64>() + p * std::mem::size_of::<usize>()
+        let filter = match &self.filter {
+            Filter::Steady { .. } => (self.n * self.n + self.n * self.m + size * p + p) * std::mem::size_of::<f64>(),
+            Filter::Extended(_) => std::mem::size_of::<ExtendedFilter>() + p * std::mem::size_of::<f64>(),
+        };
+        let words = size * p + size * size + 3 * size + (NIS_WINDOW + 2) * p;
+        filter + words * std::mem::size_of::<f64>() + p * std::mem::size_of::<usize>()
     }
 
     /// Checks that `measured` holds one finite value per measured state.
@@ -327,12 +388,16 @@ impl Estimator {
     }
 
     /// Starts a candidate at the measured states `measured`, the others and the
-    /// disturbance 0: the first measurement, or one after too long a gap.
+    /// disturbance 0 (the extended filter's covariance at P₀): the first measurement,
+    /// or one after too long a gap.
     pub fn initialise(&mut self, measured: &[f64]) {
         self.nis_predictions = 0;
         self.candidate.fill(0.0);
         for (&index, &value) in self.measured.iter().zip(measured) {
             self.candidate[index] = value;
+        }
+        if let Filter::Extended(filter) = &mut self.filter {
+            filter.initialise();
         }
     }
 
@@ -341,42 +406,74 @@ impl Estimator {
     pub fn resume(&mut self) -> bool {
         self.nis_predictions = 0;
         self.candidate.copy_from_slice(&self.estimate);
+        if let Filter::Extended(filter) = &mut self.filter {
+            filter.resume();
+        }
         self.has_estimate
     }
 
     /// Predicts the candidate one sample on with the inputs `u` applied over it:
-    /// x⁻ = Am·x̂ + Bm·(u + d̂), d⁻ = d̂.
+    /// x⁻ = Am·x̂ + Bm·(u + d̂), d⁻ = d̂; the extended filter x⁻ = φ(x̂, u + d̂).
     pub fn predict(&mut self, u: &[f64]) {
         let (n, m) = (self.n, self.m);
-        for i in 0..n {
-            let am_row = &self.am_rows[i * n..(i + 1) * n];
-            let bm_row = &self.bm_rows[i * m..(i + 1) * m];
-            let free: f64 = am_row.iter().zip(&self.candidate[..n]).map(|(a, x)| a * x).sum();
-            let forced: f64 = bm_row
-                .iter()
-                .zip(u.iter().zip(&self.candidate[n..]))
-                .map(|(b, (u, d))| b * (u + d))
-                .sum();
-            self.scratch[i] = free + forced;
+        match &mut self.filter {
+            Filter::Steady { am_rows, bm_rows, .. } => {
+                for i in 0..n {
+                    let am_row = &am_rows[i * n..(i + 1) * n];
+                    let bm_row = &bm_rows[i * m..(i + 1) * m];
+                    let free: f64 = am_row.iter().zip(&self.candidate[..n]).map(|(a, x)| a * x).sum();
+                    let forced: f64 = bm_row
+                        .iter()
+                        .zip(u.iter().zip(&self.candidate[n..]))
+                        .map(|(b, (u, d))| b * (u + d))
+                        .sum();
+                    self.scratch[i] = free + forced;
+                }
+                self.candidate[..n].copy_from_slice(&self.scratch[..n]);
+            }
+            Filter::Extended(filter) => filter.predict(&mut self.candidate, u[0]),
         }
-        self.candidate[..n].copy_from_slice(&self.scratch[..n]);
         self.nis_predictions += 1;
     }
 
     /// Corrects the candidate with the measured values z:
-    /// ξ̂ = ξ⁻ + L·(z − C_e·ξ⁻). Returns x̂.
+    /// ξ̂ = ξ⁻ + L·(z − C_e·ξ⁻), L the steady-state gain or the extended filter's of
+    /// this sample. Returns x̂.
     pub fn correct(&mut self, measured: &[f64]) -> &[f64] {
         let p = self.measured.len();
-        for (slot, (&index, &value)) in self.measured.iter().zip(measured).enumerate() {
-            let innovation = value - self.candidate[index];
-            self.scratch[slot] = innovation;
-            self.nis_candidate[slot] = innovation * innovation / self.innovation_variance[slot];
-        }
-        for (row, estimate) in self.candidate.iter_mut().enumerate() {
-            let gain_row = &self.gain_rows[row * p..(row + 1) * p];
-            *estimate += gain_row.iter().zip(&self.scratch[..p]).map(|(l, e)| l * e).sum::<f64>();
+        match &mut self.filter {
+            Filter::Steady {
+                gain_rows,
+                innovation_variance,
+                ..
+            } => {
+                for (slot, (&index, &value)) in self.measured.iter().zip(measured).enumerate() {
+                    let innovation = value - self.candidate[index];
+                    self.scratch[slot] = innovation;
+                    self.nis_candidate[slot] = innovation * innovation / innovation_variance[slot];
+                }
+                for (row, estimate) in self.candidate.iter_mut().enumerate() {
+                    let gain_row = &gain_rows[row * p..(row + 1) * p];
+                    *estimate += gain_row.iter().zip(&self.scratch[..p]).map(|(l, e)| l * e).sum::<f64>();
+                }
+            }
+            Filter::Extended(filter) => {
+                filter.correct(&mut self.candidate, &self.measured, measured, &mut self.nis_candidate)
+            }
         }
         &self.candidate[..self.n]
+    }
+
+    /// The covariance of the candidate ξ̂, for the extended filter ((n+m) × (n+m));
+    /// `None` for the steady-state filter, whose covariance is [`Estimator::covariance`].
+    pub fn extended_covariance(&self) -> Option<DMatrix<f64>> {
+        match &self.filter {
+            Filter::Steady { .. } => None,
+            Filter::Extended(filter) => {
+                let P = filter.covariance();
+                Some(DMatrix::from_fn(NE, NE, |i, j| P[i][j]))
+            }
+        }
     }
 
     /// The candidate x̂.
@@ -388,6 +485,9 @@ impl Estimator {
     pub fn commit(&mut self) {
         self.estimate.copy_from_slice(&self.candidate);
         self.has_estimate = true;
+        if let Filter::Extended(filter) = &mut self.filter {
+            filter.commit();
+        }
         if std::mem::take(&mut self.nis_predictions) == 1 {
             self.record_nis();
         }

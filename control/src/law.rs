@@ -4,10 +4,11 @@
 //! and see the same surface for both: its config and info, its size and cost, a step,
 //! and for the nonlinear law the preparation phase to run after each Command.
 
-use zmpc_proto::{SessionConfig, SessionInfo};
+use zmpc_proto::{EstimatorConfig, SessionConfig, SessionInfo};
 
 use crate::controller::{Controller, Increment, Reference};
 use crate::error::{ConfigError, StepError};
+use crate::estimator::Estimator;
 use crate::nonlinear::NonlinearController;
 
 /// A session's controller, linear or nonlinear. The linear one, the common case, is
@@ -40,6 +41,21 @@ impl ControlLaw {
             Some(_) => NonlinearController::new(config)?.into(),
             None => Controller::new(config)?.into(),
         })
+    }
+
+    /// The state estimator `estimator` describes, on this law's model: the
+    /// steady-state Kalman filter of the linear model, or the extended Kalman filter
+    /// of the nonlinear one.
+    pub fn estimator(&self, estimator: &EstimatorConfig) -> Result<Estimator, ConfigError> {
+        match self {
+            ControlLaw::Linear(controller) => {
+                let (am, bm) = controller.discrete_model();
+                Estimator::new(am, bm, &controller.config().plant, estimator)
+            }
+            ControlLaw::Nonlinear(controller) => {
+                Estimator::extended(controller.model(), &controller.config().plant, estimator)
+            }
+        }
     }
 
     /// The configuration, with all defaults filled in.

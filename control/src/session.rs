@@ -76,13 +76,11 @@ impl SessionController {
         let controller = controller.into();
         let config = controller.config();
         let lead = LeadPredictor::new(&config.plant, config.ts, controller.plan_len())?;
-        let estimator = match (&config.estimator, controller.linear()) {
-            (Some(estimator), Some(linear)) => {
-                let (am, bm) = linear.discrete_model();
-                Some(Estimator::new(am, bm, &config.plant, estimator)?)
-            }
-            _ => None,
-        };
+        let estimator = config
+            .estimator
+            .as_ref()
+            .map(|estimator| controller.estimator(estimator))
+            .transpose()?;
         Ok(Self {
             controller,
             lead,

@@ -1,5 +1,5 @@
 //! `Controller::step` performs no heap allocation, for each kind of constraint set, soft
-//! bounds included, and neither does the estimator's update.
+//! bounds included, and neither does the estimators' update.
 //!
 //! A counting global allocator counts the allocations made by this thread only, so
 //! tests running on other threads do not disturb the count.
@@ -70,6 +70,26 @@ fn the_estimator_update_does_not_allocate() {
         estimator.commit();
     }
     assert_eq!(allocations() - before, 0, "the estimator allocated");
+}
+
+/// Nor does the extended filter of a nonlinear session, predicting through the RK4 map.
+#[test]
+fn the_extended_filter_update_does_not_allocate() {
+    let config: SessionConfig =
+        serde_json::from_str(r#"{"plant": {"cart_pendulum": {}}, "nonlinear": {}}"#).expect("config");
+    let law = zmpc_control::ControlLaw::new(&config).expect("valid");
+    let mut estimator = law.estimator(&common::kalman_on_x_and_theta()).expect("valid");
+    let before = allocations();
+    estimator.initialise(&[0.0, std::f64::consts::PI]);
+    estimator.commit();
+    for k in 0..100 {
+        assert!(estimator.resume());
+        estimator.predict(&[10.0]);
+        let x = estimator.correct(&[0.001 * k as f64, std::f64::consts::PI - 0.01 * k as f64]);
+        assert!(x.iter().all(|x| x.is_finite()));
+        estimator.commit();
+    }
+    assert_eq!(allocations() - before, 0, "the extended filter allocated");
 }
 
 /// A nonlinear session's feedback phase allocates nothing over a whole swing-up (active

@@ -1,11 +1,17 @@
 //! Nonlinear MPC against an independent derivation and in closed loop on the nonlinear
-//! plant: the swing-up from hanging down (`tests/reference/derive_nonlinear.py`).
+//! plant: the swing-up from hanging down (`tests/reference/derive_nonlinear.py`), and
+//! its extended Kalman filter (`tests/reference/derive_nonlinear_estimation.py`).
 
 use std::f64::consts::PI;
 
 use serde_json::Value;
-use zmpc_control::{NonlinearController, Reference, SimulatedPlant, SolveStatus};
-use zmpc_proto::{CartPendulumParams, Plant, SessionConfig};
+use zmpc_control::{
+    ControlLaw, NonlinearController, Reference, Sensor, SessionController, SimulatedPlant, SolveStatus,
+};
+use zmpc_proto::{
+    CartPendulumParams, EstimatorConfig, EstimatorKind, Measurement, MeasurementModel, Plant, ReferenceValue,
+    SessionConfig,
+};
 
 fn reference() -> Value {
     serde_json::from_str(include_str!("../../tests/reference/nonlinear_reference.json")).expect("reference JSON")
@@ -207,6 +213,179 @@ fn real_time_iteration_swings_a_heavier_pendulum_up() {
     check_swing_up(&swing_up(&heavier_pendulum(), 8.0), "pendulum 20 % heavier");
 }
 
+/// A Kalman filter on the cart's position and angle, with every default noise.
+fn kalman_on_x_and_theta() -> EstimatorConfig {
+    EstimatorConfig {
+        kind: EstimatorKind::Kalman,
+        measured: vec![0, 2],
+        process_noise: None,
+        measurement_noise: None,
+        disturbance_noise: None,
+    }
+}
+
+/// The extended filter is the reference's EKF, sample by sample: the same estimates
+/// (the force disturbance found), covariances and NIS, from the same P₀.
+#[test]
+fn the_extended_filter_is_the_reference_ekf() {
+    let reference: Value = serde_json::from_str(include_str!(
+        "../../tests/reference/nonlinear_estimation_reference.json"
+    ))
+    .expect("reference JSON");
+    let law = ControlLaw::new(&swing_up_config()).expect("valid");
+    let mut estimator = law.estimator(&kalman_on_x_and_theta()).expect("detectable");
+    let close = |ours: f64, theirs: f64| (ours - theirs).abs() <= 1e-9 * theirs.abs().max(1.0);
+    // The covariances' entries are 3e-11 to 0.04: within 1e-9 of the largest.
+    let close_covariance = |ours: f64, theirs: f64| (ours - theirs).abs() <= 4e-11;
+    for (i, row) in reference["initial_covariance"]
+        .as_array()
+        .expect("P₀")
+        .iter()
+        .enumerate()
+    {
+        for (j, theirs) in numbers(row).into_iter().enumerate() {
+            let ours = estimator.covariance()[(i, j)];
+            assert!(close_covariance(ours, theirs), "P₀[{i}][{j}]: {ours} against {theirs}");
+        }
+    }
+    let forces = numbers(&reference["forces"]);
+    let measured = reference["measured"].as_array().expect("measured");
+    let mut worst = 0.0_f64;
+    for (k, z) in measured.iter().map(numbers).enumerate() {
+        if k == 0 {
+            estimator.initialise(&z);
+        } else {
+            assert!(estimator.resume());
+            estimator.predict(&[forces[k - 1]]);
+        }
+        estimator.correct(&z);
+        let covariance = estimator.extended_covariance().expect("an extended filter");
+        let expected = numbers(&reference["estimates"][k]);
+        let variances = numbers(&reference["variances"][k]);
+        estimator.commit();
+        let ours: Vec<f64> = estimator
+            .state()
+            .iter()
+            .chain(estimator.disturbance())
+            .copied()
+            .collect();
+        for i in 0..5 {
+            worst = worst.max((ours[i] - expected[i]).abs());
+            assert!(
+                close(ours[i], expected[i]),
+                "sample {k}: ξ̂[{i}] {} against {}",
+                ours[i],
+                expected[i]
+            );
+            assert!(
+                close_covariance(covariance[(i, i)], variances[i]),
+                "sample {k}: P[{i}][{i}] {} against {}",
+                covariance[(i, i)],
+                variances[i]
+            );
+        }
+    }
+    // The window holds the last 100 samples' ν_i²/S_ii: their mean is the reference's.
+    let reference_nis: Vec<Vec<f64>> = reference["nis"].as_array().expect("nis").iter().map(numbers).collect();
+    let (nis, samples) = estimator.nis();
+    assert_eq!(samples, zmpc_control::NIS_WINDOW);
+    for (slot, mean) in nis.iter().enumerate() {
+        let theirs = reference_nis[reference_nis.len() - samples..]
+            .iter()
+            .map(|values| values[slot])
+            .sum::<f64>()
+            / samples as f64;
+        assert!(
+            (mean - theirs).abs() <= 1e-8 * theirs,
+            "NIS of {slot}: {mean} against {theirs}"
+        );
+    }
+    let disturbance = estimator.disturbance()[0];
+    println!("worst estimate difference {worst:.2e}; d̂ {disturbance:.4} N of the reference's 2 N push");
+    assert!((disturbance - 2.0).abs() < 0.05, "d̂ {disturbance}");
+}
+
+/// The swing-up from the encoders alone: the session measures x and θ (quantised to
+/// 20 µm and 4096 counts a revolution, the filter's defaults), the extended filter
+/// estimates the velocities, and the real-time iteration swings up on x̂ as it does on
+/// the full state. Returns the run and the largest |θ̂ − θ|.
+fn estimated_swing_up(plant: &Plant, seconds: f64) -> (Run, f64) {
+    let config = SessionConfig {
+        estimator: Some(kalman_on_x_and_theta()),
+        ..swing_up_config()
+    };
+    let mut session = SessionController::new(ControlLaw::new(&config).expect("valid")).expect("detectable");
+    let sensor = Sensor::new(
+        &MeasurementModel {
+            measured: vec![0, 2],
+            quantise: Some(vec![2e-5, 2.0 * PI / 4096.0]),
+            noise: None,
+            seed: 3,
+        },
+        4,
+    )
+    .expect("sensor");
+    let simulated = SimulatedPlant::new(plant).expect("plant");
+    let mut state = vec![0.0, 0.0, PI, 0.0];
+    let mut run = Run {
+        ts: config.ts,
+        states: Vec::new(),
+        forces: Vec::new(),
+        plans_within_bounds: true,
+    };
+    let mut worst_angle_error = 0.0_f64;
+    for seq in 0..(seconds / config.ts).round() as u64 {
+        let measurement = Measurement {
+            seq,
+            t: None,
+            state: Vec::new(),
+            measured: Some(sensor.read(&state, seq)),
+            reference: ReferenceValue::SetPoint(0.0),
+            u_applied: None,
+            lead: None,
+        };
+        let command = session.answer(&measurement).expect("answer").command;
+        let estimate = command.state_estimate.as_deref().expect("x̂");
+        worst_angle_error = worst_angle_error.max((estimate[2] - state[2]).abs());
+        run.plans_within_bounds &= command.u_plan.iter().all(|force| force.abs() <= 40.0);
+        run.states.push(state.clone());
+        run.forces.push(command.u[0]);
+        session.prepare();
+        simulated.advance(&mut state, &command.u, config.ts, 10);
+    }
+    (run, worst_angle_error)
+}
+
+#[test]
+fn the_swing_up_closes_on_the_extended_filters_estimate() {
+    for (plant, name) in [
+        (Plant::default(), "nominal, estimated"),
+        (heavier_pendulum(), "20 % heavier, estimated"),
+    ] {
+        let (run, worst_angle_error) = estimated_swing_up(&plant, 8.0);
+        println!("{name}: largest |θ̂ − θ| {worst_angle_error:.2e} rad");
+        check_swing_up(&run, name);
+        assert!(worst_angle_error < 0.02, "{name}: θ̂ off by {worst_angle_error} rad");
+    }
+}
+
+/// The angle alone cannot tell where the cart is: refused, as for a linear session.
+#[test]
+fn an_undetectable_estimator_is_refused() {
+    let config = SessionConfig {
+        estimator: Some(EstimatorConfig {
+            measured: vec![2],
+            ..kalman_on_x_and_theta()
+        }),
+        ..swing_up_config()
+    };
+    let law = ControlLaw::new(&config).expect("the controller is valid");
+    match SessionController::new(law) {
+        Err(zmpc_control::ConfigError::Field { field, .. }) => assert_eq!(field, "estimator.measured"),
+        other => panic!("accepted: {other:?}"),
+    }
+}
+
 /// Each config a nonlinear session cannot take is refused with the field and the reason.
 #[test]
 fn configs_a_nonlinear_session_cannot_take_are_refused() {
@@ -251,10 +430,6 @@ fn configs_a_nonlinear_session_cannot_take_are_refused() {
         ),
         (r#"{"nonlinear": {}, "constraints": {"u": [5, -5]}}"#, "constraints.u"),
         (r#"{"nonlinear": {}, "ts": 0}"#, "ts"),
-        (
-            r#"{"nonlinear": {}, "estimator": {"kind": "kalman", "measured": [0, 2]}}"#,
-            "estimator",
-        ),
     ] {
         assert_eq!(refused(json).0, expected, "{json}");
     }

@@ -64,12 +64,6 @@ impl Problem {
                 "does not apply to a nonlinear session: its weights are nonlinear.weights",
             ));
         }
-        if config.estimator.is_some() {
-            return Err(ConfigError::field(
-                "estimator",
-                "a nonlinear session takes the full state in each Measurement; it has no estimator",
-            ));
-        }
         if !(config.ts.is_finite() && config.ts > 0.0) {
             return Err(ConfigError::field(
                 "ts",
