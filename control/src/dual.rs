@@ -76,9 +76,11 @@ impl DualQp {
     /// matrix products. After an error the QP is unusable until the next successful
     /// refill.
     ///
-    /// Rows of M with a single entry ±1 (bounds on one unknown) cost no products: for
-    /// such a row i = s·e_aᵀ, E⁻¹·m_i = s·E⁻¹[:, a] and H[i, j] = s·(E⁻¹·Mᵀ)[a, j]. Only
-    /// the other rows G go through E⁻¹·M_Gᵀ and M_G·(E⁻¹·M_Gᵀ).
+    /// The rows that were signed units (a single entry ±1: bounds on one unknown) when
+    /// `scratch` was made ([`DualQp::refill_scratch`]) must be the same in `M`; they cost
+    /// no products: for such a row i = s·e_aᵀ, E⁻¹·m_i = s·E⁻¹[:, a] and
+    /// H[i, j] = s·(E⁻¹·Mᵀ)[a, j]. Only the other rows G go through E⁻¹·M_Gᵀ and
+    /// M_G·(E⁻¹·M_Gᵀ).
     ///
     /// # Panics
     /// If a matrix has other dimensions than this QP's: a bug in the caller.
@@ -98,18 +100,14 @@ impl DualQp {
             return Err(QpSetupError::HessianNotPositiveDefinite);
         }
         self.M.copy_from(M);
-        // Each row: a signed unit (its column and sign), or the next general row.
-        scratch.general.clear();
-        for (i, row) in M.row_iter().enumerate() {
-            let mut nonzero = row.iter().enumerate().filter(|(_, value)| **value != 0.0);
-            scratch.unit[i] = match (nonzero.next(), nonzero.next()) {
-                (Some((column, &value)), None) if value.abs() == 1.0 => Some((column, value)),
-                _ => {
-                    scratch.general.push(i);
-                    None
-                }
-            };
-        }
+        debug_assert!(
+            scratch.units.iter().all(|&(i, column, sign)| M
+                .row(i)
+                .iter()
+                .enumerate()
+                .all(|(j, value)| *value == if j == column { sign } else { 0.0 })),
+            "a unit row of the scratch's M is no longer one"
+        );
         let g = scratch.general.len();
         // M_G and M_Gᵀ, then Y_G = E⁻¹·M_Gᵀ (n × g).
         for (slot, &row) in scratch.general.iter().enumerate() {
@@ -152,16 +150,12 @@ impl DualQp {
                 }
                 None => {
                     let y = self.E_inv_Mt.column(j);
+                    for &(i, a, sign) in &scratch.units {
+                        column[i] = sign * y[a];
+                    }
                     let gram = scratch.gram.column(general_slot);
-                    let mut slot = 0;
-                    for (i, value) in column.iter_mut().enumerate() {
-                        *value = match scratch.unit[i] {
-                            Some((a, sign)) => sign * y[a],
-                            None => {
-                                slot += 1;
-                                gram[slot - 1]
-                            }
-                        };
+                    for (&i, &value) in scratch.general.iter().zip(gram.iter()) {
+                        column[i] = value;
                     }
                     general_slot += 1;
                 }
@@ -170,13 +164,29 @@ impl DualQp {
         Ok(())
     }
 
-    /// Buffers for [`DualQp::refill`] of this QP's dimensions.
+    /// Buffers for [`DualQp::refill`] of this QP's dimensions, and which rows of its M are
+    /// signed units: those rows must stay the same units in every refill (the constant
+    /// rows of a bound on one unknown), and the others may change.
     pub(crate) fn refill_scratch(&self) -> RefillScratch {
         let (rows, n) = self.M.shape();
+        let mut unit = vec![None; rows];
+        let mut units = Vec::with_capacity(rows);
+        let mut general = Vec::with_capacity(rows);
+        for (i, row) in self.M.row_iter().enumerate() {
+            let mut nonzero = row.iter().enumerate().filter(|(_, value)| **value != 0.0);
+            match (nonzero.next(), nonzero.next()) {
+                (Some((column, &sign)), None) if sign.abs() == 1.0 => {
+                    unit[i] = Some((column, sign));
+                    units.push((i, column, sign));
+                }
+                _ => general.push(i),
+            }
+        }
         RefillScratch {
             factor: DMatrix::zeros(n, n),
-            unit: vec![None; rows],
-            general: Vec::with_capacity(rows),
+            unit,
+            units,
+            general,
             gathered: DMatrix::zeros(rows, n),
             transposed: DMatrix::zeros(n, rows),
             product: DMatrix::zeros(n, rows),
@@ -212,6 +222,8 @@ impl DualQp {
 pub(crate) struct RefillScratch {
     factor: DMatrix<f64>,
     unit: Vec<Option<(usize, f64)>>,
+    /// The signed unit rows: (row, column, sign).
+    units: Vec<(usize, usize, f64)>,
     general: Vec<usize>,
     gathered: DMatrix<f64>,
     transposed: DMatrix<f64>,
@@ -221,8 +233,14 @@ pub(crate) struct RefillScratch {
 }
 
 /// Writes A⁻¹ to `inverse` for a symmetric positive definite `factor`, which is
-/// overwritten by its Cholesky factor; false, leaving `inverse` undefined, when it is not
-/// positive definite. Allocates only then, to restore `factor`'s buffer.
+/// overwritten by the inverse of its Cholesky factor; false, leaving `inverse`
+/// undefined, when it is not positive definite. Allocates only then, to restore
+/// `factor`'s buffer.
+///
+/// With A = L·Lᵀ, W = L⁻¹ is inverted in place column by column from the last (LAPACK's
+/// dtrti2: W_jj = 1/L_jj, W[j+1.., j] = −W_jj·W[j+1.., j+1..]·L[j+1.., j]), and then
+/// A⁻¹ = Wᵀ·W, (A⁻¹)_ij = Σ_{k ≥ max(i, j)} W_ki·W_kj: n³/3 multiply-adds over contiguous
+/// columns, a third of solving L·Lᵀ·X = I.
 fn cholesky_inverse(factor: &mut DMatrix<f64>, inverse: &mut DMatrix<f64>) -> bool {
     let n = factor.nrows();
     let matrix = std::mem::replace(factor, DMatrix::zeros(0, 0));
@@ -230,9 +248,35 @@ fn cholesky_inverse(factor: &mut DMatrix<f64>, inverse: &mut DMatrix<f64>) -> bo
         *factor = DMatrix::zeros(n, n);
         return false;
     };
-    inverse.fill_with_identity();
-    cholesky.solve_mut(inverse);
     *factor = cholesky.unpack_dirty();
+    let W = factor.as_mut_slice();
+    for j in (0..n).rev() {
+        let diagonal = 1.0 / W[j * n + j];
+        W[j * n + j] = diagonal;
+        // x = L[j+1.., j] ← T·x with T = W[j+1.., j+1..] (lower, already inverted),
+        // from its last entry up so that each x_k is read before it is scaled.
+        let (left, right) = W.split_at_mut((j + 1) * n);
+        let x = &mut left[j * n + j + 1..];
+        for k in (j + 1..n).rev() {
+            let column = &right[(k - j - 1) * n..(k - j) * n];
+            let x_k = x[k - j - 1];
+            x[k - j - 1] = column[k] * x_k;
+            for (target, t) in x[k - j..].iter_mut().zip(&column[k + 1..]) {
+                *target += t * x_k;
+            }
+        }
+        x.iter_mut().for_each(|value| *value *= -diagonal);
+    }
+    let W = factor.as_slice();
+    for j in 0..n {
+        let column_j = &W[j * n + j..(j + 1) * n];
+        for i in 0..=j {
+            let column_i = &W[i * n + j..(i + 1) * n];
+            let entry: f64 = column_i.iter().zip(column_j).map(|(a, b)| a * b).sum();
+            inverse[(i, j)] = entry;
+            inverse[(j, i)] = entry;
+        }
+    }
     true
 }
 
@@ -363,8 +407,14 @@ mod tests {
             M[(row, column)] = sign;
         }
         let fresh = DualQp::new(&E, &M).expect("positive definite");
-        let mut refilled = DualQp::new(&DMatrix::identity(n, n), &DMatrix::zeros(12, n)).expect("identity");
+        // Made over M's unit rows alone, as a nonlinear session's QP is.
+        let mut units_only = M.clone();
+        for row in [2, 3, 5, 6, 7, 8, 9, 10] {
+            units_only.row_mut(row).fill(0.0);
+        }
+        let mut refilled = DualQp::new(&DMatrix::identity(n, n), &units_only).expect("identity");
         let mut scratch = refilled.refill_scratch();
+        assert_eq!(scratch.units.len(), 4);
         refilled.refill(&E, &M, &mut scratch).expect("positive definite");
         for (name, a, b) in [
             ("E⁻¹", &refilled.E_inv, &fresh.E_inv),

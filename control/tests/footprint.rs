@@ -59,9 +59,13 @@ fn measured_and_estimated(config: &SessionConfig) -> (usize, usize) {
     let mut session = SessionController::new(ControlLaw::new(config).expect("valid")).expect("valid");
     let mut last = None;
     for seq in 1..=u64::from(MAX_LEAD) + 10 {
+        // The state is held, whatever the forces: for a nonlinear session, whose
+        // real-time iteration takes full steps towards a plant that never moves, the
+        // set point is where it is held (a 1 m step it cannot make diverges).
+        let set_point = if config.nonlinear.is_some() { 0.0 } else { 1.0 };
         let measurement = match config.estimator {
-            Some(_) => Measurement::of_measured(seq, vec![0.01, 0.01], 1.0),
-            None => Measurement::new(seq, vec![0.01, 0.0, 0.01, 0.0], 1.0),
+            Some(_) => Measurement::of_measured(seq, vec![0.01, 0.01], set_point),
+            None => Measurement::new(seq, vec![0.01, 0.0, 0.01, 0.0], set_point),
         };
         last = Some(session.answer(&measurement).expect("answered").command);
         session.prepare();

@@ -18,7 +18,9 @@
 //! E = 2·(Σ_k Γ_kᵀ W_k Γ_k + Ts·R·I),   g = 2·Σ_k Γ_kᵀ W_k (s_k + d_k − s_ref,k + Φ_k·Δs_0) + 2·Ts·R·F
 //! ```
 //!
-//! with each soft bound's slack adding 2ρ₂ to E's diagonal and ρ₁ to g. Everything but
+//! with each soft bound's slack adding 2ρ₂ to E's diagonal and ρ₁ to g. E is formed in
+//! O(N²) by the backward recursion S_N = W_N, S_k = W_k + A_kᵀ·S_{k+1}·A_k, since for
+//! i ≤ j, E_ij = 2·Γ_{j+1}[:, i]ᵀ·S_{j+1}·B_j. Everything but
 //! Δs_0 = s_measured − s_0 and the reference is known before the Measurement arrives:
 //! the preparation phase ([`Condensed::prepare`]) writes E, M and the parts g₀, ∂g/∂Δs_0
 //! of g and b₀, ∂b/∂Δs_0 of b; the feedback phase ([`Condensed::feedback_terms`]) adds
@@ -127,8 +129,7 @@ impl Condensed {
             }
         }
 
-        // The weighted residuals, W_k·Φ_k and E = 2·(Σ_k Γ_kᵀ W_k Γ_k + Ts·R·I).
-        self.E.fill(0.0);
+        // The weighted residuals and W_k·Φ_k.
         for k in 1..=N {
             let weights = problem.node_weights(k);
             for i in 0..NX {
@@ -137,13 +138,31 @@ impl Condensed {
                 for l in 0..NX {
                     self.weighted_phi[(column, l)] = weights[i] * self.phi[k][i][l];
                 }
-                if weights[i] != 0.0 {
-                    let gamma = self.gamma_t.column(column);
-                    let gamma = gamma.rows(0, k);
-                    self.E
-                        .view_mut((0, 0), (k, k))
-                        .ger(2.0 * weights[i], &gamma, &gamma, 1.0);
-                }
+            }
+        }
+        // E = 2·(Σ_k Γ_kᵀ W_k Γ_k + Ts·R·I) in O(N²) by the backward recursion
+        // S_N = W_N, S_k = W_k + A_kᵀ·S_{k+1}·A_k: force j moves the nodes after it by
+        // Γ_k[:, j] = A_{k−1}⋯A_{j+1}·B_j, so for i ≤ j
+        // E_ij = 2·Σ_{k>j} Γ_k[:, i]ᵀ W_k Γ_k[:, j] = 2·Γ_{j+1}[:, i]ᵀ·(S_{j+1}·B_j).
+        let mut S = diagonal(&problem.node_weights(N));
+        for j in (0..N).rev() {
+            let Linearisation { A, B, .. } = &linear[j];
+            let v: [f64; NX] = std::array::from_fn(|i| (0..NX).map(|l| S[i][l] * B[l]).sum());
+            let gamma = self.gamma_t.columns(NX * (j + 1), NX);
+            for i in 0..=j {
+                let entry = 2.0 * (0..NX).map(|l| gamma[(i, l)] * v[l]).sum::<f64>();
+                self.E[(i, j)] = entry;
+                self.E[(j, i)] = entry;
+            }
+            if j > 0 {
+                let weights = problem.node_weights(j);
+                let SA = multiply(&S, A);
+                S = std::array::from_fn(|r| {
+                    std::array::from_fn(|c| {
+                        let propagated: f64 = (0..NX).map(|l| A[l][r] * SA[l][c]).sum();
+                        if r == c { propagated + weights[r] } else { propagated }
+                    })
+                });
             }
         }
         let input_weight = 2.0 * problem.ts * problem.r;
@@ -233,7 +252,11 @@ impl Condensed {
 }
 
 fn identity() -> [[f64; NX]; NX] {
-    std::array::from_fn(|i| std::array::from_fn(|j| if i == j { 1.0 } else { 0.0 }))
+    diagonal(&[1.0; NX])
+}
+
+fn diagonal(entries: &[f64; NX]) -> [[f64; NX]; NX] {
+    std::array::from_fn(|i| std::array::from_fn(|j| if i == j { entries[i] } else { 0.0 }))
 }
 
 fn multiply(a: &[[f64; NX]; NX], b: &[[f64; NX]; NX]) -> [[f64; NX]; NX] {
