@@ -256,6 +256,22 @@ fn paper_bounded_with_a_soft_track_limit_is_always_feasible() {
     );
 }
 
+/// The swing-up's targets: up (|θ| < 0.05 rad) within 5 s, settled at x = 0 within 1 cm
+/// by 6 s, |x| at most 2 cm over the soft 0.8 m, |F| ≤ 40 N.
+fn assert_swung_up(name: &str, trajectory: &zmpc_agent::Trajectory) {
+    let zmpc_agent::SwingUpFigures {
+        up,
+        settled,
+        max_abs_x: max_x,
+        max_abs_u: max_u,
+    } = trajectory.swing_up();
+    println!("{name}: up at {up:?} s, settled at {settled:?} s, max |x| {max_x:.4} m, max |F| {max_u:.3} N");
+    assert!(up.is_some_and(|t| t <= 5.0), "{name}: up at {up:?}");
+    assert!(settled.is_some_and(|t| t <= 6.0), "{name}: settled at {settled:?}");
+    assert!(max_x <= 0.82, "{name}: |x| reached {max_x}");
+    assert!(max_u <= 40.0, "{name}: |F| reached {max_u}");
+}
+
 /// `zmpc-agent simulate --scenario swing-up`, on the nominal plant and with the
 /// pendulum 20 % heavier than the model: up (|θ| < 0.05 rad) within 5 s, settled at
 /// x = 0 within 1 cm by 6 s, |x| at most 2 cm over the soft 0.8 m, |F| ≤ 40 N.
@@ -274,17 +290,7 @@ fn the_swing_up_scenario_swings_up_and_settles() {
     for (name, scenario) in [("nominal", nominal), ("pendulum 20 % heavier", heavier)] {
         let trajectory = simulate(&scenario).expect("runs");
         assert_eq!(trajectory.samples[0].state[2], std::f64::consts::PI);
-        let zmpc_agent::SwingUpFigures {
-            up,
-            settled,
-            max_abs_x: max_x,
-            max_abs_u: max_u,
-        } = trajectory.swing_up();
-        println!("{name}: up at {up:?} s, settled at {settled:?} s, max |x| {max_x:.4} m, max |F| {max_u:.3} N");
-        assert!(up.is_some_and(|t| t <= 5.0), "{name}: up at {up:?}");
-        assert!(settled.is_some_and(|t| t <= 6.0), "{name}: settled at {settled:?}");
-        assert!(max_x <= 0.82, "{name}: |x| reached {max_x}");
-        assert!(max_u <= 40.0, "{name}: |F| reached {max_u}");
+        assert_swung_up(name, &trajectory);
         assert!(
             trajectory
                 .samples
@@ -304,24 +310,13 @@ fn the_swing_up_scenario_swings_up_and_settles() {
 fn the_swing_up_from_the_encoders_alone_swings_up_and_settles() {
     let path = format!("{}/scenarios/swing-up-encoders.json", env!("CARGO_MANIFEST_DIR"));
     let trajectory = simulate(&scenario::load(&path).expect("scenario")).expect("runs");
-    let zmpc_agent::SwingUpFigures {
-        up,
-        settled,
-        max_abs_x: max_x,
-        max_abs_u: max_u,
-    } = trajectory.swing_up();
+    assert_swung_up("encoders", &trajectory);
     let worst_angle = trajectory
         .samples
         .iter()
         .map(|sample| (sample.state_estimate.as_ref().expect("estimated")[2] - sample.state[2]).abs())
         .fold(0.0, f64::max);
-    println!(
-        "encoders: up at {up:?} s, settled at {settled:?} s, max |x| {max_x:.4} m, max |F| {max_u:.3} N, largest |θ̂ − θ| {worst_angle:.2e} rad"
-    );
-    assert!(up.is_some_and(|t| t <= 5.0), "up at {up:?}");
-    assert!(settled.is_some_and(|t| t <= 6.0), "settled at {settled:?}");
-    assert!(max_x <= 0.82, "|x| reached {max_x}");
-    assert!(max_u <= 40.0, "|F| reached {max_u}");
+    println!("encoders: largest |θ̂ − θ| {worst_angle:.2e} rad");
     assert!(worst_angle < 0.02, "θ̂ off by {worst_angle} rad");
 }
 

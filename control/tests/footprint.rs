@@ -11,7 +11,7 @@ mod common;
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
-use zmpc_control::{ControlLaw, SessionController};
+use zmpc_control::{ControlLaw, SessionController, SimulatedPlant};
 use zmpc_proto::limits::{MAX_CONSTRAINT_ROWS, MAX_LEAD, MAX_NC};
 use zmpc_proto::{Bounds, Constraints, Measurement, SessionConfig, SolverKind, StateBound};
 
@@ -53,21 +53,23 @@ fn live_bytes() -> isize {
 }
 
 /// The heap bytes a session controller holds once built and once its history of plans
-/// is full, and its estimate.
+/// is full, and its estimate. The session drives its plant (simulated, from near the
+/// upright) towards a 1 m set point: a real-time iteration steps towards a plant that
+/// follows its forces, and one that stays put would make it diverge.
 fn measured_and_estimated(config: &SessionConfig) -> (usize, usize) {
+    let plant = SimulatedPlant::new(&config.plant).expect("valid");
+    let mut state = vec![0.01, 0.0, 0.01, 0.0];
     let before = live_bytes();
     let mut session = SessionController::new(ControlLaw::new(config).expect("valid")).expect("valid");
     let mut last = None;
     for seq in 1..=u64::from(MAX_LEAD) + 10 {
-        // The state is held, whatever the forces: for a nonlinear session, whose
-        // real-time iteration takes full steps towards a plant that never moves, the
-        // set point is where it is held (a 1 m step it cannot make diverges).
-        let set_point = if config.nonlinear.is_some() { 0.0 } else { 1.0 };
         let measurement = match config.estimator {
-            Some(_) => Measurement::of_measured(seq, vec![0.01, 0.01], set_point),
-            None => Measurement::new(seq, vec![0.01, 0.0, 0.01, 0.0], set_point),
+            Some(_) => Measurement::of_measured(seq, vec![state[0], state[2]], 1.0),
+            None => Measurement::new(seq, state.clone(), 1.0),
         };
-        last = Some(session.answer(&measurement).expect("answered").command);
+        let command = session.answer(&measurement).expect("answered").command;
+        plant.advance(&mut state, &command.u, config.ts, 10);
+        last = Some(command);
         session.prepare();
     }
     // The last Command is kept by the session; the one returned here is a copy.
@@ -130,6 +132,13 @@ fn the_estimate_is_within_a_tenth_of_the_bytes_held() {
         (
             serde_json::from_str(r#"{"plant": {"cart_pendulum": {}}, "nonlinear": {}}"#).expect("config"),
             "nonlinear, the swing-up's defaults",
+        ),
+        (
+            serde_json::from_str(
+                r#"{"plant": {"cart_pendulum": {}}, "nonlinear": {}, "estimator": {"kind": "kalman", "measured": [0, 2]}}"#,
+            )
+            .expect("config"),
+            "nonlinear, extended Kalman filter",
         ),
         (
             serde_json::from_str(

@@ -125,6 +125,15 @@ struct Run {
 }
 
 impl Run {
+    fn new(ts: f64) -> Self {
+        Self {
+            ts,
+            states: Vec::new(),
+            forces: Vec::new(),
+            plans_within_bounds: true,
+        }
+    }
+
     /// The first time from which |θ| < 0.05 rad for good.
     fn up(&self) -> Option<f64> {
         self.holding_from(|state| state[2].abs() < 0.05)
@@ -156,12 +165,7 @@ fn swing_up(plant: &Plant, seconds: f64) -> Run {
     let mut controller = NonlinearController::new(&config).expect("valid");
     let simulated = SimulatedPlant::new(plant).expect("plant");
     let mut state = vec![0.0, 0.0, PI, 0.0];
-    let mut run = Run {
-        ts: config.ts,
-        states: Vec::new(),
-        forces: Vec::new(),
-        plans_within_bounds: true,
-    };
+    let mut run = Run::new(config.ts);
     for _ in 0..(seconds / config.ts).round() as usize {
         let step = controller.step(&state, Reference::SetPoint(0.0), None).expect("step");
         assert_eq!(step.sqp_iterations, 1);
@@ -327,12 +331,7 @@ fn estimated_swing_up(plant: &Plant, seconds: f64) -> (Run, f64) {
     .expect("sensor");
     let simulated = SimulatedPlant::new(plant).expect("plant");
     let mut state = vec![0.0, 0.0, PI, 0.0];
-    let mut run = Run {
-        ts: config.ts,
-        states: Vec::new(),
-        forces: Vec::new(),
-        plans_within_bounds: true,
-    };
+    let mut run = Run::new(config.ts);
     let mut worst_angle_error = 0.0_f64;
     for seq in 0..(seconds / config.ts).round() as u64 {
         let measurement = Measurement {

@@ -1,6 +1,7 @@
 //! Nonlinear MPC over the network: the swing-up scenario driven by a real-time agent at
-//! 20 Hz against a real server, directly and through the fault proxy with 10 % loss
-//! each way; and the Command of a nonlinear session on the wire.
+//! 20 Hz against a real server, directly, from the encoders alone (the server's
+//! extended Kalman filter), and through the fault proxy with 10 % loss each way; and the
+//! Command of a nonlinear session on the wire.
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -61,6 +62,49 @@ async fn a_real_time_agent_swings_the_pendulum_up_over_zenoh() {
         .await
         .expect_err("refused");
     assert!(refused.to_string().contains("lead"), "{refused}");
+    within(20.0, server.server.shutdown()).await;
+}
+
+/// `zmpc-agent run --scenario agent/scenarios/swing-up-encoders.json --realtime`: the
+/// agent sends only x and θ (`measured`), read off 20 µm and 4096-count encoders with
+/// noise; the server's extended Kalman filter estimates the rest and its innovation
+/// statistics are served.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_real_time_agent_swings_up_from_the_encoders_alone() {
+    let data = TempDir::new("swing-up-encoders");
+    let server = start_server(data.path(), None).await;
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../agent/scenarios/swing-up-encoders.json");
+    let options = AgentOptions {
+        realtime: true,
+        ..AgentOptions::new(
+            vec![server.endpoint.clone()],
+            "swing-up-encoders",
+            scenario::load(path).expect("scenario"),
+        )
+    };
+    let report = within(60.0, zmpc_agent::run(&options)).await.expect("runs");
+    assert_eq!(report.trajectory.samples.len(), 160);
+    assert_swung_up("from the encoders over zenoh", &report.trajectory);
+    let estimated = report
+        .trajectory
+        .samples
+        .iter()
+        .filter_map(|sample| Some((sample.state_estimate.as_ref()?, &sample.state)))
+        .map(|(estimate, state)| (estimate[2] - state[2]).abs())
+        .collect::<Vec<_>>();
+    assert!(estimated.len() >= 150, "{} samples carried x̂", estimated.len());
+    let worst = estimated.iter().copied().fold(0.0, f64::max);
+    println!("largest |θ̂ − θ| over the wire: {worst:.2e} rad");
+    assert!(worst < 0.02, "θ̂ off by {worst} rad");
+    let status = server.server.session_status("swing-up-encoders").expect("session");
+    assert_eq!(status.stats.errors, 0);
+    let innovation = status.stats.innovation.expect("innovation statistics");
+    assert_eq!(innovation.nis.len(), 2);
+    assert_eq!(innovation.samples as usize, zmpc_control::NIS_WINDOW);
+    assert!(
+        innovation.nis.iter().all(|nis| nis.is_finite() && *nis > 0.0),
+        "{innovation:?}"
+    );
     within(20.0, server.server.shutdown()).await;
 }
 
