@@ -110,6 +110,13 @@ impl NisVerdict {
     }
 }
 
+/// The diagonals of Q_w (the process noise of ξ, states then disturbances) and of R
+/// (the measurement noise, by measured value) a filter is designed for.
+struct Noises {
+    process: Vec<f64>,
+    measurement: Vec<f64>,
+}
+
 /// How the filter predicts and corrects.
 #[derive(Debug, Clone)]
 enum Filter {
@@ -183,22 +190,25 @@ impl Estimator {
         let upright = model.linearise(&[0.0; NX], 0.0);
         let am = DMatrix::from_fn(NX, NX, |i, j| upright.A[i][j]);
         let bm = DMatrix::from_fn(NX, 1, |i, _| upright.B[i]);
-        let (mut estimator, (process, measurement)) = Self::design(&am, &bm, plant, config)?;
+        let (mut estimator, noises) = Self::design(&am, &bm, plant, config)?;
         let initial: Covariance = std::array::from_fn(|i| std::array::from_fn(|j| estimator.covariance[(i, j)]));
-        let process: [f64; NE] = std::array::from_fn(|i| process[i]);
-        estimator.filter = Filter::Extended(Box::new(ExtendedFilter::new(*model, process, measurement, initial)));
+        let process: [f64; NE] = std::array::from_fn(|i| noises.process[i]);
+        estimator.filter = Filter::Extended(Box::new(ExtendedFilter::new(
+            *model,
+            process,
+            noises.measurement,
+            initial,
+        )));
         Ok(estimator)
     }
 
-    /// The steady-state filter, with the process noise of ξ and the measurement noise
-    /// (the diagonals of Q_w and R) it was designed for.
-    #[allow(clippy::type_complexity)]
+    /// The steady-state filter, with the noises it was designed for.
     fn design(
         am: &DMatrix<f64>,
         bm: &DMatrix<f64>,
         plant: &Plant,
         config: &EstimatorConfig,
-    ) -> Result<(Self, (Vec<f64>, Vec<f64>)), ConfigError> {
+    ) -> Result<(Self, Noises), ConfigError> {
         let (n, m) = (am.nrows(), bm.ncols());
         let measured = config.measured.clone();
         if measured.is_empty() {
@@ -316,8 +326,11 @@ impl Estimator {
             scratch: vec![0.0; size],
             measured,
         };
-        let process_noise = process.into_iter().chain(disturbance).collect();
-        Ok((estimator, (process_noise, measurement)))
+        let noises = Noises {
+            process: process.into_iter().chain(disturbance).collect(),
+            measurement,
+        };
+        Ok((estimator, noises))
     }
 
     /// The steady-state filter gain L ((n+m) × measured); the extended filter's at the
