@@ -58,15 +58,6 @@ impl ControlLaw {
         }
     }
 
-    /// Hands the law a session estimator's d̂, the constant disturbance on each input:
-    /// the nonlinear law predicts with it from its next preparation on; the linear law's
-    /// Δu form removes a constant disturbance by itself and ignores it.
-    pub fn set_disturbance(&mut self, disturbance: &[f64]) {
-        if let (ControlLaw::Nonlinear(controller), Some(&force)) = (self, disturbance.first()) {
-            controller.set_disturbance(force);
-        }
-    }
-
     /// The configuration, with all defaults filled in.
     pub fn config(&self) -> &SessionConfig {
         match self {

@@ -6,8 +6,7 @@
 //!   increment from the model ([`Increment::AcrossGap`]).
 //! - `lead`: the state is predicted forward first ([`crate::lead`]).
 //! - an estimator: a Measurement carries `measured` instead of `state`, and the step
-//!   uses the Kalman filter's x̂ ([`crate::estimator`]); a nonlinear law predicts with
-//!   its d̂ as well ([`ControlLaw::set_disturbance`]). The filter predicts through
+//!   uses the Kalman filter's x̂ ([`crate::estimator`]). The filter predicts through
 //!   every sample since its last measurement with the inputs the edge applied: the
 //!   Measurement's `u_applied` for the last one, the server's Commands (or the plan the
 //!   edge falls back on) for the others. After a gap longer than the Commands kept
@@ -218,7 +217,6 @@ impl SessionController {
         command.state_estimate = state_estimate;
         if let Some(estimator) = &mut self.estimator {
             estimator.commit();
-            self.controller.set_disturbance(estimator.disturbance());
             self.estimated_sample = measurement.seq.saturating_sub(u64::from(measurement.lead.unwrap_or(0)));
         }
         self.lead.record(command.seq, &command.u_plan);

@@ -312,9 +312,8 @@ fn the_extended_filter_is_the_reference_ekf() {
 /// The swing-up from the encoders alone: the session measures x and θ (quantised to
 /// 20 µm and 4096 counts a revolution, the filter's defaults), the extended filter
 /// estimates the velocities, and the real-time iteration swings up on x̂ as it does on
-/// the full state. `push` is a constant force on the cart besides the commanded one.
-/// Returns the run, the largest |θ̂ − θ| and the last d̂.
-fn estimated_swing_up(plant: &Plant, seconds: f64, push: f64) -> (Run, f64, f64) {
+/// the full state. Returns the run and the largest |θ̂ − θ|.
+fn estimated_swing_up(plant: &Plant, seconds: f64) -> (Run, f64) {
     let config = SessionConfig {
         estimator: Some(kalman_on_x_and_theta()),
         ..swing_up_config()
@@ -351,10 +350,9 @@ fn estimated_swing_up(plant: &Plant, seconds: f64, push: f64) -> (Run, f64, f64)
         run.states.push(state.clone());
         run.forces.push(command.u[0]);
         session.prepare();
-        simulated.advance(&mut state, &[command.u[0] + push], config.ts, 10);
+        simulated.advance(&mut state, &command.u, config.ts, 10);
     }
-    let disturbance = session.estimator().expect("estimator").disturbance()[0];
-    (run, worst_angle_error, disturbance)
+    (run, worst_angle_error)
 }
 
 #[test]
@@ -363,28 +361,11 @@ fn the_swing_up_closes_on_the_extended_filters_estimate() {
         (Plant::default(), "nominal, estimated"),
         (heavier_pendulum(), "20 % heavier, estimated"),
     ] {
-        let (run, worst_angle_error, _) = estimated_swing_up(&plant, 8.0, 0.0);
+        let (run, worst_angle_error) = estimated_swing_up(&plant, 8.0);
         println!("{name}: largest |θ̂ − θ| {worst_angle_error:.2e} rad");
         check_swing_up(&run, name);
         assert!(worst_angle_error < 0.02, "{name}: θ̂ off by {worst_angle_error} rad");
     }
-}
-
-/// A constant 2 N push on the cart that the model does not know: the filter finds it
-/// (d̂) and the controller predicts with it, so the cart still swings up and settles at
-/// x = 0 within 1 cm, with no offset left.
-#[test]
-fn a_constant_push_is_estimated_and_leaves_no_offset() {
-    let (run, _, disturbance) = estimated_swing_up(&Plant::default(), 10.0, 2.0);
-    let last_second = &run.states[run.states.len() - 20..];
-    let offset = last_second.iter().map(|state| state[0]).sum::<f64>() / last_second.len() as f64;
-    println!(
-        "pushed by 2 N: d̂ {disturbance:.4} N, mean x over the last second {:.3} mm",
-        offset * 1e3
-    );
-    check_swing_up(&run, "pushed by 2 N, estimated");
-    assert!((disturbance - 2.0).abs() < 0.05, "d̂ {disturbance}");
-    assert!(offset.abs() < 1e-3, "offset {offset} m");
 }
 
 /// The angle alone cannot tell where the cart is: refused, as for a linear session.

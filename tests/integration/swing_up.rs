@@ -97,7 +97,7 @@ async fn a_real_time_agent_swings_up_from_the_encoders_alone() {
     println!("largest |θ̂ − θ| over the wire: {worst:.2e} rad");
     assert!(worst < 0.02, "θ̂ off by {worst} rad");
     let status = server.server.session_status("swing-up-encoders").expect("session");
-    assert_eq!(status.stats.errors, 0);
+    assert_eq!(status.stats.errors, 0, "{:?}", status.stats.activity);
     let innovation = status.stats.innovation.expect("innovation statistics");
     assert_eq!(innovation.nis.len(), 2);
     assert_eq!(innovation.samples as usize, zmpc_control::NIS_WINDOW);

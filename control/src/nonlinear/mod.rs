@@ -164,9 +164,6 @@ pub struct NonlinearController {
     shift_due: usize,
     /// u(k−1).
     previous_u: [f64; 1],
-    /// The constant force on the cart beyond the commanded one that the model predicts
-    /// with (a session estimator's d̂; 0 without one).
-    disturbance: f64,
     /// The gain law reported in SessionInfo and its closed loop's spectral radius.
     upright: (Gains, Option<f64>),
     /// Warnings found at construction.
@@ -215,7 +212,6 @@ impl NonlinearController {
             phase: Phase::Empty,
             shift_due: 0,
             previous_u: [0.0],
-            disturbance: 0.0,
             upright: upright_gain_law(config)?,
             warnings: Vec::new(),
             problem,
@@ -285,9 +281,7 @@ impl NonlinearController {
         for _ in 0..samples.min(N) {
             self.states.copy_within(1.., 0);
             self.forces.copy_within(1.., 0);
-            self.states[N] = self
-                .model
-                .next(&self.states[N - 1], self.forces[N - 1] + self.disturbance);
+            self.states[N] = self.model.next(&self.states[N - 1], self.forces[N - 1]);
         }
         self.phase = Phase::Unprepared;
     }
@@ -296,7 +290,7 @@ impl NonlinearController {
     /// 1e300) leaves the QP unprepared.
     fn linearise_and_condense(&mut self) {
         for k in 0..self.problem.horizon {
-            let linear = self.model.linearise(&self.states[k], self.forces[k] + self.disturbance);
+            let linear = self.model.linearise(&self.states[k], self.forces[k]);
             self.gaps[k] = std::array::from_fn(|i| linear.next[i] - self.states[k + 1][i]);
             self.linear[k] = linear;
         }
@@ -577,18 +571,6 @@ impl NonlinearController {
         self.phase = Phase::Empty;
         self.shift_due = 0;
         self.previous_u = [0.0];
-        self.disturbance = 0.0;
-    }
-
-    /// Sets the constant force on the cart, beyond the commanded one, that the model
-    /// predicts with from the next preparation on: s_{k+1} = φ(s_k, F_k + d), the
-    /// bounds still on F_k. A session with an estimator hands it the filter's d̂ after
-    /// each step, so that a constant push leaves no offset (the nonlinear law has no
-    /// Δu form to remove it). A non-finite `force` is ignored.
-    pub fn set_disturbance(&mut self, force: f64) {
-        if force.is_finite() {
-            self.disturbance = force;
-        }
     }
 
     /// u(k−1), the last force computed.
@@ -616,7 +598,6 @@ impl NonlinearController {
         };
         self.shift_due = from.shift_due;
         self.previous_u = from.previous_u;
-        self.disturbance = from.disturbance;
         if self.problem.rows() == from.problem.rows() {
             self.qp.warm_start_from(&from.qp);
         }
