@@ -7,8 +7,16 @@ use serde::Serialize;
 /// (string keys, finite or null numbers); should a caller's type fail, the payload is
 /// empty, which every peer refuses as undecodable rather than misreading it.
 pub fn encode_json<T: Serialize + ?Sized>(value: &T) -> Vec<u8> {
-    serde_json::to_vec(value).unwrap_or_default()
+    // A step's Command (a few hundred bytes) is written without growing the buffer.
+    let mut bytes = Vec::with_capacity(ENCODE_CAPACITY);
+    match serde_json::to_writer(&mut bytes, value) {
+        Ok(()) => bytes,
+        Err(_) => Vec::new(),
+    }
 }
+
+/// The buffer an encoding starts with, in bytes.
+const ENCODE_CAPACITY: usize = 512;
 
 #[cfg(test)]
 mod tests {

@@ -4,10 +4,11 @@
 
 use std::collections::BTreeMap;
 
+use serde::de::Error as _;
 use serde::{Deserialize, Serialize};
 
 use crate::config::SessionConfig;
-use crate::shape::{self, Rows};
+use crate::shape::{self, NumberOrList, Rows};
 
 /// One sample from a cart: `{"seq": 42, "t": 4.2, "state": [x, xdot, theta, thetadot],
 /// "reference": 1.0 | [np values], "u_applied": 3.1}`. With several inputs,
@@ -176,7 +177,7 @@ impl SeqOrder {
 /// | a list | r(k+1..k+np), np numbers | r(k), p numbers, held |
 /// | a list of lists | r(k+1..k+np), np lists of 1 | r(k+1..k+np), np lists of p |
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize)]
 #[serde(untagged)]
 pub enum ReferenceValue {
     /// r(k) of the single output, held constant over the prediction window.
@@ -198,6 +199,63 @@ impl ReferenceValue {
             ReferenceValue::List(values) => values,
             ReferenceValue::Rows(rows) => rows.first().map_or(&[], Vec::as_slice),
         }
+    }
+}
+
+impl<'de> Deserialize<'de> for ReferenceValue {
+    /// Reads the shape from the value's first token (and a list's first element), not
+    /// by trying each variant on a buffered copy as `#[serde(untagged)]` would.
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        struct ReferenceVisitor;
+
+        impl<'de> serde::de::Visitor<'de> for ReferenceVisitor {
+            type Value = ReferenceValue;
+
+            fn expecting(&self, formatter: &mut std::fmt::Formatter) -> std::fmt::Result {
+                formatter.write_str("a number, a list of numbers or a list of lists of numbers")
+            }
+
+            fn visit_f64<E: serde::de::Error>(self, value: f64) -> Result<ReferenceValue, E> {
+                Ok(ReferenceValue::SetPoint(value))
+            }
+
+            fn visit_i64<E: serde::de::Error>(self, value: i64) -> Result<ReferenceValue, E> {
+                Ok(ReferenceValue::SetPoint(value as f64))
+            }
+
+            fn visit_u64<E: serde::de::Error>(self, value: u64) -> Result<ReferenceValue, E> {
+                Ok(ReferenceValue::SetPoint(value as f64))
+            }
+
+            fn visit_seq<A: serde::de::SeqAccess<'de>>(self, mut seq: A) -> Result<ReferenceValue, A::Error> {
+                let mixed = || A::Error::custom("a reference list mixes numbers and lists");
+                match seq.next_element::<NumberOrList>()? {
+                    None => Ok(ReferenceValue::List(Vec::new())),
+                    Some(NumberOrList::Number(first)) => {
+                        let mut values = vec![first];
+                        while let Some(element) = seq.next_element::<NumberOrList>()? {
+                            let NumberOrList::Number(value) = element else {
+                                return Err(mixed());
+                            };
+                            values.push(value);
+                        }
+                        Ok(ReferenceValue::List(values))
+                    }
+                    Some(NumberOrList::List(first)) => {
+                        let mut rows = vec![first];
+                        while let Some(element) = seq.next_element::<NumberOrList>()? {
+                            let NumberOrList::List(row) = element else {
+                                return Err(mixed());
+                            };
+                            rows.push(row);
+                        }
+                        Ok(ReferenceValue::Rows(rows))
+                    }
+                }
+            }
+        }
+
+        deserializer.deserialize_any(ReferenceVisitor)
     }
 }
 
@@ -859,6 +917,45 @@ mod tests {
         let m: Measurement = round_trip(r#"{"seq": 1, "state": [0, 0, 0, 0], "reference": [1, 1, 1]}"#);
         assert_eq!(m.reference, ReferenceValue::List(vec![1.0; 3]));
         assert_eq!(m.t, None);
+    }
+
+    #[test]
+    fn number_and_list_shapes_are_read_by_their_first_token() {
+        let reference = |text: &str| serde_json::from_str::<ReferenceValue>(text);
+        assert_eq!(reference("-2").expect("an integer"), ReferenceValue::SetPoint(-2.0));
+        assert_eq!(
+            reference("18446744073709551615").expect("a u64"),
+            ReferenceValue::SetPoint(u64::MAX as f64)
+        );
+        assert_eq!(reference("[]").expect("empty"), ReferenceValue::List(Vec::new()));
+        assert_eq!(
+            reference("[[1], [2.5]]").expect("rows"),
+            ReferenceValue::Rows(vec![vec![1.0], vec![2.5]])
+        );
+        for refused in [
+            "[1, [2]]",
+            "[[1], 2]",
+            "\"1\"",
+            "null",
+            "{}",
+            "[true]",
+            "[[1], [\"x\"]]",
+        ] {
+            assert!(reference(refused).is_err(), "{refused} is not a reference");
+        }
+        let applied = |text: &str| {
+            decode_json::<Measurement>(
+                format!(r#"{{"seq": 1, "state": [0], "reference": 0, "u_applied": {text}}}"#).as_bytes(),
+                MAX_PAYLOAD_BYTES,
+            )
+            .map(|m| m.u_applied)
+        };
+        assert_eq!(applied("3").expect("an integer"), Some(vec![3.0]));
+        assert_eq!(applied("[1, -2.5]").expect("a list"), Some(vec![1.0, -2.5]));
+        for refused in ["[[1]]", "\"3\"", "null", "[1, null]"] {
+            let error = applied(refused).expect_err(refused).to_string();
+            assert!(error.contains("u_applied"), "{refused}: {error}");
+        }
     }
 
     #[test]

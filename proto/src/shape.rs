@@ -3,16 +3,10 @@
 //! several. A single-input, single-output session's messages are those of the paper's
 //! cart, number for number.
 
-use serde::de::Error as _;
-use serde::{Deserialize, Deserializer, Serialize, Serializer};
+use std::fmt;
 
-/// A number or a list of numbers, as read from the wire.
-#[derive(Deserialize)]
-#[serde(untagged)]
-enum NumberOrList {
-    Number(f64),
-    List(Vec<f64>),
-}
+use serde::de::{Error as _, SeqAccess, Visitor};
+use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
 /// A list of numbers or a list of lists, as read from the wire.
 #[derive(Deserialize)]
@@ -20,6 +14,50 @@ enum NumberOrList {
 enum ListOrRows {
     List(Vec<f64>),
     Rows(Vec<Vec<f64>>),
+}
+
+/// A wire number or a list of them, read by what the next token is rather than by
+/// trying each shape in turn: an untagged enum would first buffer the value, which
+/// costs a step's decode a tenth of its time and an allocation per field.
+pub(crate) enum NumberOrList {
+    Number(f64),
+    List(Vec<f64>),
+}
+
+impl<'de> Deserialize<'de> for NumberOrList {
+    fn deserialize<D: Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        deserializer.deserialize_any(NumberOrListVisitor)
+    }
+}
+
+struct NumberOrListVisitor;
+
+impl<'de> Visitor<'de> for NumberOrListVisitor {
+    type Value = NumberOrList;
+
+    fn expecting(&self, formatter: &mut fmt::Formatter) -> fmt::Result {
+        formatter.write_str("a number or a list of numbers")
+    }
+
+    fn visit_f64<E: serde::de::Error>(self, value: f64) -> Result<NumberOrList, E> {
+        Ok(NumberOrList::Number(value))
+    }
+
+    fn visit_i64<E: serde::de::Error>(self, value: i64) -> Result<NumberOrList, E> {
+        Ok(NumberOrList::Number(value as f64))
+    }
+
+    fn visit_u64<E: serde::de::Error>(self, value: u64) -> Result<NumberOrList, E> {
+        Ok(NumberOrList::Number(value as f64))
+    }
+
+    fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<NumberOrList, A::Error> {
+        let mut values = Vec::new();
+        while let Some(value) = seq.next_element::<f64>()? {
+            values.push(value);
+        }
+        Ok(NumberOrList::List(values))
+    }
 }
 
 /// Writes one value as a number, several as a list.
