@@ -220,7 +220,10 @@ impl SessionController {
             self.estimated_sample = measurement.seq.saturating_sub(u64::from(measurement.lead.unwrap_or(0)));
         }
         self.lead.record(command.seq, &command.u_plan);
-        self.last_command = Some(command.clone());
+        match &mut self.last_command {
+            Some(last) => last.clone_from(&command),
+            None => self.last_command = Some(command.clone()),
+        }
         self.taking_over = false;
         Ok(Answer {
             command,

@@ -331,7 +331,7 @@ impl std::fmt::Display for SolveStatus {
 /// m and `u_plan` nc lists of m. In Rust every input field is a vector: `u[j]` is
 /// input j, and `u_plan` is flat, time-major, inputs inner (see [`Command::plan_at`]).
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, PartialEq, Deserialize)]
 #[serde(try_from = "CommandFields")]
 pub struct Command {
     /// The seq of the Measurement answered.
@@ -373,6 +373,62 @@ pub struct Command {
     /// The zenoh id of the server that computed it (lowercase hex, as zenoh prints it);
     /// absent from a Command computed in process.
     pub server: Option<String>,
+}
+
+impl Clone for Command {
+    fn clone(&self) -> Self {
+        Self {
+            seq: self.seq,
+            u: self.u.clone(),
+            du: self.du.clone(),
+            u_plan: self.u_plan.clone(),
+            cost: self.cost,
+            status: self.status,
+            iterations: self.iterations,
+            active: self.active.clone(),
+            violation: self.violation,
+            solve_ns: self.solve_ns,
+            state_estimate: self.state_estimate.clone(),
+            slack: self.slack,
+            kkt: self.kkt,
+            server: self.server.clone(),
+        }
+    }
+
+    /// Field by field, so that a session's copy of its last Command reuses its buffers
+    /// from step to step instead of allocating them anew.
+    fn clone_from(&mut self, source: &Self) {
+        let Self {
+            seq,
+            u,
+            du,
+            u_plan,
+            cost,
+            status,
+            iterations,
+            active,
+            violation,
+            solve_ns,
+            state_estimate,
+            slack,
+            kkt,
+            server,
+        } = source;
+        self.seq = *seq;
+        self.u.clone_from(u);
+        self.du.clone_from(du);
+        self.u_plan.clone_from(u_plan);
+        self.cost = *cost;
+        self.status = *status;
+        self.iterations = *iterations;
+        self.active.clone_from(active);
+        self.violation = *violation;
+        self.solve_ns = *solve_ns;
+        self.state_estimate.clone_from(state_estimate);
+        self.slack = *slack;
+        self.kkt = *kkt;
+        self.server.clone_from(server);
+    }
 }
 
 impl Command {
@@ -956,6 +1012,25 @@ mod tests {
             let error = applied(refused).expect_err(refused).to_string();
             assert!(error.contains("u_applied"), "{refused}: {error}");
         }
+    }
+
+    #[test]
+    fn a_command_cloned_into_another_equals_its_source() {
+        let first: Command = round_trip(
+            r#"{"seq": 2, "u": [1, 2], "du": [0.5, 0], "u_plan": [[1, 2], [1.5, 2]], "cost": 1.0,
+                "status": "unconstrained", "iterations": 0, "active": [3], "violation": 0.0, "solve_ns": 1,
+                "state_estimate": [0.5], "server": "ab"}"#,
+        );
+        let second: Command = round_trip(
+            r#"{"seq": 3, "u": 1, "du": 0.5, "u_plan": [1, 1.5, 2], "cost": 2.0, "status": "optimal",
+                "iterations": 4, "active": [], "violation": 0.1, "solve_ns": 7, "slack": 0.2, "kkt": 1e-9}"#,
+        );
+        let mut copy = first.clone();
+        assert_eq!(copy, first);
+        copy.clone_from(&second);
+        assert_eq!(copy, second);
+        copy.clone_from(&first);
+        assert_eq!(copy, first);
     }
 
     #[test]
