@@ -94,16 +94,17 @@ def free_port():
 
 class Server:
     """A zmpc-server on its own loopback ports and data directory, with `flags` added,
-    started through `launcher` (e.g. `taskset -c 1`) if one is given."""
+    started through `launcher` (e.g. `taskset -c 1`) if one is given, and answering its
+    health check within `ready_within` seconds."""
 
-    def __init__(self, binary, work, label, flags=(), launcher=()):
+    def __init__(self, binary, work, label, flags=(), launcher=(), ready_within=30):
         self.zenoh, self.http = free_port(), free_port()
         self.log = open(work / f"server-{label}.log", "w")
         self.process = subprocess.Popen(
             [*launcher, str(binary), "--listen", f"tcp/127.0.0.1:{self.zenoh}", "--http", f"127.0.0.1:{self.http}",
              "--data-dir", str(work / f"data-{label}"), *flags],
             stdin=subprocess.DEVNULL, stdout=self.log, stderr=self.log, env=dict(os.environ, RUST_LOG="warn"))
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + ready_within
         while time.monotonic() < deadline:
             try:
                 urllib.request.urlopen(f"http://127.0.0.1:{self.http}/healthz", timeout=1)
