@@ -4,11 +4,10 @@
 
 use std::collections::BTreeMap;
 
-use serde::de::Error as _;
 use serde::{Deserialize, Serialize};
 
 use crate::config::SessionConfig;
-use crate::shape::{self, NumberOrList, Rows};
+use crate::shape::{self, Rows, Shape};
 
 /// One sample from a cart: `{"seq": 42, "t": 4.2, "state": [x, xdot, theta, thetadot],
 /// "reference": 1.0 | [np values], "u_applied": 3.1}`. With several inputs,
@@ -203,59 +202,12 @@ impl ReferenceValue {
 }
 
 impl<'de> Deserialize<'de> for ReferenceValue {
-    /// Reads the shape from the value's first token (and a list's first element), not
-    /// by trying each variant on a buffered copy as `#[serde(untagged)]` would.
     fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
-        struct ReferenceVisitor;
-
-        impl<'de> serde::de::Visitor<'de> for ReferenceVisitor {
-            type Value = ReferenceValue;
-
-            fn expecting(&self, formatter: &mut std::fmt::Formatter) -> std::fmt::Result {
-                formatter.write_str("a number, a list of numbers or a list of lists of numbers")
-            }
-
-            fn visit_f64<E: serde::de::Error>(self, value: f64) -> Result<ReferenceValue, E> {
-                Ok(ReferenceValue::SetPoint(value))
-            }
-
-            fn visit_i64<E: serde::de::Error>(self, value: i64) -> Result<ReferenceValue, E> {
-                Ok(ReferenceValue::SetPoint(value as f64))
-            }
-
-            fn visit_u64<E: serde::de::Error>(self, value: u64) -> Result<ReferenceValue, E> {
-                Ok(ReferenceValue::SetPoint(value as f64))
-            }
-
-            fn visit_seq<A: serde::de::SeqAccess<'de>>(self, mut seq: A) -> Result<ReferenceValue, A::Error> {
-                let mixed = || A::Error::custom("a reference list mixes numbers and lists");
-                match seq.next_element::<NumberOrList>()? {
-                    None => Ok(ReferenceValue::List(Vec::new())),
-                    Some(NumberOrList::Number(first)) => {
-                        let mut values = vec![first];
-                        while let Some(element) = seq.next_element::<NumberOrList>()? {
-                            let NumberOrList::Number(value) = element else {
-                                return Err(mixed());
-                            };
-                            values.push(value);
-                        }
-                        Ok(ReferenceValue::List(values))
-                    }
-                    Some(NumberOrList::List(first)) => {
-                        let mut rows = vec![first];
-                        while let Some(element) = seq.next_element::<NumberOrList>()? {
-                            let NumberOrList::List(row) = element else {
-                                return Err(mixed());
-                            };
-                            rows.push(row);
-                        }
-                        Ok(ReferenceValue::Rows(rows))
-                    }
-                }
-            }
-        }
-
-        deserializer.deserialize_any(ReferenceVisitor)
+        Ok(match Shape::deserialize(deserializer)? {
+            Shape::Number(set_point) => ReferenceValue::SetPoint(set_point),
+            Shape::List(values) => ReferenceValue::List(values),
+            Shape::Rows(rows) => ReferenceValue::Rows(rows),
+        })
     }
 }
 
@@ -996,6 +948,7 @@ mod tests {
             "{}",
             "[true]",
             "[[1], [\"x\"]]",
+            "[[[1]]]",
         ] {
             assert!(reference(refused).is_err(), "{refused} is not a reference");
         }
@@ -1011,6 +964,23 @@ mod tests {
         for refused in ["[[1]]", "\"3\"", "null", "[1, null]"] {
             let error = applied(refused).expect_err(refused).to_string();
             assert!(error.contains("u_applied"), "{refused}: {error}");
+        }
+        let plan = |text: &str| {
+            decode_json::<Command>(
+                format!(
+                    r#"{{"seq": 1, "u": 1, "du": 0, "u_plan": {text}, "cost": 0, "status": "optimal",
+                        "iterations": 0, "active": [], "violation": 0, "solve_ns": 0}}"#
+                )
+                .as_bytes(),
+                MAX_PAYLOAD_BYTES,
+            )
+            .map(|command| command.u_plan)
+        };
+        assert_eq!(plan("[1, 2]").expect("a list"), vec![1.0, 2.0]);
+        assert_eq!(plan("[]").expect("empty"), Vec::<f64>::new());
+        for refused in ["1", "[[1], [2, 3]]", "[1, [2]]", "[[[1]]]"] {
+            let error = plan(refused).expect_err(refused).to_string();
+            assert!(error.contains("u_plan"), "{refused}: {error}");
         }
     }
 

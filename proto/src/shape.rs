@@ -8,55 +8,60 @@ use std::fmt;
 use serde::de::{Error as _, SeqAccess, Visitor};
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
-/// A list of numbers or a list of lists, as read from the wire.
-#[derive(Deserialize)]
-#[serde(untagged)]
-enum ListOrRows {
+/// A wire value of numbers: a number, a list of numbers or a list of lists of numbers.
+/// It is read by its first token, and a list by its first element, rather than by
+/// trying each shape in turn on a buffered copy as an untagged enum would, which costs
+/// a step's decode a tenth of its time and an allocation per field.
+#[derive(Debug, PartialEq)]
+pub(crate) enum Shape {
+    Number(f64),
+    /// Numbers; also the empty list.
     List(Vec<f64>),
     Rows(Vec<Vec<f64>>),
 }
 
-/// A wire number or a list of them, read by what the next token is rather than by
-/// trying each shape in turn: an untagged enum would first buffer the value, which
-/// costs a step's decode a tenth of its time and an allocation per field.
-pub(crate) enum NumberOrList {
-    Number(f64),
-    List(Vec<f64>),
-}
-
-impl<'de> Deserialize<'de> for NumberOrList {
+impl<'de> Deserialize<'de> for Shape {
     fn deserialize<D: Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
-        deserializer.deserialize_any(NumberOrListVisitor)
+        deserializer.deserialize_any(ShapeVisitor)
     }
 }
 
-struct NumberOrListVisitor;
+struct ShapeVisitor;
 
-impl<'de> Visitor<'de> for NumberOrListVisitor {
-    type Value = NumberOrList;
+impl<'de> Visitor<'de> for ShapeVisitor {
+    type Value = Shape;
 
     fn expecting(&self, formatter: &mut fmt::Formatter) -> fmt::Result {
-        formatter.write_str("a number or a list of numbers")
+        formatter.write_str("a number, a list of numbers or a list of lists of numbers")
     }
 
-    fn visit_f64<E: serde::de::Error>(self, value: f64) -> Result<NumberOrList, E> {
-        Ok(NumberOrList::Number(value))
+    fn visit_f64<E: serde::de::Error>(self, value: f64) -> Result<Shape, E> {
+        Ok(Shape::Number(value))
     }
 
-    fn visit_i64<E: serde::de::Error>(self, value: i64) -> Result<NumberOrList, E> {
-        Ok(NumberOrList::Number(value as f64))
+    fn visit_i64<E: serde::de::Error>(self, value: i64) -> Result<Shape, E> {
+        Ok(Shape::Number(value as f64))
     }
 
-    fn visit_u64<E: serde::de::Error>(self, value: u64) -> Result<NumberOrList, E> {
-        Ok(NumberOrList::Number(value as f64))
+    fn visit_u64<E: serde::de::Error>(self, value: u64) -> Result<Shape, E> {
+        Ok(Shape::Number(value as f64))
     }
 
-    fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<NumberOrList, A::Error> {
-        let mut values = Vec::new();
-        while let Some(value) = seq.next_element::<f64>()? {
-            values.push(value);
+    fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Shape, A::Error> {
+        let (mut numbers, mut rows) = (Vec::new(), Vec::new());
+        while let Some(element) = seq.next_element::<Shape>()? {
+            match element {
+                Shape::Number(value) if rows.is_empty() => numbers.push(value),
+                Shape::List(row) if numbers.is_empty() => rows.push(row),
+                Shape::Rows(_) => return Err(A::Error::custom("lists nested more than two deep")),
+                _ => return Err(A::Error::custom("a list mixes numbers and lists")),
+            }
         }
-        Ok(NumberOrList::List(values))
+        Ok(if rows.is_empty() {
+            Shape::List(numbers)
+        } else {
+            Shape::Rows(rows)
+        })
     }
 }
 
@@ -70,10 +75,13 @@ pub(crate) fn serialize_values<S: Serializer>(values: &[f64], serializer: S) -> 
 
 /// Reads a number as one value, or a list.
 pub(crate) fn deserialize_values<'de, D: Deserializer<'de>>(deserializer: D) -> Result<Vec<f64>, D::Error> {
-    Ok(match NumberOrList::deserialize(deserializer)? {
-        NumberOrList::Number(value) => vec![value],
-        NumberOrList::List(values) => values,
-    })
+    match Shape::deserialize(deserializer)? {
+        Shape::Number(value) => Ok(vec![value]),
+        Shape::List(values) => Ok(values),
+        Shape::Rows(_) => Err(D::Error::custom(
+            "a list of lists where a number or a list of numbers belongs",
+        )),
+    }
 }
 
 /// [`serialize_values`] for an optional field.
@@ -113,9 +121,10 @@ impl Serialize for Rows<'_> {
 /// Reads a flat list (rows of width 1) or a list of equally long lists, flattened.
 /// Returns the values and the width.
 pub(crate) fn deserialize_rows<'de, D: Deserializer<'de>>(deserializer: D) -> Result<(Vec<f64>, usize), D::Error> {
-    match ListOrRows::deserialize(deserializer)? {
-        ListOrRows::List(values) => Ok((values, 1)),
-        ListOrRows::Rows(rows) => {
+    match Shape::deserialize(deserializer)? {
+        Shape::Number(_) => Err(D::Error::custom("a number where a list belongs")),
+        Shape::List(values) => Ok((values, 1)),
+        Shape::Rows(rows) => {
             let width = rows.first().map_or(1, Vec::len);
             if rows.iter().any(|row| row.len() != width) {
                 return Err(D::Error::custom("rows of different lengths"));
