@@ -10,9 +10,8 @@ use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
 /// A wire value of numbers: a number, a list of numbers or a list of lists of numbers.
 /// It is read by its first token, and a list by its first element, rather than by
-/// trying each shape in turn on a buffered copy as an untagged enum would, which costs
-/// a step's decode a tenth of its time and an allocation per field.
-#[derive(Debug, PartialEq)]
+/// trying each shape in turn on a buffered copy (an allocation and a second parse) as
+/// an untagged enum would.
 pub(crate) enum Shape {
     Number(f64),
     /// Numbers; also the empty list.
