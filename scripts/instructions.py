@@ -79,6 +79,7 @@ def measure(binaries, loader, label, args, work):
                        launcher=["valgrind", "--tool=callgrind", "--dump-instr=no",
                                  f"--callgrind-out-file={work}/callgrind-{label}.out"],
                        ready_within=120)
+    run = None
     try:
         run = subprocess.Popen(
             [str(loader), "run", "--connect", f"tcp/127.0.0.1:{server.zenoh}", "--sessions", str(args.sessions),
@@ -92,6 +93,8 @@ def measure(binaries, loader, label, args, work):
         steps = metric(server.http, "zmpc_step_handling_seconds_count") - before
         report = run.communicate(timeout=args.warm + args.window + 120)[0]
     finally:
+        if run is not None and run.poll() is None:
+            run.kill()  # the window failed before the loader's run ended
         server.stop()
     dumps = sorted(work.glob(f"callgrind-{label}.out.*"))
     if not dumps or steps <= 0:
