@@ -254,6 +254,15 @@ pub async fn run(options: &LoadOptions) -> Result<LoadReport, ClientError> {
     for i in 0..infos.len() {
         links.push(stepping.link(&format!("load-{i}"), options.mode).await?);
     }
+    // Then one config read behind the links' declarations: once it is answered, the
+    // server's zenoh has taken all of them in, and the first samples do not queue behind
+    // them. (Each declaration is matched against every key the server declared: with
+    // 1000 sessions claimed, the read came back 14–79 ms after the last link.)
+    if !options.echo
+        && let Some(last) = infos.len().checked_sub(1)
+    {
+        client.get_config(&format!("load-{last}")).await?;
+    }
     let cpu_before = options.server_pid.and_then(process_cpu_seconds);
     let started = Instant::now();
     let end = started + options.duration;
