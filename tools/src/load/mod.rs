@@ -8,7 +8,8 @@
 //! then at every tick measures its plant, sends the Measurement its two-stage
 //! [`EdgePolicy`] makes, and waits for the Command up to 0.5·ts. A miss is counted, and
 //! the cart applies what the policy falls back on, as an agent would. The carts' ticks
-//! are spread evenly over the period.
+//! are spread evenly over the period, and the first comes once the server has taken in
+//! every cart's link, so a run measures the steady state, not the fleet's arrival.
 
 pub mod cli;
 
