@@ -42,6 +42,7 @@ async fn load_runs_carts_against_the_server_and_the_echo_peer() {
         );
         assert_eq!(report.answered + report.fallbacks, report.sent);
         assert_eq!(report.fallbacks, report.deadline_misses + report.errors);
+        assert_eq!(report.misses_between.is_some(), report.deadline_misses > 0);
         assert_eq!(report.errors, 0);
         assert_eq!(report.falls, 0, "{mode:?}: the carts stay up");
         assert!(report.round_trip_us(0.5).expect("p50") > 0.0);

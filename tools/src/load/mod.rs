@@ -77,6 +77,10 @@ pub struct LoadReport {
     pub answered: u64,
     /// Samples without a command within 0.5·ts, error replies aside.
     pub deadline_misses: u64,
+    /// When the first and the last deadline miss were sent, from the run's start: misses
+    /// that all fall in its first moments are the carts' arrival, spread ones the steady
+    /// state. `None` without a miss.
+    pub misses_between: Option<(Duration, Duration)>,
     /// Error replies.
     pub errors: u64,
     /// Samples whose force came from the cart's fallback (a miss or an error reply):
@@ -100,6 +104,7 @@ impl LoadReport {
             sent: 0,
             answered: 0,
             deadline_misses: 0,
+            misses_between: None,
             errors: 0,
             fallbacks: 0,
             falls: 0,
@@ -119,6 +124,10 @@ impl LoadReport {
         self.sent += cart.sent;
         self.answered += cart.round_trip_ns.len() as u64;
         self.deadline_misses += cart.misses;
+        self.misses_between = match (self.misses_between, cart.misses_between) {
+            (Some((first, last)), Some((cart_first, cart_last))) => Some((first.min(cart_first), last.max(cart_last))),
+            (either, None) | (None, either) => either,
+        };
         self.errors += cart.errors;
         self.fallbacks += cart.misses + cart.errors;
         self.falls += cart.falls;
@@ -136,6 +145,9 @@ impl LoadReport {
             "sent": self.sent,
             "answered": self.answered,
             "deadline_misses": self.deadline_misses,
+            "misses_between_s": self
+                .misses_between
+                .map(|(first, last)| [first.as_secs_f64(), last.as_secs_f64()]),
             "errors": self.errors,
             "fallbacks": self.fallbacks,
             "falls": self.falls,
@@ -168,6 +180,14 @@ impl std::fmt::Display for LoadReport {
             "samples            sent {}, answered {}, deadline misses {}, errors {}, fallbacks {}, falls {}",
             self.sent, self.answered, self.deadline_misses, self.errors, self.fallbacks, self.falls
         )?;
+        if let Some((first, last)) = self.misses_between {
+            writeln!(
+                formatter,
+                "misses sent        from {:.3} s to {:.3} s of the run",
+                first.as_secs_f64(),
+                last.as_secs_f64()
+            )?;
+        }
         if let Some(cpu) = self.server_cpu_percent {
             writeln!(formatter, "server CPU         {cpu:.1} % of one core")?;
         }
@@ -205,6 +225,8 @@ pub fn process_rss_bytes(pid: u32) -> Option<u64> {
 struct CartStats {
     sent: u64,
     misses: u64,
+    /// When its first and last miss were sent, from the run's start.
+    misses_between: Option<(Duration, Duration)>,
     errors: u64,
     falls: u64,
     round_trip_ns: Vec<u64>,
@@ -280,7 +302,7 @@ pub async fn run(options: &LoadOptions) -> Result<LoadReport, ClientError> {
             start: Cart::start(&config.plant),
             counts_falls: !options.echo,
         };
-        carts.push(tokio::spawn(cart.run(started + phase, end)));
+        carts.push(tokio::spawn(cart.run(started, started + phase, end)));
     }
     let mut report = LoadReport::new();
     for cart in carts {
@@ -352,8 +374,8 @@ impl Cart {
             }
     }
 
-    /// Runs at the rate from `first_tick` until `end`.
-    async fn run(mut self, first_tick: Instant, end: Instant) -> CartStats {
+    /// Runs at the rate from `first_tick` until `end`, in a run that began at `started`.
+    async fn run(mut self, started: Instant, first_tick: Instant, end: Instant) -> CartStats {
         let mut stats = CartStats::default();
         let ts = self.ts;
         let schedule = ReferenceSchedule::new(&[], ts, self.outputs);
@@ -383,6 +405,8 @@ impl Cart {
                         stats.errors += 1;
                     } else {
                         stats.misses += 1;
+                        let at = sent.saturating_duration_since(started);
+                        stats.misses_between = Some(stats.misses_between.map_or((at, at), |(first, _)| (first, at)));
                     }
                     self.policy.on_deadline(clock(Instant::now()), &state, &schedule);
                 }
@@ -514,4 +538,43 @@ pub async fn echo(
         result.map_err(zenoh_error)?;
     }
     session.close().await.map_err(zenoh_error)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A cart's stats with two misses sent between `first` and `last` ms, or none.
+    fn cart(missed: Option<(u64, u64)>) -> CartStats {
+        CartStats {
+            sent: 10,
+            misses: if missed.is_some() { 2 } else { 0 },
+            misses_between: missed.map(|(first, last)| (Duration::from_millis(first), Duration::from_millis(last))),
+            ..CartStats::default()
+        }
+    }
+
+    #[test]
+    fn the_report_spans_the_first_and_the_last_miss_of_all_carts() {
+        let mut report = LoadReport::new();
+        report.merge(cart(None));
+        assert_eq!(report.misses_between, None);
+        assert_eq!(report.to_json()["misses_between_s"], serde_json::Value::Null);
+        assert!(!report.to_string().contains("misses sent"));
+        for missed in [Some((300, 900)), None, Some((120, 450))] {
+            report.merge(cart(missed));
+        }
+        assert_eq!(report.deadline_misses, 4);
+        assert_eq!(
+            report.misses_between,
+            Some((Duration::from_millis(120), Duration::from_millis(900)))
+        );
+        assert_eq!(report.to_json()["misses_between_s"], serde_json::json!([0.12, 0.9]));
+        assert!(
+            report
+                .to_string()
+                .contains("misses sent        from 0.120 s to 0.900 s of the run"),
+            "{report}"
+        );
+    }
 }
