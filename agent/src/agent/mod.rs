@@ -10,30 +10,27 @@
 //! Every Measurement reports the force actually applied in `u_applied`, so the server's
 //! controller stays in sync.
 
-use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
 use hdrhistogram::Histogram;
 use tokio::sync::{Notify, mpsc};
-use tokio::time::Instant;
-use zmpc_client::{Client, ClientError, EdgePolicy, LinkMode, MAX_LEAD, Policy, SessionLink, Source, StreamReply};
+use zmpc_client::{Client, ClientError, EdgePolicy, LinkMode, MAX_LEAD, Policy, SessionLink, StreamReply};
 use zmpc_control::{ReferenceSchedule, SimulatedPlant};
-use zmpc_proto::{
-    Command, ConfigChange, ConfigEvent, Measurement, PlantSample, Scenario, SessionConfig, SessionInfo, SetPointChange,
-};
+use zmpc_proto::{Command, ConfigChange, ConfigEvent, Scenario, SessionConfig, SessionInfo};
 use zmpc_recording::{McapWriter, unix_ns};
 
 use crate::plant::{ExecBridge, Plant, PlantError};
 use crate::ros2::{self, Ros2Cart, Ros2Counts, Ros2Options};
 use crate::scenario::{self, ScenarioError};
-use crate::simulate::{OutputMap, Sample, Trajectory, state_names};
+use crate::simulate::{OutputMap, Trajectory, state_names};
+use sample_loop::{LoopSetup, SampleLoop};
+
+mod sample_loop;
 
 /// Commands queued between the link and the loop.
 const REPLY_QUEUE: usize = 256;
-/// Sent Measurements remembered to time their Commands.
-const SENT_WINDOW: usize = 64;
 /// How long a ROS 2 robot may take to publish its first valid JointState.
 const FIRST_READING_TIMEOUT: Duration = Duration::from_secs(10);
 
@@ -229,39 +226,6 @@ fn start_replies(link: &Arc<SessionLink>, sender: mpsc::Sender<Command>) {
     }
 }
 
-/// Sends one Measurement: published on the stream, or as a step query whose Command is
-/// queued for the loop.
-async fn send(link: &Arc<SessionLink>, replies: &mpsc::Sender<Command>, measurement: Measurement) {
-    match link.as_ref() {
-        SessionLink::Stream(stream) => {
-            if let Err(error) = stream.send(&measurement).await {
-                tracing::warn!(%error, "publishing the measurement failed");
-            }
-        }
-        SessionLink::Query(_) => {
-            let link = Arc::clone(link);
-            let replies = replies.clone();
-            tokio::spawn(async move {
-                let SessionLink::Query(stepper) = link.as_ref() else {
-                    return;
-                };
-                match stepper.step(&measurement).await {
-                    Ok(command) => {
-                        let _ = replies.send(command).await;
-                    }
-                    Err(error) => tracing::warn!(seq = measurement.seq, %error, "step failed"),
-                }
-            });
-        }
-    }
-}
-
-/// Integrates a simulated plant in real time: from `since` to `until` under `u`.
-fn catch_up(plant: &mut Plant, u: &[f64], since: &mut Instant, until: Instant, ts: f64) {
-    plant.hold(u, until.saturating_duration_since(*since).as_secs_f64(), ts);
-    *since = (*since).max(until);
-}
-
 /// The file an edge recording goes to.
 type EdgeWriter = McapWriter<std::io::BufWriter<std::fs::File>>;
 
@@ -323,27 +287,18 @@ fn record_error(path: &std::path::Path, error: &dyn std::fmt::Display) -> AgentE
 /// at once). Without, time stands still while the
 /// agent waits: each sample ends when this sample's Command arrives or the deadline
 /// passes, and the plant then advances one period under the force decided.
+///
+/// The steps: the scenario is prepared, the client connects and configures the
+/// session, the recording opens, the policy and the link are made, the plant is opened,
+/// and then the sample loop runs the samples.
 pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
-    let mut scenario = options.scenario.clone();
-    if let Some(config) = &options.config {
-        scenario.session = config.clone();
-    }
-    let scenario = scenario::with_estimator(scenario);
-    scenario::validate(&scenario)?;
+    let scenario = prepared_scenario(options)?;
     let ts = scenario.session.ts;
     let deadline = options.deadline.unwrap_or_else(|| Duration::from_secs_f64(0.5 * ts));
     // A robot is not simulated: its time is the wall clock's.
     let realtime = options.realtime || matches!(options.plant, PlantSpec::Ros2(_));
 
-    let mut builder = Client::builder()
-        .endpoints(options.connect.iter().cloned())
-        .prefix(options.prefix.as_str())
-        .timeout(CONFIGURE_TIMEOUT)
-        .low_latency(options.low_latency);
-    if let Some(file) = &options.zenoh_config {
-        builder = builder.zenoh_config_file(file);
-    }
-    let client = builder.connect().await?;
+    let client = connect(options).await?;
     let info = configure(&client, &options.session_id, &scenario.session).await?;
     for warning in &info.warnings {
         tracing::warn!(session = %options.session_id, %warning, "configuration warning");
@@ -354,7 +309,7 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
         config: info.config.clone(),
     };
     recorder.log(|writer, at_ns| writer.config(at_ns, &configured))?;
-    let mut policy = EdgePolicy::new(
+    let policy = EdgePolicy::new(
         options.policy,
         &info,
         Some(deadline.as_secs_f64()),
@@ -362,21 +317,89 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
         scenario.substeps,
     )?
     .with_excitation(scenario.excite);
+    let link = Arc::new(open_link(&client, options, deadline, ts).await?);
+    let (reply_sender, replies) = mpsc::channel(REPLY_QUEUE);
+    start_replies(&link, reply_sender.clone());
+    let (plant, setup) = open_plant(options, &client, scenario, deadline, realtime).await?;
+    if let Plant::Ros2(cart) = &plant {
+        cart.wait_for_first_reading(FIRST_READING_TIMEOUT).await?;
+    }
+    if let Some(loop_started) = &options.loop_started {
+        loop_started.notify_one();
+    }
+    let mut samples = SampleLoop::new(&setup, plant, policy, recorder, link, reply_sender, replies);
+    for k in 0..setup.scenario.steps {
+        samples.sample(k).await?;
+    }
+    let finished = samples.finish().await?;
+    client.close().await;
+    Ok(AgentReport {
+        trajectory: Trajectory {
+            ts,
+            state_names: state_names(&setup.scenario.session.plant),
+            samples: finished.samples,
+        },
+        round_trip_ns: finished.round_trip_ns,
+        info,
+        ros2: finished.ros2,
+    })
+}
+
+/// The scenario of a run: the options' config in place of its own, with the estimator
+/// its sensor implies, validated.
+fn prepared_scenario(options: &AgentOptions) -> Result<Scenario, AgentError> {
+    let mut scenario = options.scenario.clone();
+    if let Some(config) = &options.config {
+        scenario.session = config.clone();
+    }
+    let scenario = scenario::with_estimator(scenario);
+    scenario::validate(&scenario)?;
+    Ok(scenario)
+}
+
+/// The client of a run, connected to its endpoints (or its zenoh config's).
+async fn connect(options: &AgentOptions) -> Result<Client, AgentError> {
+    let mut builder = Client::builder()
+        .endpoints(options.connect.iter().cloned())
+        .prefix(options.prefix.as_str())
+        .timeout(CONFIGURE_TIMEOUT)
+        .low_latency(options.low_latency);
+    if let Some(file) = &options.zenoh_config {
+        builder = builder.zenoh_config_file(file);
+    }
+    Ok(builder.connect().await?)
+}
+
+/// The session's link, whose queries wait as long as a Command can still be used.
+async fn open_link(
+    client: &Client,
+    options: &AgentOptions,
+    deadline: Duration,
+    ts: f64,
+) -> Result<SessionLink, AgentError> {
     // A query may be answered up to the largest lead later than it was sent.
     let query_timeout = match options.policy {
         Policy::TwoStage => deadline,
         _ => Duration::from_secs_f64(ts * MAX_LEAD as f64).max(deadline),
     };
-    let link = Arc::new(
-        client
-            .with_timeout(query_timeout)
-            .link(&options.session_id, options.mode)
-            .await?,
-    );
-    let (reply_sender, mut replies) = mpsc::channel(REPLY_QUEUE);
-    start_replies(&link, reply_sender.clone());
+    Ok(client
+        .with_timeout(query_timeout)
+        .link(&options.session_id, options.mode)
+        .await?)
+}
+
+/// The plant of a run (simulated, a bridge or a ROS 2 robot), and what the samples
+/// need to know of it and of the scenario.
+async fn open_plant(
+    options: &AgentOptions,
+    client: &Client,
+    scenario: Scenario,
+    deadline: Duration,
+    realtime: bool,
+) -> Result<(Plant, LoopSetup), AgentError> {
+    let ts = scenario.session.ts;
     let simulated = SimulatedPlant::new(scenario.plant.as_ref().unwrap_or(&scenario.session.plant))?;
-    let (n_states, simulated_inputs) = (simulated.n_states(), simulated.n_inputs());
+    let (n_states, n_inputs) = (simulated.n_states(), simulated.n_inputs());
     // With an estimator the edge reads only the measured states: a simulated plant
     // through the scenario's sensor, a bridge by itself.
     let sensor = scenario::sensor(&scenario, n_states)?;
@@ -385,7 +408,7 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
         .estimator
         .as_ref()
         .map(|estimator| estimator.measured.clone());
-    let mut plant = match &options.plant {
+    let plant = match &options.plant {
         PlantSpec::Simulated => Plant::Simulated {
             state: scenario.x0.clone().unwrap_or_else(|| vec![0.0; n_states]),
             plant: simulated,
@@ -408,209 +431,22 @@ pub async fn run(options: &AgentOptions) -> Result<AgentReport, AgentError> {
             .await?,
         )),
     };
-    let bridged = plant.is_external();
-    // The scenario's disturbance acts on a simulated plant (a bridge's cart has its own).
-    let disturbed = |u: &[f64], t: f64| {
-        if bridged {
-            u.to_vec()
-        } else {
-            scenario::disturbed(&scenario, u, t)
-        }
+    let n_outputs = scenario.session.plant.n_outputs();
+    let setup = LoopSetup {
+        schedule: ReferenceSchedule::new(&scenario.reference, ts, n_outputs),
+        outputs: OutputMap::new(&scenario.session.plant)?,
+        n_outputs,
+        n_states,
+        n_inputs,
+        sensor,
+        measured,
+        ts,
+        deadline,
+        realtime,
+        bridged: plant.is_external(),
+        partial_periods: realtime && plant.holds_partial_periods(),
+        at_once: plant.actuates_at_once(),
+        scenario,
     };
-    let partial_periods = realtime && plant.holds_partial_periods();
-    // A robot takes each force as soon as it is decided.
-    let at_once = plant.actuates_at_once();
-
-    let outputs_p = scenario.session.plant.n_outputs();
-    let scenario_schedule = ReferenceSchedule::new(&scenario.reference, ts, outputs_p);
-    let outputs = OutputMap::new(&scenario.session.plant)?;
-    let mut samples = Vec::with_capacity(scenario.steps);
-    let mut round_trip_ns = round_trip_histogram();
-    let mut sent_at: VecDeque<(u64, Instant)> = VecDeque::with_capacity(SENT_WINDOW);
-    if let Plant::Ros2(cart) = &plant {
-        cart.wait_for_first_reading(FIRST_READING_TIMEOUT).await?;
-    }
-    if let Some(loop_started) = &options.loop_started {
-        loop_started.notify_one();
-    }
-    let started = Instant::now();
-    let mut previous_u = vec![0.0; simulated_inputs];
-    for k in 0..scenario.steps {
-        let sample_end = started + Duration::from_secs_f64((k + 1) as f64 * ts);
-        let t = k as f64 * ts;
-        // The newest set-point of a ROS 2 reference topic replaces the scenario's.
-        let live_schedule = match &plant {
-            Plant::Ros2(cart) => cart
-                .set_point()
-                .map(|value| ReferenceSchedule::new(&[SetPointChange { t_from: 0.0, value }], ts, outputs_p)),
-            _ => None,
-        };
-        let schedule = live_schedule.as_ref().unwrap_or(&scenario_schedule);
-        let mut held_since = Instant::now();
-        // The state for the trajectory (NaN where unknown), and the seq of the sample.
-        let (state, seq) = match plant.measure().await? {
-            None => {
-                let u = policy.on_lost_sample(k as u64, schedule).to_vec();
-                tracing::warn!(
-                    k,
-                    stage = policy.source().as_str(),
-                    ?u,
-                    "fallback: no fresh reading of the plant"
-                );
-                if at_once {
-                    plant.apply(&u, ts).await?;
-                }
-                (vec![f64::NAN; n_states], k as u64 + 1)
-            }
-            Some(measured_values) => {
-                let (reading, state) = match (&sensor, &measured) {
-                    // A bridge reads the measured states; the others are unknown (NaN in the CSV).
-                    (_, Some(indices)) if bridged => {
-                        let mut state = vec![f64::NAN; n_states];
-                        for (&index, &value) in indices.iter().zip(&measured_values) {
-                            state[index] = value;
-                        }
-                        (measured_values, state)
-                    }
-                    (Some(sensor), _) => (sensor.read(&measured_values, k as u64), measured_values),
-                    (None, _) => (measured_values.clone(), measured_values),
-                };
-                // The policy's clock: the wall clock in real time, the sample instant otherwise.
-                let clock = |now: Instant| {
-                    if realtime {
-                        now.duration_since(started).as_secs_f64()
-                    } else {
-                        t
-                    }
-                };
-                let action = policy.on_sample(k as u64, clock(Instant::now()), &reading, schedule);
-                if at_once && let Some(u) = &action.force {
-                    plant.apply(u, ts).await?;
-                }
-                let seq = action.measurement.seq;
-                held_since = Instant::now();
-                if sent_at.len() == SENT_WINDOW {
-                    sent_at.pop_front();
-                }
-                sent_at.push_back((seq, Instant::now()));
-                recorder.log(|writer, at_ns| writer.measurement(at_ns, &action.measurement))?;
-                send(&link, &reply_sender, action.measurement).await;
-                let mut pending_deadline = action.deadline.map(|_| Instant::now() + deadline);
-                // Without real time, the sample waits at most the deadline for its own Command.
-                let wait_until = if realtime {
-                    sample_end
-                } else {
-                    Instant::now() + deadline
-                };
-                loop {
-                    let deadline_sleep = async {
-                        match pending_deadline {
-                            Some(at) => tokio::time::sleep_until(at).await,
-                            None => std::future::pending().await,
-                        }
-                    };
-                    tokio::select! {
-                        Some(command) = replies.recv() => {
-                            let now = Instant::now();
-                            recorder.log(|writer, at_ns| writer.command(at_ns, &command))?;
-                            if partial_periods {
-                                catch_up(&mut plant, &disturbed(policy.force(), t), &mut held_since, now, ts);
-                            }
-                            if let Some(&(_, sent)) = sent_at.iter().find(|(s, _)| *s == command.seq) {
-                                let _ = round_trip_ns.record(now.duration_since(sent).as_nanos() as u64);
-                            }
-                            let applied = policy.on_command(clock(now), &command);
-                            if at_once && let Some(u) = applied {
-                                plant.apply(&u, ts).await?;
-                            }
-                            if !realtime && command.seq == seq {
-                                break;
-                            }
-                        }
-                        () = deadline_sleep => {
-                            let now = Instant::now();
-                            if partial_periods {
-                                catch_up(&mut plant, &disturbed(policy.force(), t), &mut held_since, now, ts);
-                            }
-                            pending_deadline = None;
-                            if let Some(u) = policy.on_deadline(clock(now), &state, schedule) {
-                                if policy.source() == Source::GainLaw && policy.zero_past_the_plan(&state) {
-                                    tracing::warn!(k, "fallback: no command in time and past the plan, away from the upright: 0 N");
-                                }
-                                tracing::warn!(k, stage = policy.source().as_str(), ?u, "fallback: no command in time");
-                                if at_once {
-                                    plant.apply(&u, ts).await?;
-                                }
-                            }
-                            if !realtime {
-                                break;
-                            }
-                        }
-                        () = tokio::time::sleep_until(wait_until) => break,
-                    }
-                }
-                if pending_deadline.is_some()
-                    && let Some(u) = policy.on_deadline(clock(Instant::now()), &state, schedule)
-                    && at_once
-                {
-                    plant.apply(&u, ts).await?;
-                }
-                (state, seq)
-            }
-        };
-        let u = policy.force().to_vec();
-        if partial_periods {
-            catch_up(&mut plant, &disturbed(&u, t), &mut held_since, sample_end, ts);
-        } else if !at_once {
-            plant.apply(&disturbed(&u, t), ts).await?;
-        }
-        if !bridged {
-            let sample = PlantSample {
-                seq,
-                t,
-                state: state.clone(),
-                u: u.clone(),
-                source: policy.source().as_str().to_string(),
-            };
-            recorder.log(|writer, at_ns| writer.plant(at_ns, &sample))?;
-        }
-        let applied = policy.applied_command();
-        samples.push(Sample {
-            k,
-            t,
-            r: schedule.value_at(t).to_vec(),
-            y: outputs.of(&state),
-            state,
-            state_estimate: applied.and_then(|command| command.state_estimate.clone()),
-            du: u.iter().zip(&previous_u).map(|(u, previous)| u - previous).collect(),
-            u: u.clone(),
-            cost: applied.map(|command| command.cost),
-            source: policy.source(),
-            iterations: applied.map_or(0, |command| command.iterations as usize),
-            violation: applied.map_or(0.0, |command| command.violation),
-        });
-        previous_u = u;
-        if realtime {
-            tokio::time::sleep_until(sample_end).await;
-        }
-    }
-    let ros2_counts = match &plant {
-        Plant::Ros2(cart) => Some(cart.counts()),
-        _ => None,
-    };
-    plant.close().await;
-    recorder.finish()?;
-    drop(replies);
-    drop(link);
-    client.close().await;
-    Ok(AgentReport {
-        trajectory: Trajectory {
-            ts,
-            state_names: state_names(&scenario.session.plant),
-            samples,
-        },
-        round_trip_ns,
-        info,
-        ros2: ros2_counts,
-    })
+    Ok((plant, setup))
 }
