@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader, Lines};
 use tokio::process::{Child, ChildStdin, ChildStdout};
-use zmpc_control::simulation::SimulatedPlant;
+use zmpc_control::SimulatedPlant;
 use zmpc_proto::bridge::{ForceLine, StateLine};
 use zmpc_proto::{decode_json, encode_json, limits::MAX_PAYLOAD_BYTES};
 

@@ -64,7 +64,7 @@ pub struct FallbackLaw {
 impl FallbackLaw {
     /// The law of a configured session.
     pub fn from_session_info(info: &SessionInfo) -> Self {
-        let outputs = zmpc_control::plant::linear_model(&info.config.plant).map_or_else(
+        let outputs = zmpc_control::linear_model(&info.config.plant).map_or_else(
             |_| Vec::new(),
             |model| model.c.row_iter().map(|row| row.iter().copied().collect()).collect(),
         );

@@ -24,7 +24,7 @@ use common::ClarabelQp;
 use criterion::{Criterion, Throughput};
 use hdrhistogram::Histogram;
 use nalgebra::DMatrix;
-use zmpc_control::{Controller, Estimator, Reference, simulation::SimulatedPlant};
+use zmpc_control::{Controller, Estimator, Reference, SimulatedPlant};
 use zmpc_proto::{Constraints, SessionConfig, SoftPenalty, SolverKind, StateBound, decode_json};
 
 struct Case {

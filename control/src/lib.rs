@@ -1,35 +1,38 @@
 //! zmpc-control: the pure model-predictive-control core of zmpc.
 //!
 //! # Layout
-//! - [`plant`]: the cart-pendulum of the paper (nonlinear eq. 5–6, linearisation eq. 7)
+//! - `plant`: the cart-pendulum of the paper (nonlinear eq. 5–6, linearisation eq. 7)
 //!   and generic linear state-space plants.
-//! - [`discretise`]: zero-order-hold discretisation by the matrix exponential.
-//! - [`prediction`]: Wang's augmented incremental model (eq. 10–11) and the prediction
+//! - `discretise`: zero-order-hold discretisation by the matrix exponential.
+//! - `prediction`: Wang's augmented incremental model (eq. 10–11) and the prediction
 //!   matrices F and Φ (eq. 15).
-//! - [`dual`]: the QP of every step in its dual form, the matrices its solvers share
+//! - `dual`: the QP of every step in its dual form, the matrices its solvers share
 //!   and the solution type both return ([`DualSolution`]).
-//! - [`qp`]: the solver chosen by configuration ([`QpSolver`]).
-//! - [`hildreth`]: Hildreth's dual quadratic-programming method (eq. 30–37), the default.
-//! - [`active_set`]: an exact dual active-set method (Goldfarb–Idnani), warm-started.
-//! - [`controller`]: the receding-horizon controller built from a validated
+//! - `qp`: the solver chosen by configuration ([`QpSolver`]).
+//! - `hildreth`: Hildreth's dual quadratic-programming method (eq. 30–37), the default.
+//! - `active_set`: an exact dual active-set method (Goldfarb–Idnani), warm-started.
+//! - `controller`: the receding-horizon controller built from a validated
 //!   `SessionConfig`: `Controller::step`, with the config's validation, the constraint
 //!   rows (eq. 18–25) and the cost (eq. 16) in submodules of their own.
-//! - [`analysis`]: unconstrained gains K_y, K_mpc and the closed-loop spectral radius.
-//! - [`simulation`]: the plant integrated by RK4 for offline closed-loop runs and the
+//! - `analysis`: unconstrained gains K_y, K_mpc and the closed-loop spectral radius.
+//! - `simulation`: the plant integrated by RK4 for offline closed-loop runs and the
 //!   edge, the reference schedule of a run, the fall angle, and a quantised, noisy
 //!   sensor with its seeded noise.
-//! - [`excitation`]: the pseudo-random binary force of an identification experiment.
-//! - [`nonlinear`]: nonlinear MPC on the cart-pendulum's own equations (5)–(6):
+//! - `excitation`: the pseudo-random binary force of an identification experiment.
+//! - `nonlinear`: nonlinear MPC on the cart-pendulum's own equations (5)–(6):
 //!   multiple shooting, the RK4 map with exact sensitivities, the real-time iteration's
 //!   preparation and feedback phases over a condensed QP.
-//! - [`law`]: a session's control law as its config chooses it, linear or nonlinear
+//! - `law`: a session's control law as its config chooses it, linear or nonlinear
 //!   ([`ControlLaw`]), behind one surface for the hosts.
-//! - [`lead`]: delay compensation at the server: a state predicted over `lead` samples.
-//! - [`session`]: a controller behind the protocol's seq rules and `lead`, as every
+//! - `lead`: delay compensation at the server: a state predicted over `lead` samples.
+//! - `session`: a controller behind the protocol's seq rules and `lead`, as every
 //!   transport answers a Measurement.
-//! - [`estimator`]: the steady-state Kalman filter of a session whose edge measures
+//! - `estimator`: the steady-state Kalman filter of a session whose edge measures
 //!   only some states.
-//! - [`error`]: configuration and step-input errors.
+//! - `error`: configuration and step-input errors.
+//!
+//! The modules are private: a user takes the items re-exported below, each by one path
+//! (`zmpc_control::Controller`, `zmpc_control::linear_model`).
 //!
 //! Invariants: this crate does no IO, no async, and knows nothing of zenoh or axum.
 //! Everything constant is computed once in `Controller::new`; `Controller::step`
@@ -37,23 +40,23 @@
 //! error; only malformed inputs are errors.
 
 #![warn(missing_docs)]
-pub mod active_set;
-pub mod analysis;
-pub mod controller;
-pub mod discretise;
-pub mod dual;
-pub mod error;
-pub mod estimator;
-pub mod excitation;
-pub mod hildreth;
-pub mod law;
-pub mod lead;
-pub mod nonlinear;
-pub mod plant;
-pub mod prediction;
-pub mod qp;
-pub mod session;
-pub mod simulation;
+mod active_set;
+mod analysis;
+mod controller;
+mod discretise;
+mod dual;
+mod error;
+mod estimator;
+mod excitation;
+mod hildreth;
+mod law;
+mod lead;
+mod nonlinear;
+mod plant;
+mod prediction;
+mod qp;
+mod session;
+mod simulation;
 
 pub use active_set::ActiveSet;
 pub use analysis::Gains;
@@ -65,6 +68,7 @@ pub use excitation::Prbs;
 pub use hildreth::Hildreth;
 pub use law::ControlLaw;
 pub use nonlinear::{NonlinearController, NonlinearStep};
+pub use plant::{CartPendulum, LinearModel, linear_model};
 pub use qp::{QpSolver, SolveStatus};
 pub use session::{Answer, OtherDimensions, Refusal, SessionController};
 pub use simulation::{FALL_ANGLE, Noise, ReferenceSchedule, Sensor, SimulatedPlant};

@@ -8,7 +8,7 @@ mod common;
 mod counting_allocator;
 
 use counting_allocator::allocations;
-use zmpc_control::{Controller, Estimator, Reference, simulation::SimulatedPlant};
+use zmpc_control::{Controller, Estimator, Reference, SimulatedPlant};
 use zmpc_proto::{Constraints, SessionConfig, SoftPenalty, SolverKind};
 
 #[test]

@@ -105,7 +105,7 @@ fn controller_qps_agree_with_clarabel() {
     config.solver.max_iterations = 10_000;
     config.solver.tolerance = 1e-22;
     let mut controller = Controller::new(&config).expect("valid");
-    let plant = zmpc_control::simulation::SimulatedPlant::new(&config.plant).expect("valid");
+    let plant = zmpc_control::SimulatedPlant::new(&config.plant).expect("valid");
     let E = hessian_of(&controller);
     let M = controller.qp().constraint_matrix().clone();
     let mut state = vec![0.0; 4];
@@ -202,7 +202,7 @@ fn active_set_controller_solves_the_hard_bounded_qps_exactly() {
     };
     config.solver.kind = SolverKind::ActiveSet;
     let mut controller = Controller::new(&config).expect("valid");
-    let plant = zmpc_control::simulation::SimulatedPlant::new(&config.plant).expect("valid");
+    let plant = zmpc_control::SimulatedPlant::new(&config.plant).expect("valid");
     let E = hessian_of(&controller);
     let M = controller.qp().constraint_matrix().clone();
     let mut clarabel: Option<ClarabelQp> = None;

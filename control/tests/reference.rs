@@ -23,7 +23,7 @@ fn unconstrained_paper() -> SessionConfig {
 #[test]
 fn linearisation_and_zero_order_hold_match() {
     let expected = reference();
-    let model = zmpc_control::plant::linear_model(&SessionConfig::default().plant).expect("valid");
+    let model = zmpc_control::linear_model(&SessionConfig::default().plant).expect("valid");
     assert_close("A", &row_major(&model.a), &numbers(&expected["a_continuous"]), 1e-12);
     assert_close("B", model.b.as_slice(), &numbers(&expected["b_continuous"]), 1e-12);
     let controller = Controller::new(&SessionConfig::default()).expect("valid");

@@ -6,8 +6,8 @@
 //! of those three must be fixed. A free parameter is fitted as a multiple of its
 //! recorded value (of one unit where that is 0, a friction), and starts there.
 
+use zmpc_control::CartPendulum;
 use zmpc_control::SimulatedPlant;
-use zmpc_control::plant::CartPendulum;
 use zmpc_proto::{CartPendulumParams, Plant};
 
 use crate::error::IdentifyError;

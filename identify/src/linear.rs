@@ -101,7 +101,7 @@ pub fn identify(experiment: &Experiment, window: Option<usize>) -> Result<Identi
     let window = window.unwrap_or((1.0 / config.ts).round() as usize);
     let fitted = shooting::fit(experiment, &linear, &start, &scale, window, 1)?;
     let (a, b) = linear.matrices(&fitted.values);
-    let c = zmpc_control::plant::linear_model(&config.plant)
+    let c = zmpc_control::linear_model(&config.plant)
         .map_err(|error| IdentifyError::Fit(format!("the recorded plant: {error}")))?
         .c;
     let rows = |matrix: &nalgebra::DMatrix<f64>| -> Vec<Vec<f64>> {
