@@ -19,6 +19,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::model::{ModelPlant, ModelSpec, OperatingPoint};
+
 /// The complete description of one controller. See the module docs for the JSON form.
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -389,16 +391,100 @@ impl SessionTune {
     }
 }
 
-/// The plant model, externally tagged: `{"cart_pendulum": {...}}` or `{"state_space": {...}}`.
-#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+/// The plant model, named by its one key: `{"cart_pendulum": {...}}`,
+/// `{"state_space": {...}}`, or `{"model": {...}}` with the model's `linearise_at` and
+/// `outputs` beside it ([`crate::model`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
+#[serde(try_from = "PlantFields", into = "PlantFields")]
 pub enum Plant {
     /// The paper's cart with an inverted pendulum, equations (5)–(7).
     CartPendulum(CartPendulumParams),
     /// A generic linear plant with m inputs and p outputs.
     StateSpace(StateSpace),
+    /// A nonlinear model written as equations.
+    Model(Box<ModelPlant>),
 }
+
+/// The wire form of [`Plant`]: exactly one of its kinds, and beside a model its
+/// linearisation point and outputs.
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct PlantFields {
+    /// The paper's cart with an inverted pendulum, equations (5)–(7).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    cart_pendulum: Option<CartPendulumParams>,
+    /// A generic linear plant with m inputs and p outputs.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    state_space: Option<StateSpace>,
+    /// A nonlinear model written as equations (`docs/control.md`, "Your own plant").
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    model: Option<ModelSpec>,
+    /// With `model`: where a linear session linearises it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    linearise_at: Option<OperatingPoint>,
+    /// With `model`: the state indices of a linear session's outputs (default: all).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    outputs: Option<Vec<usize>>,
+}
+
+impl TryFrom<PlantFields> for Plant {
+    type Error = String;
+
+    fn try_from(fields: PlantFields) -> Result<Self, Self::Error> {
+        let model_only = fields.linearise_at.is_some() || fields.outputs.is_some();
+        match (fields.cart_pendulum, fields.state_space, fields.model) {
+            (Some(params), None, None) if !model_only => Ok(Plant::CartPendulum(params)),
+            (None, Some(model), None) if !model_only => Ok(Plant::StateSpace(model)),
+            (None, None, Some(model)) => Ok(Plant::Model(Box::new(ModelPlant {
+                model,
+                linearise_at: fields.linearise_at,
+                outputs: fields.outputs,
+            }))),
+            (None, None, None) => Err("must give one of `cart_pendulum`, `state_space` or `model`".into()),
+            (_, _, None) if model_only => Err("`linearise_at` and `outputs` go with a `model` only".into()),
+            _ => Err("must give one of `cart_pendulum`, `state_space` or `model`, not several".into()),
+        }
+    }
+}
+
+impl From<Plant> for PlantFields {
+    fn from(plant: Plant) -> Self {
+        match plant {
+            Plant::CartPendulum(params) => PlantFields {
+                cart_pendulum: Some(params),
+                ..PlantFields::default()
+            },
+            Plant::StateSpace(model) => PlantFields {
+                state_space: Some(model),
+                ..PlantFields::default()
+            },
+            Plant::Model(plant) => {
+                let ModelPlant {
+                    model,
+                    linearise_at,
+                    outputs,
+                } = *plant;
+                PlantFields {
+                    model: Some(model),
+                    linearise_at,
+                    outputs,
+                    ..PlantFields::default()
+                }
+            }
+        }
+    }
+}
+
+#[cfg(feature = "openapi")]
+impl utoipa::PartialSchema for Plant {
+    fn schema() -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
+        <PlantFields as utoipa::PartialSchema>::schema()
+    }
+}
+
+#[cfg(feature = "openapi")]
+impl utoipa::ToSchema for Plant {}
 
 impl Default for Plant {
     fn default() -> Self {
@@ -412,6 +498,7 @@ impl Plant {
         match self {
             Plant::CartPendulum(_) => 4,
             Plant::StateSpace(model) => model.a.len(),
+            Plant::Model(plant) => plant.model.states.len(),
         }
     }
 
@@ -420,14 +507,17 @@ impl Plant {
         match self {
             Plant::CartPendulum(_) => 1,
             Plant::StateSpace(model) => model.b.first().map_or(0, Vec::len),
+            Plant::Model(plant) => plant.model.inputs.len(),
         }
     }
 
-    /// Number of outputs p: the rows of `c`, or the cart-pendulum's `outputs`.
+    /// Number of outputs p: the rows of `c`, or the cart-pendulum's or the model's
+    /// `outputs`.
     pub fn n_outputs(&self) -> usize {
         match self {
             Plant::CartPendulum(params) => params.outputs.len(),
             Plant::StateSpace(model) => model.c.len(),
+            Plant::Model(plant) => plant.outputs.as_ref().map_or(plant.model.states.len(), Vec::len),
         }
     }
 }

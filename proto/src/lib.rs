@@ -7,6 +7,7 @@
 //! - [`bridge`]: the JSON-lines protocol between `zmpc-agent run --plant exec:CMD` and a
 //!   cart's bridge process.
 //! - [`limits`]: documented bounds that stop one message from exhausting memory or CPU.
+//! - [`model`]: a plant written as equations (`ModelPlant`), carried as text.
 //! - [`message`]: Measurement, Command, SessionInfo, ErrorReply and the admin views.
 //! - [`keys`]: the Zenoh key space and session-id rules.
 //! - [`recording`]: the config events and plant samples of a recording, the topics and
@@ -26,6 +27,7 @@ pub mod encode;
 pub mod keys;
 pub mod limits;
 pub mod message;
+pub mod model;
 pub mod recording;
 pub mod scenario;
 mod shape;
@@ -44,6 +46,7 @@ pub use message::{
     InnovationStats, IntoInputValues, Measurement, ReferenceValue, SeqOrder, SessionActivity, SessionInfo, SessionList,
     SessionListEntry, SessionStats, SessionStatus, SolveStatus,
 };
+pub use model::{ModelPlant, ModelSpec, NamedList, OperatingPoint};
 pub use recording::{ConfigChange, ConfigEvent, LivePoint, LiveUpdate, PlantSample};
 pub use scenario::{Disturbance, Excitation, MeasurementModel, Scenario, SetPointChange};
 

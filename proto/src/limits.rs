@@ -17,6 +17,18 @@ pub const MAX_NP: usize = 1000;
 pub const MAX_NC: usize = 100;
 /// Largest accepted number of plant states for a state-space plant.
 pub const MAX_STATES: usize = 32;
+/// Largest accepted number of states of a model plant.
+pub const MAX_MODEL_STATES: usize = 32;
+/// Largest accepted number of parameters of a model plant.
+pub const MAX_MODEL_PARAMETERS: usize = 64;
+/// Largest accepted number of expression nodes (numbers, names, operations, calls) of
+/// a model plant, over all its definitions, equations and path constraints.
+pub const MAX_MODEL_EXPRESSION_NODES: usize = 20_000;
+/// Largest accepted expression of a model plant, in bytes.
+pub const MAX_MODEL_EXPRESSION_BYTES: usize = 16 * 1024;
+/// Largest graph of a model plant with its derivatives, shared subexpressions counted
+/// once: what its compilation may hold in memory (about 48 bytes a node).
+pub const MAX_MODEL_GRAPH_NODES: usize = 400_000;
 /// Largest accepted number of inputs m of a plant (columns of `b`).
 pub const MAX_INPUTS: usize = 8;
 /// Largest accepted number of outputs p of a plant (rows of `c`, or `outputs` of the
