@@ -63,6 +63,8 @@ done
 # The nonlinear program solved by IPOPT (CasADi): converged to tol 1e-12, its numbers are
 # compared at 1e-7; it has no --perturb inputs (tests/reference/README.md).
 .venv/bin/python tests/reference/derive_nonlinear.py --check
+# The model plants' values and Jacobians (CasADi), compared at DIRECT.
+.venv/bin/python tests/reference/derive_models.py --check
 
 step "build every target once (release profile; the process tests start the binaries)"
 # --all-targets unifies the features of dev-dependencies into the binaries' build, so the

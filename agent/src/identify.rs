@@ -51,7 +51,8 @@ pub fn identify(recording: &Recording, options: &IdentifyOptions) -> Result<Iden
     let experiment = Experiment::from_recording(recording)?;
     let kind = options.plant.unwrap_or(match experiment.config.plant {
         Plant::CartPendulum(_) => PlantKind::CartPendulum,
-        Plant::StateSpace(_) => PlantKind::StateSpace,
+        // A model's recording is fitted by a linear model, as a state-space plant's.
+        Plant::StateSpace(_) | Plant::Model(_) => PlantKind::StateSpace,
     });
     let identification = match kind {
         PlantKind::CartPendulum => zmpc_identify::identify_cart(&experiment, &options.cart)?,

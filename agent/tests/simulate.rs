@@ -336,3 +336,27 @@ fn cli_plots_the_swing_up_without_a_csv() {
     assert!(angle.contains("<polyline"));
     std::fs::remove_dir_all(&dir).expect("clean up");
 }
+
+/// The paper's constrained experiment with the cart written as equations
+/// (`scenarios/models/cart-pendulum-paper.json`: the controller linearises the model,
+/// the simulation integrates it) gives the built-in cart's forces and states to 1e-9.
+#[test]
+fn the_cart_written_as_a_model_runs_the_paper_experiment_as_the_built_in_cart() {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/scenarios/models/cart-pendulum-paper.json");
+    let modelled = simulate(&scenario::load(path).expect("loads")).expect("runs");
+    let built_in = simulate(&scenario::builtin("paper-constrained").expect("built-in")).expect("runs");
+    assert_eq!(modelled.samples.len(), built_in.samples.len());
+    assert_eq!(modelled.state_names, ["x", "xdot", "theta", "thetadot"]);
+    for (a, b) in modelled.samples.iter().zip(&built_in.samples) {
+        assert!(
+            (a.u[0] - b.u[0]).abs() <= 1e-9,
+            "k={}: u {} against {}",
+            a.k,
+            a.u[0],
+            b.u[0]
+        );
+        for (x, y) in a.state.iter().zip(&b.state) {
+            assert!((x - y).abs() <= 1e-9, "k={}: {:?} against {:?}", a.k, a.state, b.state);
+        }
+    }
+}

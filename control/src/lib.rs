@@ -29,6 +29,8 @@
 //!   transport answers a Measurement.
 //! - `estimator`: the steady-state Kalman filter of a session whose edge measures
 //!   only some states.
+//! - `equations`: a plant written as equations (zmpc-model), compiled within the
+//!   protocol's limits, linearised for a linear session, integrated for a simulation.
 //! - `error`: configuration and step-input errors.
 //!
 //! The modules are private: a user takes the items re-exported below, each by one path
@@ -45,6 +47,7 @@ mod analysis;
 mod controller;
 mod discretise;
 mod dual;
+mod equations;
 mod error;
 mod estimator;
 mod excitation;
@@ -62,6 +65,7 @@ pub use active_set::ActiveSet;
 pub use analysis::Gains;
 pub use controller::{Controller, Increment, Memory, Reference, StepOutput};
 pub use dual::{DualQp, DualSolution, QpSolution};
+pub use equations::compile_model;
 pub use error::{ConfigError, StepError};
 pub use estimator::{Estimator, NIS_WINDOW, NisVerdict};
 pub use excitation::Prbs;

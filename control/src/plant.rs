@@ -258,12 +258,14 @@ impl LinearModel {
     }
 }
 
-/// The linear model of a configured plant: eq. (7) for the cart-pendulum, or the given
-/// state-space matrices after validation of their shapes and values.
+/// The linear model of a configured plant: eq. (7) for the cart-pendulum, the given
+/// state-space matrices after validation of their shapes and values, or a model's
+/// Jacobians at its `linearise_at`.
 pub fn linear_model(plant: &Plant) -> Result<LinearModel, ConfigError> {
     match plant {
         Plant::CartPendulum(params) => Ok(CartPendulum::new(*params)?.linearised()),
         Plant::StateSpace(model) => state_space_model(model),
+        Plant::Model(model) => crate::equations::linearised(model),
     }
 }
 

@@ -4,15 +4,20 @@
 //! The cart-pendulum is the nonlinear model (5)–(6), integrated by the classic
 //! fourth-order Runge–Kutta method with `substeps` equal steps per sample. The force is
 //! held constant over each sample (zero-order hold). A continuous state-space plant is
-//! integrated the same way; a discrete one is iterated once per sample.
+//! integrated the same way, and so is a model written as equations (its tape's f); a
+//! discrete one is iterated once per sample.
 //!
 //! A run's reference is a [`ReferenceSchedule`]: piecewise constant in time, from a
 //! scenario's set-point changes. An edge that reads only some states, quantised and
 //! noisy, is a [`Sensor`], whose noise comes from the seeded, counter-based [`Noise`].
 
+use std::sync::Arc;
+
 use nalgebra::{DMatrix, DVector};
+use zmpc_model::Model;
 use zmpc_proto::{MeasurementModel, Plant, ReferenceValue, SetPointChange};
 
+use crate::equations;
 use crate::error::ConfigError;
 use crate::plant::{CartPendulum, linear_model};
 
@@ -35,6 +40,8 @@ pub enum SimulatedPlant {
         /// B (n × m).
         b: DMatrix<f64>,
     },
+    /// ẋ = f(x, u) of a model written as equations.
+    Model(Arc<Model>),
 }
 
 impl SimulatedPlant {
@@ -42,6 +49,7 @@ impl SimulatedPlant {
     pub fn new(plant: &Plant) -> Result<Self, ConfigError> {
         Ok(match plant {
             Plant::CartPendulum(params) => SimulatedPlant::CartPendulum(CartPendulum::new(*params)?),
+            Plant::Model(model) => SimulatedPlant::Model(equations::compile_model(model)?),
             Plant::StateSpace(_) => {
                 let model = linear_model(plant)?;
                 if model.discrete {
@@ -58,6 +66,7 @@ impl SimulatedPlant {
         match self {
             SimulatedPlant::CartPendulum(_) => 4,
             SimulatedPlant::Continuous { a, .. } | SimulatedPlant::Discrete { a, .. } => a.nrows(),
+            SimulatedPlant::Model(model) => model.n_states(),
         }
     }
 
@@ -72,6 +81,7 @@ impl SimulatedPlant {
         match self {
             SimulatedPlant::CartPendulum(_) => 1,
             SimulatedPlant::Continuous { b, .. } | SimulatedPlant::Discrete { b, .. } => b.ncols(),
+            SimulatedPlant::Model(model) => model.n_inputs(),
         }
     }
 
@@ -111,6 +121,7 @@ impl SimulatedPlant {
                 let x = a * DVector::from_column_slice(state) + b * DVector::from_column_slice(inputs);
                 state.copy_from_slice(x.as_slice());
             }
+            SimulatedPlant::Model(model) => equations::advance(model, state, inputs, ts, substeps),
         }
     }
 }

@@ -12,6 +12,7 @@ pub fn state_names(plant: &Plant) -> Vec<String> {
     match plant {
         Plant::CartPendulum(_) => ["x", "xdot", "theta", "thetadot"].map(String::from).to_vec(),
         Plant::StateSpace(_) => (0..plant.n_states()).map(|i| format!("x{i}")).collect(),
+        Plant::Model(model) => model.model.states.clone(),
     }
 }
 
@@ -24,7 +25,7 @@ pub struct OutputMap {
 impl OutputMap {
     /// The outputs of a plant.
     pub fn new(plant: &Plant) -> Result<Self, ConfigError> {
-        let model = zmpc_control::plant::linear_model(plant)?;
+        let model = zmpc_control::linear_model(plant)?;
         Ok(Self {
             rows: model.c.row_iter().map(|row| row.iter().copied().collect()).collect(),
         })

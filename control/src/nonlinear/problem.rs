@@ -54,7 +54,11 @@ impl Problem {
         let Plant::CartPendulum(params) = &config.plant else {
             return Err(ConfigError::field(
                 "nonlinear",
-                "needs the cart_pendulum plant, whose nonlinear equations (5)–(6) it predicts with; a state_space plant is linear: leave out `nonlinear` and use np, nc and rw",
+                if matches!(config.plant, Plant::Model(_)) {
+                    "runs on the cart_pendulum plant's own equations (5)–(6); a model plant runs a linear session: give its `linearise_at` and use np, nc and rw (docs/control.md, \"Your own plant\")"
+                } else {
+                    "needs the cart_pendulum plant, whose nonlinear equations (5)–(6) it predicts with; a state_space plant is linear: leave out `nonlinear` and use np, nc and rw"
+                },
             ));
         };
         let plant = CartPendulum::new(*params)?;

@@ -152,7 +152,7 @@ pub fn run(
     }
     let cart = matches!(info.config.plant, Plant::CartPendulum(_));
     // y_0 = c_0·x, the output the step is on.
-    let output_row: Vec<f64> = zmpc_control::plant::linear_model(&info.config.plant)?
+    let output_row: Vec<f64> = zmpc_control::linear_model(&info.config.plant)?
         .c
         .row(0)
         .iter()
@@ -269,7 +269,9 @@ pub fn has_fallen(plant: &Plant, state: &[f64]) -> bool {
         Plant::CartPendulum(_) => {
             state[2].abs() > FALL_ANGLE || state[0].abs() > TRACK_HALF_LENGTH || !state[2].is_finite()
         }
-        Plant::StateSpace(_) => state.iter().any(|value| !value.is_finite() || value.abs() > DIVERGED),
+        Plant::StateSpace(_) | Plant::Model(_) => {
+            state.iter().any(|value| !value.is_finite() || value.abs() > DIVERGED)
+        }
     }
 }
 

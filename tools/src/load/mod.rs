@@ -358,7 +358,7 @@ impl Cart {
     fn start(plant: &zmpc_proto::Plant) -> Vec<f64> {
         match plant {
             zmpc_proto::Plant::CartPendulum(_) => Self::TILTED.to_vec(),
-            zmpc_proto::Plant::StateSpace(_) => vec![0.05; plant.n_states()],
+            zmpc_proto::Plant::StateSpace(_) | zmpc_proto::Plant::Model(_) => vec![0.05; plant.n_states()],
         }
     }
 
