@@ -1150,7 +1150,7 @@ mod tests {
                 "plant.cart_pendulum.mass",
                 "mass",
             ),
-            (r#"{"plant": {"pendulum": {}}}"#, "plant", "pendulum"),
+            (r#"{"plant": {"pendulum": {}}}"#, "plant.pendulum", "pendulum"),
             (r#"{"constraints": {"dU": [-1, 1]}}"#, "constraints.dU", "dU"),
             (r#"{"solver": {"iters": 3}}"#, "solver.iters", "iters"),
             (
