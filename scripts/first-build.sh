@@ -41,13 +41,13 @@ TIMEFORMAT='%R %U %S'
 if [ "$full" = 1 ]; then
     { time (cd "$work/zmpc" && cargo run --release --locked --offline -p zmpc-server -- --demo \
         > "$work/demo.log" 2>&1); } 2> "$work/demo-time.txt"
-    { time (cd "$work/zmpc" && { tests/run.sh > "$work/tests-1.log" 2>&1; echo $? > "$work/tests-1.rc"; }); } \
+    { time (cd "$work/zmpc" && { status=0; tests/run.sh > "$work/tests-1.log" 2>&1 || status=$?; echo "$status" > "$work/tests-1.rc"; }); } \
         2> "$work/tests-1-time.txt"
     (cd "$work/zmpc" && cargo build --workspace --release --locked --offline --all-targets \
         --message-format=json > "$work/test-build.json" 2> /dev/null)
     python3 "$here/scripts/first_build.py" units "$work/demo-build.json" "$work/test-build.json" \
         > "$work/units.json" || true
-    { time (cd "$work/zmpc" && { tests/run.sh > "$work/tests-2.log" 2>&1; echo $? > "$work/tests-2.rc"; }); } \
+    { time (cd "$work/zmpc" && { status=0; tests/run.sh > "$work/tests-2.log" 2>&1 || status=$?; echo "$status" > "$work/tests-2.rc"; }); } \
         2> "$work/tests-2-time.txt"
 fi
 python3 - "$work" "$full" <<'PY'
