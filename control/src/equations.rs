@@ -18,6 +18,7 @@ use zmpc_proto::limits::{
     MAX_MODEL_STATES,
 };
 
+use crate::controller::validate_state_indices;
 use crate::error::ConfigError;
 use crate::plant::LinearModel;
 
@@ -73,20 +74,7 @@ fn outputs(plant: &ModelPlant) -> Result<Vec<usize>, ConfigError> {
             ),
         ));
     }
-    for (slot, &index) in indices.iter().enumerate() {
-        if index >= n {
-            return Err(ConfigError::field(
-                format!("plant.outputs[{slot}]"),
-                format!("state index {index} is not below {n}"),
-            ));
-        }
-        if indices[..slot].contains(&index) {
-            return Err(ConfigError::field(
-                format!("plant.outputs[{slot}]"),
-                format!("state index {index} is listed twice"),
-            ));
-        }
-    }
+    validate_state_indices("plant.outputs", &indices, n)?;
     Ok(indices)
 }
 

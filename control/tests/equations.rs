@@ -3,6 +3,9 @@
 //! derivatives, its linearisation, its simulation and a linear session's Commands; and
 //! a model's refusals as a config names them.
 
+mod common;
+
+use common::numbers;
 use zmpc_control::{CartPendulum, ConfigError, Controller, Reference, SimulatedPlant, linear_model};
 use zmpc_proto::{CartPendulumParams, Plant, SessionConfig, decode_json, limits::MAX_PAYLOAD_BYTES};
 
@@ -82,14 +85,6 @@ fn the_cart_model_matches_casadi_at_random_points_to_1e_12() {
     let model = zmpc_control::compile_model(&plant).expect("compiles");
     let mut workspace = model.workspace();
     let (mut f, mut f_x, mut f_u) = ([0.0; 4], [0.0; 16], [0.0; 4]);
-    let numbers = |value: &serde_json::Value| -> Vec<f64> {
-        value
-            .as_array()
-            .expect("array")
-            .iter()
-            .map(|v| v.as_f64().expect("number"))
-            .collect()
-    };
     let points = reference["cart-pendulum"]["points"].as_array().expect("points");
     assert_eq!(points.len(), 12);
     for point in points {
@@ -202,7 +197,7 @@ fn a_models_refusals_name_the_config_field() {
         (
             format!(r#"{{"plant": {{"model": {{"states": ["x"], "inputs": ["u"], "ode": {{"x": "u"}}}}, {point}, "outputs": [1]}}}}"#),
             "plant.outputs[0]",
-            "not below 1",
+            "below the number of plant states 1",
         ),
         (
             format!(

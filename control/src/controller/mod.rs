@@ -54,7 +54,9 @@ use crate::prediction::{AugmentedModel, augment, prediction_matrices};
 use crate::qp::{QpSolver, SolveStatus};
 use constraints::{ConstraintRows, Constraints, project_plan};
 use cost::{SetPointTerms, linear_term, preview_cost};
-pub(crate) use validate::{check_applied_input, input_bounds, validate_bounds, validate_penalty};
+pub(crate) use validate::{
+    check_applied_input, input_bounds, validate_bounds, validate_penalty, validate_state_indices,
+};
 use validate::{validate_dimensions, validate_scalars, weights};
 
 /// The reference the controller tracks at one step.

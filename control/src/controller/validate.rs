@@ -161,6 +161,26 @@ pub(crate) fn validate_penalty(field: &str, penalty: SoftPenalty) -> Result<(), 
 }
 
 /// Checks one [min, max] pair: finite, min ≤ max.
+/// Checks that `indices`, the `field`'s list of state indices, are distinct and below
+/// the `n` states.
+pub(crate) fn validate_state_indices(field: &str, indices: &[usize], n: usize) -> Result<(), ConfigError> {
+    for (slot, &index) in indices.iter().enumerate() {
+        if index >= n {
+            return Err(ConfigError::field(
+                format!("{field}[{slot}]"),
+                format!("must be below the number of plant states {n}, got {index}"),
+            ));
+        }
+        if indices[..slot].contains(&index) {
+            return Err(ConfigError::field(
+                format!("{field}[{slot}]"),
+                format!("state {index} is listed twice"),
+            ));
+        }
+    }
+    Ok(())
+}
+
 pub(crate) fn validate_bounds(field: &str, bounds: Bounds) -> Result<(), ConfigError> {
     if !(bounds.min.is_finite() && bounds.max.is_finite()) {
         return Err(ConfigError::field(field, "bounds must be finite"));

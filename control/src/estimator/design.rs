@@ -8,6 +8,7 @@ use zmpc_proto::{EstimatorConfig, Plant};
 use super::extended::{Covariance, ExtendedFilter, NE};
 use super::{Estimator, Filter, NIS_WINDOW};
 use crate::analysis::spectral_radius;
+use crate::controller::validate_state_indices;
 use crate::error::ConfigError;
 use crate::nonlinear::model::{CartModel, NX};
 
@@ -90,20 +91,7 @@ impl Estimator {
         if measured.is_empty() {
             return Err(ConfigError::field("estimator.measured", "must list at least one state"));
         }
-        for (slot, &index) in measured.iter().enumerate() {
-            if index >= n {
-                return Err(ConfigError::field(
-                    format!("estimator.measured[{slot}]"),
-                    format!("must be below the number of plant states {n}, got {index}"),
-                ));
-            }
-            if measured[..slot].contains(&index) {
-                return Err(ConfigError::field(
-                    format!("estimator.measured[{slot}]"),
-                    format!("state {index} is listed twice"),
-                ));
-            }
-        }
+        validate_state_indices("estimator.measured", &measured, n)?;
         let variances =
             |field: &str, given: &Option<Vec<f64>>, expected: usize, positive: bool, default: &dyn Fn(usize) -> f64| {
                 let values = given.clone().unwrap_or_else(|| (0..expected).map(default).collect());
