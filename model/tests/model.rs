@@ -363,18 +363,46 @@ fn powers_follow_mathematics() {
     }
 }
 
-/// A value with its derivatives in the variables: the independent forward mode.
+/// A value with its derivatives in the variables: the independent forward mode. Each
+/// carries the magnitude of the terms it was summed from (the same recursion on
+/// absolute values), so that a comparison can tell rounding in a cancellation, which
+/// two correct evaluations in another order may differ by, from a wrong derivative.
 #[derive(Debug, Clone)]
 struct Dual {
     value: f64,
     d: Vec<f64>,
+    /// The magnitude of the terms of `value`.
+    magnitude: f64,
+    /// The magnitude of the terms of each of `d`.
+    scale: Vec<f64>,
 }
 
 impl Dual {
+    fn variable(value: f64, index: usize) -> Self {
+        let d: Vec<f64> = (0..3).map(|j| if j == index { 1.0 } else { 0.0 }).collect();
+        Self {
+            value,
+            magnitude: value.abs(),
+            scale: d.clone(),
+            d,
+        }
+    }
+
+    fn number(value: f64) -> Self {
+        Self {
+            value,
+            d: vec![0.0; 3],
+            magnitude: value.abs(),
+            scale: vec![0.0; 3],
+        }
+    }
+
     fn map(&self, value: f64, factor: f64) -> Self {
         Self {
             value,
             d: self.d.iter().map(|d| d * factor).collect(),
+            magnitude: value.abs().max(factor.abs() * self.magnitude),
+            scale: self.scale.iter().map(|s| s * factor.abs()).collect(),
         }
     }
 
@@ -382,6 +410,13 @@ impl Dual {
         Self {
             value,
             d: self.d.iter().zip(&other.d).map(|(x, y)| a * x + b * y).collect(),
+            magnitude: value.abs().max(a.abs() * self.magnitude + b.abs() * other.magnitude),
+            scale: self
+                .scale
+                .iter()
+                .zip(&other.scale)
+                .map(|(x, y)| a.abs() * x + b.abs() * y)
+                .collect(),
         }
     }
 }
@@ -413,14 +448,8 @@ impl Tree {
 
     fn dual(&self, at: &[f64; 3]) -> Dual {
         match self {
-            Tree::Variable(i) => Dual {
-                value: at[*i],
-                d: (0..3).map(|j| if j == *i { 1.0 } else { 0.0 }).collect(),
-            },
-            Tree::Number(value) => Dual {
-                value: *value,
-                d: vec![0.0; 3],
-            },
+            Tree::Variable(i) => Dual::variable(at[*i], *i),
+            Tree::Number(value) => Dual::number(*value),
             Tree::Negate(a) => {
                 let a = a.dual(at);
                 a.map(-a.value, -1.0)
@@ -486,8 +515,9 @@ fn cases(default: u32) -> u32 {
         .unwrap_or(default)
 }
 
-fn close(a: f64, b: f64) -> bool {
-    a == b || (a - b).abs() <= 1e-9 * a.abs().max(b.abs()).max(1.0)
+/// Within 1e-9 relative to the magnitude of the terms `b` was summed from.
+fn close(a: f64, b: f64, magnitude: f64) -> bool {
+    a == b || (a - b).abs() <= 1e-9 * magnitude.max(a.abs()).max(b.abs()).max(1.0)
 }
 
 proptest! {
@@ -517,11 +547,11 @@ proptest! {
         let (mut f, mut f_x, mut f_u) = ([0.0; 2], [0.0; 4], [0.0; 2]);
         model.derivative_and_jacobian(&mut workspace, &at[..2], &at[2..], &mut f, &mut f_x, &mut f_u);
         for (i, dual) in expected.iter().enumerate() {
-            prop_assert!(close(f[i], dual.value), "f_{i} of {:?}: {} against {}", source.ode, f[i], dual.value);
+            prop_assert!(close(f[i], dual.value, dual.magnitude), "f_{i} of {:?}: {} against {}", source.ode, f[i], dual.value);
             for j in 0..2 {
-                prop_assert!(close(f_x[i * 2 + j], dual.d[j]), "∂f_{i}/∂x_{j}: {} against {}", f_x[i * 2 + j], dual.d[j]);
+                prop_assert!(close(f_x[i * 2 + j], dual.d[j], dual.scale[j]), "∂f_{i}/∂x_{j}: {} against {}", f_x[i * 2 + j], dual.d[j]);
             }
-            prop_assert!(close(f_u[i], dual.d[2]), "∂f_{i}/∂u: {} against {}", f_u[i], dual.d[2]);
+            prop_assert!(close(f_u[i], dual.d[2], dual.scale[2]), "∂f_{i}/∂u: {} against {}", f_u[i], dual.d[2]);
         }
         let mut alone = [0.0; 2];
         model.derivative(&mut workspace, &at[..2], &at[2..], &mut alone);
