@@ -103,7 +103,7 @@ pub fn linearised(plant: &ModelPlant) -> Result<LinearModel, ConfigError> {
         }
     }
     model
-        .check_finite_at(&point.states, &point.inputs)
+        .check_finite_at(&point.states, &point.inputs, "linearise_at")
         .map_err(config_error)?;
     let outputs = outputs(plant)?;
     let mut workspace = model.workspace();

@@ -192,7 +192,7 @@ fn a_models_refusals_name_the_config_field() {
         (
             format!(r#"{{"plant": {{"model": {{"states": ["x"], "inputs": ["u"], "ode": {{"x": "log(x) + u"}}}}, {point}}}}}"#),
             "plant.model.ode.x",
-            "at the reference",
+            "is -inf at linearise_at",
         ),
         (
             format!(r#"{{"plant": {{"model": {{"states": ["x"], "inputs": ["u"], "ode": {{"x": "u"}}}}, {point}, "outputs": [1]}}}}"#),

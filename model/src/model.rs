@@ -387,9 +387,10 @@ impl Model {
         split_jacobian(outputs, nh, nx, nu, h, h_x, h_u);
     }
 
-    /// Refuses a model whose value or derivative is not finite at (x, u): the error
-    /// names the equation or expression, and the variable of a derivative.
-    pub fn check_finite_at(&self, x: &[f64], u: &[f64]) -> Result<(), ModelError> {
+    /// Refuses a model whose value or derivative is not finite at (x, u), which the
+    /// message calls `point` (e.g. "linearise_at"): the error names the equation or
+    /// expression, and the variable of a derivative.
+    pub fn check_finite_at(&self, x: &[f64], u: &[f64], point: &str) -> Result<(), ModelError> {
         let (nx, nu, nh) = (self.n_states(), self.n_inputs(), self.n_expressions());
         let mut workspace = self.workspace();
         let (mut f, mut f_x, mut f_u) = (vec![0.0; nx], vec![0.0; nx * nx], vec![0.0; nx * nu]);
@@ -408,15 +409,12 @@ impl Model {
             .chain((0..nh).map(|i| (nx + i, h[i], &h_x[i * nx..(i + 1) * nx], &h_u[i * nu..(i + 1) * nu])));
         for (row, value, by_state, by_input) in rows {
             if !value.is_finite() {
-                return Err(ModelError::model(&fields[row], format!("is {value} at the reference")));
+                return Err(ModelError::model(&fields[row], format!("is {value} at {point}")));
             }
             if let Some(column) = by_state.iter().chain(by_input).position(|d| !d.is_finite()) {
                 return Err(ModelError::model(
                     &fields[row],
-                    format!(
-                        "its derivative in `{}` is not finite at the reference",
-                        variables[column]
-                    ),
+                    format!("its derivative in `{}` is not finite at {point}", variables[column]),
                 ));
             }
         }

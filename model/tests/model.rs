@@ -329,13 +329,21 @@ fn a_value_or_derivative_that_is_not_finite_is_refused_by_name() {
     let mut source = cart();
     source.ode[1].1 = "log(v)".into();
     let model = source.compile().expect("compiles");
-    let error = model.check_finite_at(&[0.0; 4], &[0.0]).expect_err("log 0");
+    let error = model
+        .check_finite_at(&[0.0; 4], &[0.0], "the test point")
+        .expect_err("log 0");
     assert_eq!(error.field(), "ode.x");
-    assert!(model.check_finite_at(&[0.0, 1.0, 0.0, 0.0], &[0.0]).is_ok());
+    assert!(
+        model
+            .check_finite_at(&[0.0, 1.0, 0.0, 0.0], &[0.0], "the test point")
+            .is_ok()
+    );
     let mut source = cart();
     source.ode[1].1 = "sqrt(v)".into();
     let model = source.compile().expect("compiles");
-    let error = model.check_finite_at(&[0.0; 4], &[0.0]).expect_err("d sqrt at 0");
+    let error = model
+        .check_finite_at(&[0.0; 4], &[0.0], "the test point")
+        .expect_err("d sqrt at 0");
     assert!(error.to_string().contains("derivative in `v`"), "{error}");
 }
 
