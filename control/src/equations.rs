@@ -40,15 +40,6 @@ fn config_error(error: zmpc_model::ModelError) -> ConfigError {
 /// Compiles the model of `plant`.
 pub fn compile_model(plant: &ModelPlant) -> Result<Arc<Model>, ConfigError> {
     let spec = &plant.model;
-    if spec.parameters.len() > MAX_MODEL_PARAMETERS {
-        return Err(ConfigError::field(
-            "plant.model.parameters",
-            format!(
-                "must name at most {MAX_MODEL_PARAMETERS}, got {}",
-                spec.parameters.len()
-            ),
-        ));
-    }
     let source = ModelSource {
         states: &spec.states,
         inputs: &spec.inputs,
