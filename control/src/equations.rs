@@ -20,7 +20,7 @@ use zmpc_proto::limits::{
 
 use crate::controller::validate_state_indices;
 use crate::error::ConfigError;
-use crate::plant::LinearModel;
+use crate::plant::{LinearModel, finite_values};
 
 /// The protocol's limits on a model plant.
 const LIMITS: Limits = Limits {
@@ -79,20 +79,8 @@ pub fn linearised(plant: &ModelPlant) -> Result<LinearModel, ConfigError> {
     };
     let model = compile_model(plant)?;
     let (nx, nu) = (model.n_states(), model.n_inputs());
-    for (field, values, n) in [("states", &point.states, nx), ("inputs", &point.inputs, nu)] {
-        if values.len() != n {
-            return Err(ConfigError::field(
-                format!("plant.linearise_at.{field}"),
-                format!("must have {n} entries, got {}", values.len()),
-            ));
-        }
-        if let Some(index) = values.iter().position(|value| !value.is_finite()) {
-            return Err(ConfigError::field(
-                format!("plant.linearise_at.{field}[{index}]"),
-                "must be finite",
-            ));
-        }
-    }
+    finite_values("plant.linearise_at.states", &point.states, nx)?;
+    finite_values("plant.linearise_at.inputs", &point.inputs, nu)?;
     model
         .check_finite_at(&point.states, &point.inputs, "linearise_at")
         .map_err(config_error)?;

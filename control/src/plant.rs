@@ -310,21 +310,24 @@ fn state_space_model(model: &StateSpace) -> Result<LinearModel, ConfigError> {
     })
 }
 
+/// Checks that `values`, the list `field`, has `n` finite entries.
+pub(crate) fn finite_values(field: &str, values: &[f64], n: usize) -> Result<(), ConfigError> {
+    if values.len() != n {
+        return Err(ConfigError::field(
+            field,
+            format!("must have {n} entries, got {}", values.len()),
+        ));
+    }
+    if let Some(index) = values.iter().position(|value| !value.is_finite()) {
+        return Err(ConfigError::field(format!("{field}[{index}]"), "must be finite"));
+    }
+    Ok(())
+}
+
 /// Builds a matrix from rows, each of which must have `columns` finite entries.
 fn matrix(field: &str, rows: &[Vec<f64>], columns: usize) -> Result<DMatrix<f64>, ConfigError> {
     for (row_idx, row) in rows.iter().enumerate() {
-        if row.len() != columns {
-            return Err(ConfigError::field(
-                format!("{field}[{row_idx}]"),
-                format!("must have {columns} entries, got {}", row.len()),
-            ));
-        }
-        if let Some(col_idx) = row.iter().position(|value| !value.is_finite()) {
-            return Err(ConfigError::field(
-                format!("{field}[{row_idx}][{col_idx}]"),
-                "must be finite",
-            ));
-        }
+        finite_values(&format!("{field}[{row_idx}]"), row, columns)?;
     }
     Ok(DMatrix::from_fn(rows.len(), columns, |i, j| rows[i][j]))
 }
