@@ -168,6 +168,29 @@ pub struct NonlinearConfig {
     /// SQP iterations per sample; 1 is the real-time iteration. Default 1.
     #[serde(default = "NonlinearConfig::default_iterations")]
     pub iterations: usize,
+    /// u_ref, one per input: the input the cost's `input` term is measured from, so that
+    /// a plant whose steady state needs an input is held there. Default (empty): 0.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub input_reference: Vec<f64>,
+    /// The scales the QP measures states and inputs in (do-mpc's `scaling`): each
+    /// input change is solved for in units of its scale, and each state bound's rows in
+    /// units of its state's. The solution is the same; the QP is better conditioned when
+    /// quantities differ by orders of magnitude. Default: 1 for all.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scaling: Option<Scaling>,
+}
+
+/// The scales of a nonlinear session's QP, one per state and one per input.
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scaling {
+    /// One positive scale per state. Default (empty): 1.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub states: Vec<f64>,
+    /// One positive scale per input. Default (empty): 1.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub inputs: Vec<f64>,
 }
 
 impl NonlinearConfig {
@@ -192,12 +215,15 @@ impl Default for NonlinearConfig {
             substeps: Self::default_substeps(),
             weights: NonlinearWeights::default(),
             iterations: Self::default_iterations(),
+            input_reference: Vec::new(),
+            scaling: None,
         }
     }
 }
 
 /// The diagonal weights of a nonlinear session's cost
-/// J = Ts·Σ_{k<N} [(s_k − s_ref)ᵀQ(s_k − s_ref) + Fᵀ_k R F_k] + (s_N − s_ref)ᵀQ_N(s_N − s_ref).
+/// J = Ts·Σ_{k<N} [(s_k − s_ref)ᵀQ(s_k − s_ref) + (u_k − u_ref)ᵀR(u_k − u_ref)
+/// + (u_k − u_{k−1})ᵀR_Δ(u_k − u_{k−1})] + (s_N − s_ref)ᵀQ_N(s_N − s_ref).
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -211,6 +237,10 @@ pub struct NonlinearWeights {
     /// diag(Q_N), one per state. Default [100, 10, 100, 10].
     #[serde(default = "NonlinearWeights::default_terminal")]
     pub terminal: Vec<f64>,
+    /// diag(R_Δ), one per input: the price of each input's change from the sample
+    /// before (u_{−1} is the input applied last). Default (empty): 0.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub input_rate: Vec<f64>,
 }
 
 impl NonlinearWeights {
@@ -231,6 +261,7 @@ impl Default for NonlinearWeights {
             states: Self::default_states(),
             input: Self::default_input(),
             terminal: Self::default_terminal(),
+            input_rate: Vec::new(),
         }
     }
 }
@@ -258,6 +289,15 @@ impl SessionConfig {
     /// The samples of a previewed reference: np, or a nonlinear session's horizon N.
     pub fn preview_len(&self) -> usize {
         self.nonlinear.as_ref().map_or(self.np, |nonlinear| nonlinear.horizon)
+    }
+
+    /// The width of a Measurement's reference: the plant's outputs, or for a nonlinear
+    /// session on a model its states (the target state).
+    pub fn reference_width(&self) -> usize {
+        match (&self.nonlinear, &self.plant) {
+            (Some(_), Plant::Model(plant)) => plant.model.states.len(),
+            _ => self.plant.n_outputs(),
+        }
     }
 
     /// Applies a tune: every field the tune gives replaces the config's.
@@ -294,6 +334,7 @@ impl SessionConfig {
                     (&weights.states, &mut nonlinear.weights.states),
                     (&weights.input, &mut nonlinear.weights.input),
                     (&weights.terminal, &mut nonlinear.weights.terminal),
+                    (&weights.input_rate, &mut nonlinear.weights.input_rate),
                 ] {
                     if let Some(values) = given {
                         weight.clone_from(values);
@@ -302,6 +343,9 @@ impl SessionConfig {
             }
             if let Some(iterations) = nonlinear_tune.iterations {
                 nonlinear.iterations = iterations;
+            }
+            if let Some(input_reference) = &nonlinear_tune.input_reference {
+                nonlinear.input_reference.clone_from(input_reference);
             }
         }
         config
@@ -358,6 +402,9 @@ pub struct NonlinearTune {
     /// Replaces `iterations`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub iterations: Option<usize>,
+    /// Replaces `input_reference`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub input_reference: Option<Vec<f64>>,
 }
 
 /// Weights of a nonlinear session to replace, each optional.
@@ -374,6 +421,9 @@ pub struct NonlinearWeightsTune {
     /// Replaces diag(Q_N).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub terminal: Option<Vec<f64>>,
+    /// Replaces diag(R_Δ).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub input_rate: Option<Vec<f64>>,
 }
 
 impl SessionTune {

@@ -35,7 +35,7 @@ pub mod transport;
 
 pub use config::{
     BoundTarget, Bounds, CartOutputs, CartPendulumParams, Constraints, EstimatorConfig, EstimatorKind, InputBounds,
-    NonlinearConfig, NonlinearTune, NonlinearWeights, NonlinearWeightsTune, Plant, SessionConfig, SessionTune,
+    NonlinearConfig, NonlinearTune, NonlinearWeights, NonlinearWeightsTune, Plant, Scaling, SessionConfig, SessionTune,
     SoftPenalty, SolverKind, SolverSettings, StateBound, StateSpace, Weights,
 };
 pub use decode::{DecodeError, decode_json};
