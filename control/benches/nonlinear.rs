@@ -53,7 +53,7 @@ fn recorded_states(config: &SessionConfig) -> Vec<Vec<f64>> {
     let mut states = Vec::with_capacity(SAMPLES);
     for _ in 0..SAMPLES {
         states.push(state.clone());
-        let u = controller.step(&state, Reference::SetPoint(0.0), None).expect("step").u;
+        let u = controller.step(&state, Reference::SetPoint(0.0), None).expect("step").u[0];
         controller.prepare();
         plant.advance(&mut state, &[u], config.ts, 10);
     }
@@ -94,7 +94,7 @@ fn main() {
                 .step(black_box(state), Reference::SetPoint(0.0), None)
                 .expect("step");
             let fed_back = start.elapsed();
-            black_box(output.u);
+            black_box(output.u[0]);
             record(&mut feedback, fed_back);
             record(&mut preparation, prepared);
             record(&mut whole, prepared + fed_back);

@@ -52,7 +52,7 @@ pub fn compile_model(plant: &ModelPlant) -> Result<Arc<Model>, ConfigError> {
 }
 
 /// The state indices of `plant`'s outputs, checked against its states.
-fn outputs(plant: &ModelPlant) -> Result<Vec<usize>, ConfigError> {
+pub(crate) fn model_outputs(plant: &ModelPlant) -> Result<Vec<usize>, ConfigError> {
     let n = plant.model.states.len();
     let indices = plant.output_indices();
     if indices.is_empty() || indices.len() > zmpc_proto::limits::MAX_OUTPUTS {
@@ -84,7 +84,7 @@ pub fn linearised(plant: &ModelPlant) -> Result<LinearModel, ConfigError> {
     model
         .check_finite_at(&point.states, &point.inputs, "linearise_at")
         .map_err(config_error)?;
-    let outputs = outputs(plant)?;
+    let outputs = model_outputs(plant)?;
     let mut workspace = model.workspace();
     let (mut f, mut f_x, mut f_u) = (vec![0.0; nx], vec![0.0; nx * nx], vec![0.0; nx * nu]);
     model.derivative_and_jacobian(&mut workspace, &point.states, &point.inputs, &mut f, &mut f_x, &mut f_u);

@@ -53,7 +53,13 @@ impl ControlLaw {
                 Estimator::new(am, bm, &controller.config().plant, estimator)
             }
             ControlLaw::Nonlinear(controller) => {
-                Estimator::extended(controller.model(), &controller.config().plant, estimator)
+                let (states, inputs) = controller.reference_point();
+                Estimator::extended(
+                    controller.model(),
+                    (&states, &inputs),
+                    &controller.config().plant,
+                    estimator,
+                )
             }
         }
     }
@@ -86,7 +92,7 @@ impl ControlLaw {
     pub fn n_states(&self) -> usize {
         match self {
             ControlLaw::Linear(controller) => controller.n_states(),
-            ControlLaw::Nonlinear(_) => crate::nonlinear::model::NX,
+            ControlLaw::Nonlinear(controller) => controller.dimensions().0,
         }
     }
 
@@ -94,7 +100,7 @@ impl ControlLaw {
     pub fn n_inputs(&self) -> usize {
         match self {
             ControlLaw::Linear(controller) => controller.n_inputs(),
-            ControlLaw::Nonlinear(_) => 1,
+            ControlLaw::Nonlinear(controller) => controller.dimensions().1,
         }
     }
 
@@ -102,7 +108,7 @@ impl ControlLaw {
     pub fn n_outputs(&self) -> usize {
         match self {
             ControlLaw::Linear(controller) => controller.n_outputs(),
-            ControlLaw::Nonlinear(_) => 1,
+            ControlLaw::Nonlinear(controller) => controller.reference_width(),
         }
     }
 

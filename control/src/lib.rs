@@ -19,9 +19,11 @@
 //!   edge, the reference schedule of a run, the fall angle, and a quantised, noisy
 //!   sensor with its seeded noise.
 //! - `excitation`: the pseudo-random binary force of an identification experiment.
-//! - `nonlinear`: nonlinear MPC on the cart-pendulum's own equations (5)–(6):
-//!   multiple shooting, the RK4 map with exact sensitivities, the real-time iteration's
-//!   preparation and feedback phases over a condensed QP.
+//! - `dynamics`: a plant as ẋ = f(x, u) with exact Jacobians, one trait
+//!   ([`Dynamics`]) that the built-in cart-pendulum and a compiled model implement.
+//! - `nonlinear`: nonlinear MPC on a plant's own equations (the cart's (5)–(6) or a
+//!   model's): multiple shooting, the RK4 map with exact sensitivities, the real-time
+//!   iteration's preparation and feedback phases over a condensed QP.
 //! - `law`: a session's control law as its config chooses it, linear or nonlinear
 //!   ([`ControlLaw`]), behind one surface for the hosts.
 //! - `lead`: delay compensation at the server: a state predicted over `lead` samples.
@@ -47,6 +49,7 @@ mod analysis;
 mod controller;
 mod discretise;
 mod dual;
+mod dynamics;
 mod equations;
 mod error;
 mod estimator;
@@ -65,13 +68,14 @@ pub use active_set::ActiveSet;
 pub use analysis::Gains;
 pub use controller::{Controller, Increment, Memory, Reference, StepOutput};
 pub use dual::{DualQp, DualSolution, QpSolution};
+pub use dynamics::{Dynamics, ModelDynamics};
 pub use equations::compile_model;
 pub use error::{ConfigError, StepError};
 pub use estimator::{Estimator, NIS_WINDOW, NisVerdict};
 pub use excitation::Prbs;
 pub use hildreth::Hildreth;
 pub use law::ControlLaw;
-pub use nonlinear::{NonlinearController, NonlinearStep};
+pub use nonlinear::{NonlinearController, NonlinearStep, Rk4Map};
 pub use plant::{CartPendulum, LinearModel, linear_model};
 pub use qp::{QpSolver, SolveStatus};
 pub use session::{Answer, OtherDimensions, Refusal, SessionController};

@@ -114,7 +114,7 @@ fn the_nonlinear_feedback_phase_does_not_allocate() {
         preparation_allocations.insert(allocations() - before);
         let before = allocations();
         let output = controller.step(&state, Reference::SetPoint(0.0), None).expect("step");
-        let u = output.u;
+        let u = output.u[0];
         active_rows = active_rows.max(output.active.len());
         assert_eq!(allocations() - before, 0, "the feedback phase of sample {k} allocated");
         plant.advance(&mut state, &[u], config.ts, 10);

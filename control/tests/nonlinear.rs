@@ -74,11 +74,11 @@ fn converged_sqp_is_the_ipopt_optimum() {
     for check in checks {
         let sample = check["sample"].as_u64().expect("integer");
         let state = numbers(&check["state"]);
-        let guess_states: Vec<[f64; 4]> = check["guess_states"]
+        let guess_states: Vec<f64> = check["guess_states"]
             .as_array()
             .expect("nodes")
             .iter()
-            .map(|node| numbers(node).try_into().expect("4 states"))
+            .flat_map(numbers)
             .collect();
         assert!(controller.set_iterate(&guess_states, &numbers(&check["guess_forces"])));
         let step = controller
@@ -93,16 +93,16 @@ fn converged_sqp_is_the_ipopt_optimum() {
             check["force"].as_f64().expect("number"),
             check["cost"].as_f64().expect("number"),
         );
-        let force_error = (step.u - force).abs();
+        let force_error = (step.u[0] - force).abs();
         let cost_error = (step.cost - cost).abs() / cost.abs();
         println!(
             "sample {sample:2}: F {:10.6} (IPOPT {force:10.6}, {force_error:.1e}), J {:.8} ({cost_error:.1e}), {} SQP iterations, kkt {:.1e}",
-            step.u, step.cost, step.sqp_iterations, step.kkt
+            step.u[0], step.cost, step.sqp_iterations, step.kkt
         );
         assert!(
             force_error <= 1e-4,
             "sample {sample}: F {} against IPOPT's {force}",
-            step.u
+            step.u[0]
         );
         assert!(
             cost_error <= 1e-6,
@@ -170,7 +170,7 @@ fn swing_up(plant: &Plant, seconds: f64) -> Run {
         let step = controller.step(&state, Reference::SetPoint(0.0), None).expect("step");
         assert_eq!(step.sqp_iterations, 1);
         run.plans_within_bounds &= step.u_plan.len() == 60 && step.u_plan.iter().all(|force| force.abs() <= 40.0);
-        let u = step.u;
+        let u = step.u[0];
         run.states.push(state.clone());
         run.forces.push(u);
         controller.prepare();
@@ -456,8 +456,8 @@ fn bad_inputs_are_refused_and_change_nothing() {
             .step(&state, Reference::SetPoint(0.0), Some(&[f64::NAN]))
             .is_err()
     );
-    let a = controller.step(&state, Reference::SetPoint(0.0), None).expect("step").u;
-    let b = twin.step(&state, Reference::SetPoint(0.0), None).expect("step").u;
+    let a = controller.step(&state, Reference::SetPoint(0.0), None).expect("step").u[0];
+    let b = twin.step(&state, Reference::SetPoint(0.0), None).expect("step").u[0];
     assert_eq!(a.to_bits(), b.to_bits());
     // A state too large for the model never yields a force.
     assert!(
@@ -468,7 +468,7 @@ fn bad_inputs_are_refused_and_change_nothing() {
     let after = controller
         .step(&state, Reference::SetPoint(0.0), None)
         .expect("recovers");
-    assert!(after.u.is_finite() && after.u.abs() <= 40.0);
+    assert!(after.u[0].is_finite() && after.u[0].abs() <= 40.0);
 }
 
 /// A preview equal to the set point at every node is the set point.
@@ -479,11 +479,11 @@ fn a_constant_preview_is_the_set_point() {
     let mut preview = set_point.clone();
     let state = [0.1, 0.0, 0.2, 0.0];
     let a = set_point.step(&state, Reference::SetPoint(0.3), None).expect("step");
-    let (u, cost) = (a.u, a.cost);
+    let (u, cost) = (a.u[0], a.cost);
     let b = preview
         .step(&state, Reference::Preview(&[0.3; 60]), None)
         .expect("step");
-    assert!((b.u - u).abs() <= 1e-12 * u.abs().max(1.0), "{} against {u}", b.u);
+    assert!((b.u[0] - u).abs() <= 1e-12 * u.abs().max(1.0), "{} against {u}", b.u[0]);
     assert!((b.cost - cost).abs() <= 1e-12 * cost.abs().max(1.0));
 }
 

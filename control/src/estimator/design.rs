@@ -5,12 +5,12 @@
 use nalgebra::DMatrix;
 use zmpc_proto::{EstimatorConfig, Plant};
 
-use super::extended::{Covariance, ExtendedFilter, NE};
+use super::extended::ExtendedFilter;
 use super::{Estimator, Filter, NIS_WINDOW};
 use crate::analysis::spectral_radius;
 use crate::controller::validate_state_indices;
 use crate::error::ConfigError;
-use crate::nonlinear::model::{CartModel, NX};
+use crate::nonlinear::Rk4Map;
 
 /// Doubling steps of the DARE solver; it converges quadratically, in a few dozen.
 const MAX_DOUBLINGS: usize = 200;
@@ -60,21 +60,34 @@ impl Estimator {
         Self::design(am, bm, plant, config).map(|(estimator, _)| estimator)
     }
 
-    /// The extended filter of `config` on the nonlinear RK4 map `model` of the cart
-    /// `plant`. Its P₀, and the check that the measured states tell the others, are
-    /// those of the steady-state filter on the map's upright linearisation.
-    pub fn extended(model: &CartModel, plant: &Plant, config: &EstimatorConfig) -> Result<Self, ConfigError> {
-        let upright = model.linearise(&[0.0; NX], 0.0);
-        let am = DMatrix::from_fn(NX, NX, |i, j| upright.A[i][j]);
-        let bm = DMatrix::from_fn(NX, 1, |i, _| upright.B[i]);
+    /// The extended filter of `config` on the nonlinear RK4 map `model` of `plant`. Its
+    /// P₀, and the check that the measured states tell the others, are those of the
+    /// steady-state filter on the map's linearisation at (`states`, `inputs`): the
+    /// cart's upright, a model's reference point.
+    pub fn extended(
+        model: &Rk4Map,
+        (states, inputs): (&[f64], &[f64]),
+        plant: &Plant,
+        config: &EstimatorConfig,
+    ) -> Result<Self, ConfigError> {
+        let mut model = model.clone();
+        let (n, m) = (model.n_states(), model.n_inputs());
+        let (mut next, mut A, mut B) = (vec![0.0; n], vec![0.0; n * n], vec![0.0; n * m]);
+        model.linearise(states, inputs, &mut next, &mut A, &mut B);
+        if !A.iter().chain(&B).all(|value| value.is_finite()) {
+            return Err(ConfigError::field(
+                "estimator",
+                "the plant's linearisation at its reference point is not finite, so no filter can be designed there",
+            ));
+        }
+        let am = DMatrix::from_row_slice(n, n, &A);
+        let bm = DMatrix::from_row_slice(n, m, &B);
         let (mut estimator, noises) = Self::design(&am, &bm, plant, config)?;
-        let initial: Covariance = std::array::from_fn(|i| std::array::from_fn(|j| estimator.covariance[(i, j)]));
-        let process: [f64; NE] = std::array::from_fn(|i| noises.process[i]);
         estimator.filter = Filter::Extended(Box::new(ExtendedFilter::new(
-            *model,
-            process,
+            model,
+            noises.process,
             noises.measurement,
-            initial,
+            &estimator.covariance,
         )));
         Ok(estimator)
     }

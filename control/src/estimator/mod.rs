@@ -42,7 +42,7 @@
 use nalgebra::DMatrix;
 
 use crate::error::StepError;
-use extended::{ExtendedFilter, NE};
+use extended::ExtendedFilter;
 
 mod design;
 mod extended;
@@ -177,7 +177,9 @@ impl Estimator {
         let p = self.measured.len();
         let filter = match &self.filter {
             Filter::Steady { .. } => (self.n * self.n + self.n * self.m + size * p + p) * std::mem::size_of::<f64>(),
-            Filter::Extended(_) => std::mem::size_of::<ExtendedFilter>() + p * std::mem::size_of::<f64>(),
+            Filter::Extended(_) => {
+                std::mem::size_of::<ExtendedFilter>() + (5 * size * size + 3 * size + p) * std::mem::size_of::<f64>()
+            }
         };
         let words = size * p + size * size + 3 * size + (NIS_WINDOW + 2) * p;
         filter + words * std::mem::size_of::<f64>() + p * std::mem::size_of::<usize>()
@@ -245,7 +247,7 @@ impl Estimator {
                 }
                 self.candidate[..n].copy_from_slice(&self.scratch[..n]);
             }
-            Filter::Extended(filter) => filter.predict(&mut self.candidate, u[0]),
+            Filter::Extended(filter) => filter.predict(&mut self.candidate, u),
         }
         self.nis_predictions += 1;
     }
@@ -283,10 +285,7 @@ impl Estimator {
     pub fn extended_covariance(&self) -> Option<DMatrix<f64>> {
         match &self.filter {
             Filter::Steady { .. } => None,
-            Filter::Extended(filter) => {
-                let P = filter.covariance();
-                Some(DMatrix::from_fn(NE, NE, |i, j| P[i][j]))
-            }
+            Filter::Extended(filter) => Some(filter.covariance()),
         }
     }
 

@@ -1,19 +1,22 @@
-//! Nonlinear MPC of the cart-pendulum on its own nonlinear equations (5)–(6): direct
-//! multiple shooting, solved by the real-time iteration (Diehl, Bock, Schlöder 2005).
+//! Nonlinear MPC on a plant's own nonlinear equations ẋ = f(x, u) (the built-in
+//! cart-pendulum's (5)–(6), or a model written as equations): direct multiple shooting,
+//! solved by the real-time iteration (Diehl, Bock, Schlöder 2005).
 //!
-//! At sample k, with s_0 the measured state and s_ref = [r, 0, 0, 0],
+//! At sample k, with s_0 the measured state and s_ref the target state (the cart's
+//! [r, 0, 0, 0]; a model's, the Measurement's reference),
 //!
 //! ```text
-//! minimise  Ts·Σ_{k<N} [(s_k − s_ref)ᵀQ(s_k − s_ref) + R·F_k²] + (s_N − s_ref)ᵀQ_N(s_N − s_ref)
-//!           + Σ_soft (ρ₁·ε + ρ₂·ε²)
-//! subject to s_{k+1} = φ(s_k, F_k) (the RK4 map, [`model`]), u_min ≤ F_k ≤ u_max (k < N),
+//! minimise  Ts·Σ_{k<N} [(s_k − s_ref)ᵀQ(s_k − s_ref) + (u_k − u_ref)ᵀR(u_k − u_ref) + (u_k − u_{k−1})ᵀR_Δ(u_k − u_{k−1})]
+//!           + (s_N − s_ref)ᵀQ_N(s_N − s_ref) + Σ_soft (ρ₁·ε + ρ₂·ε²)
+//! subject to s_{k+1} = φ(s_k, u_k) (the RK4 map, `rk4.rs`), u_min ≤ u_k ≤ u_max (k < N),
 //!           v_min − ε ≤ s_k[i] ≤ v_max + ε at the nodes k = 1 … N, ε ≥ 0
 //! ```
 //!
-//! over the nodes s_1 … s_N and the forces F_0 … F_{N−1}. θ enters unwrapped. Each SQP
-//! iteration linearises the dynamics at the current iterate, condenses the QP into the
-//! forces (`condensing.rs`) and solves it with the dual active-set method; the cost is
-//! quadratic, so the Gauss–Newton Hessian is its exact Hessian. The full step is taken.
+//! over the nodes s_1 … s_N and the inputs u_0 … u_{N−1} (u_{−1} the input applied last).
+//! Angles enter unwrapped. Each SQP iteration linearises the dynamics at the current
+//! iterate, condenses the QP into the inputs (`condensing.rs`) and solves it with the
+//! dual active-set method; the cost is quadratic, so the Gauss–Newton Hessian is its
+//! exact Hessian. The full step is taken.
 //!
 //! The real-time iteration splits each sample in two phases:
 //! - **preparation** ([`NonlinearController::prepare`]), after a Command has left: the
@@ -28,13 +31,15 @@
 //! [`NonlinearController::converge`] iterates the SQP to a KKT point instead, for the
 //! reference checks against an independent NLP solver.
 #![allow(non_snake_case)]
+// The loops run over the subscripts of the formulas.
+#![allow(clippy::needless_range_loop)]
 
 mod condensing;
-pub mod model;
 mod problem;
+mod rk4;
 
 use nalgebra::DMatrix;
-use zmpc_proto::{Command, SessionConfig, SessionInfo, SolveStatus};
+use zmpc_proto::{Command, Plant, SessionConfig, SessionInfo, SolveStatus};
 
 use crate::active_set::ActiveSet;
 use crate::analysis::Gains;
@@ -42,8 +47,8 @@ use crate::controller::{Controller, Reference, check_applied_input};
 use crate::dual::{DualQp, RefillScratch};
 use crate::error::{ConfigError, StepError};
 use condensing::Condensed;
-use model::{CartModel, Linearisation, NX};
-use problem::Problem;
+use problem::{Problem, Target};
+pub use rk4::Rk4Map;
 
 /// The largest condition number of the condensed Hessian at the upright without a
 /// warning: the defaults' is 5e12; beyond 1e13 the dual solver's multipliers keep
@@ -53,9 +58,21 @@ const MAX_CONDITION: f64 = 1e13;
 /// What a nonlinear controller holds besides its arrays: the config, the gain law.
 const NONLINEAR_OVERHEAD_BYTES: usize = 1024;
 
-/// The gains of Wang's unconstrained MPC on the upright linearisation of `config`'s
-/// plant at its period, with the paper's np, nc and rw, and its spectral radius.
-fn upright_gain_law(config: &SessionConfig) -> Result<(Gains, Option<f64>), ConfigError> {
+/// The gains of Wang's unconstrained MPC on the linearisation of `config`'s plant at its
+/// period, with the paper's np, nc and rw, and its spectral radius: the cart's upright
+/// (eq. 7), a model's `linearise_at`. A model without `linearise_at` has no gain law.
+fn linear_gain_law(config: &SessionConfig) -> Result<(Gains, Option<f64>), ConfigError> {
+    if let Plant::Model(plant) = &config.plant
+        && plant.linearise_at.is_none()
+    {
+        return Ok((
+            Gains {
+                ky: Vec::new(),
+                kmpc: Vec::new(),
+            },
+            None,
+        ));
+    }
     let linear = Controller::new(&SessionConfig {
         plant: config.plant.clone(),
         ts: config.ts,
@@ -68,13 +85,13 @@ fn upright_gain_law(config: &SessionConfig) -> Result<(Gains, Option<f64>), Conf
 /// The outcome of one [`NonlinearController::step`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct NonlinearStep<'a> {
-    /// The force F_0 to apply over the next period.
-    pub u: f64,
-    /// F_0 − u(k−1).
-    pub delta_u: f64,
-    /// The planned forces F_0 … F_{N−1}, on the hard bounds.
+    /// The inputs u_0 to apply over the next period (m).
+    pub u: &'a [f64],
+    /// u_0 − u(k−1) (m).
+    pub delta_u: &'a [f64],
+    /// The planned inputs u_0 … u_{N−1} (by node, the inputs inner), on the hard bounds.
     pub u_plan: &'a [f64],
-    /// The cost J at the new iterate (the nodes and forces after the step).
+    /// The cost J at the new iterate (the nodes and inputs after the step).
     pub cost: f64,
     /// How the last QP solve ended.
     pub status: SolveStatus,
@@ -89,11 +106,11 @@ pub struct NonlinearStep<'a> {
     /// With soft bounds: the largest slack.
     pub slack: Option<f64>,
     /// The stationarity residual of the last SQP iteration: the largest entry of the
-    /// Lagrangian's gradient in the nodes s_1 … s_N and the forces at the linearisation
+    /// Lagrangian's gradient in the nodes s_1 … s_N and the inputs at the linearisation
     /// point with the QP's multipliers, which the QP's own stationarity makes
-    /// −∇²J·Δw: max(‖2·W_k·Δs_k‖∞, ‖2·Ts·R·ΔF_k‖∞) (0 at a KKT point).
+    /// −∇²J·Δw: max(‖2·W_k·Δs_k‖∞, ‖(∇²J_U·ΔU)_k‖∞) (0 at a KKT point).
     pub kkt: f64,
-    /// The largest shooting gap ‖φ(s_k, F_k) − s_{k+1}‖∞ of the linearisation point.
+    /// The largest shooting gap ‖φ(s_k, u_k) − s_{k+1}‖∞ of the linearisation point.
     pub gap: f64,
 }
 
@@ -102,8 +119,8 @@ impl NonlinearStep<'_> {
     pub fn command(&self, seq: u64, solve_ns: u64) -> Command {
         Command {
             seq,
-            u: vec![self.u],
-            du: vec![self.delta_u],
+            u: self.u.to_vec(),
+            du: self.delta_u.to_vec(),
             u_plan: self.u_plan.to_vec(),
             cost: self.cost,
             status: self.status,
@@ -119,22 +136,89 @@ impl NonlinearStep<'_> {
     }
 }
 
+/// φ, A and B at every node of the iterate, and the gaps c_k = φ(s_k, u_k) − s_{k+1}.
+#[derive(Debug, Clone)]
+pub(super) struct Linearisations {
+    n: usize,
+    m: usize,
+    /// N blocks of n, n × n (row-major), n × m (row-major) and n.
+    next: Vec<f64>,
+    A: Vec<f64>,
+    B: Vec<f64>,
+    gaps: Vec<f64>,
+}
+
+impl Linearisations {
+    fn new(horizon: usize, n: usize, m: usize) -> Self {
+        Self {
+            n,
+            m,
+            next: vec![0.0; horizon * n],
+            A: vec![0.0; horizon * n * n],
+            B: vec![0.0; horizon * n * m],
+            gaps: vec![0.0; horizon * n],
+        }
+    }
+
+    /// A_k, row-major.
+    pub(super) fn A(&self, k: usize) -> &[f64] {
+        let size = self.n * self.n;
+        &self.A[k * size..(k + 1) * size]
+    }
+
+    /// B_k, row-major.
+    pub(super) fn B(&self, k: usize) -> &[f64] {
+        let size = self.n * self.m;
+        &self.B[k * size..(k + 1) * size]
+    }
+
+    /// c_k.
+    pub(super) fn gap(&self, k: usize) -> &[f64] {
+        &self.gaps[k * self.n..(k + 1) * self.n]
+    }
+
+    /// Linearises `map` at node k of the iterate (`states`, `inputs`).
+    fn linearise(&mut self, map: &mut Rk4Map, k: usize, states: &[f64], inputs: &[f64]) {
+        let (n, m) = (self.n, self.m);
+        let next = &mut self.next[k * n..(k + 1) * n];
+        map.linearise(
+            &states[k * n..(k + 1) * n],
+            &inputs[k * m..(k + 1) * m],
+            next,
+            &mut self.A[k * n * n..(k + 1) * n * n],
+            &mut self.B[k * n * m..(k + 1) * n * m],
+        );
+        for ((gap, next), state) in self.gaps[k * n..(k + 1) * n]
+            .iter_mut()
+            .zip(&*next)
+            .zip(&states[(k + 1) * n..(k + 2) * n])
+        {
+            *gap = next - state;
+        }
+    }
+}
+
 /// Buffers of the feedback phase.
 #[derive(Debug, Clone)]
 struct Workspace {
     g: Vec<f64>,
     b: Vec<f64>,
-    /// The QP's solution: ΔF, then the slacks.
+    /// The QP's solution: ΔU, then the slacks.
     z: Vec<f64>,
-    /// The forces on the hard bounds.
+    /// The inputs on the hard bounds.
     u_plan: Vec<f64>,
+    /// Δs_0 and the propagated Δs_k (n each), and u_0 − u(k−1) (m).
+    initial_gap: Vec<f64>,
+    delta: Vec<f64>,
+    delta_next: Vec<f64>,
+    delta_u: Vec<f64>,
 }
 
 /// Where the iterate stands in the real-time iteration.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Phase {
     /// No solution yet (after creation or a reset): the next Measurement sets every
-    /// node to it, with zero forces.
+    /// node to it, with the inputs at u_ref.
     Empty,
     /// The iterate, once shifted by `shift_due` samples, belongs to the coming sample;
     /// it is not linearised.
@@ -143,18 +227,17 @@ enum Phase {
     Prepared,
 }
 
-/// A nonlinear MPC controller of the cart-pendulum.
+/// A nonlinear MPC controller.
 #[derive(Debug, Clone)]
 pub struct NonlinearController {
     config: SessionConfig,
     problem: Problem,
-    model: CartModel,
-    /// The iterate: nodes s_0 … s_N and forces F_0 … F_{N−1}.
-    states: Vec<[f64; NX]>,
-    forces: Vec<f64>,
-    /// φ, A and B at every node of the iterate, and the gaps c_k.
-    linear: Vec<Linearisation>,
-    gaps: Vec<[f64; NX]>,
+    model: Rk4Map,
+    /// The iterate: nodes s_0 … s_N (N + 1 blocks of n) and inputs u_0 … u_{N−1}
+    /// (N blocks of m).
+    states: Vec<f64>,
+    inputs: Vec<f64>,
+    linear: Linearisations,
     condensed: Condensed,
     qp: ActiveSet,
     scratch: RefillScratch,
@@ -163,9 +246,9 @@ pub struct NonlinearController {
     /// Samples the iterate lags the coming one by: 1 after a step, more after a gap.
     shift_due: usize,
     /// u(k−1).
-    previous_u: [f64; 1],
+    previous_u: Vec<f64>,
     /// The gain law reported in SessionInfo and its closed loop's spectral radius.
-    upright: (Gains, Option<f64>),
+    gain_law: (Gains, Option<f64>),
     /// Warnings found at construction.
     warnings: Vec<String>,
 }
@@ -180,7 +263,7 @@ impl NonlinearController {
             ));
         };
         let (problem, model) = Problem::new(config, nonlinear)?;
-        let N = problem.horizon;
+        let (N, n, m) = (problem.horizon, problem.n, problem.m);
         let (unknowns, rows) = (problem.unknowns(), problem.rows());
         let condensed = Condensed::new(&problem);
         // The QP's buffers, over a placeholder E until the first preparation.
@@ -188,18 +271,12 @@ impl NonlinearController {
             .map_err(|error| ConfigError::field("constraints", error.to_string()))?;
         let scratch = dual.refill_scratch();
         let qp = ActiveSet::from_dual(dual, problem.max_qp_iterations);
-        let linear = Linearisation {
-            next: [0.0; NX],
-            A: [[0.0; NX]; NX],
-            B: [0.0; NX],
-        };
         let mut controller = Self {
             config: config.clone(),
             model,
-            states: vec![[0.0; NX]; N + 1],
-            forces: vec![0.0; N],
-            linear: vec![linear; N],
-            gaps: vec![[0.0; NX]; N],
+            states: vec![0.0; (N + 1) * n],
+            inputs: vec![0.0; N * m],
+            linear: Linearisations::new(N, n, m),
             condensed,
             qp,
             scratch,
@@ -207,32 +284,38 @@ impl NonlinearController {
                 g: vec![0.0; unknowns],
                 b: vec![0.0; rows],
                 z: vec![0.0; unknowns],
-                u_plan: vec![0.0; N],
+                u_plan: vec![0.0; N * m],
+                initial_gap: vec![0.0; n],
+                delta: vec![0.0; n],
+                delta_next: vec![0.0; n],
+                delta_u: vec![0.0; m],
             },
             phase: Phase::Empty,
             shift_due: 0,
-            previous_u: [0.0],
-            upright: upright_gain_law(config)?,
+            previous_u: vec![0.0; m],
+            gain_law: linear_gain_law(config)?,
             warnings: Vec::new(),
             problem,
         };
-        controller.warn_of_conditioning();
+        if controller.problem.target == Target::Position {
+            controller.warn_of_conditioning();
+        }
         Ok(controller)
     }
 
-    /// Warns when the condensed QP at the upright equilibrium is conditioned worse than
-    /// [`MAX_CONDITION`]: every linearisation near the upright then loses most of its
-    /// digits in the dual solver, and steps may be refused.
+    /// Warns when the cart's condensed QP at the upright equilibrium is conditioned worse
+    /// than [`MAX_CONDITION`]: every linearisation near the upright then loses most of
+    /// its digits in the dual solver, and steps may be refused.
     fn warn_of_conditioning(&mut self) {
-        self.states.fill([0.0; NX]);
-        self.forces.fill(0.0);
+        self.states.fill(0.0);
+        self.inputs.fill(0.0);
         self.phase = Phase::Unprepared;
         self.linearise_and_condense();
-        let N = self.problem.horizon;
+        let count = self.problem.inputs();
         let eigenvalues = self
             .condensed
             .E
-            .view((0, 0), (N, N))
+            .view((0, 0), (count, count))
             .into_owned()
             .symmetric_eigenvalues();
         let (smallest, largest) = (eigenvalues.min(), eigenvalues.max());
@@ -242,6 +325,7 @@ impl NonlinearController {
             f64::INFINITY
         };
         if condition > MAX_CONDITION {
+            let N = self.problem.horizon;
             self.warnings.push(format!(
                 "the condensed QP at the upright has condition number {condition:.1e} (above {MAX_CONDITION:.0e}): over a horizon of {N} samples the unstable upright amplifies the early forces so much that steps lose precision and may be refused; shorten the horizon or raise nonlinear.weights.input"
             ));
@@ -250,7 +334,7 @@ impl NonlinearController {
     }
 
     /// The preparation phase for the next sample: the last solution shifted by one
-    /// sample (F_{N−1} kept, s_N = φ(s_N, F_{N−1})), linearised and condensed. A host
+    /// sample (u_{N−1} kept, s_N = φ(s_N, u_{N−1})), linearised and condensed. A host
     /// calls it after a Command has left; [`NonlinearController::step`] runs it itself
     /// when it has not run. Before the first Measurement there is nothing to prepare.
     pub fn prepare(&mut self) {
@@ -277,11 +361,13 @@ impl NonlinearController {
     }
 
     fn shift(&mut self, samples: usize) {
-        let N = self.problem.horizon;
+        let (N, n, m) = (self.problem.horizon, self.problem.n, self.problem.m);
         for _ in 0..samples.min(N) {
-            self.states.copy_within(1.., 0);
-            self.forces.copy_within(1.., 0);
-            self.states[N] = self.model.next(&self.states[N - 1], self.forces[N - 1]);
+            self.states.copy_within(n.., 0);
+            self.inputs.copy_within(m.., 0);
+            let (before, last) = self.states.split_at_mut(N * n);
+            self.model
+                .next(&before[(N - 1) * n..], &self.inputs[(N - 1) * m..], last);
         }
         self.phase = Phase::Unprepared;
     }
@@ -290,15 +376,13 @@ impl NonlinearController {
     /// 1e300) leaves the QP unprepared.
     fn linearise_and_condense(&mut self) {
         for k in 0..self.problem.horizon {
-            let linear = self.model.linearise(&self.states[k], self.forces[k]);
-            self.gaps[k] = std::array::from_fn(|i| linear.next[i] - self.states[k + 1][i]);
-            self.linear[k] = linear;
+            self.linear.linearise(&mut self.model, k, &self.states, &self.inputs);
         }
         self.condensed
-            .prepare(&self.problem, &self.states, &self.forces, &self.linear, &self.gaps);
+            .prepare(&self.problem, &self.states, &self.inputs, &self.linear);
         // E is positive definite by construction (R > 0, ρ₂ > 0) when it is finite, but
         // condensing through the unstable upright conditions it badly (κ ≈ 5e12 at the
-        // defaults); where rounding makes it indefinite, its diagonal is raised by
+        // cart's defaults); where rounding makes it indefinite, its diagonal is raised by
         // 1e-12, then 1e-10 … of its largest entry until it factorises.
         if !self.condensed.E.iter().all(|value| value.is_finite()) {
             return;
@@ -308,7 +392,7 @@ impl NonlinearController {
         for regularisation in [0.0, 1e-12, 1e-10, 1e-8, 1e-6] {
             if regularisation > 0.0 {
                 let raise = regularisation * largest;
-                for k in 0..self.problem.horizon {
+                for k in 0..self.problem.inputs() {
                     self.condensed.E[(k, k)] += raise;
                 }
             }
@@ -324,10 +408,11 @@ impl NonlinearController {
     }
 
     /// One sample of the real-time iteration for the measured `state` and the
-    /// `reference` (a set point on x, or a preview of x at the nodes 1 … N): the
-    /// feedback phase, then any further SQP iterations the config asks for. An invalid
-    /// input is refused and leaves the controller untouched; a non-finite result is
-    /// refused, the solution kept for the next sample while it is finite.
+    /// `reference` (the cart's: a set point on x, or a preview of x at the nodes 1 … N;
+    /// a model's: the target state, or a preview of it), the feedback phase, then any
+    /// further SQP iterations the config asks for. An invalid input is refused and
+    /// leaves the controller untouched; a non-finite result is refused, the solution kept
+    /// for the next sample while it is finite.
     pub fn step(
         &mut self,
         state: &[f64],
@@ -337,7 +422,7 @@ impl NonlinearController {
         self.iterate(state, reference, u_applied, self.problem.iterations, 0.0)
     }
 
-    /// Iterates the SQP from the current iterate for `state` until the force step and
+    /// Iterates the SQP from the current iterate for `state` until the input step and
     /// the shooting gaps are at most `tolerance` (∞-norms) or `max_iterations` have run:
     /// a KKT point of the nonlinear program, for reference checks.
     pub fn converge(
@@ -350,29 +435,31 @@ impl NonlinearController {
         self.iterate(state, reference, None, max_iterations, tolerance)
     }
 
-    /// Replaces the iterate for the coming sample (N + 1 nodes, N forces), e.g. with an
-    /// initial guess for [`NonlinearController::converge`]. Returns false, changing
-    /// nothing, on other lengths.
-    pub fn set_iterate(&mut self, states: &[[f64; NX]], forces: &[f64]) -> bool {
-        if states.len() != self.states.len() || forces.len() != self.forces.len() {
+    /// Replaces the iterate for the coming sample (N + 1 nodes of n states and N nodes
+    /// of m inputs, each flat by node), e.g. with an initial guess for
+    /// [`NonlinearController::converge`]. Returns false, changing nothing, on other
+    /// lengths.
+    pub fn set_iterate(&mut self, states: &[f64], inputs: &[f64]) -> bool {
+        if states.len() != self.states.len() || inputs.len() != self.inputs.len() {
             return false;
         }
         self.states.copy_from_slice(states);
-        self.forces.copy_from_slice(forces);
+        self.inputs.copy_from_slice(inputs);
         self.phase = Phase::Unprepared;
         self.shift_due = 0;
         true
     }
 
     /// The last QP solved, (E, M, g, b) of ½·zᵀ·E·z + gᵀ·z subject to M·z ≤ b
-    /// (the rows of `problem.rs`), until the next preparation: e.g. to solve it elsewhere.
+    /// (the rows of `problem.rs`, in the units of `nonlinear.scaling`), until the next
+    /// preparation: e.g. to solve it elsewhere.
     pub fn last_qp(&self) -> (&DMatrix<f64>, &DMatrix<f64>, &[f64], &[f64]) {
         (&self.condensed.E, &self.condensed.M, &self.work.g, &self.work.b)
     }
 
-    /// The iterate: the nodes s_0 … s_N and the forces F_0 … F_{N−1}.
-    pub fn iterate_nodes(&self) -> (&[[f64; NX]], &[f64]) {
-        (&self.states, &self.forces)
+    /// The iterate: the nodes s_0 … s_N and the inputs u_0 … u_{N−1}, each flat by node.
+    pub fn iterate_nodes(&self) -> (&[f64], &[f64]) {
+        (&self.states, &self.inputs)
     }
 
     fn iterate(
@@ -383,19 +470,22 @@ impl NonlinearController {
         max_iterations: usize,
         tolerance: f64,
     ) -> Result<NonlinearStep<'_>, StepError> {
-        let measured = self.check_inputs(state, reference, u_applied)?;
-        let N = self.problem.horizon;
-        let reference_at = |k: usize| match reference {
-            Reference::SetPoint(r) => r,
-            Reference::Preview(values) => values[k.max(1) - 1],
-            Reference::SetPoints(_) | Reference::PreviewRows(_) => unreachable!("refused by check_inputs"),
-        };
+        self.check_inputs(state, reference, u_applied)?;
+        let (N, n, m) = (self.problem.horizon, self.problem.n, self.problem.m);
+        let target = self.problem.target;
+        let target_at = |k: usize, i: usize| target_state(target, reference, k, i);
         if self.phase == Phase::Empty {
-            self.states.fill(measured);
-            self.forces.fill(0.0);
+            for node in self.states.chunks_exact_mut(n) {
+                node.copy_from_slice(state);
+            }
+            for node in self.inputs.chunks_exact_mut(m) {
+                node.copy_from_slice(&self.problem.u_ref);
+            }
             self.phase = Phase::Unprepared;
             self.shift_due = 0;
         }
+        let previous_input = u_applied.unwrap_or(&self.previous_u);
+        self.work.delta_u.copy_from_slice(previous_input);
         let (mut qp_iterations, mut sqp_iterations) = (0, 0);
         let (mut status, mut violation, mut kkt, mut gap);
         loop {
@@ -404,40 +494,56 @@ impl NonlinearController {
                 self.refused();
                 return Err(StepError::NonFiniteResult);
             }
-            let initial_gap: [f64; NX] = std::array::from_fn(|i| measured[i] - self.states[0][i]);
             let work = &mut self.work;
-            self.condensed
-                .feedback_terms(&self.problem, &initial_gap, reference_at, &mut work.g, &mut work.b);
+            for ((gap, measured), node) in work.initial_gap.iter_mut().zip(state).zip(&self.states[..n]) {
+                *gap = measured - node;
+            }
+            self.condensed.feedback_terms(
+                &self.problem,
+                &work.initial_gap,
+                &work.delta_u,
+                target_at,
+                &mut work.g,
+                &mut work.b,
+            );
             let solution = self.qp.solve(&work.g, &work.b, &mut work.z);
             if !(solution.violation.is_finite() && work.z.iter().all(|value| value.is_finite())) {
                 self.qp.discard_last_solve();
                 self.refused();
                 return Err(StepError::NonFiniteResult);
             }
+            self.condensed.unscale(&mut work.z);
             qp_iterations += solution.iterations;
             sqp_iterations += 1;
             (status, violation) = (solution.status, solution.violation);
-            gap = largest_magnitude(self.gaps.as_flattened());
-            let step = largest_magnitude(&work.z[..N]);
+            gap = largest_magnitude(&self.linear.gaps);
+            let step = largest_magnitude(&work.z[..N * m]);
             // The full step along the linearised dynamics, and the stationarity residual
-            // ∇²J·Δw in the full space of nodes and forces.
-            let mut delta = initial_gap;
-            self.states[0] = measured;
-            let input_curvature = 2.0 * self.problem.ts * self.problem.r;
-            kkt = 0.0_f64;
+            // ∇²J·Δw in the full space of nodes and inputs.
+            work.delta.copy_from_slice(&work.initial_gap);
+            self.states[..n].copy_from_slice(state);
+            kkt = self.input_curvature_residual(&self.work.z[..N * m]);
+            let work = &mut self.work;
             for k in 0..N {
-                let Linearisation { A, B, .. } = &self.linear[k];
-                let force_step = work.z[k];
-                delta = std::array::from_fn(|i| {
-                    (0..NX).map(|l| A[i][l] * delta[l]).sum::<f64>() + B[i] * force_step + self.gaps[k][i]
-                });
-                self.forces[k] += force_step;
-                for (value, change) in self.states[k + 1].iter_mut().zip(&delta) {
+                let (A, B, c) = (self.linear.A(k), self.linear.B(k), self.linear.gap(k));
+                let input_step = &work.z[k * m..(k + 1) * m];
+                for i in 0..n {
+                    work.delta_next[i] = (0..n).map(|l| A[i * n + l] * work.delta[l]).sum::<f64>()
+                        + (0..m).map(|j| B[i * m + j] * input_step[j]).sum::<f64>()
+                        + c[i];
+                }
+                std::mem::swap(&mut work.delta, &mut work.delta_next);
+                for (value, change) in self.inputs[k * m..(k + 1) * m].iter_mut().zip(input_step) {
+                    *value += change;
+                }
+                for (value, change) in self.states[(k + 1) * n..(k + 2) * n].iter_mut().zip(&work.delta) {
                     *value += change;
                 }
                 let weights = self.problem.node_weights(k + 1);
-                let node = (0..NX).fold(0.0_f64, |largest, i| largest.max((2.0 * weights[i] * delta[i]).abs()));
-                kkt = kkt.max(node).max((input_curvature * force_step).abs());
+                let node = (0..n).fold(0.0_f64, |largest, i| {
+                    largest.max((2.0 * weights[i] * work.delta[i]).abs())
+                });
+                kkt = kkt.max(node);
             }
             self.phase = Phase::Unprepared;
             if sqp_iterations >= max_iterations || (step <= tolerance && gap <= tolerance) {
@@ -447,26 +553,30 @@ impl NonlinearController {
         self.shift_due = 1;
         // The plan on the hard bounds: what the QP returned, to its tolerance.
         let work = &mut self.work;
-        work.u_plan.copy_from_slice(&self.forces);
-        if let Some(bounds) = self.problem.u_bounds {
-            for force in &mut work.u_plan {
-                *force = force.clamp(bounds.min, bounds.max);
+        work.u_plan.copy_from_slice(&self.inputs);
+        if let Some(bounds) = &self.problem.u_bounds {
+            for (index, u) in work.u_plan.iter_mut().enumerate() {
+                let bound = bounds[index % m];
+                *u = u.clamp(bound.min, bound.max);
             }
         }
-        let cost = self.cost(&reference_at) + self.soft_price(&self.work.z[N..]);
+        let cost = self.cost(&target_at) + self.soft_price(&self.work.z[N * m..]);
         if !(cost.is_finite() && self.work.u_plan.iter().all(|value| value.is_finite())) {
             // The step itself overflowed (a state of 1e300): the iterate it left is no
             // guess for anything.
             self.reset();
             return Err(StepError::NonFiniteResult);
         }
-        let u = self.work.u_plan[0];
-        let delta_u = u - u_applied.map_or(self.previous_u[0], |applied| applied[0]);
-        self.previous_u = [u];
-        let slacks = &self.work.z[N..];
+        let work = &mut self.work;
+        for ((delta, u), previous) in work.delta_u.iter_mut().zip(&work.u_plan[..m]).zip(&mut self.previous_u) {
+            // delta holds u(k−1) here.
+            *delta = u - *delta;
+            *previous = *u;
+        }
+        let slacks = &self.work.z[N * m..];
         Ok(NonlinearStep {
-            u,
-            delta_u,
+            u: &self.work.u_plan[..m],
+            delta_u: &self.work.delta_u,
             u_plan: &self.work.u_plan,
             cost,
             status,
@@ -480,17 +590,36 @@ impl NonlinearController {
         })
     }
 
+    /// ‖∇²J_U·ΔU‖∞ of the input terms alone: 2·Ts·(R·Δu_k + R_Δ·(the change's
+    /// differences)).
+    fn input_curvature_residual(&self, steps: &[f64]) -> f64 {
+        let problem = &self.problem;
+        let (N, m, ts) = (problem.horizon, problem.m, problem.ts);
+        let mut largest = 0.0_f64;
+        for k in 0..N {
+            for c in 0..m {
+                let index = k * m + c;
+                let mut value = 2.0 * ts * problem.r[c] * steps[index];
+                let rate = 2.0 * ts * problem.r_rate[c];
+                if rate != 0.0 {
+                    let before = if k > 0 { steps[index - m] } else { 0.0 };
+                    value += rate * (steps[index] - before);
+                    if k + 1 < N {
+                        value -= rate * (steps[index + m] - steps[index]);
+                    }
+                }
+                largest = largest.max(value.abs());
+            }
+        }
+        largest
+    }
+
     /// After a step refused before it changed the iterate (a QP that could not be set
     /// up or solved finitely): the solution is kept while it is finite, to be shifted to
     /// the next sample as the edge runs on its plan, since a cold start in mid-swing is
     /// the worse guess; otherwise it is forgotten.
     fn refused(&mut self) {
-        let finite = self
-            .states
-            .as_flattened()
-            .iter()
-            .chain(&self.forces)
-            .all(|value| value.is_finite());
+        let finite = self.states.iter().chain(&self.inputs).all(|value| value.is_finite());
         if finite {
             self.phase = Phase::Unprepared;
             self.shift_due = 1;
@@ -499,23 +628,32 @@ impl NonlinearController {
         }
     }
 
-    /// J at the iterate's nodes and forces, without the soft bounds' price.
-    fn cost(&self, reference_at: &impl Fn(usize) -> f64) -> f64 {
+    /// J at the iterate's nodes and inputs (u_{−1} = `work.delta_u`), without the soft
+    /// bounds' price.
+    fn cost(&self, target_at: &impl Fn(usize, usize) -> f64) -> f64 {
         let problem = &self.problem;
+        let (n, m) = (problem.n, problem.m);
         let mut cost = 0.0;
-        for (k, node) in self.states.iter().enumerate() {
+        for (k, node) in self.states.chunks_exact(n).enumerate() {
             let weights = problem.node_weights(k);
-            for i in 0..NX {
-                let target = if i == 0 { reference_at(k) } else { 0.0 };
-                cost += weights[i] * (node[i] - target) * (node[i] - target);
+            for i in 0..n {
+                let error = node[i] - target_at(k.max(1), i);
+                cost += weights[i] * error * error;
             }
         }
-        let input_weight = problem.ts * problem.r;
-        cost + self
-            .forces
-            .iter()
-            .map(|force| input_weight * force * force)
-            .sum::<f64>()
+        for (k, node) in self.inputs.chunks_exact(m).enumerate() {
+            for c in 0..m {
+                let error = node[c] - problem.u_ref[c];
+                let before = if k > 0 {
+                    self.inputs[(k - 1) * m + c]
+                } else {
+                    self.work.delta_u[c]
+                };
+                let change = node[c] - before;
+                cost += problem.ts * (problem.r[c] * error * error + problem.r_rate[c] * change * change);
+            }
+        }
+        cost
     }
 
     fn soft_price(&self, slacks: &[f64]) -> f64 {
@@ -527,53 +665,74 @@ impl NonlinearController {
             .sum()
     }
 
-    /// Checks a step's inputs: 4 finite states, a finite set point or a preview of N
-    /// finite values, and one finite `u_applied`.
+    /// Checks a step's inputs: n finite states, a reference of the target's shape
+    /// (finite), and m finite `u_applied`.
     fn check_inputs(
         &self,
         state: &[f64],
         reference: Reference<'_>,
         u_applied: Option<&[f64]>,
-    ) -> Result<[f64; NX], StepError> {
-        let measured = <[f64; NX]>::try_from(state).map_err(|_| StepError::BadState {
-            expected: NX,
-            got: state.len().to_string(),
-        })?;
-        if let Some(index) = measured.iter().position(|value| !value.is_finite()) {
+    ) -> Result<(), StepError> {
+        let (N, n, m) = (self.problem.horizon, self.problem.n, self.problem.m);
+        if state.len() != n {
             return Err(StepError::BadState {
-                expected: NX,
+                expected: n,
+                got: state.len().to_string(),
+            });
+        }
+        if let Some(index) = state.iter().position(|value| !value.is_finite()) {
+            return Err(StepError::BadState {
+                expected: n,
                 got: format!("a non-finite value at index {index}"),
             });
         }
-        let N = self.problem.horizon;
-        let bad_reference = |got: String| StepError::BadReference {
-            expected: format!("one finite number (x's set point) or {N} finite numbers (x at the nodes 1 … {N})"),
-            got,
-        };
-        match reference {
-            Reference::SetPoint(value) if value.is_finite() => {}
-            Reference::Preview(values) if values.len() == N && values.iter().all(|value| value.is_finite()) => {}
-            Reference::SetPoint(_) | Reference::Preview(_) => {
-                return Err(bad_reference("a non-finite value or another length".to_string()));
+        let finite = |values: &[f64]| values.iter().all(|value| value.is_finite());
+        let valid = match (self.problem.target, reference) {
+            (Target::Position, Reference::SetPoint(value)) => value.is_finite(),
+            (Target::Position, Reference::Preview(values)) => values.len() == N && finite(values),
+            (Target::Position, Reference::SetPoints(_) | Reference::PreviewRows(_)) => false,
+            (Target::State, Reference::SetPoint(value)) => n == 1 && value.is_finite(),
+            (Target::State, Reference::Preview(values)) => n == 1 && values.len() == N && finite(values),
+            (Target::State, Reference::SetPoints(values)) => values.len() == n && finite(values),
+            (Target::State, Reference::PreviewRows(rows)) => {
+                rows.len() == N && rows.iter().all(|row| row.len() == n && finite(row))
             }
-            Reference::SetPoints(values) => return Err(bad_reference(format!("{} values", values.len()))),
-            Reference::PreviewRows(rows) => return Err(bad_reference(format!("{} rows", rows.len()))),
+        };
+        if !valid {
+            let expected = match self.problem.target {
+                Target::Position => {
+                    format!("one finite number (x's set point) or {N} finite numbers (x at the nodes 1 … {N})")
+                }
+                Target::State => format!(
+                    "the target state ({n} finite numbers) or {N} rows of {n} (the targets at the nodes 1 … {N})"
+                ),
+            };
+            let got = match reference {
+                Reference::SetPoint(_) => "a non-finite number or a number for several states".to_string(),
+                Reference::Preview(values) | Reference::SetPoints(values) => {
+                    format!("{} values, or a non-finite one", values.len())
+                }
+                Reference::PreviewRows(rows) => {
+                    format!("{} rows, or a non-finite value or a row of another length", rows.len())
+                }
+            };
+            return Err(StepError::BadReference { expected, got });
         }
         if let Some(values) = u_applied {
-            check_applied_input(values, 1)?;
+            check_applied_input(values, m)?;
         }
-        Ok(measured)
+        Ok(())
     }
 
     /// Forgets the solution: the next step starts from every node at its measured
-    /// state and zero forces.
+    /// state and the inputs at u_ref.
     pub fn reset(&mut self) {
         self.phase = Phase::Empty;
         self.shift_due = 0;
-        self.previous_u = [0.0];
+        self.previous_u.fill(0.0);
     }
 
-    /// u(k−1), the last force computed.
+    /// u(k−1), the last input computed.
     pub fn previous_u(&self) -> &[f64] {
         &self.previous_u
     }
@@ -581,23 +740,24 @@ impl NonlinearController {
     /// Takes over another nonlinear controller's solution, u(k−1) and warm start for a
     /// retune between two steps: its next step iterates from the same trajectory with
     /// the new weights and bounds. Returns false, changing nothing, unless both have
-    /// the same period, horizon and substeps.
+    /// the same plant dimensions, period, horizon and substeps.
     pub fn carry_over(&mut self, from: &NonlinearController) -> bool {
         let (ours, theirs) = (self.config.nonlinear.as_ref(), from.config.nonlinear.as_ref());
         let same_model = self.config.ts == from.config.ts
+            && (self.problem.n, self.problem.m) == (from.problem.n, from.problem.m)
             && ours.map(|c| (c.horizon, c.substeps)) == theirs.map(|c| (c.horizon, c.substeps));
         if !same_model {
             return false;
         }
         self.states.copy_from_slice(&from.states);
-        self.forces.copy_from_slice(&from.forces);
+        self.inputs.copy_from_slice(&from.inputs);
         self.phase = if from.phase == Phase::Empty {
             Phase::Empty
         } else {
             Phase::Unprepared
         };
         self.shift_due = from.shift_due;
-        self.previous_u = from.previous_u;
+        self.previous_u.copy_from_slice(&from.previous_u);
         if self.problem.rows() == from.problem.rows() {
             self.qp.warm_start_from(&from.qp);
         }
@@ -605,15 +765,16 @@ impl NonlinearController {
     }
 
     /// What a session with this controller reports: its config and, as the gain law an
-    /// edge falls back on near the upright, the unconstrained gains of Wang's MPC on the
-    /// upright linearisation (eq. 7) at the session's period with the paper's horizons
-    /// and weight (np 20, nc 3, rw 0.001), with that loop's spectral radius.
+    /// edge falls back on, the unconstrained gains of Wang's MPC on the linearisation of
+    /// the plant (the cart's upright, eq. 7; a model's `linearise_at`, none without it)
+    /// at the session's period with the paper's horizons and weight (np 20, nc 3,
+    /// rw 0.001), with that loop's spectral radius.
     pub fn info(&self, id: &str) -> SessionInfo {
         SessionInfo {
             id: id.to_string(),
             config: self.config.clone(),
-            gains: self.upright.0.clone(),
-            spectral_radius: self.upright.1,
+            gains: self.gain_law.0.clone(),
+            spectral_radius: self.gain_law.1,
             warnings: self.warnings.clone(),
         }
     }
@@ -623,10 +784,12 @@ impl NonlinearController {
     /// iterations, times the SQP iterations.
     pub fn worst_case_work(&self) -> usize {
         let problem = &self.problem;
-        let (N, unknowns, rows) = (problem.horizon, problem.unknowns(), problem.rows());
+        let (N, n, m) = (problem.horizon, problem.n, problem.m);
+        let (unknowns, rows) = (problem.unknowns(), problem.rows());
         let substeps = self.config.nonlinear.as_ref().map_or(1, |c| c.substeps);
-        let sensitivities = N * substeps * 4 * (NX * (NX + 1) * NX + 100);
-        let condensing = 4 * N * N * N / 3 + NX * NX * N * N;
+        let sensitivities = N * substeps * 4 * (n * (n + m) * n + 100);
+        let inputs = N * m;
+        let condensing = 4 * inputs * inputs * N / 3 + n * n * N * inputs;
         let dual = unknowns * unknowns * unknowns + 2 * rows * unknowns * rows;
         let qp = problem.max_qp_iterations * (rows * unknowns + unknowns * unknowns);
         problem.iterations * (sensitivities + condensing + dual + qp)
@@ -637,23 +800,27 @@ impl NonlinearController {
     /// dominates) and the solver's buffers.
     pub fn footprint_bytes(&self) -> usize {
         let problem = &self.problem;
-        let (N, u, rows) = (problem.horizon, problem.unknowns(), problem.rows());
+        let (N, n, m) = (problem.horizon, problem.n, problem.m);
+        let (u, rows) = (problem.unknowns(), problem.rows());
         let nodes = N + 1;
-        let iterate = NX * nodes + N + (NX * NX + 2 * NX) * N + NX * N;
-        let condensed = N * NX * nodes
-            + (NX * NX + 2 * NX) * nodes
-            + NX * NX * nodes
+        let iterate = n * nodes + N * m + (n * n + n * m + 2 * n) * N;
+        let map = 6 * n * (n + m) + 8 * n;
+        let condensed = N * m * n * nodes
+            + n * n * nodes
+            + 3 * n * nodes
+            + n * n * nodes
             + u * u
             + rows * u
             + u
-            + NX * N
+            + N * m * n
             + rows
-            + NX * rows;
+            + n * rows
+            + 2 * n * n;
         let dual = u * u + rows * u + rows * rows + u * rows;
         let solver = 3 * rows + rows.div_ceil(8) + (u + 1) * (u + 1) + 5 * (u + 1) + u;
         let scratch = u * u + 3 * rows + 4 * rows * u + rows * rows;
-        let workspace = 3 * u + rows + N + u;
-        let words = iterate + condensed + dual + solver + scratch + workspace;
+        let workspace = 3 * u + rows + N * m + 4 * n + m;
+        let words = iterate + map + condensed + dual + solver + scratch + workspace;
         words * std::mem::size_of::<f64>() + NONLINEAR_OVERHEAD_BYTES
     }
 
@@ -667,9 +834,46 @@ impl NonlinearController {
         self.problem.horizon
     }
 
+    /// The numbers of states n and inputs m of the plant.
+    pub fn dimensions(&self) -> (usize, usize) {
+        (self.problem.n, self.problem.m)
+    }
+
+    /// The width of a Measurement's reference: 1 for the cart (x), n for a model.
+    pub fn reference_width(&self) -> usize {
+        match self.problem.target {
+            Target::Position => 1,
+            Target::State => self.problem.n,
+        }
+    }
+
+    /// The point an estimator is designed at: the cart's upright at rest with no force,
+    /// a model's `linearise_at`, or without it the origin with the inputs at u_ref.
+    pub fn reference_point(&self) -> (Vec<f64>, Vec<f64>) {
+        match &self.config.plant {
+            Plant::Model(plant) => match &plant.linearise_at {
+                Some(point) => (point.states.clone(), point.inputs.clone()),
+                None => (vec![0.0; self.problem.n], self.problem.u_ref.clone()),
+            },
+            _ => (vec![0.0; self.problem.n], vec![0.0; self.problem.m]),
+        }
+    }
+
     /// The prediction model: the RK4 map and its sensitivities.
-    pub fn model(&self) -> &CartModel {
+    pub fn model(&self) -> &Rk4Map {
         &self.model
+    }
+}
+
+/// The target of state i at node k ≥ 1 that a checked `reference` gives.
+fn target_state(target: Target, reference: Reference<'_>, k: usize, i: usize) -> f64 {
+    // A preview of one value per node is x's for the cart, the lone state's for a model.
+    match (target, reference) {
+        (Target::Position, _) if i > 0 => 0.0,
+        (_, Reference::SetPoint(r)) => r,
+        (_, Reference::Preview(values)) => values[k.max(1) - 1],
+        (_, Reference::SetPoints(values)) => values[i],
+        (_, Reference::PreviewRows(rows)) => rows[k.max(1) - 1][i],
     }
 }
 

@@ -1,9 +1,11 @@
 //! The optimal control problem of a nonlinear session, validated from its config, and
 //! the layout of its QP: the unknowns and the constraint rows.
 //!
-//! Unknowns: the force changes ΔF_0 … ΔF_{N−1}, then one slack ε_s ≥ 0 per soft bound.
+//! Unknowns: the input changes Δu_0 … Δu_{N−1} (m each, by node with the inputs inner),
+//! then one slack ε_s ≥ 0 per soft bound.
 //! Rows, in this order (as in a linear session):
-//! 1. the force bounds: −ΔF_k ≤ F_k − u_min for k = 0 … N−1, then ΔF_k ≤ u_max − F_k;
+//! 1. the input bounds: −Δu_k[j] ≤ u_k[j] − u_min[j] at row k·m + j for k = 0 … N−1,
+//!    then Δu_k[j] ≤ u_max[j] − u_k[j] at N·m + k·m + j;
 //! 2. for every soft bound, in configuration order, its slack's −ε_s ≤ 0;
 //! 3. for every state bound, in configuration order, at the nodes k = 1 … N: its lower
 //!    rows −Δs_k[i] − ε_s ≤ s_k[i] − v_min, then its upper rows Δs_k[i] − ε_s ≤ v_max − s_k[i]
@@ -14,8 +16,10 @@ use zmpc_proto::{
     limits::{MAX_CONSTRAINT_ROWS, MAX_ITERATIONS, MAX_NONLINEAR_HORIZON, MAX_NONLINEAR_SUBSTEPS, MAX_SQP_ITERATIONS},
 };
 
-use super::model::{CartModel, NX};
+use super::rk4::Rk4Map;
 use crate::controller::{input_bounds, validate_bounds, validate_penalty};
+use crate::dynamics::{Dynamics, ModelDynamics};
+use crate::equations::{compile_model, model_outputs};
 use crate::error::ConfigError;
 use crate::plant::CartPendulum;
 
@@ -29,19 +33,38 @@ pub(super) struct NodeBound {
     pub(super) soft: Option<(usize, SoftPenalty)>,
 }
 
+/// What a Measurement's reference gives the cost's target state s_ref.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Target {
+    /// The built-in cart's: the cart's position x, the other states' targets 0.
+    Position,
+    /// A model plant's: the whole state.
+    State,
+}
+
 /// The validated problem.
 #[derive(Debug, Clone, PartialEq)]
 pub(super) struct Problem {
     /// The horizon N.
     pub(super) horizon: usize,
     pub(super) ts: f64,
+    /// The numbers of states n and inputs m.
+    pub(super) n: usize,
+    pub(super) m: usize,
     /// SQP iterations per sample.
     pub(super) iterations: usize,
-    /// diag(Q), R and diag(Q_N).
-    pub(super) q: [f64; NX],
-    pub(super) r: f64,
-    pub(super) q_terminal: [f64; NX],
-    pub(super) u_bounds: Option<Bounds>,
+    /// Ts·diag(Q) (the weights of the nodes k < N) and diag(Q_N).
+    stage_weights: Vec<f64>,
+    terminal_weights: Vec<f64>,
+    /// diag(R), u_ref and diag(R_Δ), each m.
+    pub(super) r: Vec<f64>,
+    pub(super) u_ref: Vec<f64>,
+    pub(super) r_rate: Vec<f64>,
+    pub(super) target: Target,
+    /// The QP's scales of the states and inputs (n and m).
+    pub(super) state_scale: Vec<f64>,
+    pub(super) input_scale: Vec<f64>,
+    pub(super) u_bounds: Option<Vec<Bounds>>,
     pub(super) bounds: Vec<NodeBound>,
     pub(super) n_soft: usize,
     /// Largest number of working-set changes per QP.
@@ -50,18 +73,26 @@ pub(super) struct Problem {
 
 impl Problem {
     /// Validates a config with `nonlinear` and returns the problem with its model.
-    pub(super) fn new(config: &SessionConfig, nonlinear: &NonlinearConfig) -> Result<(Self, CartModel), ConfigError> {
-        let Plant::CartPendulum(params) = &config.plant else {
-            return Err(ConfigError::field(
-                "nonlinear",
-                if matches!(config.plant, Plant::Model(_)) {
-                    "runs on the cart_pendulum plant's own equations (5)–(6); a model plant runs a linear session: give its `linearise_at` and use np, nc and rw (docs/control.md, \"Your own plant\")"
-                } else {
-                    "needs the cart_pendulum plant, whose nonlinear equations (5)–(6) it predicts with; a state_space plant is linear: leave out `nonlinear` and use np, nc and rw"
-                },
-            ));
+    pub(super) fn new(config: &SessionConfig, nonlinear: &NonlinearConfig) -> Result<(Self, Rk4Map), ConfigError> {
+        let (dynamics, outputs, target): (Box<dyn Dynamics>, Vec<usize>, Target) = match &config.plant {
+            Plant::CartPendulum(params) => (
+                Box::new(CartPendulum::new(*params)?),
+                params.outputs.indices().collect(),
+                Target::Position,
+            ),
+            Plant::Model(plant) => {
+                let model = compile_model(plant)?;
+                let outputs = model_outputs(plant)?;
+                (Box::new(ModelDynamics::new(model)), outputs, Target::State)
+            }
+            Plant::StateSpace(_) => {
+                return Err(ConfigError::field(
+                    "nonlinear",
+                    "needs a plant with nonlinear equations (cart_pendulum or model); a state_space plant is linear: leave out `nonlinear` and use np, nc and rw",
+                ));
+            }
         };
-        let plant = CartPendulum::new(*params)?;
+        let (n, m) = (dynamics.n_states(), dynamics.n_inputs());
         if config.rw.is_some() || config.weights.is_some() {
             return Err(ConfigError::field(
                 if config.rw.is_some() { "rw" } else { "weights" },
@@ -88,9 +119,14 @@ impl Problem {
         in_range("substeps", nonlinear.substeps, MAX_NONLINEAR_SUBSTEPS)?;
         in_range("iterations", nonlinear.iterations, MAX_SQP_ITERATIONS)?;
         let weights = &nonlinear.weights;
-        let q = diagonal("nonlinear.weights.states", &weights.states, 0.0)?;
-        let q_terminal = diagonal("nonlinear.weights.terminal", &weights.terminal, 0.0)?;
-        let [r] = diagonal::<1>("nonlinear.weights.input", &weights.input, f64::MIN_POSITIVE)?;
+        let q = diagonal("nonlinear.weights.states", &weights.states, n, 0.0)?;
+        let terminal_weights = diagonal("nonlinear.weights.terminal", &weights.terminal, n, 0.0)?;
+        let r = diagonal("nonlinear.weights.input", &weights.input, m, f64::MIN_POSITIVE)?;
+        let r_rate = optional_list("nonlinear.weights.input_rate", &weights.input_rate, m, Some(0.0))?;
+        let u_ref = optional_list("nonlinear.input_reference", &nonlinear.input_reference, m, None)?;
+        let scaling = nonlinear.scaling.clone().unwrap_or_default();
+        let state_scale = scales("nonlinear.scaling.states", &scaling.states, n)?;
+        let input_scale = scales("nonlinear.scaling.inputs", &scaling.inputs, m)?;
 
         let solver = config.solver;
         if solver.kind != SolverKind::ActiveSet {
@@ -110,31 +146,28 @@ impl Problem {
         if constraints.du.is_some() {
             return Err(ConfigError::field(
                 "constraints.du",
-                "a nonlinear session plans forces, not moves: bound them with constraints.u",
+                "a nonlinear session plans inputs, not moves: bound them with constraints.u",
             ));
         }
-        let u_bounds = input_bounds("constraints.u", constraints.u.as_ref(), 1)?.map(|bounds| bounds[0]);
+        let u_bounds = input_bounds("constraints.u", constraints.u.as_ref(), m)?;
         let mut bounds = Vec::with_capacity(constraints.states.len());
         let mut n_soft = 0;
         for (index, bound) in constraints.states.iter().enumerate() {
             let field = format!("constraints.states[{index}]");
             let state = match bound.target {
-                BoundTarget::State(state) if state < NX => state,
+                BoundTarget::State(state) if state < n => state,
                 BoundTarget::State(state) => {
                     return Err(ConfigError::field(
                         format!("{field}.index"),
-                        format!("must be below the number of plant states {NX}, got {state}"),
+                        format!("must be below the number of plant states {n}, got {state}"),
                     ));
                 }
-                BoundTarget::Output(output) => match params.outputs.indices().nth(output) {
-                    Some(state) => state,
+                BoundTarget::Output(output) => match outputs.get(output) {
+                    Some(&state) => state,
                     None => {
                         return Err(ConfigError::field(
                             format!("{field}.output"),
-                            format!(
-                                "must be below the number of outputs {}, got {output}",
-                                params.outputs.len()
-                            ),
+                            format!("must be below the number of outputs {}, got {output}", outputs.len()),
                         ));
                     }
                 },
@@ -161,10 +194,17 @@ impl Problem {
         let problem = Self {
             horizon: nonlinear.horizon,
             ts: config.ts,
+            n,
+            m,
             iterations: nonlinear.iterations,
-            q,
+            stage_weights: q.iter().map(|weight| config.ts * weight).collect(),
+            terminal_weights,
             r,
-            q_terminal,
+            u_ref,
+            r_rate,
+            target,
+            state_scale,
+            input_scale,
             u_bounds,
             bounds,
             n_soft,
@@ -174,27 +214,32 @@ impl Problem {
             return Err(ConfigError::field(
                 "constraints",
                 format!(
-                    "make {} QP rows (2·horizon for the force bound and per state bound, 1 per soft bound), above the limit of {MAX_CONSTRAINT_ROWS}",
+                    "make {} QP rows (2·horizon per bounded input and per state bound, 1 per soft bound), above the limit of {MAX_CONSTRAINT_ROWS}",
                     problem.rows()
                 ),
             ));
         }
-        Ok((problem, CartModel::new(plant, config.ts, nonlinear.substeps)))
+        Ok((problem, Rk4Map::new(dynamics, config.ts, nonlinear.substeps)))
     }
 
-    /// The QP's unknowns: N forces and the slacks.
+    /// The QP's input unknowns, N·m.
+    pub(super) fn inputs(&self) -> usize {
+        self.horizon * self.m
+    }
+
+    /// The QP's unknowns: N·m inputs and the slacks.
     pub(super) fn unknowns(&self) -> usize {
-        self.horizon + self.n_soft
+        self.inputs() + self.n_soft
     }
 
     /// The QP's rows.
     pub(super) fn rows(&self) -> usize {
-        2 * self.horizon * (usize::from(self.u_bounds.is_some()) + self.bounds.len()) + self.n_soft
+        2 * self.horizon * (self.m * usize::from(self.u_bounds.is_some()) + self.bounds.len()) + self.n_soft
     }
 
     /// The first row of the slacks' rows.
     pub(super) fn slack_rows(&self) -> usize {
-        2 * self.horizon * usize::from(self.u_bounds.is_some())
+        2 * self.inputs() * usize::from(self.u_bounds.is_some())
     }
 
     /// The first row of bound `index`: its N lower rows, then its N upper rows.
@@ -203,35 +248,72 @@ impl Problem {
     }
 
     /// The weights of node k: Ts·Q for k < N, Q_N at k = N.
-    pub(super) fn node_weights(&self, k: usize) -> [f64; NX] {
+    pub(super) fn node_weights(&self, k: usize) -> &[f64] {
         if k < self.horizon {
-            self.q.map(|weight| self.ts * weight)
+            &self.stage_weights
         } else {
-            self.q_terminal
+            &self.terminal_weights
         }
     }
 }
 
-/// A diagonal of `D` entries, each finite and at least `least`.
-fn diagonal<const D: usize>(field: &str, values: &[f64], least: f64) -> Result<[f64; D], ConfigError> {
-    let Ok(diagonal) = <[f64; D]>::try_from(values) else {
+/// A diagonal of `n` entries, each finite and at least `least`.
+fn diagonal(field: &str, values: &[f64], n: usize, least: f64) -> Result<Vec<f64>, ConfigError> {
+    if values.len() != n {
         return Err(ConfigError::field(
             field,
-            format!("must have {D} entries, got {}", values.len()),
+            format!(
+                "must have {n} entries, one per {}, got {}",
+                if field.ends_with("input") { "input" } else { "state" },
+                values.len()
+            ),
         ));
-    };
-    match diagonal
-        .iter()
-        .position(|value| !(value.is_finite() && *value >= least))
-    {
+    }
+    match values.iter().position(|value| !(value.is_finite() && *value >= least)) {
         Some(index) => Err(ConfigError::field(
             format!("{field}[{index}]"),
             format!(
                 "must be a finite number {}, got {}",
                 if least > 0.0 { "> 0" } else { "≥ 0" },
-                diagonal[index]
+                values[index]
             ),
         )),
-        None => Ok(diagonal),
+        None => Ok(values.to_vec()),
     }
+}
+
+/// A list of `m` finite values, one per input, each at least `least` if given; empty
+/// means m zeros.
+fn optional_list(field: &str, values: &[f64], m: usize, least: Option<f64>) -> Result<Vec<f64>, ConfigError> {
+    if values.is_empty() {
+        return Ok(vec![0.0; m]);
+    }
+    if values.len() != m {
+        return Err(ConfigError::field(
+            field,
+            format!("must have {m} entries, one per input, got {}", values.len()),
+        ));
+    }
+    match values
+        .iter()
+        .position(|value| !(value.is_finite() && least.is_none_or(|least| *value >= least)))
+    {
+        Some(index) => Err(ConfigError::field(
+            format!("{field}[{index}]"),
+            format!(
+                "must be a finite number{}, got {}",
+                if least.is_some() { " ≥ 0" } else { "" },
+                values[index]
+            ),
+        )),
+        None => Ok(values.to_vec()),
+    }
+}
+
+/// `n` positive finite scales; empty means n ones.
+fn scales(field: &str, values: &[f64], n: usize) -> Result<Vec<f64>, ConfigError> {
+    if values.is_empty() {
+        return Ok(vec![1.0; n]);
+    }
+    diagonal(field, values, n, f64::MIN_POSITIVE)
 }

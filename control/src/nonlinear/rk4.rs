@@ -1,171 +1,206 @@
-//! The prediction model of a nonlinear session: the RK4 map of the cart-pendulum's
-//! equations (5)–(6) over one sample, with its exact sensitivities.
+//! The prediction model of a nonlinear session: the RK4 map of the plant's equations
+//! ẋ = f(x, u) ([`Dynamics`]) over one sample, with its exact sensitivities.
 //!
-//! φ(s, F) takes `substeps` classical RK4 steps of h = Ts / substeps under the constant
-//! force F. Its Jacobians A = ∂φ/∂s (4 × 4) and B = ∂φ/∂F (4) are those of the RK4
-//! recursion itself, not of the flow: each stage k_i = f(p_i, F) at p_i = s + c_i·h·k_{i−1}
-//! has the sensitivity K_i = J_s(p_i)·(P + c_i·h·K_{i−1}) + [0 | J_F(p_i)], with P = ∂s/∂(s₀, F)
-//! the sensitivity of the step's start, so that A and B are exact to rounding (forward
-//! mode by hand). The Jacobians J_s and J_F of the right-hand side are the plant's
-//! ([`CartPendulum::derivative_and_jacobian`], differentiated by hand from the solution
-//! of (5)–(6) for ẍ and θ̈: with a = F − f·ẋ + m·l·θ̇²·sin θ, b = m·l·g·sin θ − C·θ̇,
-//! c = m·l·cos θ and D = M0·I − c², ẍ = (I·a − c·b) / D and θ̈ = (M0·b − c·a) / D).
+//! φ(s, u) takes `substeps` classical RK4 steps of h = Ts / substeps under the constant
+//! input u. Its Jacobians A = ∂φ/∂s (n × n) and B = ∂φ/∂u (n × m) are those of the RK4
+//! recursion itself, not of the flow: each stage k_i = f(p_i, u) at p_i = s + c_i·h·k_{i−1}
+//! has the sensitivity K_i = J_s(p_i)·(P + c_i·h·K_{i−1}) + [0 | J_u(p_i)], with
+//! P = ∂s/∂(s₀, u) the sensitivity of the step's start, so that A and B are exact to
+//! rounding (forward mode). J_s and J_u are the plant's exact Jacobians: by hand for the
+//! built-in cart ([`crate::CartPendulum::derivative_and_jacobian`]), from the model's
+//! Jacobian tape for a model plant.
 //!
-//! A test checks A and B against central differences of φ.
+//! Every buffer is the map's own: [`Rk4Map::next`] and [`Rk4Map::linearise`] allocate
+//! nothing. A test checks A and B against central differences of φ.
 #![allow(non_snake_case)]
 
-use crate::plant::CartPendulum;
+use crate::dynamics::Dynamics;
 
-/// Number of states of the cart-pendulum, [x, ẋ, θ, θ̇].
-pub const NX: usize = 4;
-
-/// The sensitivity of a state to (s₀, F): columns 0..4 are ∂/∂s₀, column 4 is ∂/∂F.
-type Sensitivity = [[f64; NX + 1]; NX];
-
-/// φ(s, F) and its Jacobians.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Linearisation {
-    /// φ(s, F), the state one sample later.
-    pub next: [f64; NX],
-    /// A = ∂φ/∂s, row-major.
-    pub A: [[f64; NX]; NX],
-    /// B = ∂φ/∂F.
-    pub B: [f64; NX],
-}
-
-/// The RK4 map of the cart-pendulum over one sample.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct CartModel {
-    plant: CartPendulum,
+/// The RK4 map of a plant over one sample, with its buffers.
+#[derive(Debug, Clone)]
+pub struct Rk4Map {
+    dynamics: Box<dyn Dynamics>,
+    n: usize,
+    m: usize,
     /// The RK4 step h = Ts / substeps.
     h: f64,
     substeps: usize,
+    /// The stages k_1 … k_4 (n each), the current state and a stage's point.
+    stages: [Vec<f64>; 4],
+    state: Vec<f64>,
+    point: Vec<f64>,
+    /// The sensitivities (n × (n + m), row-major): of the state, of the stages, of a
+    /// stage's point; and a stage's Jacobians J_s (n × n) and J_u (n × m).
+    sensitivity: Vec<f64>,
+    stage_sensitivities: [Vec<f64>; 4],
+    point_sensitivity: Vec<f64>,
+    f_x: Vec<f64>,
+    f_u: Vec<f64>,
 }
 
-impl CartModel {
-    /// The map over `ts` seconds in `substeps` RK4 steps.
-    pub fn new(plant: CartPendulum, ts: f64, substeps: usize) -> Self {
+impl Rk4Map {
+    /// The map of `dynamics` over `ts` seconds in `substeps` RK4 steps.
+    pub fn new(dynamics: Box<dyn Dynamics>, ts: f64, substeps: usize) -> Self {
+        let (n, m) = (dynamics.n_states(), dynamics.n_inputs());
+        let width = n * (n + m);
         Self {
-            plant,
+            dynamics,
+            n,
+            m,
             h: ts / substeps as f64,
             substeps,
+            stages: std::array::from_fn(|_| vec![0.0; n]),
+            state: vec![0.0; n],
+            point: vec![0.0; n],
+            sensitivity: vec![0.0; width],
+            stage_sensitivities: std::array::from_fn(|_| vec![0.0; width]),
+            point_sensitivity: vec![0.0; width],
+            f_x: vec![0.0; n * n],
+            f_u: vec![0.0; n * m],
         }
     }
 
-    /// φ(s, F) alone.
-    pub fn next(&self, state: &[f64; NX], force: f64) -> [f64; NX] {
-        let mut s = *state;
+    /// The number of states n.
+    pub fn n_states(&self) -> usize {
+        self.n
+    }
+
+    /// The number of inputs m.
+    pub fn n_inputs(&self) -> usize {
+        self.m
+    }
+
+    /// The plant's equations.
+    pub fn dynamics(&mut self) -> &mut dyn Dynamics {
+        self.dynamics.as_mut()
+    }
+
+    /// φ(s, u) into `next` (n).
+    pub fn next(&mut self, state: &[f64], input: &[f64], next: &mut [f64]) {
         let h = self.h;
+        next.copy_from_slice(state);
         for _ in 0..self.substeps {
-            let k1 = self.plant.derivative(&s, force);
-            let k2 = self.plant.derivative(&axpy(&s, h / 2.0, &k1), force);
-            let k3 = self.plant.derivative(&axpy(&s, h / 2.0, &k2), force);
-            let k4 = self.plant.derivative(&axpy(&s, h, &k3), force);
-            for i in 0..NX {
-                s[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
+            for stage in 0..4 {
+                let step = [0.0, h / 2.0, h / 2.0, h][stage];
+                let (before, after) = self.stages.split_at_mut(stage);
+                if let Some(previous) = before.last() {
+                    for ((point, s), k) in self.point.iter_mut().zip(&*next).zip(previous) {
+                        *point = s + step * k;
+                    }
+                } else {
+                    self.point.copy_from_slice(next);
+                }
+                self.dynamics.derivative(&self.point, input, &mut after[0]);
+            }
+            let [k1, k2, k3, k4] = &self.stages;
+            for i in 0..self.n {
+                next[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
             }
         }
-        s
     }
 
-    /// φ(s, F) with A = ∂φ/∂s and B = ∂φ/∂F.
-    pub fn linearise(&self, state: &[f64; NX], force: f64) -> Linearisation {
-        let mut s = *state;
-        let mut P: Sensitivity = [[0.0; NX + 1]; NX];
-        for (i, row) in P.iter_mut().enumerate() {
-            row[i] = 1.0;
+    /// φ(s, u) into `next` (n), A = ∂φ/∂s into `A` (n × n, row-major) and B = ∂φ/∂u
+    /// into `B` (n × m, row-major).
+    pub fn linearise(&mut self, state: &[f64], input: &[f64], next: &mut [f64], A: &mut [f64], B: &mut [f64]) {
+        let (n, m, h) = (self.n, self.m, self.h);
+        let width = n + m;
+        self.state.copy_from_slice(state);
+        self.sensitivity.fill(0.0);
+        for i in 0..n {
+            self.sensitivity[i * width + i] = 1.0;
         }
-        let h = self.h;
         for _ in 0..self.substeps {
-            let (k1, K1) = self.stage(&s, &P, 0.0, None, force);
-            let (k2, K2) = self.stage(&s, &P, h / 2.0, Some((&k1, &K1)), force);
-            let (k3, K3) = self.stage(&s, &P, h / 2.0, Some((&k2, &K2)), force);
-            let (k4, K4) = self.stage(&s, &P, h, Some((&k3, &K3)), force);
-            for i in 0..NX {
-                s[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
-                for j in 0..=NX {
-                    P[i][j] += h / 6.0 * (K1[i][j] + 2.0 * K2[i][j] + 2.0 * K3[i][j] + K4[i][j]);
+            for stage in 0..4 {
+                self.stage(stage, [0.0, h / 2.0, h / 2.0, h][stage], input);
+            }
+            let [k1, k2, k3, k4] = &self.stages;
+            for i in 0..n {
+                self.state[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
+            }
+            let [K1, K2, K3, K4] = &self.stage_sensitivities;
+            for (j, value) in self.sensitivity.iter_mut().enumerate() {
+                *value += h / 6.0 * (K1[j] + 2.0 * K2[j] + 2.0 * K3[j] + K4[j]);
+            }
+        }
+        next.copy_from_slice(&self.state);
+        for i in 0..n {
+            let row = &self.sensitivity[i * width..(i + 1) * width];
+            A[i * n..(i + 1) * n].copy_from_slice(&row[..n]);
+            B[i * m..(i + 1) * m].copy_from_slice(&row[n..]);
+        }
+    }
+
+    /// RK4 stage `stage` at p = s + step·k_previous, with its sensitivity
+    /// K = J_s(p)·(P + step·K_previous) + [0 | J_u(p)].
+    fn stage(&mut self, stage: usize, step: f64, input: &[f64]) {
+        let (n, width) = (self.n, self.n + self.m);
+        let (before, after) = self.stages.split_at_mut(stage);
+        let (sensitivities_before, sensitivities_after) = self.stage_sensitivities.split_at_mut(stage);
+        match (before.last(), sensitivities_before.last()) {
+            (Some(k), Some(K)) => {
+                for ((point, s), k) in self.point.iter_mut().zip(&self.state).zip(k) {
+                    *point = s + step * k;
+                }
+                for ((point, P), K) in self.point_sensitivity.iter_mut().zip(&self.sensitivity).zip(K) {
+                    *point = P + step * K;
                 }
             }
+            _ => {
+                self.point.copy_from_slice(&self.state);
+                self.point_sensitivity.copy_from_slice(&self.sensitivity);
+            }
         }
-        let mut A = [[0.0; NX]; NX];
-        let mut B = [0.0; NX];
-        for i in 0..NX {
-            A[i].copy_from_slice(&P[i][..NX]);
-            B[i] = P[i][NX];
-        }
-        Linearisation { next: s, A, B }
-    }
-
-    /// One RK4 stage at p = s + step·k_previous, with its sensitivity
-    /// K = J_s(p)·(P + step·K_previous) + [0 | J_F(p)].
-    fn stage(
-        &self,
-        s: &[f64; NX],
-        P: &Sensitivity,
-        step: f64,
-        previous: Option<(&[f64; NX], &Sensitivity)>,
-        force: f64,
-    ) -> ([f64; NX], Sensitivity) {
-        let (point, point_sensitivity) = match previous {
-            Some((k, K)) => {
-                let mut sensitivity = *P;
-                for i in 0..NX {
-                    for j in 0..=NX {
-                        sensitivity[i][j] += step * K[i][j];
+        let derivative = &mut after[0];
+        self.dynamics
+            .derivative_and_jacobian(&self.point, input, derivative, &mut self.f_x, &mut self.f_u);
+        let K = &mut sensitivities_after[0];
+        K.fill(0.0);
+        for i in 0..n {
+            let row = &mut K[i * width..(i + 1) * width];
+            for (l, &coefficient) in self.f_x[i * n..(i + 1) * n].iter().enumerate() {
+                if coefficient != 0.0 {
+                    let source = &self.point_sensitivity[l * width..(l + 1) * width];
+                    for (value, entry) in row.iter_mut().zip(source) {
+                        *value += coefficient * entry;
                     }
                 }
-                (axpy(s, step, k), sensitivity)
             }
-            None => (*s, *P),
-        };
-        let (derivative, J_s, J_F) = self.plant.derivative_and_jacobian(&point, force);
-        let mut K = [[0.0; NX + 1]; NX];
-        for i in 0..NX {
-            for j in 0..=NX {
-                K[i][j] = (0..NX).map(|l| J_s[i][l] * point_sensitivity[l][j]).sum();
+            for (value, J_u) in row[n..].iter_mut().zip(&self.f_u[i * self.m..(i + 1) * self.m]) {
+                *value += J_u;
             }
-            K[i][NX] += J_F[i];
         }
-        (derivative, K)
     }
-}
-
-/// s + t·k.
-fn axpy(s: &[f64; NX], t: f64, k: &[f64; NX]) -> [f64; NX] {
-    std::array::from_fn(|i| s[i] + t * k[i])
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::plant::CartPendulum;
 
-    fn model() -> CartModel {
-        CartModel::new(
-            CartPendulum::new(zmpc_proto::CartPendulumParams::default()).expect("paper"),
-            0.05,
-            4,
-        )
+    fn map() -> Rk4Map {
+        let cart = CartPendulum::new(zmpc_proto::CartPendulumParams::default()).expect("paper");
+        Rk4Map::new(Box::new(cart), 0.05, 4)
     }
 
     #[test]
     fn the_map_is_the_simulated_plants_rk4() {
-        let model = model();
+        let mut map = map();
         let plant = crate::SimulatedPlant::new(&zmpc_proto::Plant::default()).expect("paper");
         let start = [0.1, -0.3, 2.5, 1.7];
         let mut simulated = start.to_vec();
         plant.advance(&mut simulated, &[12.0], 0.05, 4);
-        let next = model.next(&start, 12.0);
-        let linearised = model.linearise(&start, 12.0);
-        for i in 0..NX {
+        let (mut next, mut linearised) = ([0.0; 4], [0.0; 4]);
+        map.next(&start, &[12.0], &mut next);
+        map.linearise(&start, &[12.0], &mut linearised, &mut [0.0; 16], &mut [0.0; 4]);
+        for i in 0..4 {
             assert!((next[i] - simulated[i]).abs() < 1e-14, "{next:?} against {simulated:?}");
-            assert_eq!(linearised.next[i], next[i]);
+            assert_eq!(linearised[i], next[i]);
         }
     }
 
     #[test]
     fn sensitivities_match_central_differences() {
-        let model = model();
+        let mut map = map();
         // Hanging, upright, and on the way, moving fast.
         for (state, force) in [
             ([0.0, 0.0, std::f64::consts::PI, 0.0], 0.0),
@@ -173,23 +208,26 @@ mod tests {
             ([-0.4, 1.3, 1.9, 6.0], 40.0),
             ([0.7, -2.0, -4.2, -9.0], -40.0),
         ] {
-            let Linearisation { A, B, .. } = model.linearise(&state, force);
+            let (mut A, mut B) = ([0.0; 16], [0.0; 4]);
+            map.linearise(&state, &[force], &mut [0.0; 4], &mut A, &mut B);
             let step = 1e-6;
-            for j in 0..=NX {
-                let shifted = |t: f64| {
+            for j in 0..=4 {
+                let mut shifted = |t: f64| {
                     let mut s = state;
                     let mut u = force;
-                    if j < NX {
+                    if j < 4 {
                         s[j] += t;
                     } else {
                         u += t;
                     }
-                    model.next(&s, u)
+                    let mut next = [0.0; 4];
+                    map.next(&s, &[u], &mut next);
+                    next
                 };
                 let (plus, minus) = (shifted(step), shifted(-step));
-                for i in 0..NX {
+                for i in 0..4 {
                     let difference = (plus[i] - minus[i]) / (2.0 * step);
-                    let exact = if j < NX { A[i][j] } else { B[i] };
+                    let exact = if j < 4 { A[i * 4 + j] } else { B[i] };
                     assert!(
                         (difference - exact).abs() <= 1e-6 * exact.abs().max(1.0),
                         "∂φ_{i}/∂{j} at {state:?}, {force}: {exact} against {difference}"

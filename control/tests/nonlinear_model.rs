@@ -1,0 +1,241 @@
+//! Nonlinear MPC on a model plant: the paper's cart written as a model
+//! (`agent/scenarios/models/cart-pendulum.json`) against the built-in cart over a
+//! swing-up, in its RK4 sensitivities and its Commands; a two-input model's input
+//! reference, input rate and bounds; and the EKF on a model.
+
+use std::f64::consts::PI;
+
+use zmpc_control::{ConfigError, ControlLaw, NonlinearController, Reference, SimulatedPlant};
+use zmpc_proto::{EstimatorConfig, Plant, SessionConfig, decode_json, limits::MAX_PAYLOAD_BYTES};
+
+/// The swing-up's defaults on `plant` (a JSON object), with `extra` fields of `nonlinear`.
+fn swing_up(plant: &str, extra: &str) -> SessionConfig {
+    let json = format!(r#"{{"plant": {plant}, "nonlinear": {{{extra}}}}}"#);
+    decode_json(json.as_bytes(), MAX_PAYLOAD_BYTES).expect("config")
+}
+
+fn cart_model() -> String {
+    include_str!("../../agent/scenarios/models/cart-pendulum.json").to_string()
+}
+
+/// The largest difference of the plans of `a` and `b` over a 5 s swing-up from hanging,
+/// both given the states of the loop closed by `a`, with `b`'s state perturbed by
+/// `perturbation` (relative), and whether `a` reached and held the upright.
+fn swing_up_difference(
+    a: &mut NonlinearController,
+    b: &mut NonlinearController,
+    b_reference: Reference<'_>,
+    perturbation: f64,
+) -> (f64, bool) {
+    let ts = a.config().ts;
+    let simulated = SimulatedPlant::new(&a.config().plant).expect("plant");
+    let mut state = vec![0.0, 0.0, PI, 0.0];
+    let mut worst = 0.0_f64;
+    for _ in 0..100 {
+        let step = a.step(&state, Reference::SetPoint(0.0), None).expect("step");
+        let (u, plan) = (step.u[0], step.u_plan.to_vec());
+        let perturbed: Vec<f64> = state.iter().map(|value| value * (1.0 + perturbation)).collect();
+        let other = b.step(&perturbed, b_reference, None).expect("step");
+        for (x, y) in other.u_plan.iter().zip(&plan) {
+            worst = worst.max((x - y).abs());
+        }
+        a.prepare();
+        b.prepare();
+        simulated.advance(&mut state, &[u], ts, 10);
+    }
+    (worst, state[2].abs() < 0.05 && state[3].abs() < 0.5)
+}
+
+/// At the horizon N = 20 (κ of the condensed Hessian at the upright ≈ 1e5), the model's
+/// plans are the built-in's within 1e-9 N over the swing-up. At the default N = 60
+/// (κ ≈ 5e12) the condensed QP amplifies rounding: the built-in's own plans move by as
+/// much when its measured state is perturbed by 1e-15 of itself, and the model's stay
+/// within that amplification (the structured QP of docs/control.md's plan removes it).
+#[test]
+fn the_cart_as_a_model_swings_up_with_the_built_in_carts_commands() {
+    let mut worst = Vec::new();
+    for horizon in [20, 60] {
+        let extra = format!(r#""horizon": {horizon}"#);
+        let mut built_in = NonlinearController::new(&swing_up(r#"{"cart_pendulum": {}}"#, &extra)).expect("valid");
+        let mut model = NonlinearController::new(&swing_up(&cart_model(), &extra)).expect("valid");
+        assert_eq!((model.dimensions(), model.reference_width()), ((4, 1), 4));
+        let mut twin = built_in.clone();
+        let (model_difference, held) =
+            swing_up_difference(&mut built_in.clone(), &mut model, Reference::SetPoints(&[0.0; 4]), 0.0);
+        let (rounding, _) = swing_up_difference(&mut built_in, &mut twin, Reference::SetPoint(0.0), 1e-15);
+        println!(
+            "N = {horizon}: the model's plans within {model_difference:.1e} N of the built-in's; the built-in's own under a 1e-15 perturbation {rounding:.1e} N; held upright: {held}"
+        );
+        worst.push((horizon, model_difference, rounding, held));
+    }
+    let (_, short_difference, _, _) = worst[0];
+    assert!(short_difference <= 1e-9, "N = 20: {short_difference:.1e} N");
+    let (_, long_difference, rounding, held) = worst[1];
+    assert!(held, "the default swing-up did not hold the upright");
+    assert!(
+        long_difference <= 10.0 * rounding.max(1e-9),
+        "N = 60: {long_difference:.1e} N against the rounding amplification {rounding:.1e} N"
+    );
+}
+
+#[test]
+fn the_cart_models_rk4_sensitivities_are_the_built_in_carts_to_1e_12() {
+    let built_in = NonlinearController::new(&swing_up(r#"{"cart_pendulum": {}}"#, "")).expect("valid");
+    let model = NonlinearController::new(&swing_up(&cart_model(), "")).expect("valid");
+    let (mut a, mut b) = (built_in.model().clone(), model.model().clone());
+    let mut worst = 0.0_f64;
+    for (state, force) in [
+        ([0.0, 0.0, PI, 0.0], 0.0),
+        ([0.2, 0.5, 0.05, -0.3], -15.0),
+        ([-0.4, 1.3, 1.9, 6.0], 40.0),
+        ([0.7, -2.0, -4.2, -9.0], -40.0),
+    ] {
+        let mut out = [([0.0; 4], [0.0; 16], [0.0; 4]); 2];
+        a.linearise(&state, &[force], &mut out[0].0, &mut out[0].1, &mut out[0].2);
+        b.linearise(&state, &[force], &mut out[1].0, &mut out[1].1, &mut out[1].2);
+        let pairs = out[0]
+            .0
+            .iter()
+            .zip(&out[1].0)
+            .chain(out[0].1.iter().zip(&out[1].1))
+            .chain(out[0].2.iter().zip(&out[1].2));
+        for (x, y) in pairs {
+            worst = worst.max((x - y).abs() / x.abs().max(1.0));
+        }
+    }
+    assert!(worst <= 1e-12, "φ, A and B differ by {worst:.1e}");
+}
+
+/// A heated tank written as a model: T' = (u_1·P − k·(T − T_a))/c with a second,
+/// mixing input u_2 that cools it, so that holding T above ambient needs a steady input.
+const TANK: &str = r#"{"model": {
+    "states": ["T"], "inputs": ["heat", "flow"],
+    "parameters": {"k": 0.5, "c": 2.0, "Ta": 20.0, "P": 40.0, "Tc": 10.0},
+    "ode": {"T": "(heat*P - k*(T - Ta) - flow*(T - Tc))/c"}}}"#;
+
+#[test]
+fn a_two_input_model_is_held_at_its_set_point_within_its_bounds() {
+    let extra = r#""horizon": 30, "weights": {"states": [1], "terminal": [10], "input": [0.01, 0.01], "input_rate": [0.1, 0.1]},
+                   "input_reference": [0.1875, 0.0]"#;
+    let json = format!(
+        r#"{{"ts": 0.5, "plant": {TANK}, "nonlinear": {{{extra}}}, "constraints": {{"u": [[0, 1], [0, 2]]}}}}"#
+    );
+    let config: SessionConfig = decode_json(json.as_bytes(), MAX_PAYLOAD_BYTES).expect("config");
+    let mut controller = NonlinearController::new(&config).expect("valid");
+    assert_eq!(controller.dimensions(), (1, 2));
+    let simulated = SimulatedPlant::new(&config.plant).expect("plant");
+    let mut state = vec![20.0];
+    let mut u = [0.0; 2];
+    for _ in 0..120 {
+        let step = controller.step(&state, Reference::SetPoint(35.0), None).expect("step");
+        assert_eq!(step.u_plan.len(), 60);
+        for pair in step.u_plan.chunks(2) {
+            assert!(
+                (0.0..=1.0).contains(&pair[0]) && (0.0..=2.0).contains(&pair[1]),
+                "plan {pair:?}"
+            );
+        }
+        let delta = step.delta_u.to_vec();
+        assert!((delta[0] - (step.u[0] - u[0])).abs() < 1e-12);
+        u = [step.u[0], step.u[1]];
+        controller.prepare();
+        simulated.advance(&mut state, &u, config.ts, 10);
+    }
+    // At 35 °C the heat balances the losses: heat·P = k·(T − Ta) + flow·(T − Tc).
+    assert!((state[0] - 35.0).abs() < 0.05, "T = {}", state[0]);
+    let balance = u[0] * 40.0 - 0.5 * 15.0 - u[1] * 25.0;
+    assert!(balance.abs() < 0.1, "inputs {u:?} do not hold 35 °C");
+    // u_ref is the steady input of 35 °C (0.1875·40 = 0.5·15): the controller holds
+    // both inputs there, the flow at 0.
+    assert!((u[0] - 0.1875).abs() < 1e-3 && u[1].abs() < 1e-3, "inputs {u:?}");
+}
+
+#[test]
+fn a_models_weights_and_references_are_checked_against_its_dimensions() {
+    let refused = |extra: &str, constraints: &str| {
+        let json = format!(r#"{{"ts": 0.5, "plant": {TANK}, "nonlinear": {{{extra}}}{constraints}}}"#);
+        let config: SessionConfig = decode_json(json.as_bytes(), MAX_PAYLOAD_BYTES).expect("config");
+        match NonlinearController::new(&config) {
+            Err(ConfigError::Field { field, .. }) => field,
+            Ok(_) => panic!("{json} was accepted"),
+        }
+    };
+    let weights = r#""weights": {"states": [1], "terminal": [1], "input": [1, 1]}"#;
+    // The defaults are the cart's four states.
+    assert_eq!(refused("", ""), "nonlinear.weights.states");
+    assert_eq!(
+        refused(r#""weights": {"states": [1], "terminal": [1]}"#, ""),
+        "nonlinear.weights.input"
+    );
+    assert_eq!(
+        refused(&format!(r#"{weights}, "input_reference": [1]"#), ""),
+        "nonlinear.input_reference"
+    );
+    assert_eq!(
+        refused(
+            r#""weights": {"states": [1], "terminal": [1], "input": [1, 1], "input_rate": [1, -1]}"#,
+            ""
+        ),
+        "nonlinear.weights.input_rate[1]"
+    );
+    assert_eq!(refused(weights, r#", "constraints": {"u": [[0, 1]]}"#), "constraints.u");
+    assert_eq!(
+        refused(
+            weights,
+            r#", "constraints": {"states": [{"index": 1, "min": 0, "max": 1}]}"#
+        ),
+        "constraints.states[0].index"
+    );
+    let json = format!(r#"{{"ts": 0.5, "plant": {TANK}, "nonlinear": {{{weights}}}}}"#);
+    let config: SessionConfig = decode_json(json.as_bytes(), MAX_PAYLOAD_BYTES).expect("config");
+    let mut controller = NonlinearController::new(&config).expect("valid");
+    for reference in [Reference::SetPoints(&[1.0, 2.0]), Reference::Preview(&[1.0; 3])] {
+        assert!(controller.step(&[20.0], reference, None).is_err());
+    }
+    assert!(
+        controller
+            .step(&[20.0], Reference::SetPoint(25.0), Some(&[0.0]))
+            .is_err()
+    );
+    assert!(
+        controller
+            .step(&[20.0], Reference::Preview(&[25.0; 60]), Some(&[0.0, 0.0]))
+            .is_ok()
+    );
+}
+
+#[test]
+fn the_extended_filter_on_the_cart_model_is_the_built_in_carts() {
+    let estimator: EstimatorConfig = serde_json::from_str(
+        r#"{"kind": "kalman", "measured": [0, 2], "process_noise": [1e-8, 1e-6, 1e-8, 1e-4],
+            "measurement_noise": [3.3e-11, 2.0e-7], "disturbance_noise": [0.01]}"#,
+    )
+    .expect("estimator");
+    let built_in = ControlLaw::new(&swing_up(r#"{"cart_pendulum": {}}"#, "")).expect("valid");
+    let model = ControlLaw::new(&swing_up(&cart_model(), "")).expect("valid");
+    let (mut a, mut b) = (
+        built_in.estimator(&estimator).expect("filter"),
+        model.estimator(&estimator).expect("filter"),
+    );
+    let plant = SimulatedPlant::new(&Plant::default()).expect("plant");
+    let mut state = vec![0.05, 0.0, 0.1, 0.0];
+    a.initialise(&[state[0], state[2]]);
+    b.initialise(&[state[0], state[2]]);
+    let mut worst = 0.0_f64;
+    for k in 0..50 {
+        let u = [3.0 * (k as f64 * 0.3).sin()];
+        plant.advance(&mut state, &u, 0.05, 10);
+        a.predict(&u);
+        b.predict(&u);
+        let measured = [state[0] + 1e-4 * (k as f64).cos(), state[2]];
+        let (x, y) = (a.correct(&measured).to_vec(), b.correct(&measured).to_vec());
+        a.commit();
+        b.commit();
+        for (x, y) in x.iter().zip(&y) {
+            worst = worst.max((x - y).abs());
+        }
+        let (p, q) = (a.extended_covariance().expect("P"), b.extended_covariance().expect("P"));
+        worst = worst.max((p - q).abs().max());
+    }
+    assert!(worst <= 1e-10, "the filters differ by {worst:.1e}");
+}
