@@ -229,14 +229,16 @@ pub fn validate(scenario: &Scenario) -> Result<(), ScenarioError> {
         return field("x0", format!("must hold {n_states} finite numbers, got {x0:?}"));
     }
     let mut last_t = f64::NEG_INFINITY;
-    let outputs = scenario.session.plant.n_outputs();
+    let outputs = scenario.session.reference_width();
     for (i, change) in scenario.reference.iter().enumerate() {
         let shape_fits = change.value.len() == outputs;
         if !(shape_fits && change.t_from.is_finite() && change.value.iter().all(|value| value.is_finite())) {
             let shape = if outputs == 1 {
                 "two finite numbers [t, r]".to_string()
             } else {
-                format!("[t, r] with r a list of {outputs} finite numbers (one per output)")
+                format!(
+                    "[t, r] with r a list of {outputs} finite numbers (one per output, or per state of a nonlinear model session)"
+                )
             };
             return field(&format!("reference[{i}]"), format!("must be {shape}"));
         }

@@ -360,3 +360,41 @@ fn the_cart_written_as_a_model_runs_the_paper_experiment_as_the_built_in_cart() 
         }
     }
 }
+
+/// The CSTR of do-mpc's example (Klatt and Engell; `scenarios/models/cstr.json`) under
+/// nonlinear MPC on its model (`scenarios/models/cstr-setpoint.json`): c_b reaches its
+/// set-point 0.6 mol/l with every bound on the concentrations, temperatures and inputs
+/// held at every sample.
+#[test]
+fn the_cstr_reaches_its_set_point_within_every_bound() {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/scenarios/models/cstr-setpoint.json");
+    let scenario = scenario::load(path).expect("loads");
+    let plant: zmpc_proto::Plant =
+        serde_json::from_str(include_str!("../scenarios/models/cstr.json")).expect("the model file");
+    assert_eq!(
+        scenario.session.plant, plant,
+        "the scenario's plant is the model file's"
+    );
+    let run = simulate(&scenario).expect("runs");
+    assert_eq!(run.state_names, ["C_a", "C_b", "T_R", "T_K"]);
+    let (bounds, inputs) = (
+        [(0.1, 2.0), (0.1, 2.0), (50.0, 140.0), (50.0, 140.0)],
+        [(5.0, 100.0), (-8500.0, 0.0)],
+    );
+    for sample in &run.samples {
+        for (value, (min, max)) in sample.state.iter().zip(bounds) {
+            assert!((min..=max).contains(value), "k={}: state {:?}", sample.k, sample.state);
+        }
+        for (value, (min, max)) in sample.u.iter().zip(inputs) {
+            assert!((min..=max).contains(value), "k={}: inputs {:?}", sample.k, sample.u);
+        }
+    }
+    let last = run.samples.last().expect("samples");
+    let settled = run.samples.iter().filter(|sample| sample.k >= 50);
+    let worst = settled.map(|sample| (sample.state[1] - 0.6).abs()).fold(0.0, f64::max);
+    println!(
+        "c_b {} at the end, within {worst:.1e} of 0.6 from sample 50",
+        last.state[1]
+    );
+    assert!(worst < 0.005, "c_b left 0.6 by {worst}");
+}

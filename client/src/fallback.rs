@@ -56,9 +56,21 @@ pub struct FallbackLaw {
     u_bounds: Option<InputBounds>,
     /// The session's input move bounds, if any.
     du_bounds: Option<InputBounds>,
-    /// A nonlinear session's: the law, of the upright linearisation, holds only near
-    /// the upright, and elsewhere the force is 0.
-    upright_only: bool,
+    /// Where the law holds.
+    region: Region,
+    /// The inputs applied where it does not: 0, or a model session's input_reference.
+    outside: Vec<f64>,
+}
+
+/// Where a session's gain law holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Region {
+    /// A linear session's: everywhere.
+    Everywhere,
+    /// The nonlinear cart's, designed at the upright: near it.
+    NearUpright,
+    /// A nonlinear model session's: nowhere (its inputs are held at input_reference).
+    Nowhere,
 }
 
 impl FallbackLaw {
@@ -68,13 +80,24 @@ impl FallbackLaw {
             |_| Vec::new(),
             |model| model.c.row_iter().map(|row| row.iter().copied().collect()).collect(),
         );
+        let region = match (&info.config.nonlinear, &info.config.plant) {
+            (None, _) => Region::Everywhere,
+            (Some(_), zmpc_proto::Plant::Model(_)) => Region::Nowhere,
+            (Some(_), _) => Region::NearUpright,
+        };
         Self {
             ky: info.gains.ky.clone(),
             kmpc: info.gains.kmpc.clone(),
             outputs,
             u_bounds: info.config.constraints.u.clone(),
             du_bounds: info.config.constraints.du.clone(),
-            upright_only: info.config.nonlinear.is_some(),
+            region,
+            outside: match &info.config.nonlinear {
+                Some(nonlinear) if region == Region::Nowhere && !nonlinear.input_reference.is_empty() => {
+                    nonlinear.input_reference.clone()
+                }
+                _ => vec![0.0; info.config.plant.n_inputs()],
+            },
         }
     }
 
@@ -82,15 +105,21 @@ impl FallbackLaw {
     /// is used: |θ| < 0.3 rad (θ unwrapped, as the session measures it).
     pub const UPRIGHT_ANGLE: f64 = 0.3;
 
-    /// Whether the law holds at `state`: always for a linear session; for a nonlinear
-    /// one only near the upright ([`FallbackLaw::UPRIGHT_ANGLE`]), the force being 0
-    /// elsewhere.
+    /// Whether the law holds at `state`: always for a linear session; for the nonlinear
+    /// cart only near the upright ([`FallbackLaw::UPRIGHT_ANGLE`]), the force being 0
+    /// elsewhere; for a nonlinear model session nowhere, its inputs being held at its
+    /// input_reference.
     pub fn holds_at(&self, state: &[f64]) -> bool {
-        !self.upright_only || state.get(2).is_some_and(|theta| theta.abs() < Self::UPRIGHT_ANGLE)
+        match self.region {
+            Region::Everywhere => true,
+            Region::NearUpright => state.get(2).is_some_and(|theta| theta.abs() < Self::UPRIGHT_ANGLE),
+            Region::Nowhere => false,
+        }
     }
 
     /// u(k) from x(k), x(k−1) (None: take Δx = 0), u(k−1) and r(k) (one value per
-    /// output); 0 where the law does not hold ([`FallbackLaw::holds_at`]). Always finite for finite inputs; each move is clamped to its Δu bounds,
+    /// output); where the law does not hold ([`FallbackLaw::holds_at`]), 0 or a model
+    /// session's input_reference. Always finite for finite inputs; each move is clamped to its Δu bounds,
     /// then each input to its amplitude bounds, as the constrained controller would keep
     /// them. An input whose law is not finite holds u(k−1).
     pub fn control(
@@ -101,7 +130,7 @@ impl FallbackLaw {
         reference: &[f64],
     ) -> Vec<f64> {
         if !self.holds_at(state) {
-            return vec![0.0; self.ky.len()];
+            return self.outside.clone();
         }
         let n = self.outputs.first().map_or(0, Vec::len);
         let clamp = |value: f64, bounds: Option<Bounds>| match bounds {

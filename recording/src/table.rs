@@ -23,8 +23,18 @@ pub struct OutputMap {
 }
 
 impl OutputMap {
-    /// The outputs of a plant.
+    /// The outputs of a plant: a model's select its states, with or without the point
+    /// to linearise it at.
     pub fn new(plant: &Plant) -> Result<Self, ConfigError> {
+        if let Plant::Model(model) = plant {
+            let n = model.model.states.len();
+            let rows = model
+                .output_indices()
+                .into_iter()
+                .map(|state| (0..n).map(|column| if column == state { 1.0 } else { 0.0 }).collect())
+                .collect();
+            return Ok(Self { rows });
+        }
         let model = zmpc_control::linear_model(plant)?;
         Ok(Self {
             rows: model.c.row_iter().map(|row| row.iter().copied().collect()).collect(),
@@ -85,8 +95,8 @@ pub struct TableRow<'a> {
 /// written in the shortest form that reads back to the identical f64.
 pub fn write_table<'a>(rows: &[TableRow<'a>], state_names: &[String], mut out: impl Write) -> io::Result<()> {
     let first = rows.first();
-    let (inputs, outputs) = first.map_or((1, 1), |row| (row.u.len(), row.r.len()));
-    let siso = inputs == 1 && outputs == 1;
+    let (inputs, references, outputs) = first.map_or((1, 1, 1), |row| (row.u.len(), row.r.len(), row.y.len()));
+    let siso = inputs == 1 && references == 1;
     let numbered = |name: &str, count: usize| (0..count).map(|i| format!("{name}{i}")).collect::<Vec<_>>().join(",");
     let n_states = state_names.len();
     let estimated = rows.iter().any(|row| row.state_estimate.is_some());
@@ -102,7 +112,7 @@ pub fn write_table<'a>(rows: &[TableRow<'a>], state_names: &[String], mut out: i
         writeln!(
             out,
             "k,t,{},{},{states},{},{},cost,status,iterations{times}",
-            numbered("r", outputs),
+            numbered("r", references),
             numbered("y", outputs),
             numbered("u", inputs),
             numbered("du", inputs)
@@ -178,7 +188,7 @@ impl Recording {
                 };
                 let used = command.state_estimate.as_deref().unwrap_or(&state);
                 OwnedRow {
-                    r: measurement.reference.leading(outputs.n_outputs()).to_vec(),
+                    r: measurement.reference.leading(config.reference_width()).to_vec(),
                     y: outputs.of(used),
                     state,
                 }

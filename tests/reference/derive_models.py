@@ -10,6 +10,8 @@ again from its physics in CasADi's symbolic algebra, and CasADi differentiates i
 - cart-pendulum: the paper's equations (5)-(6) as two implicit equations in the
   accelerations, solved by CasADi (the model file writes their closed-form solution),
   Table I's parameters.
+- cstr: do-mpc's CSTR example (Klatt and Engell's van de Vusse reactor), its mass and
+  energy balances with the Arrhenius rates, at points around its operating region.
 
 The file holds, for each model, twelve points (a state and an input drawn from a seeded
 generator over a wide range) with f, df/dx (by rows) and df/du (by rows) there.
@@ -38,11 +40,36 @@ def cart_pendulum():
     residual = ca.vertcat(eq5, eq6)
     accelerations = -ca.solve(ca.jacobian(residual, unknowns), ca.substitute(residual, unknowns, ca.DM.zeros(2)))
     rhs = ca.vertcat(xd, accelerations[0], thd, accelerations[1])
-    ranges = dict(states=[1.0, 3.0, np.pi, 8.0], inputs=[40.0])
+    ranges = dict(states=[(-1.0, 1.0), (-3.0, 3.0), (-np.pi, np.pi), (-8.0, 8.0)], inputs=[(-40.0, 40.0)])
     return s, u, rhs, ranges
 
 
-MODELS = {"cart-pendulum": cart_pendulum}
+def cstr():
+    """A -> B -> C, 2A -> D in a jacketed tank: concentrations (mol/l), reactor and jacket
+    temperatures (deg C); feed flow per volume (1/h) and jacket heat (kJ/h)."""
+    s, u = ca.SX.sym("s", 4), ca.SX.sym("u", 2)
+    c_a, c_b, t_r, t_k = s[0], s[1], s[2], s[3]
+    feed, heat = u[0], u[1]
+    kelvin = t_r + 273.15
+    k1 = 1.287e12 * ca.exp(-9758.3 / kelvin)
+    k2 = 1.287e12 * ca.exp(-9758.3 / kelvin)
+    k3 = 9.043e9 * ca.exp(-8560.0 / kelvin)
+    density, heat_capacity, jacket_capacity = 0.9342, 3.01, 2.0
+    area, volume, jacket_mass, inflow_temperature, transfer = 0.215, 10.01, 5.0, 130.0, 4032.0
+    feed_concentration = 5.1
+    reaction_heat = (k1 * c_a * 4.2 + k2 * c_b * (-11.0) + k3 * c_a**2 * (-41.85)) / (-density * heat_capacity)
+    rhs = ca.vertcat(
+        feed * (feed_concentration - c_a) - k1 * c_a - k3 * c_a**2,
+        -feed * c_b + k1 * c_a - k2 * c_b,
+        reaction_heat + feed * (inflow_temperature - t_r)
+        - transfer * area * (t_r - t_k) / (density * heat_capacity * volume),
+        (heat + transfer * area * (t_r - t_k)) / (jacket_mass * jacket_capacity),
+    )
+    ranges = dict(states=[(0.1, 2.0), (0.1, 2.0), (50.0, 140.0), (50.0, 140.0)], inputs=[(5.0, 100.0), (-8500.0, 0.0)])
+    return s, u, rhs, ranges
+
+
+MODELS = {"cart-pendulum": cart_pendulum, "cstr": cstr}
 
 
 def derive():
@@ -53,8 +80,8 @@ def derive():
         generator = np.random.default_rng(20261222 + index)
         points = []
         for _ in range(POINTS):
-            state = [float(generator.uniform(-r, r)) for r in ranges["states"]]
-            inputs = [float(generator.uniform(-r, r)) for r in ranges["inputs"]]
+            state = [float(generator.uniform(low, high)) for low, high in ranges["states"]]
+            inputs = [float(generator.uniform(low, high)) for low, high in ranges["inputs"]]
             f, f_x, f_u = (np.array(value) for value in function(state, inputs))
             points.append(
                 {

@@ -431,7 +431,7 @@ async fn open_plant(
             .await?,
         )),
     };
-    let n_outputs = scenario.session.plant.n_outputs();
+    let n_outputs = scenario.session.reference_width();
     let setup = LoopSetup {
         schedule: ReferenceSchedule::new(&scenario.reference, ts, n_outputs),
         outputs: OutputMap::new(&scenario.session.plant)?,
