@@ -73,33 +73,45 @@ fn the_cart_as_a_model_has_the_built_in_carts_derivatives_to_1e_12() {
     println!("largest relative difference of the Jacobian: {worst:e}");
 }
 
-/// Against CasADi's independent transcription of (5)–(6) and its own derivatives
-/// (tests/reference/derive_models.py), at twelve points over a wide range.
+/// Against CasADi's independent transcriptions (tests/reference/derive_models.py) of
+/// (5)–(6) and of do-mpc's CSTR, and CasADi's own derivatives, at twelve points each
+/// over a wide range.
 #[test]
-fn the_cart_model_matches_casadi_at_random_points_to_1e_12() {
+fn the_model_files_match_casadi_at_random_points_to_1e_12() {
     let reference: serde_json::Value =
         serde_json::from_str(include_str!("../../tests/reference/models_reference.json")).expect("reference JSON");
-    let Plant::Model(plant) = model_plant() else {
-        panic!("a model plant");
-    };
-    let model = zmpc_control::compile_model(&plant).expect("compiles");
-    let mut workspace = model.workspace();
-    let (mut f, mut f_x, mut f_u) = ([0.0; 4], [0.0; 16], [0.0; 4]);
-    let points = reference["cart-pendulum"]["points"].as_array().expect("points");
-    assert_eq!(points.len(), 12);
-    for point in points {
-        let (state, input) = (numbers(&point["state"]), numbers(&point["input"]));
-        model.derivative_and_jacobian(&mut workspace, &state, &input, &mut f, &mut f_x, &mut f_u);
-        for (name, got, want) in [
-            ("f", &f[..], numbers(&point["f"])),
-            ("f_x", &f_x[..], numbers(&point["f_x"])),
-            ("f_u", &f_u[..], numbers(&point["f_u"])),
-        ] {
-            for (i, (g, w)) in got.iter().zip(&want).enumerate() {
-                assert!(
-                    close(*g, *w, 1e-12),
-                    "{name}[{i}] at {state:?}, {input:?}: {g} against {w}"
-                );
+    for (name, text) in [
+        (
+            "cart-pendulum",
+            include_str!("../../agent/scenarios/models/cart-pendulum.json"),
+        ),
+        ("cstr", include_str!("../../agent/scenarios/models/cstr.json")),
+    ] {
+        let Plant::Model(plant) = decode_json(text.as_bytes(), MAX_PAYLOAD_BYTES).expect("the model file decodes")
+        else {
+            panic!("{name}: a model plant");
+        };
+        let model = zmpc_control::compile_model(&plant).expect("compiles");
+        let (n, m) = (model.n_states(), model.n_inputs());
+        let mut workspace = model.workspace();
+        let (mut f, mut f_x, mut f_u) = (vec![0.0; n], vec![0.0; n * n], vec![0.0; n * m]);
+        let points = reference[name]["points"].as_array().expect("points");
+        assert_eq!(points.len(), 12);
+        for point in points {
+            let (state, input) = (numbers(&point["state"]), numbers(&point["input"]));
+            model.derivative_and_jacobian(&mut workspace, &state, &input, &mut f, &mut f_x, &mut f_u);
+            for (part, got, want) in [
+                ("f", &f[..], numbers(&point["f"])),
+                ("f_x", &f_x[..], numbers(&point["f_x"])),
+                ("f_u", &f_u[..], numbers(&point["f_u"])),
+            ] {
+                assert_eq!(got.len(), want.len());
+                for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+                    assert!(
+                        close(*g, *w, 1e-12),
+                        "{name}: {part}[{i}] at {state:?}, {input:?}: {g} against {w}"
+                    );
+                }
             }
         }
     }
