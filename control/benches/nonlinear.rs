@@ -8,7 +8,9 @@
 //!   solved, as a host would that builds a new QP each sample;
 //! - CasADi with IPOPT solving the same NLP to convergence at every sample of its own
 //!   swing-up (`tests/reference/derive_nonlinear.py --timing`), when a Python with
-//!   casadi is found (`ZMPC_REFERENCE_PYTHON`, else `.venv/bin/python`).
+//!   casadi is found (`ZMPC_REFERENCE_PYTHON`, else `.venv/bin/python`);
+//! - the same swing-up on the cart written as a model (its tape), and the CSTR model's
+//!   set-point run.
 //!
 //! Run: `cargo bench -p zmpc-control --bench nonlinear`
 #![allow(non_snake_case)]
@@ -23,6 +25,7 @@ use std::time::{Duration, Instant};
 
 use common::ClarabelQp;
 use hdrhistogram::Histogram;
+use nalgebra::DMatrix;
 use zmpc_control::{NonlinearController, Reference, SimulatedPlant};
 use zmpc_proto::SessionConfig;
 
@@ -76,23 +79,28 @@ fn ipopt_timing() -> Option<(f64, f64)> {
     Some((timing["p50_us"].as_f64()?, timing["p99_us"].as_f64()?))
 }
 
-fn main() {
-    // `cargo test --benches` passes --test or --list: one short replay, no report.
-    let smoke = std::env::args().any(|arg| arg == "--test" || arg == "--list");
-    let config = config();
-    let states = recorded_states(&config);
+/// The feedback, preparation and whole iteration of `config` over `states`, `replays`
+/// times, and the condensed QPs of the first replay.
+#[allow(clippy::type_complexity)]
+fn replay(
+    config: &SessionConfig,
+    states: &[Vec<f64>],
+    reference: Reference<'_>,
+    replays: usize,
+) -> (
+    [Histogram<u64>; 3],
+    Vec<(DMatrix<f64>, DMatrix<f64>, Vec<f64>, Vec<f64>)>,
+) {
     let (mut feedback, mut preparation, mut whole) = (histogram(), histogram(), histogram());
     let mut qps = Vec::new();
-    for replay in 0..if smoke { 1 } else { REPLAYS } {
-        let mut controller = NonlinearController::new(&config).expect("valid");
-        for state in &states {
+    for replay in 0..replays {
+        let mut controller = NonlinearController::new(config).expect("valid");
+        for state in states {
             let start = Instant::now();
             controller.prepare();
             let prepared = start.elapsed();
             let start = Instant::now();
-            let output = controller
-                .step(black_box(state), Reference::SetPoint(0.0), None)
-                .expect("step");
+            let output = controller.step(black_box(state), reference, None).expect("step");
             let fed_back = start.elapsed();
             black_box(output.u[0]);
             record(&mut feedback, fed_back);
@@ -104,6 +112,53 @@ fn main() {
             }
         }
     }
+    ([feedback, preparation, whole], qps)
+}
+
+/// The cart written as a model, with the swing-up's defaults.
+fn model_config() -> SessionConfig {
+    let plant = include_str!("../../agent/scenarios/models/cart-pendulum.json");
+    serde_json::from_str(&format!(r#"{{"plant": {plant}, "nonlinear": {{}}}}"#)).expect("config")
+}
+
+/// The CSTR's set-point scenario's session, and the states of its closed loop.
+fn cstr() -> (SessionConfig, Vec<Vec<f64>>) {
+    let scenario: serde_json::Value =
+        serde_json::from_str(include_str!("../../agent/scenarios/models/cstr-setpoint.json")).expect("scenario");
+    let config: SessionConfig = serde_json::from_value(scenario["session"].clone()).expect("config");
+    let mut controller = NonlinearController::new(&config).expect("valid");
+    let plant = SimulatedPlant::new(&config.plant).expect("plant");
+    let mut state = vec![0.8, 0.5, 134.14, 130.0];
+    let mut states = Vec::new();
+    for _ in 0..100 {
+        states.push(state.clone());
+        let u = controller
+            .step(&state, Reference::SetPoints(&[0.0, 0.6, 0.0, 0.0]), None)
+            .expect("step")
+            .u
+            .to_vec();
+        controller.prepare();
+        plant.advance(&mut state, &u, config.ts, 4);
+    }
+    (config, states)
+}
+
+fn main() {
+    // `cargo test --benches` passes --test or --list: one short replay, no report.
+    let smoke = std::env::args().any(|arg| arg == "--test" || arg == "--list");
+    let replays = if smoke { 1 } else { REPLAYS };
+    let config = config();
+    let states = recorded_states(&config);
+    let ([feedback, preparation, whole], qps) = replay(&config, &states, Reference::SetPoint(0.0), replays);
+    let ([model_feedback, model_preparation, model_whole], _) =
+        replay(&model_config(), &states, Reference::SetPoints(&[0.0; 4]), replays);
+    let (cstr_config, cstr_states) = cstr();
+    let ([cstr_feedback, _, cstr_whole], _) = replay(
+        &cstr_config,
+        &cstr_states,
+        Reference::SetPoints(&[0.0, 0.6, 0.0, 0.0]),
+        replays,
+    );
     if smoke {
         return;
     }
@@ -137,9 +192,19 @@ fn main() {
         &preparation,
     );
     row("whole iteration", &whole);
+    row("the cart as a model: feedback", &model_feedback);
+    row("the cart as a model: preparation", &model_preparation);
+    row("the cart as a model: whole iteration", &model_whole);
     row("Clarabel, set up and solve the same condensed QP", &clarabel);
     match ipopt {
         Some((p50, p99)) => println!("| CasADi + IPOPT, converged NLP per sample | {p50:.0} | {p99:.0} | 1× |"),
         None => println!("(IPOPT not timed: no Python with casadi; set ZMPC_REFERENCE_PYTHON)"),
     }
+    println!(
+        "CSTR (agent/scenarios/models/cstr-setpoint.json), N = 20, 100 samples × {REPLAYS} replays: feedback p50 {:.1} µs (p99 {:.1}), whole iteration p50 {:.1} µs (p99 {:.1})",
+        micros(&cstr_feedback, 0.5),
+        micros(&cstr_feedback, 0.99),
+        micros(&cstr_whole, 0.5),
+        micros(&cstr_whole, 0.99)
+    );
 }

@@ -244,21 +244,11 @@ impl Condensed {
             &DVectorView::from_slice(&self.weighted_residual, n * (N + 1)),
             0.0,
         );
-        for k in 0..N {
-            for c in 0..m {
-                let index = k * m + c;
-                let u = inputs[index];
-                let mut gradient = 2.0 * ts * problem.r[c] * (u - problem.u_ref[c]);
-                let rate = 2.0 * ts * problem.r_rate[c];
-                if rate != 0.0 {
-                    let before = if k > 0 { inputs[index - m] } else { 0.0 };
-                    gradient += rate * (u - before);
-                    if k + 1 < N {
-                        gradient -= rate * (inputs[index + m] - u);
-                    }
-                }
-                self.g0[index] += gradient;
-            }
+        for (index, u) in inputs.iter().enumerate() {
+            let c = index % m;
+            self.g0[index] += 2.0
+                * ts
+                * (problem.r[c] * (u - problem.u_ref[c]) + problem.r_rate[c] * problem.rate_product(inputs, index));
         }
         self.g_state.gemm(2.0, &self.gamma_t, &self.weighted_phi, 0.0);
         for bound in &problem.bounds {
@@ -317,11 +307,8 @@ impl Condensed {
     ) {
         let (N, n, m) = (problem.horizon, problem.n, problem.m);
         g.copy_from_slice(&self.g0);
-        for (j, g) in g[..N * m].iter_mut().enumerate() {
-            for (l, gap) in initial_gap.iter().enumerate() {
-                *g += self.g_state[(j, l)] * gap;
-            }
-        }
+        let gap = DVectorView::from_slice(initial_gap, n);
+        DVectorViewMut::from_slice(&mut g[..N * m], N * m).gemv(1.0, &self.g_state, &gap, 1.0);
         // g_U −= 2·Σ_k Γ_kᵀ·W_k·s_ref,k.
         for k in 1..=N {
             let weights = problem.node_weights(k);
@@ -339,9 +326,13 @@ impl Condensed {
         for c in 0..m {
             g[c] -= 2.0 * problem.ts * problem.r_rate[c] * previous_input[c];
         }
-        for (row, (b, b0)) in b.iter_mut().zip(&self.b0).enumerate() {
-            let sensitivity = &self.b_state[row * n..(row + 1) * n];
-            *b = (b0 + (0..n).map(|l| sensitivity[l] * initial_gap[l]).sum::<f64>()) * self.row_scale[row];
+        for (((b, b0), sensitivity), scale) in b
+            .iter_mut()
+            .zip(&self.b0)
+            .zip(self.b_state.chunks_exact(n))
+            .zip(&self.row_scale)
+        {
+            *b = (b0 + sensitivity.iter().zip(initial_gap).map(|(s, gap)| s * gap).sum::<f64>()) * scale;
         }
         for (g, scale) in g.iter_mut().zip(&self.column_scale) {
             *g *= scale;

@@ -527,10 +527,16 @@ impl NonlinearController {
             for k in 0..N {
                 let (A, B, c) = (self.linear.A(k), self.linear.B(k), self.linear.gap(k));
                 let input_step = &work.z[k * m..(k + 1) * m];
-                for i in 0..n {
-                    work.delta_next[i] = (0..n).map(|l| A[i * n + l] * work.delta[l]).sum::<f64>()
-                        + (0..m).map(|j| B[i * m + j] * input_step[j]).sum::<f64>()
-                        + c[i];
+                for (((next, A_row), B_row), c) in work
+                    .delta_next
+                    .iter_mut()
+                    .zip(A.chunks_exact(n))
+                    .zip(B.chunks_exact(m))
+                    .zip(c)
+                {
+                    *next = A_row.iter().zip(&work.delta).map(|(a, d)| a * d).sum::<f64>()
+                        + B_row.iter().zip(input_step).map(|(b, u)| b * u).sum::<f64>()
+                        + c;
                 }
                 std::mem::swap(&mut work.delta, &mut work.delta_next);
                 for (value, change) in self.inputs[k * m..(k + 1) * m].iter_mut().zip(input_step) {
@@ -590,28 +596,17 @@ impl NonlinearController {
         })
     }
 
-    /// ‖∇²J_U·ΔU‖∞ of the input terms alone: 2·Ts·(R·Δu_k + R_Δ·(the change's
-    /// differences)).
+    /// ‖∇²J_U·ΔU‖∞ of the input terms alone: 2·Ts·((I ⊗ R)·ΔU + (I ⊗ R_Δ)·DᵀD·ΔU).
     fn input_curvature_residual(&self, steps: &[f64]) -> f64 {
         let problem = &self.problem;
-        let (N, m, ts) = (problem.horizon, problem.m, problem.ts);
-        let mut largest = 0.0_f64;
-        for k in 0..N {
-            for c in 0..m {
-                let index = k * m + c;
-                let mut value = 2.0 * ts * problem.r[c] * steps[index];
-                let rate = 2.0 * ts * problem.r_rate[c];
-                if rate != 0.0 {
-                    let before = if k > 0 { steps[index - m] } else { 0.0 };
-                    value += rate * (steps[index] - before);
-                    if k + 1 < N {
-                        value -= rate * (steps[index + m] - steps[index]);
-                    }
-                }
-                largest = largest.max(value.abs());
-            }
-        }
-        largest
+        let m = problem.m;
+        (0..steps.len()).fold(0.0_f64, |largest, index| {
+            let c = index % m;
+            let value = 2.0
+                * problem.ts
+                * (problem.r[c] * steps[index] + problem.r_rate[c] * problem.rate_product(steps, index));
+            largest.max(value.abs())
+        })
     }
 
     /// After a step refused before it changed the iterate (a QP that could not be set

@@ -247,6 +247,20 @@ impl Problem {
         self.slack_rows() + self.n_soft + 2 * self.horizon * index
     }
 
+    /// (DᵀD·v) at `index` (input c of node k) for inputs `v` by node, D the first
+    /// difference with v_{−1} = 0: (v_k − v_{k−1}) − (v_{k+1} − v_k), without the second
+    /// term at the last node. The input rate's Hessian is 2·Ts·R_Δ·DᵀD.
+    pub(super) fn rate_product(&self, v: &[f64], index: usize) -> f64 {
+        let m = self.m;
+        let before = if index >= m { v[index - m] } else { 0.0 };
+        let after = if index + m < v.len() {
+            v[index + m] - v[index]
+        } else {
+            0.0
+        };
+        v[index] - before - after
+    }
+
     /// The weights of node k: Ts·Q for k < N, Q_N at k = N.
     pub(super) fn node_weights(&self, k: usize) -> &[f64] {
         if k < self.horizon {

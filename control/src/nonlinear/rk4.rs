@@ -154,20 +154,61 @@ impl Rk4Map {
         self.dynamics
             .derivative_and_jacobian(&self.point, input, derivative, &mut self.f_x, &mut self.f_u);
         let K = &mut sensitivities_after[0];
-        K.fill(0.0);
-        for i in 0..n {
-            let row = &mut K[i * width..(i + 1) * width];
-            for (l, &coefficient) in self.f_x[i * n..(i + 1) * n].iter().enumerate() {
-                if coefficient != 0.0 {
-                    let source = &self.point_sensitivity[l * width..(l + 1) * width];
-                    for (value, entry) in row.iter_mut().zip(source) {
-                        *value += coefficient * entry;
-                    }
-                }
+        let (f_x, f_u, P) = (&self.f_x, &self.f_u, &self.point_sensitivity);
+        // Rows of a width known at compile time are unrolled and vectorised: the cart's
+        // 5, and every other up to 12.
+        match width {
+            2 => stage_sensitivity::<2>(n, f_x, f_u, P, K),
+            3 => stage_sensitivity::<3>(n, f_x, f_u, P, K),
+            4 => stage_sensitivity::<4>(n, f_x, f_u, P, K),
+            5 => stage_sensitivity::<5>(n, f_x, f_u, P, K),
+            6 => stage_sensitivity::<6>(n, f_x, f_u, P, K),
+            7 => stage_sensitivity::<7>(n, f_x, f_u, P, K),
+            8 => stage_sensitivity::<8>(n, f_x, f_u, P, K),
+            9 => stage_sensitivity::<9>(n, f_x, f_u, P, K),
+            10 => stage_sensitivity::<10>(n, f_x, f_u, P, K),
+            11 => stage_sensitivity::<11>(n, f_x, f_u, P, K),
+            12 => stage_sensitivity::<12>(n, f_x, f_u, P, K),
+            _ => stage_sensitivity_rows(n, width, f_x, f_u, P, K),
+        }
+    }
+}
+
+/// K = J_s·P + [0 | J_u] for rows of `W` = n + m entries (row-major, n rows).
+fn stage_sensitivity<const W: usize>(n: usize, f_x: &[f64], f_u: &[f64], P: &[f64], K: &mut [f64]) {
+    let m = W - n;
+    let (P, _) = P.as_chunks::<W>();
+    let (K, _) = K.as_chunks_mut::<W>();
+    for ((row, J_s), J_u) in K.iter_mut().zip(f_x.chunks_exact(n)).zip(f_u.chunks_exact(m)) {
+        let mut sum = [0.0; W];
+        for (&coefficient, source) in J_s.iter().zip(P) {
+            for (value, entry) in sum.iter_mut().zip(source) {
+                *value += coefficient * entry;
             }
-            for (value, J_u) in row[n..].iter_mut().zip(&self.f_u[i * self.m..(i + 1) * self.m]) {
-                *value += J_u;
+        }
+        for (value, J_u) in sum[n..].iter_mut().zip(J_u) {
+            *value += J_u;
+        }
+        *row = sum;
+    }
+}
+
+/// [`stage_sensitivity`] for any width.
+fn stage_sensitivity_rows(n: usize, width: usize, f_x: &[f64], f_u: &[f64], P: &[f64], K: &mut [f64]) {
+    let m = width - n;
+    for ((row, J_s), J_u) in K
+        .chunks_exact_mut(width)
+        .zip(f_x.chunks_exact(n))
+        .zip(f_u.chunks_exact(m))
+    {
+        row.fill(0.0);
+        for (&coefficient, source) in J_s.iter().zip(P.chunks_exact(width)) {
+            for (value, entry) in row.iter_mut().zip(source) {
+                *value += coefficient * entry;
             }
+        }
+        for (value, J_u) in row[n..].iter_mut().zip(J_u) {
+            *value += J_u;
         }
     }
 }
@@ -235,5 +276,24 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn the_fixed_width_kernel_is_the_any_width_one_to_the_bit() {
+        // n = 3 states and m = 2 inputs; every entry distinct, some of J_s zero.
+        let (n, width) = (3, 5);
+        let value = |index: usize| ((index * 7919) % 101) as f64 / 13.0 - 3.0;
+        let f_x: Vec<f64> = (0..n * n)
+            .map(|index| if index % 4 == 1 { 0.0 } else { value(index) })
+            .collect();
+        let f_u: Vec<f64> = (0..n * 2).map(|index| value(index + 50)).collect();
+        let P: Vec<f64> = (0..n * width).map(|index| value(index + 100)).collect();
+        let (mut fixed, mut any) = (vec![f64::NAN; n * width], vec![f64::NAN; n * width]);
+        stage_sensitivity::<5>(n, &f_x, &f_u, &P, &mut fixed);
+        stage_sensitivity_rows(n, width, &f_x, &f_u, &P, &mut any);
+        assert_eq!(fixed, any);
+        // Row 1, column 3: Σ_l J_s[1, l]·P[l, 3] + J_u[1, 0].
+        let expected = (0..n).map(|l| f_x[n + l] * P[l * width + 3]).sum::<f64>() + f_u[2];
+        assert!((fixed[width + 3] - expected).abs() <= 1e-12 * expected.abs().max(1.0));
     }
 }
