@@ -657,11 +657,15 @@ pub enum ErrorCode {
     /// In a cluster: a config write is persisted on the server that took it, but not
     /// every live server confirmed it in time; write it again (writes are idempotent).
     ReplicationIncomplete,
+    /// One sample of the configured session (a nonlinear one: its feedback and its next
+    /// preparation) takes this server more than half the sample period; nothing was
+    /// changed.
+    TooSlow,
 }
 
 impl ErrorCode {
     /// Every code, in a fixed order.
-    pub const ALL: [ErrorCode; 13] = [
+    pub const ALL: [ErrorCode; 14] = [
         ErrorCode::BadRequest,
         ErrorCode::BadMeasurement,
         ErrorCode::BadConfig,
@@ -675,6 +679,7 @@ impl ErrorCode {
         ErrorCode::RateLimited,
         ErrorCode::NotOwner,
         ErrorCode::ReplicationIncomplete,
+        ErrorCode::TooSlow,
     ];
 
     /// The code as written on the wire.
@@ -693,6 +698,7 @@ impl ErrorCode {
             ErrorCode::RateLimited => "rate_limited",
             ErrorCode::NotOwner => "not_owner",
             ErrorCode::ReplicationIncomplete => "replication_incomplete",
+            ErrorCode::TooSlow => "too_slow",
         }
     }
 }

@@ -1,6 +1,7 @@
 //! The service's errors, each with its wire code.
 
 use std::sync::Arc;
+use std::time::Duration;
 
 use axum::Json;
 use axum::http::{HeaderValue, StatusCode, header};
@@ -47,6 +48,21 @@ pub enum ServiceError {
         /// The last answered seq.
         last: u64,
     },
+    /// One sample of the configured session takes this server more than half its
+    /// sample period; nothing was changed.
+    #[error(
+        "one sample of this session (its feedback and its next preparation) takes {} ms on this server, \
+         more than half its sample period: {} ms; shorten the horizon, lower iterations or substeps, \
+         or simplify the model",
+        milliseconds(*measured),
+        milliseconds(*allowed)
+    )]
+    TooSlow {
+        /// The least time of the rehearsed samples.
+        measured: Duration,
+        /// Half the sample period.
+        allowed: Duration,
+    },
     /// Accepting the config would exceed a quota of the server; nothing was changed.
     #[error("{0}")]
     QuotaExceeded(String),
@@ -62,7 +78,7 @@ pub enum ServiceError {
         /// The steps admitted back to back above it.
         burst: u32,
         /// How long until a step is admitted again.
-        retry_after: std::time::Duration,
+        retry_after: Duration,
     },
     /// HTTP step in a cluster: another server owns the session.
     #[error("server {owner} owns session {id:?} and answers its steps; this server is {this}")]
@@ -95,6 +111,16 @@ pub enum ServiceError {
     Internal(String),
 }
 
+/// A duration in milliseconds, to three significant digits at least (0.412, 12.3).
+fn milliseconds(duration: Duration) -> String {
+    let ms = duration.as_secs_f64() * 1e3;
+    if ms >= 10.0 {
+        format!("{ms:.1}")
+    } else {
+        format!("{ms:.3}")
+    }
+}
+
 impl ServiceError {
     /// The wire code.
     pub fn code(&self) -> ErrorCode {
@@ -107,6 +133,7 @@ impl ServiceError {
             ServiceError::UnknownSession(_) => ErrorCode::UnknownSession,
             ServiceError::StaleMeasurement { .. } => ErrorCode::StaleMeasurement,
             ServiceError::QuotaExceeded(_) => ErrorCode::QuotaExceeded,
+            ServiceError::TooSlow { .. } => ErrorCode::TooSlow,
             ServiceError::RateLimited { .. } => ErrorCode::RateLimited,
             ServiceError::NotOwner { .. } => ErrorCode::NotOwner,
             ServiceError::ReplicationIncomplete { .. } => ErrorCode::ReplicationIncomplete,
@@ -171,6 +198,7 @@ impl Refused {
             ErrorCode::PayloadTooLarge => StatusCode::PAYLOAD_TOO_LARGE,
             ErrorCode::Unauthorized => StatusCode::UNAUTHORIZED,
             ErrorCode::QuotaExceeded => StatusCode::FORBIDDEN,
+            ErrorCode::TooSlow => StatusCode::UNPROCESSABLE_ENTITY,
             ErrorCode::RateLimited => StatusCode::TOO_MANY_REQUESTS,
             ErrorCode::NotOwner => StatusCode::MISDIRECTED_REQUEST,
             ErrorCode::ReplicationIncomplete => StatusCode::SERVICE_UNAVAILABLE,
@@ -219,8 +247,6 @@ impl IntoResponse for Refused {
 
 #[cfg(test)]
 mod tests {
-    use std::time::Duration;
-
     use super::*;
 
     #[test]

@@ -144,7 +144,7 @@ async fn metrics(State(state): State<AppState>) -> impl IntoResponse {
             .cluster
             .registry()
             .metrics()
-            .render(state.cluster.registry().innovations()),
+            .render(state.cluster.registry().session_metrics()),
     )
 }
 
@@ -158,7 +158,8 @@ async fn list_sessions(State(state): State<AppState>) -> Json<SessionList> {
     params(("id" = String, Path, description = "Session id, [A-Za-z0-9_-]{1,64}")),
     responses((status = 201, body = SessionInfo, description = "Created"), (status = 200, body = SessionInfo, description = "Replaced"),
                (status = 400, body = ErrorReply), (status = 403, body = ErrorReply, description = "quota_exceeded"),
-               (status = 413, body = ErrorReply)),
+               (status = 413, body = ErrorReply),
+               (status = 422, body = ErrorReply, description = "too_slow: a sample takes more than half ts on this server")),
     security(("bearer" = []))
 )]
 async fn put_session(
@@ -176,7 +177,8 @@ async fn put_session(
     responses((status = 200, body = SessionInfo, description = "Retuned; the controller keeps its memory"),
                (status = 400, body = ErrorReply, description = "bad_config, e.g. a tune naming plant, ts, np or nc"),
                (status = 403, body = ErrorReply, description = "quota_exceeded"),
-               (status = 404, body = ErrorReply), (status = 413, body = ErrorReply)),
+               (status = 404, body = ErrorReply), (status = 413, body = ErrorReply),
+               (status = 422, body = ErrorReply, description = "too_slow: a sample takes more than half ts on this server")),
     security(("bearer" = []))
 )]
 async fn tune_session(

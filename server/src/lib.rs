@@ -200,9 +200,9 @@ impl RunningServer {
         self.registry.status(id).ok()
     }
 
-    /// Whether session `id`'s steps run on the blocking pool (its worst-case step is
-    /// heavy) rather than on zenoh's or an async worker's thread; `None` without such a
-    /// session.
+    /// Whether session `id`'s steps and preparations run on the blocking pool (its
+    /// worst-case step is heavy, or it is a nonlinear session on a model) rather than on
+    /// zenoh's or an async worker's thread; `None` without such a session.
     pub fn steps_on_blocking_pool(&self, id: &str) -> Option<bool> {
         self.registry.hosted(id).ok().map(|hosted| hosted.is_heavy())
     }

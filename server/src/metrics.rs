@@ -156,11 +156,11 @@ impl Metrics {
     }
 
     /// The Prometheus text exposition (version 0.0.4) of every metric, with the
-    /// estimating sessions' `innovations`.
-    pub fn render(self: &Arc<Self>, innovations: Vec<SessionInnovation>) -> String {
+    /// sessions' own.
+    pub fn render(self: &Arc<Self>, sessions: SessionMetrics) -> String {
         let mut registry = Registry::default();
         registry.register_collector(Box::new(Arc::clone(self)));
-        registry.register_collector(Box::new(Innovations(innovations)));
+        registry.register_collector(Box::new(sessions));
         let mut out = String::with_capacity(4096);
         // Writing into a String cannot fail.
         let _ = prometheus_client::encoding::prometheus_text::encode(&mut out, &registry);
@@ -179,19 +179,34 @@ pub struct SessionInnovation {
     pub nis: f64,
 }
 
-/// The `zmpc_estimator_nis` gauges of one scrape.
-#[derive(Debug)]
-struct Innovations(Vec<SessionInnovation>);
+/// The metrics of each session at one scrape.
+#[derive(Debug, Default)]
+pub struct SessionMetrics {
+    /// Each session's CPU seconds in its steps and preparations, by session id.
+    pub cpu_seconds: Vec<(String, f64)>,
+    /// Each estimating session's innovations, for `zmpc_estimator_nis`.
+    pub innovations: Vec<SessionInnovation>,
+}
 
-impl Collector for Innovations {
+impl Collector for SessionMetrics {
     fn encode(&self, mut encoder: DescriptorEncoder) -> Result<(), std::fmt::Error> {
+        let mut cpu = encoder.encode_descriptor(
+            "zmpc_session_cpu_seconds",
+            "CPU time of a session's steps and preparations, on the threads that ran them.",
+            None,
+            MetricType::Counter,
+        )?;
+        for (session, seconds) in &self.cpu_seconds {
+            cpu.encode_family(&[("session", session.as_str())])?
+                .encode_counter::<NoLabelSet, _, u64>(seconds, None)?;
+        }
         let mut gauge = encoder.encode_descriptor(
             "zmpc_estimator_nis",
             "Mean normalised innovation squared of each measured state over an estimating session's last 100 samples; expected 1.",
             None,
             MetricType::Gauge,
         )?;
-        for innovation in &self.0 {
+        for innovation in &self.innovations {
             gauge
                 .encode_family(&[
                     ("session", innovation.session.as_str()),
@@ -281,7 +296,7 @@ mod tests {
         metrics.set_sessions(2, 40_000);
         metrics.set_claimed(1);
         metrics.record_received(Transport::Stream);
-        let text = metrics.render(Vec::new());
+        let text = metrics.render(SessionMetrics::default());
         assert!(
             text.contains("zmpc_zenoh_received_total{transport=\"stream\"} 1\n"),
             "{text}"
@@ -299,12 +314,42 @@ mod tests {
             std::time::Duration::from_micros(30),
             std::time::Duration::from_micros(12),
         );
-        let text = metrics.render(Vec::new());
+        let text = metrics.render(SessionMetrics::default());
         assert!(text.contains("zmpc_step_handling_seconds_bucket{le=\"2e-05\"} 0\n"));
         assert!(text.contains("zmpc_step_handling_seconds_bucket{le=\"5e-05\"} 1\n"));
         assert!(text.contains("zmpc_step_handling_seconds_sum 0.00003\n"), "{text}");
         assert!(text.contains("zmpc_step_send_seconds_bucket{le=\"1e-05\"} 0\n"));
         assert!(text.contains("zmpc_step_send_seconds_bucket{le=\"2e-05\"} 1\n"));
         assert!(text.contains("zmpc_step_send_seconds_sum 0.000012\n"), "{text}");
+    }
+
+    #[test]
+    fn renders_each_sessions_cpu_seconds_and_innovations() {
+        let metrics = Arc::new(Metrics::default());
+        let sessions = SessionMetrics {
+            cpu_seconds: vec![("cart-1".to_string(), 1.5), ("tank".to_string(), 0.0)],
+            innovations: vec![SessionInnovation {
+                session: "cart-1".to_string(),
+                state: "theta".to_string(),
+                nis: 0.75,
+            }],
+        };
+        let text = metrics.render(sessions);
+        assert!(
+            text.contains("# TYPE zmpc_session_cpu_seconds_total counter\n"),
+            "{text}"
+        );
+        assert!(
+            text.contains("zmpc_session_cpu_seconds_total{session=\"cart-1\"} 1.5\n"),
+            "{text}"
+        );
+        assert!(
+            text.contains("zmpc_session_cpu_seconds_total{session=\"tank\"} 0.0\n"),
+            "{text}"
+        );
+        assert!(
+            text.contains("zmpc_estimator_nis{session=\"cart-1\",state=\"theta\"} 0.75\n"),
+            "{text}"
+        );
     }
 }

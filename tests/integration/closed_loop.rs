@@ -67,3 +67,33 @@ async fn a_two_input_two_output_scenario_runs_through_the_agent() {
     assert_eq!(header, "k,t,r0,r1,y0,y1,x0,x1,x2,u0,u1,du0,du1,cost,status,iterations");
     within(20.0, server.server.shutdown()).await;
 }
+
+/// do-mpc's CSTR on its own model (`agent/scenarios/models/cstr-setpoint.json`: four
+/// states, two inputs, written as equations in the config) through a real server, by
+/// query and by stream: every force equals the in-process controller's, the session
+/// runs on the blocking pool, and c_b reaches its set-point 0.6 mol/l.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_cstr_on_its_own_model_over_zenoh_matches_the_in_process_controller() {
+    let data = TempDir::new("closed-loop-cstr");
+    let server = start_server(data.path(), None).await;
+    let scenario = scenario::load(
+        zmpc_tests::scenario_file("models/cstr-setpoint.json")
+            .to_str()
+            .expect("a path"),
+    )
+    .expect("loads");
+    for (mode, id) in [(Mode::Query, "cstr-query"), (Mode::Stream, "cstr-stream")] {
+        let options = AgentOptions {
+            mode,
+            deadline: Some(std::time::Duration::from_millis(500)),
+            ..AgentOptions::new(vec![server.endpoint.clone()], id, scenario.clone())
+        };
+        let report = assert_matches_offline(&options).await;
+        let last = report.trajectory.samples.last().expect("samples");
+        assert!((last.state[1] - 0.6).abs() < 0.005, "{id}: c_b {}", last.state[1]);
+        assert_eq!(server.server.steps_on_blocking_pool(id), Some(true), "{id}");
+        let status = server.server.session_status(id).expect("session exists");
+        assert_eq!((status.stats.steps, status.stats.errors), (100, 0), "{id}");
+    }
+    within(20.0, server.server.shutdown()).await;
+}

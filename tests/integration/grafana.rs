@@ -43,12 +43,16 @@ async fn the_grafana_dashboard_names_only_exported_metrics() {
         "zmpc_solve_seconds_bucket",
         "zmpc_step_handling_seconds_bucket",
         "zmpc_sessions",
+        "zmpc_session_cpu_seconds_total",
     ] {
         assert!(used.contains(family), "the dashboard shows {family}");
     }
 
     let data = TempDir::new("grafana");
     let server = start_server(data.path(), None).await;
+    // A session, so that the per-session series are written.
+    let (status, _) = http(server.http, "PUT", "/api/v1/sessions/cart", Some(b"{}"), None).await;
+    assert_eq!(status, 201);
     let (status, metrics) = http(server.http, "GET", "/metrics", None, None).await;
     assert_eq!(status, 200);
     let metrics = String::from_utf8(metrics).expect("text");

@@ -145,3 +145,112 @@ async fn quotas_and_step_rates_are_refused_with_their_codes() {
     within(10.0, zenoh.close()).await.expect("close");
     within(20.0, server.shutdown()).await;
 }
+
+/// A nonlinear session whose sample does not fit in half its sample period on this
+/// server is refused as `too_slow`, at configure and at tune, before it owns anything;
+/// every session's CPU time is exported by session.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_session_too_slow_for_its_period_is_refused_and_each_sessions_cpu_is_exported() {
+    let data = TempDir::new("too-slow");
+    let port = free_port();
+    let config = server_config(port, data.path(), &[], None);
+    let server = within(20.0, RunningServer::start(&config)).await.expect("starts");
+    let address = server.http_addr();
+    let zenoh = zenoh_client(&format!("tcp/127.0.0.1:{port}")).await;
+
+    // 5 SQP iterations over 100 samples of the cart take milliseconds; half of 2 ms is
+    // 1 ms. Refused by HTTP and by Zenoh, naming both times, and nothing is created.
+    let slow = json!({"ts": 0.002, "nonlinear": {"horizon": 100, "iterations": 5}});
+    let (status, body) = http(
+        address,
+        "PUT",
+        "/api/v1/sessions/slow",
+        Some(slow.to_string().as_bytes()),
+        None,
+    )
+    .await;
+    assert_eq!((status, error_code(&body).as_str()), (422, "too_slow"));
+    let message = serde_json::from_slice::<Value>(&body).expect("json")["error"]["message"].clone();
+    let message = message.as_str().expect("text");
+    assert!(
+        message.contains("more than half its sample period: 1.000 ms"),
+        "{message}"
+    );
+    let refused = raw_get(&zenoh, "zmpc/session/slow/config", Some(slow.to_string().into_bytes()))
+        .await
+        .expect_err("too slow");
+    assert_eq!(error_code(&refused), "too_slow");
+    assert_eq!(http(address, "GET", "/api/v1/sessions/slow", None, None).await.0, 404);
+
+    // The cart as a model at 20 samples (a few tenths of a millisecond) fits in half of
+    // 4 ms; 50 iterations a sample do not: the tune is refused and the session keeps
+    // its config.
+    let plant: Value = serde_json::from_str(
+        &std::fs::read_to_string(zmpc_tests::scenario_file("models/cart-pendulum.json")).expect("model file"),
+    )
+    .expect("json");
+    let model = json!({"ts": 0.004, "plant": plant, "nonlinear": {"horizon": 20}});
+    let (status, body) = http(
+        address,
+        "PUT",
+        "/api/v1/sessions/model",
+        Some(model.to_string().as_bytes()),
+        None,
+    )
+    .await;
+    assert_eq!(status, 201, "{}", String::from_utf8_lossy(&body));
+    let tune = json!({"nonlinear": {"iterations": 50}});
+    let (status, body) = http(
+        address,
+        "PATCH",
+        "/api/v1/sessions/model",
+        Some(tune.to_string().as_bytes()),
+        None,
+    )
+    .await;
+    assert_eq!((status, error_code(&body).as_str()), (422, "too_slow"));
+    let (_, body) = http(address, "GET", "/api/v1/sessions/model", None, None).await;
+    assert_eq!(
+        serde_json::from_slice::<Value>(&body).expect("json")["config"]["nonlinear"]["iterations"],
+        1
+    );
+
+    // Steps of the model session and of a linear one count CPU time, each its own.
+    let (status, _) = http(address, "PUT", "/api/v1/sessions/linear", Some(b"{}"), None).await;
+    assert_eq!(status, 201);
+    for seq in 1..=5 {
+        let step = json!({"seq": seq, "state": [0.0, 0.0, 0.05, 0.0], "reference": [0.0, 0.0, 0.0, 0.0]});
+        let (status, body) = http(
+            address,
+            "POST",
+            "/api/v1/sessions/model/step",
+            Some(step.to_string().as_bytes()),
+            None,
+        )
+        .await;
+        assert_eq!(status, 200, "{}", String::from_utf8_lossy(&body));
+        let (status, _) = http(
+            address,
+            "POST",
+            "/api/v1/sessions/linear/step",
+            Some(&measurement(seq)),
+            None,
+        )
+        .await;
+        assert_eq!(status, 200);
+    }
+    let (_, metrics) = http(address, "GET", "/metrics", None, None).await;
+    let metrics = String::from_utf8(metrics).expect("text");
+    let cpu_seconds = |session: &str| -> f64 {
+        let prefix = format!("zmpc_session_cpu_seconds_total{{session=\"{session}\"}} ");
+        let line = metrics.lines().find(|line| line.starts_with(&prefix));
+        line.and_then(|line| line[prefix.len()..].parse().ok())
+            .unwrap_or_else(|| panic!("no CPU seconds of {session} in\n{metrics}"))
+    };
+    let (model, linear) = (cpu_seconds("model"), cpu_seconds("linear"));
+    // Five real-time iterations of 20 RK4 nodes with sensitivities take well over the
+    // few microseconds of five linear steps, and neither is nothing.
+    assert!(linear > 0.0 && model > linear, "model {model} s, linear {linear} s");
+    assert!(model < 5.0, "model {model} s");
+    within(20.0, server.shutdown()).await;
+}

@@ -350,6 +350,25 @@ impl NonlinearController {
         }
     }
 
+    /// One sample as a host runs it, at the reference point and towards it: the
+    /// feedback phase of every one of the config's SQP iterations (none ends early,
+    /// though at the reference the step is zero), then the next sample's preparation.
+    /// A host times it to learn what a sample of this session costs before it accepts
+    /// the session (a rehearsal on a copy: it moves the iterate). Returns whether the
+    /// step was answered.
+    pub fn rehearse(&mut self) -> bool {
+        let (states, _) = self.reference_point();
+        let reference = match self.problem.target {
+            Target::Position => Reference::SetPoint(states[0]),
+            Target::State => Reference::SetPoints(&states),
+        };
+        let answered = self
+            .iterate(&states, reference, None, self.problem.iterations, f64::NEG_INFINITY)
+            .is_ok();
+        self.prepare();
+        answered
+    }
+
     /// Declares that `samples` more samples pass before the next Measurement than the
     /// one the solution is shifted for: a Measurement after a gap in seq, whose missed
     /// samples the edge ran on its plan.

@@ -3,12 +3,15 @@
 //! one.
 
 use std::collections::BTreeMap;
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
 
 use hdrhistogram::Histogram;
 use zmpc_control::{ControlLaw, NIS_WINDOW, NisVerdict, SessionController};
-use zmpc_proto::{ErrorCode, InnovationStats, SessionActivity, SessionConfig, SessionInfo, SessionStats, SolveStatus};
+use zmpc_proto::{
+    ErrorCode, InnovationStats, Plant, SessionActivity, SessionConfig, SessionInfo, SessionStats, SolveStatus,
+};
 
 use crate::error::ServiceError;
 use crate::limits::StepRate;
@@ -20,6 +23,11 @@ const SOLVE_TIME_WINDOW: usize = 1024;
 /// Above this worst-case number of multiply-adds, a step runs on the blocking pool
 /// instead of an async worker (about 0.1 ms of work).
 const HEAVY_STEP_WORK: usize = 200_000;
+
+/// At most how many samples of a new nonlinear session are rehearsed before it is
+/// refused as too slow. The least time counts, so that one run preempted by another
+/// thread does not refuse a session this server can run.
+const REHEARSALS: usize = 3;
 
 /// What the server keeps for a session besides its controller: the ring of solve
 /// times, the SessionInfo, the map entry and the locks.
@@ -39,6 +47,9 @@ pub struct Hosted {
     pub(super) footprint_bytes: AtomicUsize,
     /// How fast the session may step.
     pub(super) step_rate: StepRate,
+    /// The CPU time its steps and preparations took, in nanoseconds of the threads
+    /// that ran them.
+    pub(super) cpu_ns: AtomicU64,
     /// The controller and what goes with it.
     pub(super) state: Mutex<HostedState>,
 }
@@ -57,6 +68,21 @@ impl Hosted {
 
     pub(super) fn footprint_bytes(&self) -> usize {
         self.footprint_bytes.load(Ordering::Relaxed)
+    }
+
+    /// The CPU seconds its steps and preparations took.
+    pub(super) fn cpu_seconds(&self) -> f64 {
+        self.cpu_ns.load(Ordering::Relaxed) as f64 * 1e-9
+    }
+
+    /// Runs `work` (a step or a preparation of this session) and counts the CPU time
+    /// of the calling thread it took.
+    pub(super) fn counting_cpu<T>(&self, work: impl FnOnce() -> T) -> T {
+        let started = thread_cpu_ns();
+        let result = work();
+        self.cpu_ns
+            .fetch_add(thread_cpu_ns().saturating_sub(started), Ordering::Relaxed);
+        result
     }
 
     pub(super) fn lock(&self) -> Result<MutexGuard<'_, HostedState>, ServiceError> {
@@ -248,12 +274,46 @@ pub(super) fn new_hosted(
         prepares: matches!(controller.controller(), ControlLaw::Nonlinear(_)),
         footprint_bytes: AtomicUsize::new(footprint_of(&controller, recorder.footprint_bytes())),
         step_rate,
+        cpu_ns: AtomicU64::new(0),
         state: Mutex::new(HostedState::new(controller, info, recorder)),
     })
 }
 
+/// Whether a session's steps and preparations run on the blocking pool: those of a
+/// law whose worst case is heavy, and those of a nonlinear law on a user's model, whose
+/// cost its dimensions do not bound (its tape may be long).
 pub(super) fn is_heavy(controller: &ControlLaw) -> bool {
-    controller.worst_case_work() > HEAVY_STEP_WORK
+    let on_a_model =
+        matches!(controller, ControlLaw::Nonlinear(_)) && matches!(controller.config().plant, Plant::Model(_));
+    on_a_model || controller.worst_case_work() > HEAVY_STEP_WORK
+}
+
+/// The calling thread's CPU time, in nanoseconds.
+fn thread_cpu_ns() -> u64 {
+    let now = rustix::time::clock_gettime(rustix::time::ClockId::ThreadCPUTime);
+    now.tv_sec as u64 * 1_000_000_000 + now.tv_nsec as u64
+}
+
+/// Refuses a law whose sample does not fit in half its sample period on this server:
+/// a nonlinear law's feedback and next preparation, rehearsed on a copy at its
+/// reference point, the least of up to [`REHEARSALS`] runs. A linear law's step is
+/// bounded by the limits on its dimensions and is not timed.
+pub(super) fn check_sample_time(law: &ControlLaw) -> Result<(), ServiceError> {
+    let ControlLaw::Nonlinear(controller) = law else {
+        return Ok(());
+    };
+    let allowed = Duration::from_secs_f64(law.config().ts / 2.0);
+    let mut rehearsal = controller.clone();
+    let mut measured = Duration::MAX;
+    for _ in 0..REHEARSALS {
+        let started = Instant::now();
+        rehearsal.rehearse();
+        measured = measured.min(started.elapsed());
+        if measured <= allowed {
+            return Ok(());
+        }
+    }
+    Err(ServiceError::TooSlow { measured, allowed })
 }
 
 /// The bytes a session holds, as the memory budget counts them: its controller, its

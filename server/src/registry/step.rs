@@ -53,7 +53,7 @@ impl Registry {
         if hosted.prepares()
             && let Ok(mut state) = hosted.lock()
         {
-            state.controller.prepare();
+            hosted.counting_cpu(|| state.controller.prepare());
         }
     }
 
@@ -131,7 +131,7 @@ impl Registry {
             return Err(error);
         }
         let mut state = hosted.lock()?;
-        let command = match state.controller.answer(measurement) {
+        let command = match hosted.counting_cpu(|| state.controller.answer(measurement)) {
             // A repeated seq: the same Command again, nothing solved, nothing counted.
             Ok(answer) if answer.replayed => return Ok(EncodedCommand(encode_json(&self.signed(answer.command)))),
             Ok(answer) => self.signed(answer.command),

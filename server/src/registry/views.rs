@@ -7,7 +7,7 @@ use zmpc_proto::{ConfigChange, Plant, SessionConfig, SessionList, SessionListEnt
 use zmpc_recording::Recording;
 
 use crate::error::ServiceError;
-use crate::metrics::SessionInnovation;
+use crate::metrics::{SessionInnovation, SessionMetrics};
 use crate::recorder::{Snapshot, unix_ns};
 
 use super::Registry;
@@ -72,23 +72,27 @@ impl Registry {
         SessionList { sessions }
     }
 
-    /// Each measured state's mean NIS in the estimating sessions, by session id.
-    pub fn innovations(&self) -> Vec<SessionInnovation> {
-        let mut innovations = Vec::new();
+    /// Each session's CPU seconds, and each measured state's mean NIS in the
+    /// estimating sessions, by session id.
+    pub fn session_metrics(&self) -> SessionMetrics {
+        let mut metrics = SessionMetrics::default();
         for (session, hosted) in self.sessions() {
+            metrics.cpu_seconds.push((session.clone(), hosted.cpu_seconds()));
             let Ok(state) = hosted.lock() else { continue };
             let Some((states, samples)) = state.innovation_by_state() else {
                 continue;
             };
             if samples > 0 {
-                innovations.extend(states.into_iter().map(|state| SessionInnovation {
-                    session: session.clone(),
-                    state: state.name,
-                    nis: state.nis,
-                }));
+                metrics
+                    .innovations
+                    .extend(states.into_iter().map(|state| SessionInnovation {
+                        session: session.clone(),
+                        state: state.name,
+                        nis: state.nis,
+                    }));
             }
         }
-        innovations
+        metrics
     }
 
     /// The sessions, ordered by id, each to be locked on its own.

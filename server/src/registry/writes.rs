@@ -18,7 +18,7 @@ use crate::recorder::Recorder;
 use crate::store::StoredRecord;
 
 use super::Registry;
-use super::hosted::{Hosted, build, footprint_of, is_heavy, new_hosted};
+use super::hosted::{Hosted, build, check_sample_time, footprint_of, is_heavy, new_hosted};
 
 /// The stamp a write takes: `proposed` (a fresh HLC timestamp), or just after the
 /// stored record's stamp when that is not older, so that a write this server accepts
@@ -82,6 +82,7 @@ impl Registry {
             let (controller, info) = build(&owned_id, &config)?;
             let hosted = registry.replacement(&owned_id, controller, info);
             registry.check_footprint(&owned_id, hosted.footprint_bytes())?;
+            check_sample_time(hosted.lock()?.controller.controller())?;
             let stamp = registry.persist(&owned_id, &hosted.lock()?.info.config, stamp)?;
             Ok::<_, ServiceError>((hosted, stamp))
         })
@@ -185,6 +186,7 @@ impl Registry {
                     + Recorder::footprint_for(registry.limits.recording_seconds, &tuned)
             };
             registry.check_footprint(&owned_id, retuned_footprint)?;
+            check_sample_time(&tuned)?;
             let stamp = registry.persist(&owned_id, &info.config, stamp)?;
             Ok::<_, ServiceError>((tuned, info, stamp))
         })
