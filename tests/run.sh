@@ -63,6 +63,7 @@ done
 # The nonlinear program solved by IPOPT (CasADi): converged to tol 1e-12, its numbers are
 # compared at 1e-7; it has no --perturb inputs (tests/reference/README.md).
 .venv/bin/python tests/reference/derive_nonlinear.py --check
+.venv/bin/python tests/reference/derive_path.py --check
 # The model plants' values and Jacobians (CasADi), compared at DIRECT.
 .venv/bin/python tests/reference/derive_models.py --check
 

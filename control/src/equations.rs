@@ -12,11 +12,11 @@ use std::sync::Arc;
 
 use nalgebra::DMatrix;
 use zmpc_model::{Limits, Model, ModelSource};
-use zmpc_proto::ModelPlant;
 use zmpc_proto::limits::{
     MAX_INPUTS, MAX_MODEL_EXPRESSION_BYTES, MAX_MODEL_EXPRESSION_NODES, MAX_MODEL_GRAPH_NODES, MAX_MODEL_PARAMETERS,
-    MAX_MODEL_STATES,
+    MAX_MODEL_STATES, MAX_PATH_CONSTRAINTS,
 };
+use zmpc_proto::{ModelPlant, PathBound};
 
 use crate::controller::validate_state_indices;
 use crate::error::ConfigError;
@@ -32,13 +32,42 @@ const LIMITS: Limits = Limits {
     max_graph_nodes: MAX_MODEL_GRAPH_NODES,
 };
 
-/// The field of a model error, as the config names it.
+/// The field of a model error, as the config names it: a path constraint's own, the
+/// model's under `plant.model`.
 fn config_error(error: zmpc_model::ModelError) -> ConfigError {
-    ConfigError::field(format!("plant.model.{}", error.field()), error.reason())
+    let field = error.field();
+    if field.starts_with(PATH_FIELD) {
+        ConfigError::field(field, error.reason())
+    } else {
+        ConfigError::field(format!("plant.model.{field}"), error.reason())
+    }
 }
+
+/// The config's field of the path constraints.
+const PATH_FIELD: &str = "constraints.path";
 
 /// Compiles the model of `plant`.
 pub fn compile_model(plant: &ModelPlant) -> Result<Arc<Model>, ConfigError> {
+    compile_model_with_path(plant, &[])
+}
+
+/// Compiles the model of `plant` with the expressions of the path constraints `path`
+/// as its further expressions, in order.
+pub(crate) fn compile_model_with_path(plant: &ModelPlant, path: &[PathBound]) -> Result<Arc<Model>, ConfigError> {
+    if path.len() > MAX_PATH_CONSTRAINTS {
+        return Err(ConfigError::field(
+            PATH_FIELD,
+            format!(
+                "must have at most {MAX_PATH_CONSTRAINTS} constraints, got {}",
+                path.len()
+            ),
+        ));
+    }
+    let expressions: Vec<(String, String)> = path
+        .iter()
+        .enumerate()
+        .map(|(index, bound)| (format!("{PATH_FIELD}[{index}].expr"), bound.expr.clone()))
+        .collect();
     let spec = &plant.model;
     let source = ModelSource {
         states: &spec.states,
@@ -46,7 +75,7 @@ pub fn compile_model(plant: &ModelPlant) -> Result<Arc<Model>, ConfigError> {
         parameters: &spec.parameters.0,
         definitions: &spec.definitions.0,
         ode: &spec.ode.0,
-        expressions: &[],
+        expressions: &expressions,
     };
     Model::compile(&source, &LIMITS).map(Arc::new).map_err(config_error)
 }

@@ -96,6 +96,7 @@ fn config(np: usize, nc: usize, angle_bound: bool, kind: SolverKind) -> SessionC
             } else {
                 Vec::new()
             },
+            path: Vec::new(),
         },
         ..SessionConfig::default()
     };

@@ -75,6 +75,7 @@ fn config() -> impl Strategy<Value = SessionConfig> {
                                 }
                             })
                             .collect(),
+                        path: Vec::new(),
                     },
                     ..SessionConfig::default()
                 };

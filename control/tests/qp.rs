@@ -251,6 +251,7 @@ fn bounds_near_the_largest_float_end_in_a_status_not_a_panic() {
             u: Some(zmpc_proto::Bounds { min: 1e308, max: 1e308 }.into()),
             du: None,
             states: Vec::new(),
+            path: Vec::new(),
         },
         ..SessionConfig::default()
     };

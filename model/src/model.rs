@@ -71,6 +71,8 @@ pub struct Model {
     parameter_names: Vec<String>,
     parameters: Vec<f64>,
     expression_fields: Vec<String>,
+    /// Whether each expression's derivative in some input is not identically zero.
+    expression_inputs: Vec<bool>,
     dynamics: Tape,
     dynamics_jacobian: Tape,
     expressions: Tape,
@@ -241,6 +243,13 @@ impl Model {
         let n_variables = nx + nu + np;
         let dynamics_jacobian = jacobian_outputs(&mut graph, &f, nx, nu).map_err(full)?;
         let expressions_jacobian = jacobian_outputs(&mut graph, &h, nx, nu).map_err(full)?;
+        let nh = h.len();
+        let expression_inputs = (0..nh)
+            .map(|row| {
+                let by_input = &expressions_jacobian[nh * (1 + nx) + row * nu..nh * (1 + nx) + (row + 1) * nu];
+                by_input.iter().any(|&id| graph.constant_value(id) != Some(0.0))
+            })
+            .collect();
         let dynamics = Tape::new(&graph, n_variables, &f);
         let dynamics_jacobian = Tape::new(&graph, n_variables, &dynamics_jacobian);
         let sizes = ModelSizes {
@@ -255,6 +264,7 @@ impl Model {
             parameter_names: source.parameters.iter().map(|(name, _)| name.clone()).collect(),
             parameters: source.parameters.iter().map(|(_, value)| *value).collect(),
             expression_fields: expressions.into_iter().map(|(field, _)| field).collect(),
+            expression_inputs,
             dynamics,
             dynamics_jacobian,
             expressions: Tape::new(&graph, n_variables, &h),
@@ -276,6 +286,12 @@ impl Model {
     /// The number of further expressions (path constraints).
     pub fn n_expressions(&self) -> usize {
         self.expression_fields.len()
+    }
+
+    /// Whether further expression `index` depends on an input: whether its derivative
+    /// in some input is not identically zero once simplified (`0*u` does not).
+    pub fn expression_uses_inputs(&self, index: usize) -> bool {
+        self.expression_inputs[index]
     }
 
     /// The states' names, in order.

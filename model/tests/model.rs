@@ -136,11 +136,27 @@ fn the_cart_written_as_equations_is_the_cart_written_by_hand() {
         assert_eq!(h_x, [1.0, 0.0, 0.36 * state[2].cos(), 0.0]);
         assert_eq!(h_u, [0.0]);
     }
+    assert!(!model.expression_uses_inputs(0));
     let sizes = model.sizes();
     assert!(
         sizes.jacobian_instructions < 3 * sizes.dynamics_instructions + 60,
         "{sizes:?}"
     );
+}
+
+#[test]
+fn an_expression_depends_on_the_inputs_unless_its_input_derivatives_vanish() {
+    let mut source = cart();
+    source.expressions = pairs(&[
+        ("path[0].expr", "x + l*sin(theta)"),
+        ("path[1].expr", "F*v"),
+        ("path[2].expr", "x + 0*F + (F - F)"),
+        ("path[3].expr", "den"),
+        ("path[4].expr", "omega^2 + F^2"),
+    ]);
+    let model = source.compile().expect("compiles");
+    let uses: Vec<bool> = (0..5).map(|i| model.expression_uses_inputs(i)).collect();
+    assert_eq!(uses, [false, true, false, false, true]);
 }
 
 #[test]

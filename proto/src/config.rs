@@ -740,6 +740,30 @@ pub struct Constraints {
     /// Bounds on plant states or outputs over the whole prediction horizon (eq. 23).
     #[serde(default)]
     pub states: Vec<StateBound>,
+    /// For a nonlinear session on a model: bounds on expressions h(x, u) of its
+    /// states, inputs, parameters and definitions (at most
+    /// `limits::MAX_PATH_CONSTRAINTS`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub path: Vec<PathBound>,
+}
+
+/// A path constraint min ≤ h(x, u) ≤ max of a model session, hard or soft: `expr` is
+/// written in the model's expression language (`docs/control.md`, "Your own plant").
+/// A row whose expression depends on an input holds at the nodes 0 … N−1, one on the
+/// states alone at 1 … N.
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PathBound {
+    /// h(x, u), e.g. `"x + l*sin(theta)"`.
+    pub expr: String,
+    /// Lower bound, in h's unit.
+    pub min: f64,
+    /// Upper bound, in h's unit.
+    pub max: f64,
+    /// Makes the bound soft, at this price; `{}` takes the default weights.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub soft: Option<SoftPenalty>,
 }
 
 impl Constraints {
@@ -749,6 +773,7 @@ impl Constraints {
             u: None,
             du: Some(InputBounds::All(Bounds { min: -10.0, max: 10.0 })),
             states: Vec::new(),
+            path: Vec::new(),
         }
     }
 
@@ -760,6 +785,7 @@ impl Constraints {
             u: Some(InputBounds::All(Bounds { min: -40.0, max: 40.0 })),
             du: None,
             states: vec![StateBound::state(0, -0.8, 0.8).softened(SoftPenalty::default())],
+            path: Vec::new(),
         }
     }
 

@@ -35,8 +35,8 @@ pub mod transport;
 
 pub use config::{
     BoundTarget, Bounds, CartOutputs, CartPendulumParams, Constraints, EstimatorConfig, EstimatorKind, InputBounds,
-    NonlinearConfig, NonlinearTune, NonlinearWeights, NonlinearWeightsTune, Plant, Scaling, SessionConfig, SessionTune,
-    SoftPenalty, SolverKind, SolverSettings, StateBound, StateSpace, Weights,
+    NonlinearConfig, NonlinearTune, NonlinearWeights, NonlinearWeightsTune, PathBound, Plant, Scaling, SessionConfig,
+    SessionTune, SoftPenalty, SolverKind, SolverSettings, StateBound, StateSpace, Weights,
 };
 pub use decode::{DecodeError, decode_json};
 pub use encode::encode_json;

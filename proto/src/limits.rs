@@ -29,6 +29,8 @@ pub const MAX_MODEL_EXPRESSION_BYTES: usize = 16 * 1024;
 /// Largest graph of a model plant with its derivatives, shared subexpressions counted
 /// once: what its compilation may hold in memory (about 48 bytes a node).
 pub const MAX_MODEL_GRAPH_NODES: usize = 400_000;
+/// Largest accepted number of path constraints (`constraints.path`) of a model session.
+pub const MAX_PATH_CONSTRAINTS: usize = 32;
 /// Largest accepted number of inputs m of a plant (columns of `b`).
 pub const MAX_INPUTS: usize = 8;
 /// Largest accepted number of outputs p of a plant (rows of `c`, or `outputs` of the

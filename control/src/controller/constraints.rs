@@ -66,6 +66,12 @@ impl Constraints {
         let (n, m, p) = (am.nrows(), bm.ncols(), c.nrows());
         let (np, nc) = (config.np, config.nc);
         let constraints = &config.constraints;
+        if !constraints.path.is_empty() {
+            return Err(ConfigError::field(
+                "constraints.path",
+                "applies to a nonlinear session on a model (give `nonlinear`); a linear session bounds states and outputs with constraints.states",
+            ));
+        }
         let u_bounds = input_bounds("constraints.u", constraints.u.as_ref(), m)?;
         let du_bounds = input_bounds("constraints.du", constraints.du.as_ref(), m)?;
         let mut bound_predictions = Vec::with_capacity(constraints.states.len());

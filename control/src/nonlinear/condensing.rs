@@ -70,6 +70,8 @@ pub(super) struct Condensed {
     S: Vec<f64>,
     SA: Vec<f64>,
     SB: Vec<f64>,
+    /// A path row's coefficients of the input changes (N·m).
+    path_row: Vec<f64>,
 }
 
 impl Condensed {
@@ -122,6 +124,7 @@ impl Condensed {
             S: vec![0.0; n * n],
             SA: vec![0.0; n * n],
             SB: vec![0.0; n],
+            path_row: vec![0.0; inputs],
         }
     }
 
@@ -251,11 +254,9 @@ impl Condensed {
                 * (problem.r[c] * (u - problem.u_ref[c]) + problem.r_rate[c] * problem.rate_product(inputs, index));
         }
         self.g_state.gemm(2.0, &self.gamma_t, &self.weighted_phi, 0.0);
-        for bound in &problem.bounds {
-            if let Some((slot, penalty)) = bound.soft {
-                self.E[(count + slot, count + slot)] = 2.0 * penalty.quadratic;
-                self.g0[count + slot] = penalty.linear;
-            }
+        for (slot, penalty) in problem.soft_bounds() {
+            self.E[(count + slot, count + slot)] = 2.0 * penalty.quadratic;
+            self.g0[count + slot] = penalty.linear;
         }
 
         // b₀, ∂b/∂Δs_0 and the rows of M that follow the linearisation.
@@ -285,6 +286,47 @@ impl Condensed {
                     self.M[(upper, j)] = gamma[j];
                 }
                 if let Some((slot, _)) = bound.soft {
+                    self.M[(lower, count + slot)] = -1.0;
+                    self.M[(upper, count + slot)] = -1.0;
+                }
+            }
+        }
+        // A path row at node k: h + H_x·Δs_k + H_u·Δu_k with Δs_k = Φ_k·Δs_0 + Γ_k·ΔU + d_k.
+        for (index, row) in problem.path.iter().enumerate() {
+            let first = problem.path_rows(index);
+            for node in 0..N {
+                let k = row.first_node + node;
+                let (lower, upper) = (first + node, first + N + node);
+                let (h, h_x, h_u) = linear.path(k, index);
+                let offset = &self.offset[n * k..n * (k + 1)];
+                let predicted = h + h_x.iter().zip(offset).map(|(a, b)| a * b).sum::<f64>();
+                self.b0[lower] = predicted - row.bounds.min;
+                self.b0[upper] = row.bounds.max - predicted;
+                let phi = &self.phi[n * n * k..n * n * (k + 1)];
+                for l in 0..n {
+                    let sensitivity: f64 = (0..n).map(|i| h_x[i] * phi[i * n + l]).sum();
+                    self.b_state[lower * n + l] = sensitivity;
+                    self.b_state[upper * n + l] = -sensitivity;
+                }
+                // H_x·Γ_k: the inputs before node k move s_k.
+                let coefficients = &mut self.path_row[..count];
+                coefficients.fill(0.0);
+                for (i, &weight) in h_x.iter().enumerate() {
+                    if weight != 0.0 {
+                        let gamma = self.gamma_t.column(n * k + i);
+                        for (coefficient, entry) in coefficients[..k * m].iter_mut().zip(gamma.iter()) {
+                            *coefficient += weight * entry;
+                        }
+                    }
+                }
+                if k < N {
+                    coefficients[k * m..(k + 1) * m].copy_from_slice(h_u);
+                }
+                for (j, &coefficient) in coefficients.iter().enumerate() {
+                    self.M[(lower, j)] = -coefficient;
+                    self.M[(upper, j)] = coefficient;
+                }
+                if let Some((slot, _)) = row.soft {
                     self.M[(lower, count + slot)] = -1.0;
                     self.M[(upper, count + slot)] = -1.0;
                 }
@@ -340,8 +382,9 @@ impl Condensed {
     }
 
     /// The QP in the scaled unknowns z̃ = C⁻¹·z and rows R·M: E ← C·E·C and the rows of
-    /// the state bounds R·M·C (the input and slack rows are ±1 before and after, since
-    /// an input row's scale is 1 / its input's). With no scaling it changes nothing.
+    /// the state bounds and path constraints R·M·C (a path row's scale is 1; the input
+    /// and slack rows are ±1 before and after, since an input row's scale is 1 / its
+    /// input's). With no scaling it changes nothing.
     fn scale(&mut self, problem: &Problem) {
         if self
             .column_scale
@@ -357,11 +400,7 @@ impl Condensed {
                 self.E[(i, j)] *= self.column_scale[i] * self.column_scale[j];
             }
         }
-        let first = if problem.bounds.is_empty() {
-            self.M.nrows()
-        } else {
-            problem.bound_rows(0)
-        };
+        let first = problem.bound_rows(0);
         for j in 0..unknowns {
             for row in first..self.M.nrows() {
                 self.M[(row, j)] *= self.row_scale[row] * self.column_scale[j];

@@ -136,27 +136,68 @@ impl NonlinearStep<'_> {
     }
 }
 
-/// φ, A and B at every node of the iterate, and the gaps c_k = φ(s_k, u_k) − s_{k+1}.
+/// φ, A and B at every node of the iterate, the gaps c_k = φ(s_k, u_k) − s_{k+1}, and
+/// the path expressions h with H_x = ∂h/∂x and H_u = ∂h/∂u at every node.
 #[derive(Debug, Clone)]
 pub(super) struct Linearisations {
     n: usize,
     m: usize,
+    /// The number of path expressions p.
+    p: usize,
     /// N blocks of n, n × n (row-major), n × m (row-major) and n.
     next: Vec<f64>,
     A: Vec<f64>,
     B: Vec<f64>,
     gaps: Vec<f64>,
+    /// N + 1 blocks of p, p × n (row-major) and p × m (row-major): h at (s_k, u_k), and
+    /// at (s_N, u_{N−1}) for the last node.
+    path: Vec<f64>,
+    path_x: Vec<f64>,
+    path_u: Vec<f64>,
 }
 
 impl Linearisations {
-    fn new(horizon: usize, n: usize, m: usize) -> Self {
+    fn new(horizon: usize, n: usize, m: usize, p: usize) -> Self {
         Self {
             n,
             m,
+            p,
             next: vec![0.0; horizon * n],
             A: vec![0.0; horizon * n * n],
             B: vec![0.0; horizon * n * m],
             gaps: vec![0.0; horizon * n],
+            path: vec![0.0; (horizon + 1) * p],
+            path_x: vec![0.0; (horizon + 1) * p * n],
+            path_u: vec![0.0; (horizon + 1) * p * m],
+        }
+    }
+
+    /// h_p(s_k, u_k), the row ∂h_p/∂x (n) and the row ∂h_p/∂u (m) at node k.
+    pub(super) fn path(&self, k: usize, p: usize) -> (f64, &[f64], &[f64]) {
+        let (n, m, row) = (self.n, self.m, k * self.p + p);
+        (
+            self.path[row],
+            &self.path_x[row * n..(row + 1) * n],
+            &self.path_u[row * m..(row + 1) * m],
+        )
+    }
+
+    /// Evaluates the path expressions of `map` at every node of the iterate.
+    fn linearise_path(&mut self, map: &mut Rk4Map, states: &[f64], inputs: &[f64]) {
+        let (n, m, p) = (self.n, self.m, self.p);
+        if p == 0 {
+            return;
+        }
+        let horizon = inputs.len() / m;
+        for k in 0..=horizon {
+            let input = k.min(horizon - 1);
+            map.dynamics().path_and_jacobian(
+                &states[k * n..(k + 1) * n],
+                &inputs[input * m..(input + 1) * m],
+                &mut self.path[k * p..(k + 1) * p],
+                &mut self.path_x[k * p * n..(k + 1) * p * n],
+                &mut self.path_u[k * p * m..(k + 1) * p * m],
+            );
         }
     }
 
@@ -276,7 +317,7 @@ impl NonlinearController {
             model,
             states: vec![0.0; (N + 1) * n],
             inputs: vec![0.0; N * m],
-            linear: Linearisations::new(N, n, m),
+            linear: Linearisations::new(N, n, m, problem.path.len()),
             condensed,
             qp,
             scratch,
@@ -397,6 +438,7 @@ impl NonlinearController {
         for k in 0..self.problem.horizon {
             self.linear.linearise(&mut self.model, k, &self.states, &self.inputs);
         }
+        self.linear.linearise_path(&mut self.model, &self.states, &self.inputs);
         self.condensed
             .prepare(&self.problem, &self.states, &self.inputs, &self.linear);
         // E is positive definite by construction (R > 0, ρ₂ > 0) when it is finite, but
@@ -672,9 +714,7 @@ impl NonlinearController {
 
     fn soft_price(&self, slacks: &[f64]) -> f64 {
         self.problem
-            .bounds
-            .iter()
-            .filter_map(|bound| bound.soft)
+            .soft_bounds()
             .map(|(slot, penalty)| penalty.linear * slacks[slot] + penalty.quadratic * slacks[slot] * slacks[slot])
             .sum()
     }
@@ -802,11 +842,12 @@ impl NonlinearController {
         let (unknowns, rows) = (problem.unknowns(), problem.rows());
         let substeps = self.config.nonlinear.as_ref().map_or(1, |c| c.substeps);
         let sensitivities = N * substeps * 4 * (n * (n + m) * n + 100);
+        let path = (N + 1) * problem.path.len() * (n + m) * 10 + 2 * N * problem.path.len() * n * (n + N * m);
         let inputs = N * m;
         let condensing = 4 * inputs * inputs * N / 3 + n * n * N * inputs;
         let dual = unknowns * unknowns * unknowns + 2 * rows * unknowns * rows;
         let qp = problem.max_qp_iterations * (rows * unknowns + unknowns * unknowns);
-        problem.iterations * (sensitivities + condensing + dual + qp)
+        problem.iterations * (sensitivities + path + condensing + dual + qp)
     }
 
     /// An estimate of the heap bytes this controller holds, from its dimensions: the
@@ -817,7 +858,8 @@ impl NonlinearController {
         let (N, n, m) = (problem.horizon, problem.n, problem.m);
         let (u, rows) = (problem.unknowns(), problem.rows());
         let nodes = N + 1;
-        let iterate = n * nodes + N * m + (n * n + n * m + 2 * n) * N;
+        let path = problem.path.len() * (1 + n + m) * nodes;
+        let iterate = n * nodes + N * m + (n * n + n * m + 2 * n) * N + path;
         let map = 6 * n * (n + m) + 8 * n;
         let condensed = N * m * n * nodes
             + n * n * nodes
@@ -829,7 +871,8 @@ impl NonlinearController {
             + N * m * n
             + rows
             + n * rows
-            + 2 * n * n;
+            + 2 * n * n
+            + N * m;
         let dual = u * u + rows * u + rows * rows + u * rows;
         let solver = 3 * rows + rows.div_ceil(8) + (u + 1) * (u + 1) + 5 * (u + 1) + u;
         let scratch = u * u + 3 * rows + 4 * rows * u + rows * rows;

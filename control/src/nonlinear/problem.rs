@@ -9,7 +9,14 @@
 //! 2. for every soft bound, in configuration order, its slack's −ε_s ≤ 0;
 //! 3. for every state bound, in configuration order, at the nodes k = 1 … N: its lower
 //!    rows −Δs_k[i] − ε_s ≤ s_k[i] − v_min, then its upper rows Δs_k[i] − ε_s ≤ v_max − s_k[i]
-//!    (without ε_s for a hard bound), Δs_k being the condensed linear prediction.
+//!    (without ε_s for a hard bound), Δs_k being the condensed linear prediction;
+//! 4. for every path constraint min ≤ h(x, u) ≤ max, in configuration order, at its N
+//!    nodes (0 … N−1 when h depends on an input, else 1 … N), linearised at the
+//!    iterate: its lower rows −(H_x·Δs_k + H_u·Δu_k) − ε_s ≤ h(s_k, u_k) − min, then its
+//!    upper rows H_x·Δs_k + H_u·Δu_k − ε_s ≤ max − h(s_k, u_k).
+//!
+//! The slacks are numbered in the same order: the soft state bounds', then the soft
+//! path constraints'.
 
 use zmpc_proto::{
     BoundTarget, Bounds, NonlinearConfig, Plant, SessionConfig, SoftPenalty, SolverKind,
@@ -19,7 +26,7 @@ use zmpc_proto::{
 use super::rk4::Rk4Map;
 use crate::controller::{input_bounds, validate_bounds, validate_penalty};
 use crate::dynamics::{Dynamics, ModelDynamics};
-use crate::equations::{compile_model, model_outputs};
+use crate::equations::{compile_model_with_path, model_outputs};
 use crate::error::ConfigError;
 use crate::plant::CartPendulum;
 
@@ -31,6 +38,16 @@ pub(super) struct NodeBound {
     pub(super) bounds: Bounds,
     /// For a soft bound: its slack's index among the slacks, and its price.
     pub(super) soft: Option<(usize, SoftPenalty)>,
+}
+
+/// A path constraint min ≤ h_p(x, u) ≤ max, h_p the model's further expression p.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(super) struct PathRow {
+    pub(super) bounds: Bounds,
+    /// For a soft constraint: its slack's index among the slacks, and its price.
+    pub(super) soft: Option<(usize, SoftPenalty)>,
+    /// The first of its N nodes: 0 when h depends on an input, else 1.
+    pub(super) first_node: usize,
 }
 
 /// What a Measurement's reference gives the cost's target state s_ref.
@@ -66,6 +83,7 @@ pub(super) struct Problem {
     pub(super) input_scale: Vec<f64>,
     pub(super) u_bounds: Option<Vec<Bounds>>,
     pub(super) bounds: Vec<NodeBound>,
+    pub(super) path: Vec<PathRow>,
     pub(super) n_soft: usize,
     /// Largest number of working-set changes per QP.
     pub(super) max_qp_iterations: usize,
@@ -74,16 +92,24 @@ pub(super) struct Problem {
 impl Problem {
     /// Validates a config with `nonlinear` and returns the problem with its model.
     pub(super) fn new(config: &SessionConfig, nonlinear: &NonlinearConfig) -> Result<(Self, Rk4Map), ConfigError> {
-        let (dynamics, outputs, target): (Box<dyn Dynamics>, Vec<usize>, Target) = match &config.plant {
+        // The plant, its outputs, its target, and whether each path expression depends on
+        // an input.
+        let (dynamics, outputs, target, path_inputs): (Box<dyn Dynamics>, Vec<usize>, Target, Vec<bool>) = match &config
+            .plant
+        {
             Plant::CartPendulum(params) => (
                 Box::new(CartPendulum::new(*params)?),
                 params.outputs.indices().collect(),
                 Target::Position,
+                Vec::new(),
             ),
             Plant::Model(plant) => {
-                let model = compile_model(plant)?;
+                let model = compile_model_with_path(plant, &config.constraints.path)?;
                 let outputs = model_outputs(plant)?;
-                (Box::new(ModelDynamics::new(model)), outputs, Target::State)
+                let path_inputs = (0..model.n_expressions())
+                    .map(|index| model.expression_uses_inputs(index))
+                    .collect();
+                (Box::new(ModelDynamics::new(model)), outputs, Target::State, path_inputs)
             }
             Plant::StateSpace(_) => {
                 return Err(ConfigError::field(
@@ -93,6 +119,12 @@ impl Problem {
             }
         };
         let (n, m) = (dynamics.n_states(), dynamics.n_inputs());
+        if path_inputs.len() != config.constraints.path.len() {
+            return Err(ConfigError::field(
+                "constraints.path",
+                "needs a model plant: its expressions are written in the model's names",
+            ));
+        }
         if config.rw.is_some() || config.weights.is_some() {
             return Err(ConfigError::field(
                 if config.rw.is_some() { "rw" } else { "weights" },
@@ -191,6 +223,28 @@ impl Problem {
                 soft,
             });
         }
+        let mut path = Vec::with_capacity(constraints.path.len());
+        for (index, bound) in constraints.path.iter().enumerate() {
+            let field = format!("constraints.path[{index}]");
+            let pair = Bounds {
+                min: bound.min,
+                max: bound.max,
+            };
+            validate_bounds(&field, pair)?;
+            let soft = match bound.soft {
+                Some(penalty) => {
+                    validate_penalty(&format!("{field}.soft"), penalty)?;
+                    n_soft += 1;
+                    Some((n_soft - 1, penalty))
+                }
+                None => None,
+            };
+            path.push(PathRow {
+                bounds: pair,
+                soft,
+                first_node: usize::from(!path_inputs[index]),
+            });
+        }
         let problem = Self {
             horizon: nonlinear.horizon,
             ts: config.ts,
@@ -207,6 +261,7 @@ impl Problem {
             input_scale,
             u_bounds,
             bounds,
+            path,
             n_soft,
             max_qp_iterations: solver.max_iterations,
         };
@@ -214,7 +269,7 @@ impl Problem {
             return Err(ConfigError::field(
                 "constraints",
                 format!(
-                    "make {} QP rows (2·horizon per bounded input and per state bound, 1 per soft bound), above the limit of {MAX_CONSTRAINT_ROWS}",
+                    "make {} QP rows (2·horizon per bounded input, per state bound and per path constraint, 1 per soft bound), above the limit of {MAX_CONSTRAINT_ROWS}",
                     problem.rows()
                 ),
             ));
@@ -234,7 +289,8 @@ impl Problem {
 
     /// The QP's rows.
     pub(super) fn rows(&self) -> usize {
-        2 * self.horizon * (self.m * usize::from(self.u_bounds.is_some()) + self.bounds.len()) + self.n_soft
+        2 * self.horizon * (self.m * usize::from(self.u_bounds.is_some()) + self.bounds.len() + self.path.len())
+            + self.n_soft
     }
 
     /// The first row of the slacks' rows.
@@ -245,6 +301,20 @@ impl Problem {
     /// The first row of bound `index`: its N lower rows, then its N upper rows.
     pub(super) fn bound_rows(&self, index: usize) -> usize {
         self.slack_rows() + self.n_soft + 2 * self.horizon * index
+    }
+
+    /// The first row of path constraint `index`: its N lower rows, then its N upper rows.
+    pub(super) fn path_rows(&self, index: usize) -> usize {
+        self.bound_rows(self.bounds.len() + index)
+    }
+
+    /// Every soft bound's slack index and price: the state bounds', then the path
+    /// constraints'.
+    pub(super) fn soft_bounds(&self) -> impl Iterator<Item = (usize, SoftPenalty)> + '_ {
+        self.bounds
+            .iter()
+            .filter_map(|bound| bound.soft)
+            .chain(self.path.iter().filter_map(|row| row.soft))
     }
 
     /// (DᵀD·v) at `index` (input c of node k) for inputs `v` by node, D the first
