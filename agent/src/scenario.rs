@@ -4,7 +4,7 @@ use std::path::Path;
 
 use zmpc_control::{ConfigError, Sensor};
 use zmpc_proto::{
-    Constraints, EstimatorConfig, EstimatorKind, MeasurementModel, NonlinearConfig, Scenario, SessionConfig,
+    Constraints, EstimatorConfig, EstimatorKind, MeasurementModel, NonlinearConfig, Plant, Scenario, SessionConfig,
     SetPointChange, SolverSettings, decode_json,
     limits::{MAX_SCENARIO_STEPS, MAX_SUBSTEPS},
 };
@@ -161,6 +161,28 @@ pub fn disturbed(scenario: &Scenario, u: &[f64], t: f64) -> Vec<f64> {
     }
 }
 
+/// The plant `scenario` simulates: its `plant`, else `session_plant`, with its
+/// `plant_parameters` given.
+pub fn simulated_plant(scenario: &Scenario, session_plant: &Plant) -> Result<Plant, ScenarioError> {
+    let mut plant = scenario.plant.clone().unwrap_or_else(|| session_plant.clone());
+    if let Some(parameters) = &scenario.plant_parameters {
+        let Plant::Model(model) = &mut plant else {
+            return Err(ScenarioError::Field {
+                field: "plant_parameters".to_string(),
+                reason: "needs a model plant (the scenario's plant, or the session's)".to_string(),
+            });
+        };
+        model
+            .model
+            .set_parameters(parameters)
+            .map_err(|error| ScenarioError::Field {
+                field: format!("plant_parameters.{}", error.name),
+                reason: error.reason,
+            })?;
+    }
+    Ok(plant)
+}
+
 /// Checks the fields of a scenario that the controller does not check itself.
 pub fn validate(scenario: &Scenario) -> Result<(), ScenarioError> {
     let field = |field: &str, reason: String| {
@@ -181,6 +203,7 @@ pub fn validate(scenario: &Scenario) -> Result<(), ScenarioError> {
             format!("must be between 1 and {MAX_SUBSTEPS}, got {}", scenario.substeps),
         );
     }
+    simulated_plant(scenario, &scenario.session.plant)?;
     let n_states = scenario.session.plant.n_states();
     if let Some(plant) = &scenario.plant
         && (plant.n_states(), plant.n_inputs()) != (n_states, scenario.session.plant.n_inputs())

@@ -156,7 +156,7 @@ fn run(scenario: &Scenario, mut recording: Option<&mut Recording>) -> Result<Tra
         });
     }
     let mut session = SessionController::new(ControlLaw::new(config)?)?;
-    let plant = SimulatedPlant::new(scenario.plant.as_ref().unwrap_or(&config.plant))?;
+    let plant = SimulatedPlant::new(&scenario::simulated_plant(scenario, &config.plant)?)?;
     let sensor = scenario::sensor(scenario, plant.n_states())?;
     let outputs = OutputMap::new(&config.plant)?;
     let p = session.controller().n_outputs();

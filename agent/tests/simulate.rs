@@ -398,3 +398,42 @@ fn the_cstr_reaches_its_set_point_within_every_bound() {
     );
     assert!(worst < 0.005, "c_b left 0.6 by {worst}");
 }
+
+/// `plant_parameters` changes the simulated model's parameters only: the paper's
+/// experiment with the cart model's pendulum 10 % heavier in the plant alone runs as the
+/// built-in cart's with the heavier pendulum in its `plant`, to 1e-9; a parameter the
+/// model does not have, or a plant without parameters, is refused by name.
+#[test]
+fn plant_parameters_change_the_simulated_model_alone() {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/scenarios/models/cart-pendulum-paper.json");
+    let mut modelled = scenario::load(path).expect("loads");
+    modelled.plant_parameters = Some(serde_json::from_str(r#"{"m": 0.396}"#).expect("parameters"));
+    let mut built_in = scenario::builtin("paper-constrained").expect("built-in");
+    built_in.plant = Some(serde_json::from_str(r#"{"cart_pendulum": {"pendulum_mass": 0.396}}"#).expect("plant"));
+    let (a, b) = (simulate(&modelled).expect("runs"), simulate(&built_in).expect("runs"));
+    let nominal = simulate(&scenario::load(path).expect("loads")).expect("runs");
+    let mut moved = 0.0_f64;
+    for ((a, b), nominal) in a.samples.iter().zip(&b.samples).zip(&nominal.samples) {
+        assert!(
+            (a.u[0] - b.u[0]).abs() <= 1e-9,
+            "k={}: u {} against {}",
+            a.k,
+            a.u[0],
+            b.u[0]
+        );
+        for (x, y) in a.state.iter().zip(&b.state) {
+            assert!((x - y).abs() <= 1e-9, "k={}: {:?} against {:?}", a.k, a.state, b.state);
+        }
+        moved = moved.max((a.u[0] - nominal.u[0]).abs());
+    }
+    assert!(moved > 1e-3, "the heavier plant changed nothing: {moved}");
+
+    let field = |scenario: &zmpc_proto::Scenario| match scenario::validate(scenario) {
+        Err(scenario::ScenarioError::Field { field, .. }) => field,
+        other => panic!("{other:?}"),
+    };
+    modelled.plant_parameters = Some(serde_json::from_str(r#"{"mass": 1}"#).expect("parameters"));
+    assert_eq!(field(&modelled), "plant_parameters.mass");
+    built_in.plant_parameters = Some(serde_json::from_str(r#"{"m": 1}"#).expect("parameters"));
+    assert_eq!(field(&built_in), "plant_parameters");
+}

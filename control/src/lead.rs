@@ -59,6 +59,12 @@ impl LeadPredictor {
         })
     }
 
+    /// Predicts with `model` from now on (a model plant with new parameters, of the same
+    /// dimensions), keeping the plans.
+    pub(crate) fn replant(&mut self, model: SimulatedPlant) {
+        self.model = model;
+    }
+
     /// An estimate of the heap bytes the predictor holds once its history is full: a
     /// slot per remembered plan (its seq and a plan of nc forces) and the model's state.
     pub fn footprint_bytes(&self) -> usize {

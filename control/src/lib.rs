@@ -78,5 +78,5 @@ pub use law::ControlLaw;
 pub use nonlinear::{NonlinearController, NonlinearStep, Rk4Map};
 pub use plant::{CartPendulum, LinearModel, linear_model};
 pub use qp::{QpSolver, SolveStatus};
-pub use session::{Answer, OtherDimensions, Refusal, SessionController};
+pub use session::{Answer, Refusal, RetuneError, SessionController};
 pub use simulation::{FALL_ANGLE, Noise, ReferenceSchedule, Sensor, SimulatedPlant};

@@ -22,6 +22,7 @@ use crate::error::{ConfigError, StepError};
 use crate::estimator::Estimator;
 use crate::law::ControlLaw;
 use crate::lead::LeadPredictor;
+use crate::simulation::SimulatedPlant;
 
 /// Why a Measurement was refused. The session is left untouched.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -39,11 +40,17 @@ pub enum Refusal {
     Step(#[from] StepError),
 }
 
-/// A retune with a controller of other dimensions, period or horizons: its memory
-/// would not fit. Replace the config instead.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
-#[error("the tuned controller has other dimensions, period or horizons; replace the config instead")]
-pub struct OtherDimensions;
+/// Why a retune was refused; the session is left as it was.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RetuneError {
+    /// The tuned controller has other dimensions, period or horizons: its memory would
+    /// not fit. Replace the config instead.
+    #[error("the tuned controller has other dimensions, period or horizons; replace the config instead")]
+    OtherDimensions,
+    /// The tuned plant (a model's new parameters) makes no valid estimator.
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+}
 
 /// A Command, and whether it is the replay of the last one (a repeated seq: nothing
 /// was solved).
@@ -126,12 +133,36 @@ impl SessionController {
     /// session remembers: x(k−1), u(k−1), the seq and last Command, the active-set warm
     /// start (when the QPs have the same rows) and the plans kept for `lead`. Between
     /// two steps, the next step answers as the tuned controller would have with that
-    /// memory. The estimator, which a tune cannot change, keeps its estimate. Changes
-    /// nothing if `tuned` has other dimensions.
-    pub fn retune(&mut self, tuned: impl Into<ControlLaw>) -> Result<(), OtherDimensions> {
+    /// memory. The estimator, which a tune cannot change, keeps its estimate; when the
+    /// tune gives a model new parameters, the estimator and the lead's prediction take
+    /// the new model, the estimate and its covariance kept. Changes nothing if `tuned`
+    /// has other dimensions or its plant makes no valid estimator.
+    pub fn retune(&mut self, tuned: impl Into<ControlLaw>) -> Result<(), RetuneError> {
         let mut tuned = tuned.into();
+        let config = tuned.config();
+        let replanted = if config.plant == self.controller.config().plant {
+            None
+        } else {
+            let estimator = match (&config.estimator, &self.estimator) {
+                (Some(estimator), Some(running)) => {
+                    let mut replanted = tuned.estimator(estimator)?;
+                    if !replanted.carry_over(running) {
+                        return Err(RetuneError::OtherDimensions);
+                    }
+                    Some(replanted)
+                }
+                _ => None,
+            };
+            Some((SimulatedPlant::new(&config.plant)?, estimator))
+        };
         if !tuned.carry_over(&self.controller) {
-            return Err(OtherDimensions);
+            return Err(RetuneError::OtherDimensions);
+        }
+        if let Some((plant, estimator)) = replanted {
+            self.lead.replant(plant);
+            if estimator.is_some() {
+                self.estimator = estimator;
+            }
         }
         self.controller = tuned;
         Ok(())

@@ -150,7 +150,7 @@ fn a_tune_between_steps_keeps_the_memory() {
         usize::MAX,
     )
     .expect("tune");
-    let after = before.tuned(&tune);
+    let after = before.tuned(&tune).expect("applies");
     let plant = SimulatedPlant::new(&before.plant).expect("valid");
     let measurement = |seq: u64, state: &[f64]| Measurement::new(seq, state.to_vec(), if seq > 10 { 1.0 } else { 0.0 });
 

@@ -509,7 +509,7 @@ fn a_retune_keeps_the_trajectory() {
     let tune: SessionTune =
         serde_json::from_str(r#"{"constraints": {"u": [-30, 30]}, "nonlinear": {"weights": {"input": [0.01]}}}"#)
             .expect("tune");
-    let tuned = config.tuned(&tune);
+    let tuned = config.tuned(&tune).expect("applies");
     assert_eq!(tuned.nonlinear.as_ref().expect("nonlinear").weights.input, vec![0.01]);
     let mut fresh = ControlLaw::new(&tuned).expect("valid");
     assert!(fresh.carry_over(session.controller()));
@@ -523,7 +523,7 @@ fn a_retune_keeps_the_trajectory() {
     assert_eq!(twin.answer(&next).expect("answer").command.u, command.u);
 
     let longer: SessionTune = serde_json::from_str(r#"{"constraints": {"u": [-30, 30]}}"#).expect("tune");
-    let mut other = swing_up_config().tuned(&longer);
+    let mut other = swing_up_config().tuned(&longer).expect("applies");
     other.nonlinear.as_mut().expect("nonlinear").horizon = 40;
     assert!(session.retune(ControlLaw::new(&other).expect("valid")).is_err());
 }

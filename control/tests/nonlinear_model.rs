@@ -5,8 +5,11 @@
 
 use std::f64::consts::PI;
 
-use zmpc_control::{ConfigError, ControlLaw, NonlinearController, Reference, SimulatedPlant};
-use zmpc_proto::{EstimatorConfig, Plant, SessionConfig, decode_json, limits::MAX_PAYLOAD_BYTES};
+use zmpc_control::{ConfigError, ControlLaw, NonlinearController, Reference, SessionController, SimulatedPlant};
+use zmpc_proto::{
+    EstimatorConfig, Measurement, Plant, ReferenceValue, SessionConfig, SessionTune, decode_json,
+    limits::MAX_PAYLOAD_BYTES,
+};
 
 /// The swing-up's defaults on `plant` (a JSON object), with `extra` fields of `nonlinear`.
 fn swing_up(plant: &str, extra: &str) -> SessionConfig {
@@ -239,3 +242,67 @@ fn the_extended_filter_on_the_cart_model_is_the_built_in_carts() {
     }
     assert!(worst <= 1e-10, "the filters differ by {worst:.1e}");
 }
+
+/// A tune of a model's parameters (the pendulum re-identified 20 % heavier) between two
+/// steps of a session with an extended filter: the session goes on from its estimate
+/// and its covariance, plans on the new model from then on (its Commands leave those of
+/// the untuned session) and holds the heavier plant upright; a parameter the model does
+/// not have, or a plant without parameters, is refused by name.
+#[test]
+fn a_tune_of_a_models_parameters_keeps_the_trajectory_and_the_estimate() {
+    let json = format!(
+        r#"{{"plant": {}, "nonlinear": {{"horizon": 20}}, "estimator": {{"kind": "kalman", "measured": [0, 2]}}}}"#,
+        cart_model()
+    );
+    let config: SessionConfig = decode_json(json.as_bytes(), MAX_PAYLOAD_BYTES).expect("config");
+    let tune: SessionTune = serde_json::from_str(r#"{"parameters": {"m": 0.432, "I": 0.1012}}"#).expect("tune");
+    let heavier = config.tuned(&tune).expect("applies");
+    let Plant::Model(plant) = &heavier.plant else {
+        panic!("a model plant");
+    };
+    assert_eq!(plant.model.parameters.get("m"), Some(&0.432));
+    assert_eq!(plant.model.parameters.get("M"), Some(&4.0));
+    let session =
+        |config: &SessionConfig| SessionController::new(ControlLaw::new(config).expect("valid")).expect("session");
+    let (mut tuned, mut untouched) = (session(&config), session(&config));
+    let simulated = SimulatedPlant::new(&heavier.plant).expect("plant");
+    let mut state = vec![0.05, 0.0, 0.1, 0.0];
+    let measurement = |seq: u64, state: &[f64]| {
+        Measurement::of_measured(seq, vec![state[0], state[2]], ReferenceValue::List(vec![0.0; 4]))
+    };
+    let mut u = 0.0;
+    for seq in 1..=40u64 {
+        if seq == 21 {
+            let estimate = tuned.estimator().expect("filter").state().to_vec();
+            let covariance = tuned.estimator().expect("filter").extended_covariance();
+            tuned
+                .retune(ControlLaw::new(&heavier).expect("valid"))
+                .expect("same model");
+            let filter = tuned.estimator().expect("filter");
+            assert_eq!(filter.state(), estimate.as_slice());
+            assert_eq!(filter.extended_covariance(), covariance);
+            assert_eq!(tuned.controller().config(), &heavier);
+        }
+        let command = tuned.answer(&measurement(seq, &state)).expect("answer").command;
+        let other = untouched.answer(&measurement(seq, &state)).expect("answer").command;
+        if seq <= 20 {
+            assert_eq!(command.u, other.u, "seq {seq}: before the tune");
+        } else if seq == 21 {
+            assert_ne!(command.u, other.u, "the tune changes the model the plan is made on");
+        }
+        u = command.u[0];
+        tuned.prepare();
+        untouched.prepare();
+        simulated.advance(&mut state, &[u], config.ts, 10);
+    }
+    assert!(u.is_finite() && state[2].abs() < 0.05, "held upright: {state:?}");
+
+    let refused = |tune: &str, config: &SessionConfig| {
+        let tune: SessionTune = serde_json::from_str(tune).expect("tune");
+        config.tuned(&tune).expect_err("refused").field
+    };
+    assert_eq!(refused(r#"{"parameters": {"mass": 1}}"#, &config), "parameters.mass");
+    let built_in = swing_up(r#"{"cart_pendulum": {}}"#, "");
+    assert_eq!(refused(r#"{"parameters": {"m": 1}}"#, &built_in), "parameters");
+}
+

@@ -300,10 +300,27 @@ impl SessionConfig {
         }
     }
 
-    /// Applies a tune: every field the tune gives replaces the config's.
-    #[must_use]
-    pub fn tuned(&self, tune: &SessionTune) -> SessionConfig {
+    /// Applies a tune: every field the tune gives replaces the config's. A tune's
+    /// `parameters` must name parameters of the config's model plant.
+    pub fn tuned(&self, tune: &SessionTune) -> Result<SessionConfig, TuneError> {
         let mut config = self.clone();
+        if let Some(parameters) = &tune.parameters {
+            let Plant::Model(plant) = &mut config.plant else {
+                return Err(TuneError::new(
+                    "parameters",
+                    "only a model plant has parameters to tune",
+                ));
+            };
+            plant.model.set_parameters(parameters).map_err(|error| {
+                TuneError::new(
+                    format!("parameters.{}", error.name),
+                    format!(
+                        "{}; changed equations are another model: replace the config",
+                        error.reason
+                    ),
+                )
+            })?;
+        }
         if let Some(rw) = tune.rw {
             config.rw = Some(rw);
         }
@@ -348,7 +365,26 @@ impl SessionConfig {
                 nonlinear.input_reference.clone_from(input_reference);
             }
         }
-        config
+        Ok(config)
+    }
+}
+
+/// Why a tune does not apply to a session's config: the tune's field and what is wrong.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{field}: {reason}")]
+pub struct TuneError {
+    /// The tune's field, e.g. `parameters.m`.
+    pub field: String,
+    /// What is wrong with it.
+    pub reason: String,
+}
+
+impl TuneError {
+    fn new(field: impl Into<String>, reason: impl Into<String>) -> Self {
+        Self {
+            field: field.into(),
+            reason: reason.into(),
+        }
     }
 }
 
@@ -389,6 +425,13 @@ pub struct SessionTune {
     /// substeps fix the model and cannot be tuned).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub nonlinear: Option<NonlinearTune>,
+    /// For a session on a model plant: new values of the named parameters (a
+    /// re-identified mass), the others kept. The session keeps its trajectory and
+    /// its estimate; changed states, inputs, definitions or equations are another
+    /// model (replace the config).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(value_type = Option<std::collections::HashMap<String, f64>>))]
+    pub parameters: Option<crate::NamedList<f64>>,
 }
 
 /// The part of a [`NonlinearConfig`] a live session may change.

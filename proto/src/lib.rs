@@ -36,7 +36,7 @@ pub mod transport;
 pub use config::{
     BoundTarget, Bounds, CartOutputs, CartPendulumParams, Constraints, EstimatorConfig, EstimatorKind, InputBounds,
     NonlinearConfig, NonlinearTune, NonlinearWeights, NonlinearWeightsTune, PathBound, Plant, Scaling, SessionConfig,
-    SessionTune, SoftPenalty, SolverKind, SolverSettings, StateBound, StateSpace, Weights,
+    SessionTune, SoftPenalty, SolverKind, SolverSettings, StateBound, StateSpace, TuneError, Weights,
 };
 pub use decode::{DecodeError, decode_json};
 pub use encode::encode_json;
@@ -46,7 +46,7 @@ pub use message::{
     InnovationStats, IntoInputValues, Measurement, ReferenceValue, SeqOrder, SessionActivity, SessionInfo, SessionList,
     SessionListEntry, SessionStats, SessionStatus, SolveStatus,
 };
-pub use model::{ModelPlant, ModelSpec, NamedList, OperatingPoint};
+pub use model::{ModelPlant, ModelSpec, NamedList, OperatingPoint, ParameterError};
 pub use recording::{ConfigChange, ConfigEvent, LivePoint, LiveUpdate, PlantSample};
 pub use scenario::{Disturbance, Excitation, MeasurementModel, Scenario, SetPointChange};
 

@@ -99,6 +99,47 @@ pub struct ModelSpec {
     pub ode: NamedList<String>,
 }
 
+impl ModelSpec {
+    /// Replaces the values of the parameters `values` names, keeping the others.
+    /// Refuses, changing nothing, a name the model does not have or a value that is not
+    /// finite.
+    pub fn set_parameters(&mut self, values: &NamedList<f64>) -> Result<(), ParameterError> {
+        for (name, value) in &values.0 {
+            if self.parameters.get(name).is_none() {
+                let known: Vec<&str> = self.parameters.0.iter().map(|(known, _)| known.as_str()).collect();
+                return Err(ParameterError {
+                    name: name.clone(),
+                    reason: format!("is not a parameter of the model (its parameters: {})", known.join(", ")),
+                });
+            }
+            if !value.is_finite() {
+                return Err(ParameterError {
+                    name: name.clone(),
+                    reason: format!("must be a finite number, got {value}"),
+                });
+            }
+        }
+        for (name, value) in &values.0 {
+            for (known, slot) in &mut self.parameters.0 {
+                if known == name {
+                    *slot = *value;
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Why new parameter values do not apply to a model: the parameter and what is wrong.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{name}: {reason}")]
+pub struct ParameterError {
+    /// The parameter's name as given.
+    pub name: String,
+    /// What is wrong with it.
+    pub reason: String,
+}
+
 /// The point a linear session linearises a model at.
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -16,6 +16,8 @@
 //!  "measurement": {"measured": [0, 2], "quantise": [2e-5, 0.0015], "noise": [1e-4, 1e-3], "seed": 7}}
 //! ```
 //!
+//! For a model plant, `"plant_parameters": {"m": 0.432}` changes only the simulated
+//! plant's named parameters,
 //! and a pseudo-random binary force on top of the controller's (`"excite": "prbs:2"`),
 //! so that a closed-loop recording identifies the plant (`zmpc-agent identify`).
 
@@ -54,6 +56,11 @@ pub struct Scenario {
     /// session's model (a model error). Default: the session's plant.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub plant: Option<Plant>,
+    /// For a model plant (`plant`, else the session's): new values of its named
+    /// parameters in the simulated plant only, so that the plant differs from the
+    /// controller's model (`{"m": 0.432}`). Default: none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub plant_parameters: Option<crate::NamedList<f64>>,
     /// A constant force on the simulated plant from a given time. Default: none.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub disturbance: Option<Disturbance>,
@@ -222,6 +229,7 @@ impl Default for Scenario {
             reference: default_reference(),
             preview: false,
             plant: None,
+            plant_parameters: None,
             disturbance: None,
             measurement: None,
             excite: None,

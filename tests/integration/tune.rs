@@ -4,7 +4,7 @@
 //! dimensions is refused, and a PUT resets.
 
 use serde_json::{Value, json};
-use zmpc_control::{Controller, SessionController};
+use zmpc_control::{ControlLaw, Controller, SessionController};
 use zmpc_proto::{Measurement, SessionConfig, SessionTune, decode_json};
 use zmpc_tests::{
     TempDir, TestServer, coupled_session, error_code, free_port, http, raw_get, server_config, start_server, wire,
@@ -136,7 +136,8 @@ async fn a_tune_keeps_the_memory_is_persisted_and_a_put_resets() {
             } else {
                 within(10.0, cart.tune(&parsed)).await.expect("tuned")
             };
-            let tuned = Controller::new(&offline.controller().config().tuned(&parsed)).expect("valid");
+            let tuned =
+                Controller::new(&offline.controller().config().tuned(&parsed).expect("applies")).expect("valid");
             assert_eq!(info, tuned.info("tuned"), "the reply is the new SessionInfo");
             offline.retune(tuned).expect("same dimensions");
         }
@@ -206,5 +207,89 @@ async fn a_tune_keeps_the_memory_is_persisted_and_a_put_resets() {
         .u[0];
     let reset: Value = serde_json::from_slice(&body).expect("JSON");
     assert_eq!(reset["u"].as_f64(), Some(fresh));
+    within(20.0, server.server.shutdown()).await;
+}
+
+/// A model session's parameters tuned over HTTP between two steps: the reply is the
+/// new SessionInfo, every Command before and after equals the in-process session's
+/// retuned alike, the stored config has the new value, and a parameter the model does
+/// not have is a `bad_config` naming it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_models_parameters_are_tuned_live() {
+    let data = TempDir::new("tune-model");
+    let port = free_port();
+    let config = server_config(port, data.path(), &[], None);
+    let server = TestServer::start(port, &config).await;
+    let address = server.http;
+    let plant: Value =
+        serde_json::from_str(include_str!("../../agent/scenarios/models/cart-pendulum.json")).expect("model");
+    let session = json!({"plant": plant, "nonlinear": {"horizon": 20}});
+    let (status, body) = http(
+        address,
+        "PUT",
+        "/api/v1/sessions/remodel",
+        Some(session.to_string().as_bytes()),
+        None,
+    )
+    .await;
+    assert_eq!(status, 201, "{}", String::from_utf8_lossy(&body));
+    let session_config: SessionConfig = wire(&session);
+    let mut offline = SessionController::new(ControlLaw::new(&session_config).expect("valid")).expect("session");
+    let tune = json!({"parameters": {"m": 0.432, "I": 0.1012}});
+    let heavier = session_config
+        .tuned(&serde_json::from_value(tune.clone()).expect("tune"))
+        .expect("applies");
+    let simulated = zmpc_control::SimulatedPlant::new(&heavier.plant).expect("plant");
+    let mut state = vec![0.05, 0.0, 0.1, 0.0];
+    for seq in 1..=30u64 {
+        if seq == 16 {
+            let (status, body) = http(
+                address,
+                "PATCH",
+                "/api/v1/sessions/remodel",
+                Some(tune.to_string().as_bytes()),
+                None,
+            )
+            .await;
+            assert_eq!(status, 200, "{}", String::from_utf8_lossy(&body));
+            let info: zmpc_proto::SessionInfo = serde_json::from_slice(&body).expect("SessionInfo");
+            assert_eq!(info.config, heavier);
+            offline
+                .retune(ControlLaw::new(&heavier).expect("valid"))
+                .expect("same model");
+        }
+        let step = json!({"seq": seq, "state": state, "reference": [0, 0, 0, 0]}).to_string();
+        let (status, body) = http(
+            address,
+            "POST",
+            "/api/v1/sessions/remodel/step",
+            Some(step.as_bytes()),
+            None,
+        )
+        .await;
+        assert_eq!(status, 200, "{}", String::from_utf8_lossy(&body));
+        let command: zmpc_proto::Command = decode_json(&body, usize::MAX).expect("Command");
+        let expected = offline
+            .answer(&decode_json::<Measurement>(step.as_bytes(), usize::MAX).expect("measurement"))
+            .expect("answer")
+            .command;
+        assert_eq!(command.u[0].to_bits(), expected.u[0].to_bits(), "seq {seq}");
+        offline.prepare();
+        simulated.advance(&mut state, &command.u, heavier.ts, 10);
+    }
+    let (status, body) = http(
+        address,
+        "PATCH",
+        "/api/v1/sessions/remodel",
+        Some(br#"{"parameters": {"mass": 1}}"#),
+        None,
+    )
+    .await;
+    assert_eq!((status, error_code(&body).as_str()), (400, "bad_config"));
+    assert!(String::from_utf8_lossy(&body).contains("parameters.mass"));
+    let (status, body) = http(address, "GET", "/api/v1/sessions/remodel", None, None).await;
+    assert_eq!(status, 200);
+    let stored: Value = serde_json::from_slice(&body).expect("JSON");
+    assert_eq!(stored["config"]["plant"]["model"]["parameters"]["m"], json!(0.432));
     within(20.0, server.server.shutdown()).await;
 }

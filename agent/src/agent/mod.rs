@@ -398,7 +398,7 @@ async fn open_plant(
     realtime: bool,
 ) -> Result<(Plant, LoopSetup), AgentError> {
     let ts = scenario.session.ts;
-    let simulated = SimulatedPlant::new(scenario.plant.as_ref().unwrap_or(&scenario.session.plant))?;
+    let simulated = SimulatedPlant::new(&scenario::simulated_plant(&scenario, &scenario.session.plant)?)?;
     let (n_states, n_inputs) = (simulated.n_states(), simulated.n_inputs());
     // With an estimator the edge reads only the measured states: a simulated plant
     // through the scenario's sensor, a bridge by itself.

@@ -55,6 +55,13 @@ pub(super) struct ExtendedFilter {
 }
 
 impl ExtendedFilter {
+    /// Takes over `from`'s covariances, committed and candidate (a filter of the same
+    /// dimensions).
+    pub(super) fn carry_over(&mut self, from: &ExtendedFilter) {
+        self.committed.copy_from_slice(&from.committed);
+        self.candidate.copy_from_slice(&from.candidate);
+    }
+
     /// A filter of `model` with the noise variances `process` (Q_w's diagonal) and
     /// `measurement` (R's), starting from the covariance `initial` (n_e × n_e).
     pub(super) fn new(model: Rk4Map, process: Vec<f64>, measurement: Vec<f64>, initial: &DMatrix<f64>) -> Self {

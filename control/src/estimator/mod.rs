@@ -166,6 +166,28 @@ impl Estimator {
         self.has_estimate
     }
 
+    /// Takes over `from`'s estimate, its covariance (the extended filter's) and its NIS
+    /// window: an estimator of the same dimensions on a model with other parameters.
+    /// Returns false, changing nothing, unless both have the same dimensions, measured
+    /// states and kind.
+    pub(crate) fn carry_over(&mut self, from: &Estimator) -> bool {
+        let same = (self.n, self.m, &self.measured) == (from.n, from.m, &from.measured);
+        match (&mut self.filter, &from.filter) {
+            (Filter::Extended(ours), Filter::Extended(theirs)) if same => ours.carry_over(theirs),
+            (Filter::Steady { .. }, Filter::Steady { .. }) if same => {}
+            _ => return false,
+        }
+        self.estimate.copy_from_slice(&from.estimate);
+        self.candidate.copy_from_slice(&from.candidate);
+        self.has_estimate = from.has_estimate;
+        self.nis_candidate.copy_from_slice(&from.nis_candidate);
+        self.nis_predictions = from.nis_predictions;
+        self.nis_ring.copy_from_slice(&from.nis_ring);
+        self.nis_sums.copy_from_slice(&from.nis_sums);
+        (self.nis_count, self.nis_next) = (from.nis_count, from.nis_next);
+        true
+    }
+
     /// Forgets the estimate: the next measurement initialises it.
     pub fn reset(&mut self) {
         self.has_estimate = false;

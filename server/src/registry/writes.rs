@@ -171,11 +171,21 @@ impl Registry {
             })?;
         let hosted = self.hosted(id)?;
         let _writing = self.config_writes.lock().await;
-        let config = hosted.lock()?.info.config.tuned(&tune);
+        let config = hosted
+            .lock()?
+            .info
+            .config
+            .tuned(&tune)
+            .map_err(|error| ServiceError::BadConfig(ConfigError::field(error.field, error.reason)))?;
         let registry = Arc::clone(self);
         let owned_id = id.to_string();
         let tuned = tokio::task::spawn_blocking(move || {
             let tuned = ControlLaw::new(&config).map_err(ServiceError::BadConfig)?;
+            // A model's new parameters must make a valid estimator too, before anything
+            // is persisted (the retune builds it again on the new model).
+            if let Some(estimator) = &config.estimator {
+                tuned.estimator(estimator).map_err(ServiceError::BadConfig)?;
+            }
             let info = tuned.info(&owned_id);
             // The budget is checked with the tuned controller's arrays and recording in
             // place of the running one's, before anything is persisted.
@@ -207,7 +217,7 @@ impl Registry {
             state
                 .controller
                 .retune(tuned)
-                .map_err(|_| ServiceError::Internal("the tuned controller has other dimensions".to_string()))?;
+                .map_err(|error| ServiceError::Internal(error.to_string()))?;
             state.info = info.clone();
             let state = &mut *state;
             state
