@@ -64,6 +64,7 @@ done
 # compared at 1e-7; it has no --perturb inputs (tests/reference/README.md).
 .venv/bin/python tests/reference/derive_nonlinear.py --check
 .venv/bin/python tests/reference/derive_path.py --check
+.venv/bin/python tests/reference/derive_double_pendulum.py --check
 # The model plants' values and Jacobians (CasADi), compared at DIRECT.
 .venv/bin/python tests/reference/derive_models.py --check
 

@@ -86,6 +86,10 @@ fn the_model_files_match_casadi_at_random_points_to_1e_12() {
             include_str!("../../agent/scenarios/models/cart-pendulum.json"),
         ),
         ("cstr", include_str!("../../agent/scenarios/models/cstr.json")),
+        (
+            "double-pendulum",
+            include_str!("../../agent/scenarios/models/double-pendulum.json"),
+        ),
     ] {
         let Plant::Model(plant) = decode_json(text.as_bytes(), MAX_PAYLOAD_BYTES).expect("the model file decodes")
         else {

@@ -306,3 +306,101 @@ fn a_tune_of_a_models_parameters_keeps_the_trajectory_and_the_estimate() {
     assert_eq!(refused(r#"{"parameters": {"m": 1}}"#, &built_in), "parameters");
 }
 
+/// The double inverted pendulum session of `tests/reference/derive_double_pendulum.py`.
+fn double_pendulum(reference: &serde_json::Value) -> SessionConfig {
+    let problem = &reference["problem"];
+    let json = format!(
+        r#"{{"ts": {}, "plant": {},
+             "nonlinear": {{"horizon": {}, "substeps": {},
+                            "weights": {{"states": {}, "input": [{}], "terminal": {}}}}},
+             "constraints": {{"u": [-{u}, {u}], "states": [{{"index": 0, "min": -{x}, "max": {x}, "soft": {{}}}}]}}}}"#,
+        problem["ts"],
+        include_str!("../../agent/scenarios/models/double-pendulum.json"),
+        problem["horizon"],
+        problem["substeps"],
+        problem["states_weights"],
+        problem["input_weight"],
+        problem["terminal_weights"],
+        u = problem["u_max"],
+        x = problem["x_max"],
+    );
+    decode_json(json.as_bytes(), MAX_PAYLOAD_BYTES).expect("config")
+}
+
+fn values(value: &serde_json::Value) -> Vec<f64> {
+    value
+        .as_array()
+        .expect("array")
+        .iter()
+        .map(|v| v.as_f64().expect("number"))
+        .collect()
+}
+
+/// The double inverted pendulum (do-mpc's DIP, `agent/scenarios/models/double-pendulum.json`)
+/// near its upright at N = 20, where the condensed QP is well conditioned: at 10 states
+/// of IPOPT's own closed loop the SQP iterated to convergence from IPOPT's guess gives
+/// IPOPT's first force within 1e-6 relative and its cost within 1e-6 relative; and the
+/// real-time iteration (one SQP iteration a sample) brings both links upright, 1.6 s on
+/// within 1e-3 of the state IPOPT's loop reaches.
+#[test]
+fn the_double_pendulums_converged_sqp_is_the_ipopt_optimum() {
+    let reference: serde_json::Value =
+        serde_json::from_str(include_str!("../../tests/reference/double_pendulum_reference.json")).expect("JSON");
+    let config = double_pendulum(&reference);
+    let mut controller = NonlinearController::new(&config).expect("valid");
+    assert_eq!(controller.dimensions(), (6, 1));
+    let upright = [0.0; 6];
+    let checks = reference["checks"].as_array().expect("checks");
+    assert_eq!(checks.len(), 10);
+    for check in checks {
+        let sample = check["sample"].as_u64().expect("integer");
+        let guess: Vec<f64> = check["guess_states"]
+            .as_array()
+            .expect("nodes")
+            .iter()
+            .flat_map(values)
+            .collect();
+        assert!(controller.set_iterate(&guess, &values(&check["guess_forces"])));
+        let step = controller
+            .converge(&values(&check["state"]), Reference::SetPoints(&upright), 200, 1e-12)
+            .expect("converges");
+        let (force, cost) = (
+            check["force"].as_f64().expect("number"),
+            check["cost"].as_f64().expect("number"),
+        );
+        println!(
+            "sample {sample:2}: F {:.9} (IPOPT {force:.9}), J {:.9} (IPOPT {cost:.9}), {} SQP iterations",
+            step.u[0], step.cost, step.sqp_iterations
+        );
+        assert!(step.sqp_iterations < 200, "sample {sample}: not converged");
+        assert!(
+            (step.u[0] - force).abs() <= 1e-6 * force.abs().max(1.0),
+            "sample {sample}: F {} against {force}",
+            step.u[0]
+        );
+        assert!(
+            (step.cost - cost).abs() <= 1e-6 * cost.abs(),
+            "sample {sample}: J {} against {cost}",
+            step.cost
+        );
+    }
+
+    let mut controller = NonlinearController::new(&config).expect("valid");
+    let simulated = SimulatedPlant::new(&config.plant).expect("plant");
+    let mut state = values(&reference["problem"]["initial_state"]);
+    for _ in 0..checks.len() * 4 {
+        let u = controller
+            .step(&state, Reference::SetPoints(&upright), None)
+            .expect("step")
+            .u[0];
+        assert!(u.abs() <= 4.0, "F {u}");
+        controller.prepare();
+        simulated.advance(&mut state, &[u], config.ts, 10);
+    }
+    let ipopt = values(&reference["final_state"]);
+    println!("real-time iteration's final state {state:?}, IPOPT's loop's {ipopt:?}");
+    assert!(state[1].abs() < 0.01 && state[2].abs() < 0.01, "not upright: {state:?}");
+    for (ours, theirs) in state.iter().zip(&ipopt) {
+        assert!((ours - theirs).abs() < 1e-3, "{state:?} against IPOPT's {ipopt:?}");
+    }
+}

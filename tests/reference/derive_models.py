@@ -10,6 +10,8 @@ again from its physics in CasADi's symbolic algebra, and CasADi differentiates i
 - cart-pendulum: the paper's equations (5)-(6) as two implicit equations in the
   accelerations, solved by CasADi (the model file writes their closed-form solution),
   Table I's parameters.
+- double-pendulum: do-mpc's double inverted pendulum on a cart (examples/DIP), its
+  Euler-Lagrange equations solved for the accelerations by CasADi.
 - cstr: do-mpc's CSTR example (Klatt and Engell's van de Vusse reactor), its mass and
   energy balances with the Arrhenius rates, at points around its operating region.
 
@@ -69,7 +71,39 @@ def cstr():
     return s, u, rhs, ranges
 
 
-MODELS = {"cart-pendulum": cart_pendulum, "cstr": cstr}
+def double_pendulum():
+    """do-mpc's double inverted pendulum on a cart (examples/DIP): cart 0.6 kg, two
+    links of 0.2 kg and 0.5 m with their centres of mass at the middle and inertias
+    m l^2 / 3 about them, angles from upright; the Euler-Lagrange equations, linear in
+    the accelerations, solved by CasADi (the model file writes the solution by
+    cofactors)."""
+    m0, m1, m2, L1, L2, g = 0.6, 0.2, 0.2, 0.5, 0.5, 9.80665
+    l1, l2 = L1 / 2, L2 / 2
+    J1, J2 = m1 * l1**2 / 3, m2 * l2**2 / 3
+    h1, h2, h3 = m0 + m1 + m2, m1 * l1 + m2 * L1, m2 * l2
+    h4, h5, h6 = m1 * l1**2 + m2 * L1**2 + J1, m2 * l2 * L1, m2 * l2**2 + J2
+    h7, h8 = (m1 * l1 + m2 * L1) * g, m2 * l2 * g
+    s, u = ca.SX.sym("s", 6), ca.SX.sym("u", 1)
+    th1, th2, w1, w2 = s[1], s[2], s[4], s[5]
+    a = ca.SX.sym("a", 3)
+    residual = ca.vertcat(
+        h1 * a[0] + h2 * a[1] * ca.cos(th1) + h3 * a[2] * ca.cos(th2)
+        - (h2 * w1**2 * ca.sin(th1) + h3 * w2**2 * ca.sin(th2) + u[0]),
+        h2 * ca.cos(th1) * a[0] + h4 * a[1] + h5 * ca.cos(th1 - th2) * a[2]
+        - (h7 * ca.sin(th1) - h5 * w2**2 * ca.sin(th1 - th2)),
+        h3 * ca.cos(th2) * a[0] + h5 * ca.cos(th1 - th2) * a[1] + h6 * a[2]
+        - (h5 * w1**2 * ca.sin(th1 - th2) + h8 * ca.sin(th2)),
+    )
+    accelerations = -ca.solve(ca.jacobian(residual, a), ca.substitute(residual, a, ca.DM.zeros(3)))
+    rhs = ca.vertcat(s[3], s[4], s[5], accelerations)
+    ranges = dict(
+        states=[(-1.5, 1.5), (-np.pi, np.pi), (-np.pi, np.pi), (-3.0, 3.0), (-10.0, 10.0), (-10.0, 10.0)],
+        inputs=[(-4.0, 4.0)],
+    )
+    return s, u, rhs, ranges
+
+
+MODELS = {"cart-pendulum": cart_pendulum, "cstr": cstr, "double-pendulum": double_pendulum}
 
 
 def derive():
