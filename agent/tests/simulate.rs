@@ -347,16 +347,24 @@ fn the_cart_written_as_a_model_runs_the_paper_experiment_as_the_built_in_cart() 
     let built_in = simulate(&scenario::builtin("paper-constrained").expect("built-in")).expect("runs");
     assert_eq!(modelled.samples.len(), built_in.samples.len());
     assert_eq!(modelled.state_names, ["x", "xdot", "theta", "thetadot"]);
-    for (a, b) in modelled.samples.iter().zip(&built_in.samples) {
-        assert!(
-            (a.u[0] - b.u[0]).abs() <= 1e-9,
-            "k={}: u {} against {}",
-            a.k,
-            a.u[0],
-            b.u[0]
-        );
+    assert_same_run(&modelled, &built_in, 1e-9);
+}
+
+/// Asserts that two runs have the same inputs and states at every sample, to `tolerance`.
+fn assert_same_run(a: &zmpc_agent::Trajectory, b: &zmpc_agent::Trajectory, tolerance: f64) {
+    assert_eq!(a.samples.len(), b.samples.len());
+    for (a, b) in a.samples.iter().zip(&b.samples) {
+        for (u, v) in a.u.iter().zip(&b.u) {
+            assert!((u - v).abs() <= tolerance, "k={}: u {:?} against {:?}", a.k, a.u, b.u);
+        }
         for (x, y) in a.state.iter().zip(&b.state) {
-            assert!((x - y).abs() <= 1e-9, "k={}: {:?} against {:?}", a.k, a.state, b.state);
+            assert!(
+                (x - y).abs() <= tolerance,
+                "k={}: {:?} against {:?}",
+                a.k,
+                a.state,
+                b.state
+            );
         }
     }
 }
@@ -413,17 +421,8 @@ fn plant_parameters_change_the_simulated_model_alone() {
     let (a, b) = (simulate(&modelled).expect("runs"), simulate(&built_in).expect("runs"));
     let nominal = simulate(&scenario::load(path).expect("loads")).expect("runs");
     let mut moved = 0.0_f64;
-    for ((a, b), nominal) in a.samples.iter().zip(&b.samples).zip(&nominal.samples) {
-        assert!(
-            (a.u[0] - b.u[0]).abs() <= 1e-9,
-            "k={}: u {} against {}",
-            a.k,
-            a.u[0],
-            b.u[0]
-        );
-        for (x, y) in a.state.iter().zip(&b.state) {
-            assert!((x - y).abs() <= 1e-9, "k={}: {:?} against {:?}", a.k, a.state, b.state);
-        }
+    assert_same_run(&a, &b, 1e-9);
+    for (a, nominal) in a.samples.iter().zip(&nominal.samples) {
         moved = moved.max((a.u[0] - nominal.u[0]).abs());
     }
     assert!(moved > 1e-3, "the heavier plant changed nothing: {moved}");

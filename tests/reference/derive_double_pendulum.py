@@ -27,6 +27,7 @@ import casadi as ca
 import numpy as np
 
 from derive_models import double_pendulum
+from derive_nonlinear import rk4
 from reproducibility import write_or_check
 
 HERE = pathlib.Path(__file__).resolve().parent
@@ -46,18 +47,6 @@ CHECKS = list(range(0, 40, 4))
 def model():
     s, u, rhs, _ = double_pendulum()
     return ca.Function("f", [s, u], [rhs])
-
-
-def rk4(f, substeps):
-    s, u = ca.SX.sym("s", 6), ca.SX.sym("u", 1)
-    h, x = TS / substeps, s
-    for _ in range(substeps):
-        k1 = f(x, u)
-        k2 = f(x + h / 2 * k1, u)
-        k3 = f(x + h / 2 * k2, u)
-        k4 = f(x + h * k3, u)
-        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    return ca.Function("phi", [s, u], [x])
 
 
 def nlp(phi):
@@ -89,7 +78,7 @@ def unpack(w):
 
 def derive():
     f = model()
-    phi, plant = rk4(f, SUBSTEPS), rk4(f, PLANT_SUBSTEPS)
+    phi, plant = rk4(f, SUBSTEPS, TS), rk4(f, PLANT_SUBSTEPS, TS)
     solver, (lbw, ubw, lbg, ubg) = nlp(phi)
     s = np.array(S0)
     guess = np.concatenate([np.tile(s, N + 1), np.zeros(N), [0.0]])

@@ -66,7 +66,8 @@ def dynamics(params):
 
 
 def rk4(f, substeps, ts):
-    s, F = ca.SX.sym("s", 4), ca.SX.sym("F")
+    """The RK4 map of f(s, F) over ts in `substeps` steps, F held."""
+    s, F = ca.SX.sym("s", f.size1_in(0)), ca.SX.sym("F", f.size1_in(1))
     h, x = ts / substeps, s
     for _ in range(substeps):
         k1 = f(x, F)

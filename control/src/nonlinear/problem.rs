@@ -209,14 +209,7 @@ impl Problem {
                 max: bound.max,
             };
             validate_bounds(&field, pair)?;
-            let soft = match bound.soft {
-                Some(penalty) => {
-                    validate_penalty(&format!("{field}.soft"), penalty)?;
-                    n_soft += 1;
-                    Some((n_soft - 1, penalty))
-                }
-                None => None,
-            };
+            let soft = soft_slot(&field, bound.soft, &mut n_soft)?;
             bounds.push(NodeBound {
                 state,
                 bounds: pair,
@@ -231,14 +224,7 @@ impl Problem {
                 max: bound.max,
             };
             validate_bounds(&field, pair)?;
-            let soft = match bound.soft {
-                Some(penalty) => {
-                    validate_penalty(&format!("{field}.soft"), penalty)?;
-                    n_soft += 1;
-                    Some((n_soft - 1, penalty))
-                }
-                None => None,
-            };
+            let soft = soft_slot(&field, bound.soft, &mut n_soft)?;
             path.push(PathRow {
                 bounds: pair,
                 soft,
@@ -339,6 +325,21 @@ impl Problem {
             &self.terminal_weights
         }
     }
+}
+
+/// The slack of the bound `field`, if `soft` makes it soft: the next of the `n_soft`
+/// slacks numbered so far, with its checked price.
+fn soft_slot(
+    field: &str,
+    soft: Option<SoftPenalty>,
+    n_soft: &mut usize,
+) -> Result<Option<(usize, SoftPenalty)>, ConfigError> {
+    let Some(penalty) = soft else {
+        return Ok(None);
+    };
+    validate_penalty(&format!("{field}.soft"), penalty)?;
+    *n_soft += 1;
+    Ok(Some((*n_soft - 1, penalty)))
 }
 
 /// A diagonal of `n` entries, each finite and at least `least`.
