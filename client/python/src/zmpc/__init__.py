@@ -9,11 +9,16 @@
 Errors: :class:`ZmpcError` carries the server's ``code`` and ``message``;
 :class:`ZmpcTimeout` means no reply came in time, which is where a caller falls back
 (for example to :class:`FallbackLaw`).
+
+A plant of one's own: :func:`model_from_sympy` and :func:`model_from_casadi` write SymPy
+expressions or a CasADi Function as the ``model`` of a session config
+(``pip install zmpc[models]``).
 """
 
 from ._client import Client, Stream
 from ._errors import ZmpcError, ZmpcTimeout
 from ._fallback import FallbackLaw
+from ._models import model_from_casadi, model_from_sympy
 from ._types import Command, Gains, SessionInfo
 
 __all__ = [
@@ -25,4 +30,6 @@ __all__ = [
     "Stream",
     "ZmpcError",
     "ZmpcTimeout",
+    "model_from_casadi",
+    "model_from_sympy",
 ]
