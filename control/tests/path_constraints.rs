@@ -52,7 +52,8 @@ fn tip_and_power() -> String {
 /// At 12 states along IPOPT's own swing-up within a tip bound and a power bound (the
 /// samples 16 … 38, of which at least 6 optima touch a path bound), the SQP iterated to
 /// convergence from IPOPT's guess reaches IPOPT's optimum: the first force within
-/// 1e-4 N, the cost within 1e-6 relative, the slacks within 1e-6.
+/// 1e-6 relative (7e-9 N measured), the cost within 1e-6 relative, the slacks within
+/// 1e-6.
 ///
 /// The samples 1 … 15 are not among them: there the full-step Gauss–Newton SQP falls
 /// into a 2-cycle on the bilinear power bound instead of converging, as an independent
@@ -66,7 +67,7 @@ fn converged_sqp_with_path_constraints_is_the_ipopt_optimum() {
     let mut controller = NonlinearController::new(&config(horizon, &tip_and_power())).expect("valid");
     let checks = reference["checks"].as_array().expect("checks");
     assert_eq!(checks.len(), 12);
-    let mut active = 0;
+    let (mut active, mut worst_force, mut worst_cost) = (0, 0.0_f64, 0.0_f64);
     for check in checks {
         let sample = check["sample"].as_u64().expect("integer");
         let state = numbers(&check["state"]);
@@ -94,7 +95,7 @@ fn converged_sqp_with_path_constraints_is_the_ipopt_optimum() {
             step.u[0], step.cost, step.slack, step.sqp_iterations
         );
         assert!(
-            (step.u[0] - force).abs() <= 1e-4,
+            (step.u[0] - force).abs() <= 1e-6 * force.abs().max(1.0),
             "sample {sample}: F {} against {force}",
             step.u[0]
         );
@@ -109,6 +110,8 @@ fn converged_sqp_with_path_constraints_is_the_ipopt_optimum() {
             "sample {sample}: slack {slack} against {slacks:?}"
         );
         assert!(step.kkt <= 1e-6, "sample {sample}: stationarity residual {}", step.kkt);
+        worst_force = worst_force.max((step.u[0] - force).abs());
+        worst_cost = worst_cost.max((step.cost - cost).abs() / cost.abs());
         // Whether the optimum touches a path bound: a node's tip at ±tip or power at its max.
         let (nodes, inputs) = controller.iterate_nodes();
         let tip = nodes
@@ -125,6 +128,9 @@ fn converged_sqp_with_path_constraints_is_the_ipopt_optimum() {
             active += 1;
         }
     }
+    println!(
+        "worst first-force error {worst_force:.1e} N, worst relative cost error {worst_cost:.1e}, {active} optima on a path bound"
+    );
     assert!(active >= 6, "only {active} of the 12 optima touch a path bound");
 }
 
