@@ -25,12 +25,9 @@ pub trait Dynamics: Debug + Send + Sync {
     /// f(x, u) into `f`, ∂f/∂x into `f_x` (n × n, row-major) and ∂f/∂u into `f_u`
     /// (n × m, row-major).
     fn derivative_and_jacobian(&mut self, x: &[f64], u: &[f64], f: &mut [f64], f_x: &mut [f64], f_u: &mut [f64]);
-    /// The number of path expressions h(x, u) (none unless the plant has them).
-    fn n_path(&self) -> usize {
-        0
-    }
-    /// h(x, u) into `h`, ∂h/∂x into `h_x` (n_path × n, row-major) and ∂h/∂u into `h_u`
-    /// (n_path × m, row-major).
+    /// The path expressions h(x, u) into `h`, ∂h/∂x into `h_x` (one row of n per
+    /// expression) and ∂h/∂u into `h_u` (one row of m per expression); a plant without
+    /// path expressions writes nothing.
     fn path_and_jacobian(&mut self, _x: &[f64], _u: &[f64], _h: &mut [f64], _h_x: &mut [f64], _h_u: &mut [f64]) {}
     /// A copy of these dynamics with buffers of its own.
     fn boxed(&self) -> Box<dyn Dynamics>;
@@ -112,10 +109,6 @@ impl Dynamics for ModelDynamics {
     fn derivative_and_jacobian(&mut self, x: &[f64], u: &[f64], f: &mut [f64], f_x: &mut [f64], f_u: &mut [f64]) {
         self.model
             .derivative_and_jacobian(&mut self.workspace, x, u, f, f_x, f_u);
-    }
-
-    fn n_path(&self) -> usize {
-        self.model.n_expressions()
     }
 
     fn path_and_jacobian(&mut self, x: &[f64], u: &[f64], h: &mut [f64], h_x: &mut [f64], h_u: &mut [f64]) {

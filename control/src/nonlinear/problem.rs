@@ -204,12 +204,7 @@ impl Problem {
                     }
                 },
             };
-            let pair = Bounds {
-                min: bound.min,
-                max: bound.max,
-            };
-            validate_bounds(&field, pair)?;
-            let soft = soft_slot(&field, bound.soft, &mut n_soft)?;
+            let (pair, soft) = checked_bound(&field, bound.min, bound.max, bound.soft, &mut n_soft)?;
             bounds.push(NodeBound {
                 state,
                 bounds: pair,
@@ -219,12 +214,7 @@ impl Problem {
         let mut path = Vec::with_capacity(constraints.path.len());
         for (index, bound) in constraints.path.iter().enumerate() {
             let field = format!("constraints.path[{index}]");
-            let pair = Bounds {
-                min: bound.min,
-                max: bound.max,
-            };
-            validate_bounds(&field, pair)?;
-            let soft = soft_slot(&field, bound.soft, &mut n_soft)?;
+            let (pair, soft) = checked_bound(&field, bound.min, bound.max, bound.soft, &mut n_soft)?;
             path.push(PathRow {
                 bounds: pair,
                 soft,
@@ -327,19 +317,23 @@ impl Problem {
     }
 }
 
-/// The slack of the bound `field`, if `soft` makes it soft: the next of the `n_soft`
-/// slacks numbered so far, with its checked price.
-fn soft_slot(
+/// The checked bounds min ≤ · ≤ max of the bound `field` and, if `soft` makes it soft,
+/// its slack: the next of the `n_soft` slacks numbered so far, with its checked price.
+fn checked_bound(
     field: &str,
+    min: f64,
+    max: f64,
     soft: Option<SoftPenalty>,
     n_soft: &mut usize,
-) -> Result<Option<(usize, SoftPenalty)>, ConfigError> {
+) -> Result<(Bounds, Option<(usize, SoftPenalty)>), ConfigError> {
+    let bounds = Bounds { min, max };
+    validate_bounds(field, bounds)?;
     let Some(penalty) = soft else {
-        return Ok(None);
+        return Ok((bounds, None));
     };
     validate_penalty(&format!("{field}.soft"), penalty)?;
     *n_soft += 1;
-    Ok(Some((*n_soft - 1, penalty)))
+    Ok((bounds, Some((*n_soft - 1, penalty))))
 }
 
 /// A diagonal of `n` entries, each finite and at least `least`.
