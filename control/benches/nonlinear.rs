@@ -10,7 +10,9 @@
 //!   swing-up (`tests/reference/derive_nonlinear.py --timing`), when a Python with
 //!   casadi is found (`ZMPC_REFERENCE_PYTHON`, else `.venv/bin/python`);
 //! - the same swing-up on the cart written as a model (its tape), and the CSTR model's
-//!   set-point run.
+//!   set-point run;
+//! - the condensed QP beside the stage-wise one (`riccati`) against the horizon N, with
+//!   the slope of the Riccati iteration's cost in N.
 //!
 //! Run: `cargo bench -p zmpc-control --bench nonlinear`
 #![allow(non_snake_case)]
@@ -27,7 +29,7 @@ use common::ClarabelQp;
 use hdrhistogram::Histogram;
 use nalgebra::DMatrix;
 use zmpc_control::{NonlinearController, Reference, SimulatedPlant};
-use zmpc_proto::SessionConfig;
+use zmpc_proto::{SessionConfig, limits::MAX_NONLINEAR_HORIZON};
 
 const SAMPLES: usize = 160;
 const REPLAYS: usize = 20;
@@ -80,17 +82,18 @@ fn ipopt_timing() -> Option<(f64, f64)> {
 }
 
 /// The feedback, preparation and whole iteration of `config` over `states`, `replays`
-/// times, and the condensed QPs of the first replay.
+/// times, and the condensed QPs of the first replay (none for the stage-wise QP); None
+/// when a step is refused.
 #[allow(clippy::type_complexity)]
 fn replay(
     config: &SessionConfig,
     states: &[Vec<f64>],
     reference: Reference<'_>,
     replays: usize,
-) -> (
+) -> Option<(
     [Histogram<u64>; 3],
     Vec<(DMatrix<f64>, DMatrix<f64>, Vec<f64>, Vec<f64>)>,
-) {
+)> {
     let (mut feedback, mut preparation, mut whole) = (histogram(), histogram(), histogram());
     let mut qps = Vec::new();
     for replay in 0..replays {
@@ -100,19 +103,79 @@ fn replay(
             controller.prepare();
             let prepared = start.elapsed();
             let start = Instant::now();
-            let output = controller.step(black_box(state), reference, None).expect("step");
+            let output = controller.step(black_box(state), reference, None).ok()?;
             let fed_back = start.elapsed();
             black_box(output.u[0]);
             record(&mut feedback, fed_back);
             record(&mut preparation, prepared);
             record(&mut whole, prepared + fed_back);
-            if replay == 0 {
-                let (E, M, g, b) = controller.last_qp();
+            if replay == 0
+                && let Some((E, M, g, b)) = controller.last_qp()
+            {
                 qps.push((E.clone(), M.clone(), g.to_vec(), b.to_vec()));
             }
         }
     }
-    ([feedback, preparation, whole], qps)
+    Some(([feedback, preparation, whole], qps))
+}
+
+/// The swing-up's session at horizon N with `solver` (`active_set` or `riccati`).
+fn horizon_config(horizon: usize, solver: &str) -> SessionConfig {
+    serde_json::from_str(&format!(
+        r#"{{"plant": {{"cart_pendulum": {{}}}}, "nonlinear": {{"horizon": {horizon}}}, "solver": {{"kind": "{solver}"}}}}"#
+    ))
+    .expect("config")
+}
+
+/// The condensed and the stage-wise QP against the horizon N over the same measured
+/// states, and the least-squares slope of the Riccati whole iteration's p50 in N.
+fn horizon_table(states: &[Vec<f64>], replays: usize) {
+    const HORIZONS: [usize; 6] = [20, 40, 60, 100, 150, 200];
+    println!(
+        "the swing-up's states against the horizon N, {} samples × {replays} replays (µs):",
+        states.len()
+    );
+    println!(
+        "| N | condensed feedback p50 / p99 | condensed whole p50 / p99 | Riccati feedback p50 / p99 | Riccati whole p50 / p99 |"
+    );
+    println!("|---|---|---|---|---|");
+    let cells = |config: &SessionConfig| match replay(config, states, Reference::SetPoint(0.0), replays) {
+        Some(([feedback, _, whole], _)) => (
+            format!("{:.1} / {:.1}", micros(&feedback, 0.5), micros(&feedback, 0.99)),
+            format!("{:.1} / {:.1}", micros(&whole, 0.5), micros(&whole, 0.99)),
+            micros(&whole, 0.5),
+        ),
+        None => ("refused steps".to_string(), "–".to_string(), f64::NAN),
+    };
+    let mut riccati_whole = Vec::new();
+    for horizon in HORIZONS {
+        let (condensed_feedback, condensed_whole) = if horizon <= MAX_NONLINEAR_HORIZON {
+            let (feedback, whole, _) = cells(&horizon_config(horizon, "active_set"));
+            (feedback, whole)
+        } else {
+            ("above the limit".to_string(), "–".to_string())
+        };
+        let (feedback, whole, p50) = cells(&horizon_config(horizon, "riccati"));
+        riccati_whole.push((horizon as f64, p50));
+        println!("| {horizon} | {condensed_feedback} | {condensed_whole} | {feedback} | {whole} |");
+    }
+    let count = riccati_whole.len() as f64;
+    let (mean_n, mean_t) = riccati_whole.iter().fold((0.0, 0.0), |(n, t), (horizon, p50)| {
+        (n + horizon / count, t + p50 / count)
+    });
+    let (covariance, variance) = riccati_whole.iter().fold((0.0, 0.0), |(c, v), (horizon, p50)| {
+        (c + (horizon - mean_n) * (p50 - mean_t), v + (horizon - mean_n).powi(2))
+    });
+    let slope = covariance / variance;
+    let intercept = mean_t - slope * mean_n;
+    let worst_residual = riccati_whole
+        .iter()
+        .map(|(horizon, p50)| ((p50 - intercept - slope * horizon) / p50).abs())
+        .fold(0.0, f64::max);
+    println!(
+        "Riccati whole iteration p50 ≈ {intercept:.1} µs + {slope:.2} µs·N (least squares; largest deviation from the line {:.0} %)",
+        100.0 * worst_residual
+    );
 }
 
 /// The cart written as a model, with the swing-up's defaults.
@@ -149,17 +212,21 @@ fn main() {
     let replays = if smoke { 1 } else { REPLAYS };
     let config = config();
     let states = recorded_states(&config);
-    let ([feedback, preparation, whole], qps) = replay(&config, &states, Reference::SetPoint(0.0), replays);
+    let ([feedback, preparation, whole], qps) =
+        replay(&config, &states, Reference::SetPoint(0.0), replays).expect("no refused step");
     let ([model_feedback, model_preparation, model_whole], _) =
-        replay(&model_config(), &states, Reference::SetPoints(&[0.0; 4]), replays);
+        replay(&model_config(), &states, Reference::SetPoints(&[0.0; 4]), replays).expect("no refused step");
     let (cstr_config, cstr_states) = cstr();
     let ([cstr_feedback, _, cstr_whole], _) = replay(
         &cstr_config,
         &cstr_states,
         Reference::SetPoints(&[0.0, 0.6, 0.0, 0.0]),
         replays,
-    );
+    )
+    .expect("no refused step");
     if smoke {
+        let riccati = replay(&horizon_config(60, "riccati"), &states, Reference::SetPoint(0.0), 1);
+        assert!(riccati.is_some(), "no refused step on the stage-wise QP");
         return;
     }
     let mut clarabel = histogram();
@@ -207,4 +274,5 @@ fn main() {
         micros(&cstr_whole, 0.5),
         micros(&cstr_whole, 0.99)
     );
+    horizon_table(&states, replays);
 }

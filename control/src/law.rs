@@ -124,7 +124,7 @@ impl ControlLaw {
     pub fn qp_rows(&self) -> usize {
         match self {
             ControlLaw::Linear(controller) => controller.qp().n_constraints(),
-            ControlLaw::Nonlinear(controller) => controller.last_qp().1.nrows(),
+            ControlLaw::Nonlinear(controller) => controller.qp_rows(),
         }
     }
 

@@ -23,7 +23,9 @@
 //!   ([`Dynamics`]) that the built-in cart-pendulum and a compiled model implement.
 //! - `nonlinear`: nonlinear MPC on a plant's own equations (the cart's (5)–(6) or a
 //!   model's): multiple shooting, the RK4 map with exact sensitivities, the real-time
-//!   iteration's preparation and feedback phases over a condensed QP.
+//!   iteration's preparation and feedback phases over a condensed QP or a stage-wise one.
+//! - `riccati`: the stage-wise QP of an optimal control problem and its primal-dual
+//!   interior-point solver with a Riccati recursion per iteration (`riccati` sessions).
 //! - `law`: a session's control law as its config chooses it, linear or nonlinear
 //!   ([`ControlLaw`]), behind one surface for the hosts.
 //! - `lead`: delay compensation at the server: a state predicted over `lead` samples.
@@ -61,6 +63,7 @@ mod nonlinear;
 mod plant;
 mod prediction;
 mod qp;
+mod riccati;
 mod session;
 mod simulation;
 
@@ -75,7 +78,7 @@ pub use estimator::{Estimator, NIS_WINDOW, NisVerdict};
 pub use excitation::Prbs;
 pub use hildreth::Hildreth;
 pub use law::ControlLaw;
-pub use nonlinear::{NonlinearController, NonlinearStep, Rk4Map};
+pub use nonlinear::{CondensedQp, NonlinearController, NonlinearStep, Rk4Map};
 pub use plant::{CartPendulum, LinearModel, linear_model};
 pub use qp::{QpSolver, SolveStatus};
 pub use session::{Answer, Refusal, RetuneError, SessionController};

@@ -93,36 +93,49 @@ fn the_extended_filter_update_does_not_allocate() {
 }
 
 /// A nonlinear session's feedback phase allocates nothing over a whole swing-up (active
-/// force and track bounds included). Its preparation, which runs after the Command has
-/// left, allocates only the packing buffers of the three matrix products it hands to
-/// nalgebra (matrixmultiply's), the same number every sample.
+/// force and track bounds included), on the condensed QP and on the stage-wise one.
+/// The condensed preparation, which runs after the Command has left, allocates only the
+/// packing buffers of the three matrix products it hands to nalgebra (matrixmultiply's),
+/// the same number every sample; the stage-wise preparation allocates nothing.
 #[test]
 fn the_nonlinear_feedback_phase_does_not_allocate() {
-    let config: SessionConfig =
-        serde_json::from_str(r#"{"plant": {"cart_pendulum": {}}, "nonlinear": {}}"#).expect("config");
-    let mut controller = zmpc_control::NonlinearController::new(&config).expect("valid");
-    let plant = SimulatedPlant::new(&config.plant).expect("valid");
-    let mut state = vec![0.0, 0.0, std::f64::consts::PI, 0.0];
-    controller
-        .step(&state, Reference::SetPoint(0.0), None)
-        .expect("first step");
-    let mut active_rows = 0;
-    let mut preparation_allocations = std::collections::BTreeSet::new();
-    for k in 1..100 {
-        let before = allocations();
-        controller.prepare();
-        preparation_allocations.insert(allocations() - before);
-        let before = allocations();
-        let output = controller.step(&state, Reference::SetPoint(0.0), None).expect("step");
-        let u = output.u[0];
-        active_rows = active_rows.max(output.active.len());
-        assert_eq!(allocations() - before, 0, "the feedback phase of sample {k} allocated");
-        plant.advance(&mut state, &[u], config.ts, 10);
+    for (solver, preparation_limit) in [("active_set", 3), ("riccati", 0)] {
+        let config: SessionConfig = serde_json::from_str(&format!(
+            r#"{{"plant": {{"cart_pendulum": {{}}}}, "nonlinear": {{}}, "solver": {{"kind": "{solver}"}}}}"#
+        ))
+        .expect("config");
+        let mut controller = zmpc_control::NonlinearController::new(&config).expect("valid");
+        let plant = SimulatedPlant::new(&config.plant).expect("valid");
+        let mut state = vec![0.0, 0.0, std::f64::consts::PI, 0.0];
+        controller
+            .step(&state, Reference::SetPoint(0.0), None)
+            .expect("first step");
+        let mut active_rows = 0;
+        let mut preparation_allocations = std::collections::BTreeSet::new();
+        for k in 1..100 {
+            let before = allocations();
+            controller.prepare();
+            preparation_allocations.insert(allocations() - before);
+            let before = allocations();
+            let output = controller.step(&state, Reference::SetPoint(0.0), None).expect("step");
+            let u = output.u[0];
+            active_rows = active_rows.max(output.active.len());
+            assert_eq!(
+                allocations() - before,
+                0,
+                "{solver}: the feedback phase of sample {k} allocated"
+            );
+            plant.advance(&mut state, &[u], config.ts, 10);
+        }
+        assert!(active_rows > 0, "{solver}: the swing-up never met a bound");
+        assert_eq!(
+            preparation_allocations.len(),
+            1,
+            "{solver}: {preparation_allocations:?}"
+        );
+        assert!(
+            preparation_allocations.iter().all(|&count| count <= preparation_limit),
+            "{solver}: {preparation_allocations:?}"
+        );
     }
-    assert!(active_rows > 0, "the swing-up never met a bound");
-    assert_eq!(preparation_allocations.len(), 1, "{preparation_allocations:?}");
-    assert!(
-        preparation_allocations.iter().all(|&count| count <= 3),
-        "{preparation_allocations:?}"
-    );
 }

@@ -1107,6 +1107,11 @@ pub enum SolverKind {
     /// An exact dual active-set method (Goldfarb–Idnani), warm-started from the
     /// previous step's active set; reports `infeasible` constraint sets.
     ActiveSet,
+    /// For a nonlinear session: the stage-wise QP of multiple shooting, not condensed,
+    /// solved by a primal-dual interior-point method with a Riccati recursion per
+    /// iteration (HPIPM's scheme), for horizons up to `MAX_RICCATI_HORIZON`;
+    /// `max_iterations` counts interior-point iterations.
+    Riccati,
 }
 
 /// Settings of the QP solver. Defaults follow Wang's Hildreth code.

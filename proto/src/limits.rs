@@ -7,6 +7,13 @@
 /// Largest accepted horizon of a nonlinear session (`nonlinear.horizon`): its QP has
 /// one unknown per sample, as `MAX_MOVES`.
 pub const MAX_NONLINEAR_HORIZON: usize = 100;
+/// Largest horizon N of a nonlinear session solved by the Riccati solver, whose work
+/// and memory grow linearly in N.
+pub const MAX_RICCATI_HORIZON: usize = 400;
+/// Largest number of rows of a nonlinear session's stage-wise QP (the Riccati solver's):
+/// per node, one per bounded input, state bound and path constraint, two for a soft
+/// one.
+pub const MAX_RICCATI_ROWS: usize = 20_000;
 /// Largest accepted number of RK4 steps per sample in a nonlinear session's model.
 pub const MAX_NONLINEAR_SUBSTEPS: usize = 100;
 /// Largest accepted number of SQP iterations per sample (`nonlinear.iterations`).

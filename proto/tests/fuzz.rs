@@ -108,7 +108,8 @@ fn json() -> impl Strategy<Value = Value> {
         any::<f64>()
             .prop_filter("JSON numbers are finite", |v| v.is_finite())
             .prop_map(Value::from),
-        prop::sample::select(vec!["hildreth", "active_set", "optimal", "bad_request", "x"]).prop_map(Value::from),
+        prop::sample::select(vec!["hildreth", "active_set", "riccati", "optimal", "bad_request", "x"])
+            .prop_map(Value::from),
     ];
     leaf.prop_recursive(4, 64, 8, move |inner| {
         prop_oneof![

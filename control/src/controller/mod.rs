@@ -349,6 +349,12 @@ impl Controller {
                 QpSolver::Hildreth(Hildreth::from_dual(dual, solver.max_iterations, solver.tolerance))
             }
             SolverKind::ActiveSet => QpSolver::ActiveSet(ActiveSet::from_dual(dual, solver.max_iterations)),
+            SolverKind::Riccati => {
+                return Err(ConfigError::field(
+                    "solver.kind",
+                    "riccati solves a nonlinear session's stage-wise QP; a linear session's condensed QP takes hildreth or active_set",
+                ));
+            }
         };
         // (ΦᵀQ̄Φ + R̄)⁻¹ = 2·E⁻¹, E⁻¹'s block of the moves (E is block diagonal).
         let hessian_inverse = qp.hessian_inverse().view((0, 0), (moves, moves)) * 2.0;

@@ -37,6 +37,7 @@
 mod condensing;
 mod problem;
 mod rk4;
+mod stagewise;
 
 use nalgebra::DMatrix;
 use zmpc_proto::{Command, Plant, SessionConfig, SessionInfo, SolveStatus};
@@ -49,6 +50,8 @@ use crate::error::{ConfigError, StepError};
 use condensing::Condensed;
 use problem::{Problem, Target};
 pub use rk4::Rk4Map;
+use stagewise::Stagewise;
+use zmpc_proto::SolverKind;
 
 /// The largest condition number of the condensed Hessian at the upright without a
 /// warning: the defaults' is 5e12; beyond 1e13 the dual solver's multipliers keep
@@ -239,6 +242,13 @@ impl Linearisations {
     }
 }
 
+/// What the iterate takes of a QP solve, from either solver.
+struct QpOutcome {
+    status: SolveStatus,
+    iterations: usize,
+    violation: f64,
+}
+
 /// Buffers of the feedback phase.
 #[derive(Debug, Clone)]
 struct Workspace {
@@ -248,11 +258,26 @@ struct Workspace {
     z: Vec<f64>,
     /// The inputs on the hard bounds.
     u_plan: Vec<f64>,
+    /// The stage-wise QP's Δs_0 … Δs_N ((N + 1)·n).
+    steps: Vec<f64>,
     /// Δs_0 and the propagated Δs_k (n each), and u_0 − u(k−1) (m).
     initial_gap: Vec<f64>,
     delta: Vec<f64>,
     delta_next: Vec<f64>,
     delta_u: Vec<f64>,
+}
+
+/// The QP of an SQP iteration as the config's solver takes it.
+#[derive(Debug, Clone)]
+enum QpForm {
+    /// Condensed into the inputs, solved by the dual active-set method (`active_set`).
+    Condensed {
+        condensed: Box<Condensed>,
+        qp: Box<ActiveSet>,
+        scratch: Box<RefillScratch>,
+    },
+    /// Stage-wise, solved by the interior-point method's Riccati recursion (`riccati`).
+    Stagewise(Box<Stagewise>),
 }
 
 /// Where the iterate stands in the real-time iteration.
@@ -268,6 +293,9 @@ enum Phase {
     Prepared,
 }
 
+/// A condensed QP, (E, M, g, b) of ½·zᵀ·E·z + gᵀ·z subject to M·z ≤ b.
+pub type CondensedQp<'a> = (&'a DMatrix<f64>, &'a DMatrix<f64>, &'a [f64], &'a [f64]);
+
 /// A nonlinear MPC controller.
 #[derive(Debug, Clone)]
 pub struct NonlinearController {
@@ -279,9 +307,7 @@ pub struct NonlinearController {
     states: Vec<f64>,
     inputs: Vec<f64>,
     linear: Linearisations,
-    condensed: Condensed,
-    qp: ActiveSet,
-    scratch: RefillScratch,
+    form: QpForm,
     work: Workspace,
     phase: Phase,
     /// Samples the iterate lags the coming one by: 1 after a step, more after a gap.
@@ -306,26 +332,39 @@ impl NonlinearController {
         let (problem, model) = Problem::new(config, nonlinear)?;
         let (N, n, m) = (problem.horizon, problem.n, problem.m);
         let (unknowns, rows) = (problem.unknowns(), problem.rows());
-        let condensed = Condensed::new(&problem);
-        // The QP's buffers, over a placeholder E until the first preparation.
-        let dual = DualQp::new(&DMatrix::identity(unknowns, unknowns), &condensed.M)
-            .map_err(|error| ConfigError::field("constraints", error.to_string()))?;
-        let scratch = dual.refill_scratch();
-        let qp = ActiveSet::from_dual(dual, problem.max_qp_iterations);
+        let form = match problem.solver {
+            SolverKind::Riccati => QpForm::Stagewise(Box::new(Stagewise::new(&problem))),
+            SolverKind::ActiveSet | SolverKind::Hildreth => {
+                let condensed = Condensed::new(&problem);
+                // The QP's buffers, over a placeholder E until the first preparation.
+                let dual = DualQp::new(&DMatrix::identity(unknowns, unknowns), &condensed.M)
+                    .map_err(|error| ConfigError::field("constraints", error.to_string()))?;
+                let scratch = dual.refill_scratch();
+                let qp = ActiveSet::from_dual(dual, problem.max_qp_iterations);
+                QpForm::Condensed {
+                    condensed: Box::new(condensed),
+                    qp: Box::new(qp),
+                    scratch: Box::new(scratch),
+                }
+            }
+        };
         let mut controller = Self {
             config: config.clone(),
             model,
             states: vec![0.0; (N + 1) * n],
             inputs: vec![0.0; N * m],
             linear: Linearisations::new(N, n, m, problem.path.len()),
-            condensed,
-            qp,
-            scratch,
+            form,
             work: Workspace {
                 g: vec![0.0; unknowns],
                 b: vec![0.0; rows],
                 z: vec![0.0; unknowns],
                 u_plan: vec![0.0; N * m],
+                steps: if problem.solver == SolverKind::Riccati {
+                    vec![0.0; (N + 1) * n]
+                } else {
+                    Vec::new()
+                },
                 initial_gap: vec![0.0; n],
                 delta: vec![0.0; n],
                 delta_next: vec![0.0; n],
@@ -338,7 +377,7 @@ impl NonlinearController {
             warnings: Vec::new(),
             problem,
         };
-        if controller.problem.target == Target::Position {
+        if controller.problem.target == Target::Position && controller.problem.solver != SolverKind::Riccati {
             controller.warn_of_conditioning();
         }
         Ok(controller)
@@ -352,9 +391,11 @@ impl NonlinearController {
         self.inputs.fill(0.0);
         self.phase = Phase::Unprepared;
         self.linearise_and_condense();
+        let QpForm::Condensed { condensed, .. } = &self.form else {
+            return;
+        };
         let count = self.problem.inputs();
-        let eigenvalues = self
-            .condensed
+        let eigenvalues = condensed
             .E
             .view((0, 0), (count, count))
             .into_owned()
@@ -439,29 +480,41 @@ impl NonlinearController {
             self.linear.linearise(&mut self.model, k, &self.states, &self.inputs);
         }
         self.linear.linearise_path(&mut self.model, &self.states, &self.inputs);
-        self.condensed
-            .prepare(&self.problem, &self.states, &self.inputs, &self.linear);
+        let (condensed, qp, scratch) = match &mut self.form {
+            QpForm::Stagewise(stagewise) => {
+                stagewise.prepare(&self.problem, &self.states, &self.inputs, &self.linear);
+                let finite = self
+                    .linear
+                    .A
+                    .iter()
+                    .chain(&self.linear.B)
+                    .chain(&self.linear.gaps)
+                    .all(|v| v.is_finite());
+                if finite {
+                    self.phase = Phase::Prepared;
+                }
+                return;
+            }
+            QpForm::Condensed { condensed, qp, scratch } => (condensed, qp, scratch),
+        };
+        condensed.prepare(&self.problem, &self.states, &self.inputs, &self.linear);
         // E is positive definite by construction (R > 0, ρ₂ > 0) when it is finite, but
         // condensing through the unstable upright conditions it badly (κ ≈ 5e12 at the
         // cart's defaults); where rounding makes it indefinite, its diagonal is raised by
         // 1e-12, then 1e-10 … of its largest entry until it factorises.
-        if !self.condensed.E.iter().all(|value| value.is_finite()) {
+        if !condensed.E.iter().all(|value| value.is_finite()) {
             return;
         }
-        let E = &self.condensed.E;
+        let E = &condensed.E;
         let largest = (0..E.nrows()).map(|k| E[(k, k)]).fold(0.0, f64::max);
         for regularisation in [0.0, 1e-12, 1e-10, 1e-8, 1e-6] {
             if regularisation > 0.0 {
                 let raise = regularisation * largest;
                 for k in 0..self.problem.inputs() {
-                    self.condensed.E[(k, k)] += raise;
+                    condensed.E[(k, k)] += raise;
                 }
             }
-            if self
-                .qp
-                .refill(&self.condensed.E, &self.condensed.M, &mut self.scratch)
-                .is_ok()
-            {
+            if qp.refill(&condensed.E, &condensed.M, scratch).is_ok() {
                 self.phase = Phase::Prepared;
                 return;
             }
@@ -511,11 +564,22 @@ impl NonlinearController {
         true
     }
 
-    /// The last QP solved, (E, M, g, b) of ½·zᵀ·E·z + gᵀ·z subject to M·z ≤ b
+    /// The last condensed QP solved, (E, M, g, b) of ½·zᵀ·E·z + gᵀ·z subject to M·z ≤ b
     /// (the rows of `problem.rs`, in the units of `nonlinear.scaling`), until the next
-    /// preparation: e.g. to solve it elsewhere.
-    pub fn last_qp(&self) -> (&DMatrix<f64>, &DMatrix<f64>, &[f64], &[f64]) {
-        (&self.condensed.E, &self.condensed.M, &self.work.g, &self.work.b)
+    /// preparation: e.g. to solve it elsewhere. None for the stage-wise (`riccati`) QP.
+    pub fn last_qp(&self) -> Option<CondensedQp<'_>> {
+        match &self.form {
+            QpForm::Condensed { condensed, .. } => Some((&condensed.E, &condensed.M, &self.work.g, &self.work.b)),
+            QpForm::Stagewise(_) => None,
+        }
+    }
+
+    /// The rows of the QP solved each sample: the condensed QP's, or the stage-wise one's.
+    pub fn qp_rows(&self) -> usize {
+        match self.problem.solver {
+            SolverKind::Riccati => self.problem.stage_rows(),
+            SolverKind::ActiveSet | SolverKind::Hildreth => self.problem.rows(),
+        }
     }
 
     /// The iterate: the nodes s_0 … s_N and the inputs u_0 … u_{N−1}, each flat by node.
@@ -559,21 +623,52 @@ impl NonlinearController {
             for ((gap, measured), node) in work.initial_gap.iter_mut().zip(state).zip(&self.states[..n]) {
                 *gap = measured - node;
             }
-            self.condensed.feedback_terms(
-                &self.problem,
-                &work.initial_gap,
-                &work.delta_u,
-                target_at,
-                &mut work.g,
-                &mut work.b,
-            );
-            let solution = self.qp.solve(&work.g, &work.b, &mut work.z);
-            if !(solution.violation.is_finite() && work.z.iter().all(|value| value.is_finite())) {
-                self.qp.discard_last_solve();
-                self.refused();
-                return Err(StepError::NonFiniteResult);
-            }
-            self.condensed.unscale(&mut work.z);
+            let solution = match &mut self.form {
+                QpForm::Condensed { condensed, qp, .. } => {
+                    condensed.feedback_terms(
+                        &self.problem,
+                        &work.initial_gap,
+                        &work.delta_u,
+                        target_at,
+                        &mut work.g,
+                        &mut work.b,
+                    );
+                    let solution = qp.solve(&work.g, &work.b, &mut work.z);
+                    if !(solution.violation.is_finite() && work.z.iter().all(|value| value.is_finite())) {
+                        qp.discard_last_solve();
+                        self.refused();
+                        return Err(StepError::NonFiniteResult);
+                    }
+                    condensed.unscale(&mut work.z);
+                    QpOutcome {
+                        status: solution.status,
+                        iterations: solution.iterations,
+                        violation: solution.violation,
+                    }
+                }
+                QpForm::Stagewise(stagewise) => {
+                    let outcome = stagewise.solve(
+                        &self.problem,
+                        &self.states,
+                        &work.initial_gap,
+                        &work.delta_u,
+                        target_at,
+                        &mut work.z,
+                        &mut work.steps,
+                    );
+                    if !(outcome.violation.is_finite()
+                        && work.z.iter().chain(&work.steps).all(|value| value.is_finite()))
+                    {
+                        self.refused();
+                        return Err(StepError::NonFiniteResult);
+                    }
+                    QpOutcome {
+                        status: outcome.status,
+                        iterations: outcome.iterations,
+                        violation: outcome.violation,
+                    }
+                }
+            };
             qp_iterations += solution.iterations;
             sqp_iterations += 1;
             (status, violation) = (solution.status, solution.violation);
@@ -599,7 +694,13 @@ impl NonlinearController {
                         + B_row.iter().zip(input_step).map(|(b, u)| b * u).sum::<f64>()
                         + c;
                 }
-                std::mem::swap(&mut work.delta, &mut work.delta_next);
+                if work.steps.is_empty() {
+                    std::mem::swap(&mut work.delta, &mut work.delta_next);
+                } else {
+                    // The stage-wise QP's own nodes: its forward pass is the closed loop of
+                    // the Riccati gains, not the open-loop products of the A_k.
+                    work.delta.copy_from_slice(&work.steps[(k + 1) * n..(k + 2) * n]);
+                }
                 for (value, change) in self.inputs[k * m..(k + 1) * m].iter_mut().zip(input_step) {
                     *value += change;
                 }
@@ -649,7 +750,10 @@ impl NonlinearController {
             status,
             sqp_iterations,
             qp_iterations,
-            active: self.qp.solution().active_set(),
+            active: match &self.form {
+                QpForm::Condensed { qp, .. } => qp.solution().active_set(),
+                QpForm::Stagewise(stagewise) => stagewise.active(),
+            },
             violation,
             slack: (self.problem.n_soft > 0).then(|| slacks.iter().fold(0.0_f64, |largest, &slack| largest.max(slack))),
             kkt,
@@ -812,8 +916,10 @@ impl NonlinearController {
         };
         self.shift_due = from.shift_due;
         self.previous_u.copy_from_slice(&from.previous_u);
-        if self.problem.rows() == from.problem.rows() {
-            self.qp.warm_start_from(&from.qp);
+        if let (QpForm::Condensed { qp, .. }, QpForm::Condensed { qp: theirs, .. }) = (&mut self.form, &from.form)
+            && self.problem.rows() == from.problem.rows()
+        {
+            qp.warm_start_from(theirs);
         }
         true
     }
@@ -843,11 +949,33 @@ impl NonlinearController {
         let substeps = self.config.nonlinear.as_ref().map_or(1, |c| c.substeps);
         let sensitivities = N * substeps * 4 * (n * (n + m) * n + 100);
         let path = (N + 1) * problem.path.len() * (n + m) * 10 + 2 * N * problem.path.len() * n * (n + N * m);
-        let inputs = N * m;
-        let condensing = 4 * inputs * inputs * N / 3 + n * n * N * inputs;
-        let dual = unknowns * unknowns * unknowns + 2 * rows * unknowns * rows;
-        let qp = problem.max_qp_iterations * (rows * unknowns + unknowns * unknowns);
-        problem.iterations * (sensitivities + path + condensing + dual + qp)
+        let qp = match self.problem.solver {
+            SolverKind::Riccati => {
+                // Per interior-point iteration: the factorisation, three vector passes
+                // and the residuals, over N + 1 stages of nx states and nu inputs.
+                let (nx, nu) = self.stagewise_dimensions();
+                let stage = 3 * nx * nx * nx + 4 * nx * nx * nu + nu * nu * (nu + nx) + 12 * nx * (nx + nu);
+                let rows = problem.stage_rows() * (n + m + 2) * (n + m + 2);
+                problem.max_qp_iterations * ((N + 1) * stage + 4 * rows)
+            }
+            SolverKind::ActiveSet | SolverKind::Hildreth => {
+                let inputs = N * m;
+                let condensing = 4 * inputs * inputs * N / 3 + n * n * N * inputs;
+                let dual = unknowns * unknowns * unknowns + 2 * rows * unknowns * rows;
+                condensing + dual + problem.max_qp_iterations * (rows * unknowns + unknowns * unknowns)
+            }
+        };
+        problem.iterations * (sensitivities + path + qp)
+    }
+
+    /// The stage-wise QP's nx (states, the input in effect, the slacks) and largest nu.
+    fn stagewise_dimensions(&self) -> (usize, usize) {
+        let problem = &self.problem;
+        let rate = problem.r_rate.iter().any(|&weight| weight > 0.0);
+        (
+            problem.n + if rate { problem.m } else { 0 } + problem.n_soft,
+            problem.m + problem.n_soft,
+        )
     }
 
     /// An estimate of the heap bytes this controller holds, from its dimensions: the
@@ -861,23 +989,39 @@ impl NonlinearController {
         let path = problem.path.len() * (1 + n + m) * nodes;
         let iterate = n * nodes + N * m + (n * n + n * m + 2 * n) * N + path;
         let map = 6 * n * (n + m) + 8 * n;
-        let condensed = N * m * n * nodes
-            + n * n * nodes
-            + 3 * n * nodes
-            + n * n * nodes
-            + u * u
-            + rows * u
-            + u
-            + N * m * n
-            + rows
-            + n * rows
-            + 2 * n * n
-            + N * m;
-        let dual = u * u + rows * u + rows * rows + u * rows;
-        let solver = 3 * rows + rows.div_ceil(8) + (u + 1) * (u + 1) + 5 * (u + 1) + u;
-        let scratch = u * u + 3 * rows + 4 * rows * u + rows * rows;
         let workspace = 3 * u + rows + N * m + 4 * n + m;
-        let words = iterate + map + condensed + dual + solver + scratch + workspace;
+        let qp = match problem.solver {
+            SolverKind::Riccati => {
+                // The stages' matrices, the factorisation (P, K, S̄, R̄'s factor), the
+                // iterate, step and residual vectors, and the rows' entries and sides.
+                let (nx, nu) = self.stagewise_dimensions();
+                let stage_rows = problem.stage_rows();
+                let matrices = nodes * (2 * nx * nx + 3 * nx * nu + 2 * nu * nu);
+                let factorisation = nodes * (nx * nx + 2 * nx * nu + nu * nu);
+                let vectors = nodes * 16 * (nx + nu);
+                let row_words = stage_rows * (20 + 2 * (n + m + 2));
+                matrices + factorisation + vectors + row_words + rows + nodes * n
+            }
+            SolverKind::ActiveSet | SolverKind::Hildreth => {
+                let condensed = N * m * n * nodes
+                    + n * n * nodes
+                    + 3 * n * nodes
+                    + n * n * nodes
+                    + u * u
+                    + rows * u
+                    + u
+                    + N * m * n
+                    + rows
+                    + n * rows
+                    + 2 * n * n
+                    + N * m;
+                let dual = u * u + rows * u + rows * rows + u * rows;
+                let solver = 3 * rows + rows.div_ceil(8) + (u + 1) * (u + 1) + 5 * (u + 1) + u;
+                let scratch = u * u + 3 * rows + 4 * rows * u + rows * rows;
+                condensed + dual + solver + scratch
+            }
+        };
+        let words = iterate + map + qp + workspace;
         words * std::mem::size_of::<f64>() + NONLINEAR_OVERHEAD_BYTES
     }
 

@@ -20,7 +20,10 @@
 
 use zmpc_proto::{
     BoundTarget, Bounds, NonlinearConfig, Plant, SessionConfig, SoftPenalty, SolverKind,
-    limits::{MAX_CONSTRAINT_ROWS, MAX_ITERATIONS, MAX_NONLINEAR_HORIZON, MAX_NONLINEAR_SUBSTEPS, MAX_SQP_ITERATIONS},
+    limits::{
+        MAX_CONSTRAINT_ROWS, MAX_ITERATIONS, MAX_NONLINEAR_HORIZON, MAX_NONLINEAR_SUBSTEPS, MAX_RICCATI_HORIZON,
+        MAX_RICCATI_ROWS, MAX_SQP_ITERATIONS,
+    },
 };
 
 use super::rk4::Rk4Map;
@@ -85,8 +88,10 @@ pub(super) struct Problem {
     pub(super) bounds: Vec<NodeBound>,
     pub(super) path: Vec<PathRow>,
     pub(super) n_soft: usize,
-    /// Largest number of working-set changes per QP.
+    /// Largest number of working-set changes (interior-point iterations) per QP.
     pub(super) max_qp_iterations: usize,
+    /// The QP's form and solver: condensed (`active_set`) or stage-wise (`riccati`).
+    pub(super) solver: SolverKind,
 }
 
 impl Problem {
@@ -147,7 +152,12 @@ impl Problem {
                 Ok(())
             }
         };
-        in_range("horizon", nonlinear.horizon, MAX_NONLINEAR_HORIZON)?;
+        let solver = config.solver;
+        let horizon_limit = match solver.kind {
+            SolverKind::Riccati => MAX_RICCATI_HORIZON,
+            SolverKind::ActiveSet | SolverKind::Hildreth => MAX_NONLINEAR_HORIZON,
+        };
+        in_range("horizon", nonlinear.horizon, horizon_limit)?;
         in_range("substeps", nonlinear.substeps, MAX_NONLINEAR_SUBSTEPS)?;
         in_range("iterations", nonlinear.iterations, MAX_SQP_ITERATIONS)?;
         let weights = &nonlinear.weights;
@@ -160,11 +170,10 @@ impl Problem {
         let state_scale = scales("nonlinear.scaling.states", &scaling.states, n)?;
         let input_scale = scales("nonlinear.scaling.inputs", &scaling.inputs, m)?;
 
-        let solver = config.solver;
-        if solver.kind != SolverKind::ActiveSet {
+        if solver.kind == SolverKind::Hildreth {
             return Err(ConfigError::field(
                 "solver.kind",
-                "a nonlinear session's QP changes every sample and is solved by the exact active-set method: give active_set or leave out solver",
+                "a nonlinear session's QP changes every sample and is solved exactly: give active_set (condensed, the default) or riccati (stage-wise), or leave out solver",
             ));
         }
         if solver.max_iterations == 0 || solver.max_iterations > MAX_ITERATIONS {
@@ -240,8 +249,19 @@ impl Problem {
             path,
             n_soft,
             max_qp_iterations: solver.max_iterations,
+            solver: solver.kind,
         };
-        if problem.rows() > MAX_CONSTRAINT_ROWS {
+        if solver.kind == SolverKind::Riccati {
+            if problem.stage_rows() > MAX_RICCATI_ROWS {
+                return Err(ConfigError::field(
+                    "constraints",
+                    format!(
+                        "make {} rows of the stage-wise QP (per node one per bounded input, state bound and path constraint, two for a soft one), above the limit of {MAX_RICCATI_ROWS}",
+                        problem.stage_rows()
+                    ),
+                ));
+            }
+        } else if problem.rows() > MAX_CONSTRAINT_ROWS {
             return Err(ConfigError::field(
                 "constraints",
                 format!(
@@ -267,6 +287,15 @@ impl Problem {
     pub(super) fn rows(&self) -> usize {
         2 * self.horizon * (self.m * usize::from(self.u_bounds.is_some()) + self.bounds.len() + self.path.len())
             + self.n_soft
+    }
+
+    /// The rows of the stage-wise QP: per node, one per bounded input, per state bound
+    /// and per path constraint (two for a soft one), and one per slack.
+    pub(super) fn stage_rows(&self) -> usize {
+        let sides = |soft: bool| 1 + usize::from(soft);
+        let bounds: usize = self.bounds.iter().map(|bound| sides(bound.soft.is_some())).sum();
+        let path: usize = self.path.iter().map(|row| sides(row.soft.is_some())).sum();
+        self.horizon * (self.m * usize::from(self.u_bounds.is_some()) + bounds + path) + self.n_soft
     }
 
     /// The first row of the slacks' rows.
