@@ -43,6 +43,11 @@ const TO_BOUNDARY: f64 = 0.995;
 /// row to its bound is μ/λ, so that μ is driven well below the accuracy asked of z.
 const COMPLEMENTARITY: f64 = 1e-3;
 
+/// The rows' weight λ/t, relative to the data, above which a Newton step is refined:
+/// the factorisation's rounding grows with the weights, which reach 1/μ on the active
+/// rows near the solution; before that a refinement changes nothing that counts.
+const REFINEMENT_WEIGHT: f64 = 1e4;
+
 /// The least slack of a finite side at the start.
 const INITIAL_SLACK: f64 = 1.0;
 
@@ -324,6 +329,8 @@ pub(crate) struct RiccatiSolver {
     gx: Vec<f64>,
     gu: Vec<f64>,
     weight: Vec<f64>,
+    /// The largest of the weights.
+    largest_weight: f64,
     /// The factorisation: P_k ((N + 1)·nx²), p_k, K_k and S̄_k (nu_k × nx each), the
     /// Cholesky factor of R̄_k (lower, nu_k²) and k_k.
     P: Vec<f64>,
@@ -381,6 +388,7 @@ impl RiccatiSolver {
             gx: zeros((N + 1) * nx),
             gu: zeros(inputs),
             weight: zeros(rows),
+            largest_weight: 0.0,
             P: zeros((N + 1) * nx * nx),
             p: zeros((N + 1) * nx),
             K: zeros(inputs * nx),
@@ -474,7 +482,9 @@ impl RiccatiSolver {
             self.affine_lambda_lo.copy_from_slice(&self.dlambda_lo);
             self.affine_lambda_hi.copy_from_slice(&self.dlambda_hi);
             self.newton_step(qp, Newton::Corrector(sigma * mu));
-            self.refine(qp);
+            if self.largest_weight > REFINEMENT_WEIGHT * scale {
+                self.refine(qp);
+            }
             let alpha = (TO_BOUNDARY * self.step_to_boundary(qp)).min(1.0);
             self.take_step(alpha);
         };
@@ -546,18 +556,17 @@ impl RiccatiSolver {
             &mut self.rd_u,
         );
         for k in 0..N {
-            let nu = qp.nu[k];
             let (A, B, b) = (qp.A(k), qp.B(k), qp.b(k));
             let x = &self.x[k * nx..(k + 1) * nx];
             let u = &self.u[qp.u_offset[k]..qp.u_offset[k + 1]];
             // A·x + B·u + b − x_{k+1}.
             let re = &mut self.re[k * nx..(k + 1) * nx];
             let x_next = &self.x[(k + 1) * nx..(k + 2) * nx];
-            for i in 0..nx {
-                re[i] = b[i] - x_next[i]
-                    + (0..nx).map(|j| A[i * nx + j] * x[j]).sum::<f64>()
-                    + (0..nu).map(|j| B[i * nu + j] * u[j]).sum::<f64>();
+            for ((value, b), x_next) in re.iter_mut().zip(b).zip(x_next) {
+                *value = b - x_next;
             }
+            add_product(A, x, re);
+            add_product(B, u, re);
         }
         let mut complementarity = 0.0;
         for (i, row) in qp.rows.iter().enumerate() {
@@ -592,6 +601,7 @@ impl RiccatiSolver {
         for i in 0..qp.n_rows() {
             self.weight[i] = self.lambda_lo[i] / self.t_lo[i] + self.lambda_hi[i] / self.t_hi[i];
         }
+        self.largest_weight = largest(&self.weight);
         // P_N = Q̃_N.
         self.P[N * nx * nx..].copy_from_slice(qp.Q(N));
         add_row_weights(qp, N, &self.weight, &mut self.P[N * nx * nx..], &mut [], &mut []);
@@ -602,8 +612,8 @@ impl RiccatiSolver {
             let P_next = &after[..nx * nx];
             let P_k = &mut before[k * nx * nx..];
             // PA = P_{k+1}·A, PB = P_{k+1}·B.
-            multiply(P_next, A, nx, nx, nx, &mut self.PA);
-            multiply(P_next, B, nx, nx, nu, &mut self.PB[..nx * nu]);
+            multiply(P_next, A, nx, nx, &mut self.PA);
+            multiply(P_next, B, nx, nu, &mut self.PB[..nx * nu]);
             let inputs = qp.u_offset[k]..qp.u_offset[k + 1];
             let squares = qp.square_offset[k]..qp.square_offset[k + 1];
             let L = &mut self.L[squares];
@@ -614,19 +624,9 @@ impl RiccatiSolver {
             L.copy_from_slice(qp.R(k));
             add_row_weights(qp, k, &self.weight, P_k, S_bar, L);
             // R̄ = R̃ + Bᵀ·P·B, S̄ = S̃ + Bᵀ·P·A, P_k = Q̃ + Aᵀ·P·A.
-            for j in 0..nu {
-                for l in 0..nu {
-                    L[j * nu + l] += (0..nx).map(|i| B[i * nu + j] * self.PB[i * nu + l]).sum::<f64>();
-                }
-                for c in 0..nx {
-                    S_bar[j * nx + c] += (0..nx).map(|i| B[i * nu + j] * self.PA[i * nx + c]).sum::<f64>();
-                }
-            }
-            for a in 0..nx {
-                for c in 0..nx {
-                    P_k[a * nx + c] += (0..nx).map(|i| A[i * nx + a] * self.PA[i * nx + c]).sum::<f64>();
-                }
-            }
+            add_transposed_multiply(B, &self.PB[..nx * nu], nu, nu, L);
+            add_transposed_multiply(B, &self.PA, nu, nx, S_bar);
+            add_transposed_multiply(A, &self.PA, nx, nx, P_k);
             if !cholesky(L, nu) {
                 return false;
             }
@@ -641,11 +641,7 @@ impl RiccatiSolver {
                     K[j * nx + c] = self.s[j];
                 }
             }
-            for a in 0..nx {
-                for c in 0..nx {
-                    P_k[a * nx + c] += (0..nu).map(|j| S_bar[j * nx + a] * K[j * nx + c]).sum::<f64>();
-                }
-            }
+            add_transposed_multiply(S_bar, K, nx, nx, P_k);
             // Symmetric by construction; rounding is averaged away.
             for a in 0..nx {
                 for c in a + 1..nx {
@@ -694,57 +690,57 @@ impl RiccatiSolver {
                 }
             }
         }
-        // The dynamics' residual e_k (none for a refinement).
-        let re = |k: usize, i: usize| if refinement { 0.0 } else { self.re[k * nx + i] };
+        // The dynamics' residual e_k enters but for a refinement.
         // The vector pass backwards: p_N = g_x,N; s = P_{k+1}·e_k + p_{k+1}.
         self.p[N * nx..].copy_from_slice(&self.gx[N * nx..]);
         for k in (0..N).rev() {
             let nu = qp.nu[k];
             let (A, B) = (qp.A(k), qp.B(k));
             let P_next = &self.P[(k + 1) * nx * nx..(k + 2) * nx * nx];
-            for i in 0..nx {
-                self.s[i] = self.p[(k + 1) * nx + i] + (0..nx).map(|j| P_next[i * nx + j] * re(k, j)).sum::<f64>();
+            let (p_k, p_next) = self.p[k * nx..(k + 2) * nx].split_at_mut(nx);
+            let s = &mut self.s[..nx];
+            s.copy_from_slice(p_next);
+            if !refinement {
+                add_product(P_next, &self.re[k * nx..(k + 1) * nx], s);
             }
             let inputs = qp.u_offset[k]..qp.u_offset[k + 1];
             let squares = qp.square_offset[k]..qp.square_offset[k + 1];
             let k_ff = &mut self.k_ff[inputs.clone()];
-            for j in 0..nu {
-                k_ff[j] = -(self.gu[inputs.start + j] + (0..nx).map(|i| B[i * nu + j] * self.s[i]).sum::<f64>());
+            k_ff.copy_from_slice(&self.gu[inputs.clone()]);
+            add_transposed_product(B, s, k_ff);
+            for value in k_ff.iter_mut() {
+                *value = -*value;
             }
             cholesky_solve(&self.L[squares], nu, k_ff);
             if k > 0 {
-                let S_bar = &self.S_bar[nx * inputs.start..nx * inputs.end];
-                for a in 0..nx {
-                    self.p[k * nx + a] = self.gx[k * nx + a]
-                        + (0..nx).map(|i| A[i * nx + a] * self.s[i]).sum::<f64>()
-                        + (0..nu).map(|j| S_bar[j * nx + a] * k_ff[j]).sum::<f64>();
-                }
+                p_k.copy_from_slice(&self.gx[k * nx..(k + 1) * nx]);
+                add_transposed_product(A, s, p_k);
+                add_transposed_product(&self.S_bar[nx * inputs.start..nx * inputs.end], k_ff, p_k);
             }
         }
         // The forward pass from Δx_0 = 0.
         self.dx[..nx].fill(0.0);
         for k in 0..N {
-            let nu = qp.nu[k];
             let (A, B) = (qp.A(k), qp.B(k));
             let inputs = qp.u_offset[k]..qp.u_offset[k + 1];
             let K = &self.K[nx * inputs.start..nx * inputs.end];
             let (done, rest) = self.dx.split_at_mut((k + 1) * nx);
             let dx = &done[k * nx..];
             let du = &mut self.du[inputs.clone()];
-            for j in 0..nu {
-                du[j] = self.k_ff[inputs.start + j] + (0..nx).map(|i| K[j * nx + i] * dx[i]).sum::<f64>();
-            }
+            du.copy_from_slice(&self.k_ff[inputs]);
+            add_product(K, dx, du);
             let dx_next = &mut rest[..nx];
-            for i in 0..nx {
-                dx_next[i] = re(k, i)
-                    + (0..nx).map(|j| A[i * nx + j] * dx[j]).sum::<f64>()
-                    + (0..nu).map(|j| B[i * nu + j] * du[j]).sum::<f64>();
+            if refinement {
+                dx_next.fill(0.0);
+            } else {
+                dx_next.copy_from_slice(&self.re[k * nx..(k + 1) * nx]);
             }
+            add_product(A, dx, dx_next);
+            add_product(B, du, dx_next);
             let P_next = &self.P[(k + 1) * nx * nx..(k + 2) * nx * nx];
-            for i in 0..nx {
-                self.dpi[k * nx + i] =
-                    self.p[(k + 1) * nx + i] + (0..nx).map(|j| P_next[i * nx + j] * dx_next[j]).sum::<f64>();
-            }
+            let dpi = &mut self.dpi[k * nx..(k + 1) * nx];
+            dpi.copy_from_slice(&self.p[(k + 1) * nx..(k + 2) * nx]);
+            add_product(P_next, dx_next, dpi);
         }
         // The rows' slacks and multipliers.
         for (i, row) in qp.rows.iter().enumerate() {
@@ -837,6 +833,7 @@ impl RiccatiSolver {
     }
 
     /// The upper side's complementarity residual λ·t (− σμ + Δt_aff·Δλ_aff).
+    #[inline]
     fn complementarity_hi(&self, i: usize, mode: Newton) -> f64 {
         let product = self.lambda_hi[i] * self.t_hi[i];
         match mode {
@@ -846,6 +843,7 @@ impl RiccatiSolver {
     }
 
     /// The lower side's complementarity residual.
+    #[inline]
     fn complementarity_lo(&self, i: usize, mode: Newton) -> f64 {
         let product = self.lambda_lo[i] * self.t_lo[i];
         match mode {
@@ -934,10 +932,10 @@ struct Iterate<'a> {
 fn stationarity(qp: &StageQp, point: Iterate<'_>, linear: bool, out_x: &mut [f64], out_u: &mut [f64]) {
     let (N, nx) = (qp.horizon, qp.nx);
     for k in 0..=N {
-        let nu = qp.nu(k);
         let x = &point.x[k * nx..(k + 1) * nx];
         let gx = &mut out_x[k * nx..(k + 1) * nx];
-        symmetric_product(qp.Q(k), x, gx);
+        gx.fill(0.0);
+        add_product(qp.Q(k), x, gx);
         if linear {
             for (value, q) in gx.iter_mut().zip(qp.q(k)) {
                 *value += q;
@@ -955,18 +953,17 @@ fn stationarity(qp: &StageQp, point: Iterate<'_>, linear: bool, out_x: &mut [f64
         let u = &point.u[inputs.clone()];
         let (S, R, A, B) = (qp.S(k), qp.R(k), qp.A(k), qp.B(k));
         let pi_next = &point.pi[k * nx..(k + 1) * nx];
-        for i in 0..nx {
-            gx[i] += (0..nu).map(|j| S[j * nx + i] * u[j]).sum::<f64>()
-                + (0..nx).map(|j| A[j * nx + i] * pi_next[j]).sum::<f64>();
-        }
+        add_transposed_product(S, u, gx);
+        add_transposed_product(A, pi_next, gx);
         let gu = &mut out_u[inputs];
-        for j in 0..nu {
-            gu[j] = (0..nx)
-                .map(|i| S[j * nx + i] * x[i] + B[i * nu + j] * pi_next[i])
-                .sum::<f64>()
-                + (0..nu).map(|l| R[j * nu + l] * u[l]).sum::<f64>()
-                + if linear { qp.r(k)[j] } else { 0.0 };
+        if linear {
+            gu.copy_from_slice(qp.r(k));
+        } else {
+            gu.fill(0.0);
         }
+        add_product(S, x, gu);
+        add_transposed_product(B, pi_next, gu);
+        add_product(R, u, gu);
     }
     for (i, row) in qp.rows.iter().enumerate() {
         let multiplier = point.lambda_hi[i] - point.lambda_lo[i];
@@ -984,20 +981,53 @@ fn stationarity(qp: &StageQp, point: Iterate<'_>, linear: bool, out_x: &mut [f64
     }
 }
 
-/// out = M·v for a symmetric M (n × n).
-fn symmetric_product(M: &[f64], v: &[f64], out: &mut [f64]) {
-    let n = v.len();
-    for i in 0..n {
-        out[i] = (0..n).map(|j| M[i * n + j] * v[j]).sum();
+// The products below run over whole rows (slices zipped, row-major), so that the
+// compiler checks no index and vectorises the inner loops.
+
+/// out += M·v for M of out.len() × v.len().
+fn add_product(M: &[f64], v: &[f64], out: &mut [f64]) {
+    if v.is_empty() {
+        return;
+    }
+    for (value, row) in out.iter_mut().zip(M.chunks_exact(v.len())) {
+        *value += row.iter().zip(v).map(|(m, v)| m * v).sum::<f64>();
     }
 }
 
-/// out (rows × columns) = X (rows × inner) · Y (inner × columns), row-major.
-fn multiply(X: &[f64], Y: &[f64], rows: usize, inner: usize, columns: usize, out: &mut [f64]) {
-    for i in 0..rows {
-        for j in 0..columns {
-            out[i * columns + j] = (0..inner).map(|l| X[i * inner + l] * Y[l * columns + j]).sum();
+/// out += Mᵀ·v for M of v.len() × out.len().
+fn add_transposed_product(M: &[f64], v: &[f64], out: &mut [f64]) {
+    if out.is_empty() {
+        return;
+    }
+    for (row, &scale) in M.chunks_exact(out.len()).zip(v) {
+        for (value, m) in out.iter_mut().zip(row) {
+            *value += m * scale;
         }
+    }
+}
+
+/// out (x_columns × y_columns) += Xᵀ·Y for X and Y of the same number of rows.
+fn add_transposed_multiply(X: &[f64], Y: &[f64], x_columns: usize, y_columns: usize, out: &mut [f64]) {
+    if x_columns == 0 || y_columns == 0 {
+        return;
+    }
+    for (x_row, y_row) in X.chunks_exact(x_columns).zip(Y.chunks_exact(y_columns)) {
+        for (out_row, &scale) in out.chunks_exact_mut(y_columns).zip(x_row) {
+            for (value, y) in out_row.iter_mut().zip(y_row) {
+                *value += scale * y;
+            }
+        }
+    }
+}
+
+/// out (rows × columns) = X (rows × inner) · Y (inner × columns).
+fn multiply(X: &[f64], Y: &[f64], inner: usize, columns: usize, out: &mut [f64]) {
+    out.fill(0.0);
+    if inner == 0 || columns == 0 {
+        return;
+    }
+    for (out_row, x_row) in out.chunks_exact_mut(columns).zip(X.chunks_exact(inner)) {
+        add_transposed_product(Y, x_row, out_row);
     }
 }
 
