@@ -953,7 +953,7 @@ impl NonlinearController {
             SolverKind::Riccati => {
                 // Per interior-point iteration: the factorisation, three vector passes
                 // and the residuals, over N + 1 stages of nx states and nu inputs.
-                let (nx, nu) = self.stagewise_dimensions();
+                let (nx, nu) = stagewise::dimensions(&self.problem);
                 let stage = 3 * nx * nx * nx + 4 * nx * nx * nu + nu * nu * (nu + nx) + 12 * nx * (nx + nu);
                 let rows = problem.stage_rows() * (n + m + 2) * (n + m + 2);
                 problem.max_qp_iterations * ((N + 1) * stage + 4 * rows)
@@ -966,16 +966,6 @@ impl NonlinearController {
             }
         };
         problem.iterations * (sensitivities + path + qp)
-    }
-
-    /// The stage-wise QP's nx (states, the input in effect, the slacks) and largest nu.
-    fn stagewise_dimensions(&self) -> (usize, usize) {
-        let problem = &self.problem;
-        let rate = problem.r_rate.iter().any(|&weight| weight > 0.0);
-        (
-            problem.n + if rate { problem.m } else { 0 } + problem.n_soft,
-            problem.m + problem.n_soft,
-        )
     }
 
     /// An estimate of the heap bytes this controller holds, from its dimensions: the
@@ -994,7 +984,7 @@ impl NonlinearController {
             SolverKind::Riccati => {
                 // The stages' matrices, the factorisation (P, K, S̄, R̄'s factor), the
                 // iterate, step and residual vectors, and the rows' entries and sides.
-                let (nx, nu) = self.stagewise_dimensions();
+                let (nx, nu) = stagewise::dimensions(&self.problem);
                 let stage_rows = problem.stage_rows();
                 let matrices = nodes * (2 * nx * nx + 3 * nx * nu + 2 * nu * nu);
                 let factorisation = nodes * (nx * nx + 2 * nx * nu + nu * nu);

@@ -64,9 +64,9 @@ impl Stagewise {
     /// The QP's layout and rows for `problem`.
     pub(super) fn new(problem: &Problem) -> Self {
         let (N, n, m) = (problem.horizon, problem.n, problem.m);
-        let rate = problem.r_rate.iter().any(|&weight| weight > 0.0);
+        let rate = carries_input(problem);
         let p_width = if rate { m } else { 0 };
-        let nx = n + p_width + problem.n_soft;
+        let nx = dimensions(problem).0;
         let mut nu = vec![m; N];
         nu[0] += problem.n_soft;
         let mut qp = StageQp::new(nx, &nu);
@@ -309,6 +309,18 @@ impl Stagewise {
     pub(super) fn active(&self) -> &[usize] {
         &self.active
     }
+}
+
+/// Whether the stage state carries the input in effect p_k: an input rate is priced.
+fn carries_input(problem: &Problem) -> bool {
+    problem.r_rate.iter().any(|&weight| weight > 0.0)
+}
+
+/// The stage-wise QP's nx (the step Δs, the input in effect, the slacks) and its largest
+/// nu (stage 0's: the inputs and the slacks' values).
+pub(super) fn dimensions(problem: &Problem) -> (usize, usize) {
+    let p_width = if carries_input(problem) { problem.m } else { 0 };
+    (problem.n + p_width + problem.n_soft, problem.m + problem.n_soft)
 }
 
 /// The interior-point method's tolerance on its residuals, relative to the data.
