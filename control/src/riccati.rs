@@ -825,11 +825,7 @@ impl RiccatiSolver {
             (&mut self.dlambda_lo, &self.affine_lambda_lo),
             (&mut self.dlambda_hi, &self.affine_lambda_hi),
         ];
-        for (step, saved) in pairs {
-            for (value, before) in step.iter_mut().zip(saved.iter()) {
-                *value += before;
-            }
-        }
+        add_scaled(pairs, 1.0);
     }
 
     /// The upper side's complementarity residual λ·t (− σμ + Δt_aff·Δλ_aff).
@@ -883,10 +879,15 @@ impl RiccatiSolver {
             (&mut self.lambda_lo, &self.dlambda_lo),
             (&mut self.lambda_hi, &self.dlambda_hi),
         ];
-        for (values, steps) in pairs {
-            for (value, step) in values.iter_mut().zip(steps.iter()) {
-                *value += alpha * step;
-            }
+        add_scaled(pairs, alpha);
+    }
+}
+
+/// values += α·steps for each pair of the primal-dual vectors.
+fn add_scaled(pairs: [(&mut Vec<f64>, &Vec<f64>); 7], alpha: f64) {
+    for (values, steps) in pairs {
+        for (value, step) in values.iter_mut().zip(steps.iter()) {
+            *value += alpha * step;
         }
     }
 }
